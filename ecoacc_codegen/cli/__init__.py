@@ -1,0 +1,1 @@
+"""Command-line interface: ``ecoacc`` and its subcommands."""

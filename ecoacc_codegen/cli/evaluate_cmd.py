@@ -1,0 +1,74 @@
+"""``ecoacc evaluate``: closed-loop runs of policies on drive cycles."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from ..config import load_config
+from ..cycles import list_cycles
+from ..evaluation import evaluate
+from ..plots import plot_runs
+from ..simulation.registry import policy_descriptions
+from ..simulation.simulator import EvalProtocol
+from ..tables import EVALUATION_COLUMNS, text_table
+
+
+def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    policies = "; ".join(f"{k}: {v}" for k, v in policy_descriptions().items())
+    parser = sub.add_parser(
+        "evaluate",
+        parents=[common],
+        help="run policies on drive cycles, print the figures",
+        description="Closed-loop simulation: the host starts d(0) behind the front vehicle at "
+        "v(0) and follows it under the chosen policy. Prints distance, plant and "
+        f"controller-model energy, km/kWh, the ratio to the front vehicle and safety figures. "
+        f"Policies: {policies}.",
+    )
+    parser.add_argument(
+        "--policy",
+        default="front,idm",
+        metavar="NAMES",
+        help="comma-separated policies (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--cycle",
+        default=",".join(list_cycles()),
+        metavar="NAMES",
+        help="comma-separated built-in cycles or CSV files (time_s,speed_mps) "
+        "(default: %(default)s)",
+    )
+    parser.add_argument(
+        "--protocol",
+        default="paper",
+        choices=["paper", "trip", "both"],
+        help="paper: ends with the cycle; trip: goes on until the host stops "
+        "within 50 m of the parked front car (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--json", action="store_true", help="print JSON (an object for one run, a list for several)"
+    )
+    parser.add_argument("--plot", metavar="FILE.png", help="plot speed, distance and gap")
+    parser.set_defaults(handler=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    config = load_config(args.config)
+    protocols = [p.value for p in EvalProtocol] if args.protocol == "both" else [args.protocol]
+    result = evaluate(
+        _split(args.policy), _split(args.cycle), protocols, config, progress=not args.json
+    )
+    if args.json:
+        payload = result.rows[0] if len(result.rows) == 1 else result.rows
+        print(json.dumps(payload, indent=2))
+    else:
+        print(text_table(result.rows, EVALUATION_COLUMNS))
+    if args.plot:
+        path = plot_runs(result.runs, args.plot)
+        if not args.json:
+            print(f"wrote {path}")
+    return 0
+
+
+def _split(names: str) -> list[str]:
+    return [n.strip() for n in names.split(",") if n.strip()]

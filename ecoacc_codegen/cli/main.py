@@ -1,0 +1,52 @@
+"""``ecoacc``: the toolkit's command line (one command, one subcommand per task)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from .. import __version__
+from ..errors import EcoAccError
+from . import config_cmd, cycles_cmd, evaluate_cmd, fit_motor_cmd, pipeline_cmd
+
+SUBCOMMANDS = (config_cmd, cycles_cmd, fit_motor_cmd, evaluate_cmd, pipeline_cmd)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="ecoacc",
+        description="Eco-ACC for a battery-electric car: models, drive cycles, closed-loop "
+        "evaluation of controllers (DP, ADP, RL arrive as later stages).",
+        epilog="Every subcommand takes --config FILE (TOML); 'ecoacc config show' prints the "
+        "effective configuration.",
+    )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument(
+        "--config",
+        metavar="FILE",
+        help="TOML config (default: built-in defaults, the paper's values)",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for module in SUBCOMMANDS:
+        module.add_parser(sub, common)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``ecoacc`` console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.handler(args) or 0)
+    except EcoAccError as exc:
+        print(f"ecoacc: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("ecoacc: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

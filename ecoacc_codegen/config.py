@@ -1,0 +1,224 @@
+"""One TOML configuration for the whole toolkit, with the paper's values as defaults.
+
+A config file holds any subset of the sections and keys below; what it leaves
+out keeps its default. Unknown sections or keys, wrong types and impossible
+values are rejected with one line naming the file and the key
+(:class:`~ecoacc_codegen.errors.ConfigError`). Relative data-file paths are
+resolved against the config file's folder; ``builtin:NAME`` names package data.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import tomli_w
+
+from .errors import ConfigError
+
+Check = Callable[[Any], str | None]
+
+
+def _positive(value: float) -> str | None:
+    return None if value > 0 else "must be > 0"
+
+
+def _non_negative(value: float) -> str | None:
+    return None if value >= 0 else "must be >= 0"
+
+
+def _fraction(value: float) -> str | None:
+    return None if 0 <= value < 1 else "must be in [0, 1)"
+
+
+def _slope(value: float) -> str | None:
+    return None if abs(value) < math.pi / 4 else "must be a slope in radians with |slope| < pi/4"
+
+
+def _positive_int(value: int) -> str | None:
+    return None if value > 0 else "must be a whole number > 0"
+
+
+def _key(default: Any, check: Check | None = None, doc: str = "") -> Any:
+    """A config key: its default, a value check and a one-line description."""
+    return field(default=default, metadata={"check": check, "doc": doc})
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    """Vehicle parameters (paper, Table "Vehicle parameters")."""
+
+    mass_kg: float = _key(1600.0, _positive, "vehicle mass")
+    drag_coefficient: float = _key(0.373, _positive, "aerodynamic drag coefficient C_d")
+    frontal_area_m2: float = _key(2.0107, _positive, "frontal area A_f")
+    air_density_kgpm3: float = _key(1.2, _positive, "air density rho_a")
+    rolling_resistance: float = _key(0.0088, _fraction, "rolling resistance coefficient C_r")
+    gravity_mps2: float = _key(9.81, _positive, "gravitational acceleration g")
+    gear_ratio: float = _key(7.4, _positive, "final reduction gear ratio gamma")
+    wheel_radius_m: float = _key(0.326, _positive, "wheel radius r_w")
+    slope_rad: float = _key(0.0, _slope, "road slope alpha (constant)")
+    brake_force_max_N: float = _key(12000.0, _positive, "friction brake force limit F_b,max")
+
+
+@dataclass(frozen=True)
+class MotorConfig:
+    """Motor data (ADVISOR format) and the controller-model fit."""
+
+    efficiency_map: str = _key(
+        "builtin:mc_ac75_efficiency.csv", None, "efficiency over speed_rpm x torque_Nm (CSV)"
+    )
+    torque_limits: str = _key(
+        "builtin:mc_ac75_limits.csv", None, "max motoring/generating torque over speed (CSV)"
+    )
+    fit_speed_max_mps: float = _key(40.0, _positive, "fit the controller model up to this speed")
+
+
+@dataclass(frozen=True)
+class ConstraintsConfig:
+    """Constraints of the optimal control problem (paper section III)."""
+
+    speed_max_mps: float = _key(40.0, _positive, "host speed limit v_max")
+    gap_max_m: float = _key(2000.0, _positive, "largest allowed gap")
+    standstill_gap_m: float = _key(
+        0.0, _non_negative, "safety margin d >= d0 + t_h*v: d0 (0 = paper, gap > 0 only)"
+    )
+    time_gap_s: float = _key(0.0, _non_negative, "safety margin d >= d0 + t_h*v: t_h")
+
+
+@dataclass(frozen=True)
+class SimulationConfig:
+    """The closed-loop simulation and its two protocols."""
+
+    time_step_s: float = _key(1.0, _positive, "control and integration step")
+    initial_gap_m: float = _key(50.0, _positive, "gap d(0)")
+    initial_speed_mps: float = _key(0.0, _non_negative, "host speed v(0)")
+    trip_stop_gap_m: float = _key(
+        50.0, _positive, "trip protocol: host must stop within this gap of the parked front car"
+    )
+    trip_timeout_s: float = _key(
+        900.0, _positive, "trip protocol: longest extra time after the cycle ends"
+    )
+
+
+@dataclass(frozen=True)
+class IdmConfig:
+    """Intelligent Driver Model (Treiber et al. 2000): the conventional ACC baseline."""
+
+    desired_speed_mps: float = _key(36.0, _positive, "desired (set) speed v0")
+    time_headway_s: float = _key(1.5, _positive, "safe time headway T")
+    min_gap_m: float = _key(2.0, _positive, "standstill gap s0")
+    max_accel_mps2: float = _key(1.5, _positive, "maximum acceleration a")
+    comfort_decel_mps2: float = _key(2.0, _positive, "comfortable deceleration b")
+    exponent: float = _key(4.0, _positive, "acceleration exponent delta")
+
+
+@dataclass(frozen=True)
+class Config:
+    """The effective configuration."""
+
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    motor: MotorConfig = field(default_factory=MotorConfig)
+    constraints: ConstraintsConfig = field(default_factory=ConstraintsConfig)
+    simulation: SimulationConfig = field(default_factory=SimulationConfig)
+    idm: IdmConfig = field(default_factory=IdmConfig)
+    source: str = field(default="<defaults>", compare=False)
+
+    def replace(self, **sections: Any) -> Config:
+        """A copy with whole sections replaced."""
+        return dataclasses.replace(self, **sections)
+
+
+SECTIONS: dict[str, type] = {
+    f.name: f.default_factory  # type: ignore[misc]
+    for f in dataclasses.fields(Config)
+    if f.name != "source"
+}
+_TYPES: dict[str, type] = {"float": float, "str": str, "int": int}
+_PATH_KEYS = {("motor", "efficiency_map"), ("motor", "torque_limits")}
+
+
+def load_config(path: str | Path | None = None) -> Config:
+    """Load a TOML config file over the defaults (``None``: the defaults alone)."""
+    if path is None:
+        return Config()
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read config file: {exc.strerror}") from None
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    return config_from_mapping(raw, source=str(path), base_dir=path.resolve().parent)
+
+
+def config_from_mapping(
+    raw: Mapping[str, Any], source: str = "<mapping>", base_dir: Path | None = None
+) -> Config:
+    """Build a validated config from a nested mapping (as parsed from TOML)."""
+    sections: dict[str, Any] = {}
+    for name, values in raw.items():
+        if name not in SECTIONS:
+            raise ConfigError(f"{source}: unknown section [{name}] (known: {', '.join(SECTIONS)})")
+        if not isinstance(values, Mapping):
+            raise ConfigError(f"{source}: '{name}' must be a table [{name}]")
+        sections[name] = _build_section(name, SECTIONS[name], values, source, base_dir)
+    return Config(**sections, source=source)
+
+
+def _build_section(
+    name: str, cls: type, values: Mapping[str, Any], source: str, base_dir: Path | None
+) -> Any:
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs: dict[str, Any] = {}
+    for key, value in values.items():
+        if key not in fields:
+            raise ConfigError(f"{source}: unknown key '{name}.{key}' (known: {', '.join(fields)})")
+        value = _coerce(f"{name}.{key}", fields[key], value, source)
+        if (name, key) in _PATH_KEYS and base_dir is not None:
+            value = _resolve_data_path(value, base_dir)
+        kwargs[key] = value
+    return cls(**kwargs)
+
+
+def _coerce(qualified: str, fld: dataclasses.Field, value: Any, source: str) -> Any:
+    expected = _TYPES[fld.type] if isinstance(fld.type, str) else fld.type
+    if expected is float and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    if not isinstance(value, expected) or isinstance(value, bool):
+        got = type(value).__name__
+        raise ConfigError(f"{source}: '{qualified}' must be {expected.__name__}, got {got}")
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ConfigError(f"{source}: '{qualified}' must be finite, got {value}")
+    check = fld.metadata.get("check")
+    problem = check(value) if check else None
+    if problem:
+        raise ConfigError(f"{source}: '{qualified}' {problem}, got {value}")
+    return value
+
+
+def _resolve_data_path(value: str, base_dir: Path) -> str:
+    if value.startswith("builtin:") or Path(value).is_absolute():
+        return value
+    return str((base_dir / value).resolve())
+
+
+def config_to_toml(config: Config) -> str:
+    """The effective config as TOML text (reloadable with :func:`load_config`)."""
+    body = {name: dataclasses.asdict(getattr(config, name)) for name in SECTIONS}
+    return f"# effective ecoacc configuration (source: {config.source})\n" + tomli_w.dumps(body)
+
+
+def describe_keys() -> list[tuple[str, Any, str]]:
+    """(qualified key, default, description) for every config key."""
+    rows = []
+    for name, cls in SECTIONS.items():
+        for fld in dataclasses.fields(cls):
+            rows.append((f"{name}.{fld.name}", fld.default, fld.metadata.get("doc", "")))
+    return rows

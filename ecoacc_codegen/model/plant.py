@@ -1,0 +1,202 @@
+"""Plant energy model: the ADVISOR motor map in ADVISOR's own loss-table convention.
+
+On the map's grid, the loss is ``L = (1/eta - 1) |T w|`` wherever T != 0 and
+w != 0; the zero-torque column and the zero-speed row (placeholders in the data)
+are copied from their neighbours. ``L`` is interpolated bilinearly in (w, |T|),
+and the electrical power is ``P = T w + L``; a motor at rest with zero torque
+draws nothing. (Interpolating eta instead of L gives implausible energies
+between grid points at low speed.) Torque is limited by the map's limit curves.
+"""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass
+from functools import cached_property
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+from scipy.interpolate import RegularGridInterpolator
+
+from ..config import MotorConfig, VehicleConfig
+from ..errors import InputDataError
+
+RPM_TO_RADPS = 2.0 * np.pi / 60.0
+
+
+@dataclass(frozen=True)
+class MotorMap:
+    """A motor's efficiency map, its loss table and its torque limits."""
+
+    speed_radps: np.ndarray  # (n_w,) map speeds, ascending, starting at 0
+    torque_Nm: np.ndarray  # (n_t,) non-negative map torques |T|, ascending, starting at 0
+    efficiency: np.ndarray  # (n_w, n_t) efficiency at (w, |T|) as in the file
+    loss_W: np.ndarray  # (n_w, n_t) loss table, placeholders filled
+    limit_speed_radps: np.ndarray  # (n_l,) speeds of the limit curve
+    limit_motor_Nm: np.ndarray  # (n_l,) max motoring torque (> 0)
+    limit_generator_Nm: np.ndarray  # (n_l,) max generating torque (< 0)
+    source: str
+
+    def loss_at(self, speed_radps: np.ndarray, torque_Nm: np.ndarray) -> np.ndarray:
+        """Bilinear loss L(w, |T|) in W, clamped to the map's edges."""
+        w = np.clip(speed_radps, self.speed_radps[0], self.speed_radps[-1])
+        t = np.clip(np.abs(torque_Nm), self.torque_Nm[0], self.torque_Nm[-1])
+        w, t = np.broadcast_arrays(w, t)
+        points = np.column_stack([w.ravel(), t.ravel()])
+        return self._loss_interpolator(points).reshape(w.shape)
+
+    @cached_property
+    def _loss_interpolator(self) -> RegularGridInterpolator:
+        return RegularGridInterpolator((self.speed_radps, self.torque_Nm), self.loss_W)
+
+    def electric_power_W(self, speed_radps: np.ndarray, torque_Nm: np.ndarray) -> np.ndarray:
+        """Battery-side power ``T w + L(w, |T|)`` in W; zero at rest with zero torque."""
+        w, t = np.broadcast_arrays(np.asarray(speed_radps, float), np.asarray(torque_Nm, float))
+        power = t * w + self.loss_at(w, t)
+        return np.where((w == 0.0) & (t == 0.0), 0.0, power)
+
+    def torque_max_Nm(self, speed_radps: np.ndarray) -> np.ndarray:
+        """Largest motoring torque at speed ``w`` (linear in the limit table, held at the ends)."""
+        return np.interp(speed_radps, self.limit_speed_radps, self.limit_motor_Nm)
+
+    def torque_min_Nm(self, speed_radps: np.ndarray) -> np.ndarray:
+        """Largest generating torque (negative) at speed ``w``."""
+        return np.interp(speed_radps, self.limit_speed_radps, self.limit_generator_Nm)
+
+
+@dataclass(frozen=True)
+class PlantModel:
+    """The vehicle's motor as the plant charges it: wheel force and speed to battery power."""
+
+    vehicle: VehicleConfig
+    motor: MotorMap
+
+    def motor_speed_radps(self, speed_mps: np.ndarray) -> np.ndarray:
+        return np.asarray(speed_mps) * self.vehicle.gear_ratio / self.vehicle.wheel_radius_m
+
+    def motor_torque_Nm(self, motor_force_N: np.ndarray) -> np.ndarray:
+        return np.asarray(motor_force_N) * self.vehicle.wheel_radius_m / self.vehicle.gear_ratio
+
+    def electric_power_W(self, speed_mps: np.ndarray, motor_force_N: np.ndarray) -> np.ndarray:
+        """Battery power in W for wheel force ``F_m`` at vehicle speed ``v``."""
+        return self.motor.electric_power_W(
+            self.motor_speed_radps(speed_mps), self.motor_torque_Nm(motor_force_N)
+        )
+
+    def force_max_N(self, speed_mps: np.ndarray) -> np.ndarray:
+        """Largest motoring wheel force at speed ``v``."""
+        w = self.motor_speed_radps(speed_mps)
+        return self.motor.torque_max_Nm(w) * self.vehicle.gear_ratio / self.vehicle.wheel_radius_m
+
+    def force_min_N(self, speed_mps: np.ndarray) -> np.ndarray:
+        """Largest regenerative wheel force at speed ``v`` (negative)."""
+        w = self.motor_speed_radps(speed_mps)
+        return self.motor.torque_min_Nm(w) * self.vehicle.gear_ratio / self.vehicle.wheel_radius_m
+
+    @property
+    def speed_max_mps(self) -> float:
+        """The highest speed the map covers."""
+        return float(
+            self.motor.speed_radps[-1] * self.vehicle.wheel_radius_m / self.vehicle.gear_ratio
+        )
+
+
+def load_motor_map(config: MotorConfig) -> MotorMap:
+    """Read the efficiency map and the torque limits named by the config."""
+    eff_path = _data_path(config.efficiency_map)
+    lim_path = _data_path(config.torque_limits)
+    rows = _read_numeric_csv(eff_path, ("speed_rpm", "torque_Nm", "efficiency"))
+    speed_rpm, torque, eff = _grid_from_rows(eff_path, rows)
+    limits = _read_numeric_csv(
+        lim_path, ("speed_rpm", "max_motor_torque_Nm", "max_generator_torque_Nm")
+    )
+    _check_limits(lim_path, limits)
+    speed = speed_rpm * RPM_TO_RADPS
+    loss = _loss_table(speed, torque, eff)
+    return MotorMap(
+        speed_radps=speed,
+        torque_Nm=torque,
+        efficiency=eff,
+        loss_W=loss,
+        limit_speed_radps=limits[:, 0] * RPM_TO_RADPS,
+        limit_motor_Nm=limits[:, 1],
+        limit_generator_Nm=limits[:, 2],
+        source=f"{eff_path} + {lim_path}",
+    )
+
+
+def _loss_table(speed: np.ndarray, torque: np.ndarray, eff: np.ndarray) -> np.ndarray:
+    """ADVISOR's loss table on the (w, |T|) grid, placeholders copied from neighbours."""
+    w, t = np.meshgrid(speed, torque, indexing="ij")
+    with np.errstate(divide="ignore", invalid="ignore"):
+        loss = (1.0 / eff - 1.0) * np.abs(t * w)
+    loss[:, 0] = loss[:, 1]  # zero-torque column
+    loss[0, :] = loss[1, :]  # zero-speed row
+    return loss
+
+
+def _data_path(spec: str) -> Path:
+    if spec.startswith("builtin:"):
+        name = spec.removeprefix("builtin:")
+        path = Path(str(resources.files("ecoacc_codegen") / "data" / "motors" / name))
+        if not path.is_file():
+            raise InputDataError(f"{spec}: no such built-in motor data file")
+        return path
+    return Path(spec)
+
+
+def _read_numeric_csv(path: Path, columns: tuple[str, ...]) -> np.ndarray:
+    """The named columns of a CSV file as a float array, one row per data line."""
+    try:
+        with path.open(newline="", encoding="utf-8") as handle:
+            lines = list(csv.reader(handle))
+    except OSError as exc:
+        raise InputDataError(f"{path}: cannot read motor data: {exc.strerror}") from None
+    if not lines:
+        raise InputDataError(f"{path}: empty file")
+    header = [name.strip() for name in lines[0]]
+    missing = [c for c in columns if c not in header]
+    if missing:
+        raise InputDataError(f"{path}:1: missing column(s) {', '.join(missing)}")
+    index = [header.index(c) for c in columns]
+    values = []
+    for line_no, row in enumerate(lines[1:], start=2):
+        if not any(cell.strip() for cell in row):
+            continue
+        try:
+            numbers = [float(row[i]) for i in index]
+        except (ValueError, IndexError):
+            raise InputDataError(f"{path}:{line_no}: expected numbers in {columns}") from None
+        if not np.all(np.isfinite(numbers)):
+            raise InputDataError(f"{path}:{line_no}: value is not finite")
+        values.append(numbers)
+    if len(values) < 2:
+        raise InputDataError(f"{path}: needs at least 2 data rows")
+    return np.asarray(values)
+
+
+def _grid_from_rows(path: Path, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Speed axis, non-negative torque axis and the efficiency grid of a scattered map."""
+    speeds = np.unique(rows[:, 0])
+    torques = np.unique(np.abs(rows[:, 1]))
+    if speeds[0] != 0.0 or torques[0] != 0.0:
+        raise InputDataError(f"{path}: the map must include speed 0 and torque 0")
+    eff = np.full((speeds.size, torques.size), np.nan)
+    i = np.searchsorted(speeds, rows[:, 0])
+    j = np.searchsorted(torques, np.abs(rows[:, 1]))
+    eff[i, j] = rows[:, 2]
+    if not np.allclose(eff[i, j], rows[:, 2]):
+        raise InputDataError(f"{path}: the efficiency map must be symmetric in torque")
+    if np.isnan(eff).any():
+        raise InputDataError(f"{path}: the map is not a full speed x torque grid")
+    if np.any((eff[1:, 1:] <= 0.0) | (eff[1:, 1:] > 1.0)):
+        raise InputDataError(f"{path}: efficiency must be in (0, 1]")
+    return speeds, torques, eff
+
+
+def _check_limits(path: Path, limits: np.ndarray) -> None:
+    if np.any(np.diff(limits[:, 0]) <= 0):
+        raise InputDataError(f"{path}: speed_rpm must increase")
+    if np.any(limits[:, 1] <= 0) or np.any(limits[:, 2] >= 0):
+        raise InputDataError(f"{path}: motoring limits must be > 0 and generating limits < 0")

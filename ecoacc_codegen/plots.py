@@ -1,0 +1,88 @@
+"""PNG figures: closed-loop runs (the paper's speed / distance / gap figures) and the motor fit."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only, no display needed
+import matplotlib.pyplot as plt
+import numpy as np
+
+from .fileio import save_figure_atomic
+from .model import Models
+from .simulation.simulator import SimResult
+
+
+def plot_runs(runs: Sequence[SimResult], path: str | Path) -> Path:
+    """Speed, distance and gap over time; one column per (cycle, protocol)."""
+    panels = list(dict.fromkeys((r.cycle, r.protocol) for r in runs))
+    fig, axes = plt.subplots(
+        3, len(panels), figsize=(6.5 * len(panels), 9), squeeze=False, sharex="col"
+    )
+    for col, (cycle, protocol) in enumerate(panels):
+        column = axes[:, col]
+        for run in (r for r in runs if (r.cycle, r.protocol) == (cycle, protocol)):
+            _plot_run(column, run)
+        column[0].set_title(f"{cycle} ({protocol} protocol)")
+        column[-1].set_xlabel("time [s]")
+    for ax, label in zip(axes[:, 0], ("speed [m/s]", "distance [km]", "gap [m]"), strict=True):
+        ax.set_ylabel(label)
+    for ax in axes.ravel():
+        ax.grid(alpha=0.3)
+        ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    try:
+        return save_figure_atomic(fig, path)
+    finally:
+        plt.close(fig)
+
+
+def _plot_run(column: np.ndarray, run: SimResult) -> None:
+    traj = run.trajectory
+    t = traj["time_s"]
+    if run.policy == "front":
+        column[0].plot(t, traj["speed_mps"], "k--", lw=1.0, label="front")
+        column[1].plot(t, traj["distance_m"] / 1000.0, "k--", lw=1.0, label="front")
+        return
+    column[0].plot(t, traj["speed_mps"], lw=1.2, label=run.policy)
+    column[1].plot(t, traj["distance_m"] / 1000.0, lw=1.2, label=run.policy)
+    column[2].plot(t, traj["gap_m"], lw=1.2, label=run.policy)
+
+
+def plot_motor_fit(models: Models, path: str | Path) -> Path:
+    """Plant map vs fitted P_mot over speed x force, the fit's error, and the force limits."""
+    plant, ctrl = models.plant, models.controller
+    v = np.linspace(0.5, models.controller.fit.speed_max_mps, 160)
+    share = np.linspace(-1.0, 1.0, 121)
+    vv, ss = np.meshgrid(v, share, indexing="ij")
+    fm = np.where(ss >= 0, ss * plant.force_max_N(vv), -ss * plant.force_min_N(vv))
+    p_map = plant.electric_power_W(vv, fm) / 1e3
+    p_fit = ctrl.motor_power_W(vv, fm) / 1e3
+    fig, (ax_map, ax_err, ax_lim) = plt.subplots(1, 3, figsize=(17, 5))
+    levels = np.linspace(p_map.min(), p_map.max(), 21)
+    cs = ax_map.contourf(vv, fm / 1e3, p_map, levels=levels, cmap="coolwarm")
+    ax_map.contour(vv, fm / 1e3, p_fit, levels=levels[::2], colors="k", linewidths=0.7)
+    fig.colorbar(cs, ax=ax_map, label="battery power [kW]")
+    ax_map.set_title(f"map (colour) vs fit (lines), RRMSE {ctrl.fit.power_rrmse:.4f}")
+    err = ax_err.contourf(vv, fm / 1e3, p_fit - p_map, levels=21, cmap="PiYG")
+    fig.colorbar(err, ax=ax_err, label="fit - map [kW]")
+    ax_err.set_title("P_mot fit error")
+    v_lim = np.linspace(0.1, models.controller.fit.speed_max_mps, 400)
+    ax_lim.plot(v_lim, plant.force_max_N(v_lim) / 1e3, "k", label="map limit")
+    ax_lim.plot(v_lim, plant.force_min_N(v_lim) / 1e3, "k")
+    ax_lim.plot(v_lim, ctrl.force_max_N(v_lim) / 1e3, "r--", label="fit F_m,max / F_m,min")
+    ax_lim.plot(v_lim, ctrl.force_min_N(v_lim) / 1e3, "r--")
+    ax_lim.set_title(f"force limits, RRMSE {ctrl.fit.limit_rrmse:.4f}")
+    ax_lim.legend()
+    for ax in (ax_map, ax_err, ax_lim):
+        ax.set_xlabel("speed [m/s]")
+        ax.set_ylabel("motor wheel force [kN]")
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    try:
+        return save_figure_atomic(fig, path)
+    finally:
+        plt.close(fig)

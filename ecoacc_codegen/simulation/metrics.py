@@ -1,0 +1,81 @@
+"""Metrics of one closed-loop run (all from the logged trajectory).
+
+Efficiency is host distance over net battery energy (regeneration counted
+negative), in km/kWh; ``energy_kWh`` is the plant's (the motor map's),
+``model_energy_kWh`` the controller model's for the same commands, so that a
+controller exploiting the model where it is wrong shows. Safety figures are
+taken at the sample instants: the minimum time gap over samples with the host
+faster than :data:`TIME_GAP_MIN_SPEED_MPS`, the minimum time-to-collision over
+samples where the host closes in on the front car.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from ..config import Config
+
+J_PER_KWH = 3.6e6
+TIME_GAP_MIN_SPEED_MPS = 1.0
+CLOSING_MIN_SPEED_MPS = 0.1
+
+
+def run_metrics(traj: dict[str, np.ndarray], config: Config, follow: bool) -> dict[str, Any]:
+    """The run's figures; gap figures are ``None`` for a run without a front car."""
+    dt = config.simulation.time_step_s
+    energy = float(np.sum(traj["plant_energy_J"])) / J_PER_KWH
+    distance = float(traj["distance_m"][-1])
+    accel = np.diff(traj["speed_mps"]) / dt
+    jerk = np.diff(accel) / dt
+    metrics: dict[str, Any] = {
+        "duration_s": float(traj["time_s"][-1] - traj["time_s"][0]),
+        "distance_m": distance,
+        "energy_kWh": energy,
+        "model_energy_kWh": float(np.sum(traj["model_energy_J"])) / J_PER_KWH,
+        "km_per_kWh": km_per_kwh(distance, energy),
+        "limit_violations": int(np.sum(traj["limited"])),
+        "max_abs_accel_mps2": float(np.max(np.abs(accel))) if accel.size else 0.0,
+        "rms_jerk_mps3": float(np.sqrt(np.mean(jerk**2))) if jerk.size else 0.0,
+        "final_speed_mps": float(traj["speed_mps"][-1]),
+    }
+    metrics.update(_gap_metrics(traj, config) if follow else dict.fromkeys(_GAP_KEYS))
+    return metrics
+
+
+_GAP_KEYS = (
+    "min_gap_m",
+    "max_gap_m",
+    "final_gap_m",
+    "min_time_gap_s",
+    "min_ttc_s",
+    "collisions",
+    "gap_violations",
+)
+
+
+def _gap_metrics(traj: dict[str, np.ndarray], config: Config) -> dict[str, Any]:
+    gap, v, vf = traj["gap_m"], traj["speed_mps"], traj["front_speed_mps"]
+    moving = v > TIME_GAP_MIN_SPEED_MPS
+    closing = v - vf > CLOSING_MIN_SPEED_MPS
+    return {
+        "min_gap_m": float(np.min(gap)),
+        "max_gap_m": float(np.max(gap)),
+        "final_gap_m": float(gap[-1]),
+        "min_time_gap_s": float(np.min(gap[moving] / v[moving])) if moving.any() else None,
+        "min_ttc_s": (float(np.min(gap[closing] / (v - vf)[closing])) if closing.any() else None),
+        "collisions": int(np.sum(gap <= 0.0)),
+        "gap_violations": int(np.sum(gap > config.constraints.gap_max_m)),
+    }
+
+
+def km_per_kwh(distance_m: float, energy_kWh: float) -> float | None:
+    """Distance per net energy; ``None`` where the net energy is not positive."""
+    return distance_m / 1000.0 / energy_kWh if energy_kWh > 0.0 else None
+
+
+def ratio_vs_front_pct(metrics: dict[str, Any], front: dict[str, Any]) -> float | None:
+    """km/kWh as a percentage of the front vehicle's."""
+    own, ref = metrics.get("km_per_kWh"), front.get("km_per_kWh")
+    return 100.0 * own / ref if own is not None and ref else None

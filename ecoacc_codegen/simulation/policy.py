@@ -1,0 +1,127 @@
+"""The policy interface every controller implements, and the built-in policies.
+
+A policy sees only what a car measures (gap, own speed, front speed, time)
+and answers with a net wheel force or with (F_m, F_b). The simulator enforces
+the actuator limits; a policy may know the controller model's limits to ask
+for sensible commands, but nothing it returns is trusted.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from ..config import IdmConfig
+from ..cycles import DriveCycle
+from ..model import Models
+from ..model import expressions as ex
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What the host measures at the start of a control step."""
+
+    time_s: float
+    gap_m: float
+    speed_mps: float
+    front_speed_mps: float
+
+
+@dataclass(frozen=True)
+class NetForce:
+    """A net wheel force ``F = F_m - F_b``; the simulator splits it optimally."""
+
+    force_N: float
+
+
+@dataclass(frozen=True)
+class MotorBrake:
+    """Motor wheel force ``F_m`` (negative: regeneration) and friction brake force ``F_b >= 0``."""
+
+    motor_force_N: float
+    brake_force_N: float
+
+
+Action = NetForce | MotorBrake
+
+
+class Policy(Protocol):
+    """A controller: reset before a run, then one action per control step."""
+
+    name: str
+
+    def reset(self) -> None: ...
+
+    def act(self, obs: Observation) -> Action: ...
+
+
+def net_force_bounds_N(models: Models, speed_mps: float) -> tuple[float, float]:
+    """Net wheel force range the controller model allows at this speed."""
+    ctrl = models.controller
+    low = float(ctrl.force_min_N(speed_mps)) - models.vehicle.brake_force_max_N
+    return low, float(ctrl.force_max_N(speed_mps))
+
+
+class IdmPolicy:
+    """Intelligent Driver Model (Treiber, Hennecke, Helbing 2000) as the conventional ACC.
+
+    ``a = a_max [1 - (v/v0)^delta - (s*/s)^2]`` with the desired gap
+    ``s* = s0 + max(0, v T + v dv / (2 sqrt(a_max b)))`` and ``dv = v - v_f``; the
+    acceleration becomes the net force of one mean-speed step, clipped to the
+    controller model's force range.
+    """
+
+    name = "idm"
+
+    def __init__(self, params: IdmConfig, models: Models, dt_s: float) -> None:
+        self.params = params
+        self.models = models
+        self.dt_s = dt_s
+
+    def reset(self) -> None:
+        """IDM keeps no state."""
+
+    def acceleration_mps2(self, obs: Observation) -> float:
+        p = self.params
+        v, gap = obs.speed_mps, obs.gap_m
+        approach = v - obs.front_speed_mps
+        desired_gap = p.min_gap_m + max(
+            0.0,
+            v * p.time_headway_s
+            + v * approach / (2.0 * math.sqrt(p.max_accel_mps2 * p.comfort_decel_mps2)),
+        )
+        interaction = (desired_gap / gap) ** 2 if gap > 0.0 else math.inf
+        return p.max_accel_mps2 * (1.0 - (v / p.desired_speed_mps) ** p.exponent - interaction)
+
+    def act(self, obs: Observation) -> Action:
+        v = obs.speed_mps
+        v_next = max(v + self.acceleration_mps2(obs) * self.dt_s, 0.0)
+        force = float(ex.net_force_for_speed_N(v, v_next, self.models.vehicle, self.dt_s))
+        low, high = net_force_bounds_N(self.models, v)
+        return NetForce(float(np.clip(force, low, high)))
+
+
+class FrontTrackingPolicy:
+    """The front vehicle's own run: the same car driving the cycle's trace exactly.
+
+    It reads the cycle ahead (it *is* the trace), so it is the reference row,
+    not a follower: run it with :func:`~.simulator.simulate_front`.
+    """
+
+    name = "front"
+
+    def __init__(self, cycle: DriveCycle, models: Models, dt_s: float) -> None:
+        self.cycle = cycle
+        self.models = models
+        self.dt_s = dt_s
+
+    def reset(self) -> None:
+        """No state: the target is read from the trace."""
+
+    def act(self, obs: Observation) -> Action:
+        target = float(self.cycle.speed_at(obs.time_s + self.dt_s))
+        force = ex.net_force_for_speed_N(obs.speed_mps, target, self.models.vehicle, self.dt_s)
+        return NetForce(float(force))

@@ -1,0 +1,170 @@
+"""Closed-loop software-in-the-loop simulation of the host following the front vehicle.
+
+The front vehicle drives the cycle's trace; the host starts ``d(0)`` behind
+it at ``v(0)`` and is driven by a policy through :func:`.vehicle_step.step_vehicle`.
+
+Protocols (DESIGN.md, section Model):
+
+- ``paper``: the run ends with the cycle, wherever the host is (the paper's).
+- ``trip``: after the cycle the front vehicle stays parked and the run goes on
+  until the host has stopped within ``trip_stop_gap_m`` behind it (or the
+  ``trip_timeout_s`` runs out: ``trip_completed`` is then false), so both cars
+  cover the same road and end at rest.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Any
+
+import numpy as np
+
+from ..config import Config
+from ..cycles import DriveCycle
+from ..model import Models
+from ..model import expressions as ex
+from .metrics import run_metrics
+from .policy import Action, FrontTrackingPolicy, MotorBrake, NetForce, Observation, Policy
+from .vehicle_step import StepResult, step_vehicle
+
+
+class EvalProtocol(StrEnum):
+    """How a run ends (see the module docstring)."""
+
+    PAPER = "paper"
+    TRIP = "trip"
+
+
+@dataclass
+class SimResult:
+    """One closed-loop run: its trajectory (arrays over time) and its metrics."""
+
+    policy: str
+    cycle: str
+    protocol: str
+    trajectory: dict[str, np.ndarray]
+    metrics: dict[str, Any] = field(default_factory=dict)
+
+
+_STATE_KEYS = ("time_s", "gap_m", "speed_mps", "front_speed_mps", "distance_m", "front_distance_m")
+_STEP_KEYS = (
+    "motor_force_N",
+    "brake_force_N",
+    "plant_energy_J",
+    "model_energy_J",
+    "road_load_N",
+    "step_distance_m",
+    "limited",
+)
+
+
+def simulate(
+    policy: Policy,
+    cycle: DriveCycle,
+    models: Models,
+    config: Config,
+    protocol: EvalProtocol | str = EvalProtocol.PAPER,
+) -> SimResult:
+    """Run ``policy`` as the host behind the front vehicle on ``cycle``."""
+    return _run(policy, cycle, models, config, EvalProtocol(protocol), follow=True)
+
+
+def simulate_front(
+    cycle: DriveCycle,
+    models: Models,
+    config: Config,
+    protocol: EvalProtocol | str = EvalProtocol.PAPER,
+) -> SimResult:
+    """The front vehicle's own run (the reference row): the same car on the trace, no gap."""
+    dt = config.simulation.time_step_s
+    tracker = FrontTrackingPolicy(cycle.resample(dt), models, dt)
+    return _run(tracker, cycle, models, config, EvalProtocol(protocol), follow=False)
+
+
+def _run(
+    policy: Policy,
+    cycle: DriveCycle,
+    models: Models,
+    config: Config,
+    protocol: EvalProtocol,
+    follow: bool,
+) -> SimResult:
+    sim = config.simulation
+    dt = sim.time_step_s
+    trace = cycle.resample(dt)
+    n_cycle = trace.time_s.size - 1
+    extra = math.ceil(sim.trip_timeout_s / dt) if protocol is EvalProtocol.TRIP and follow else 0
+    log: dict[str, list[Any]] = {key: [] for key in _STATE_KEYS + _STEP_KEYS}
+    t, v = float(trace.time_s[0]), sim.initial_speed_mps
+    x, x_front = 0.0, 0.0
+    gap0 = sim.initial_gap_m if follow else math.nan
+    completed = False
+    policy.reset()
+    for k in range(n_cycle + extra):
+        vf, vf_next = _front_speeds(trace, k)
+        gap = gap0 + x_front - x
+        _log_state(log, t, gap, v, vf, x, x_front)
+        action = policy.act(Observation(t, gap, v, vf))
+        step = step_vehicle(
+            models, v, *_to_motor_brake(models, action, v, dt), dt, config.constraints.speed_max_mps
+        )
+        _log_step(log, step)
+        v, x = step.speed_next_mps, x + step.distance_m
+        x_front += 0.5 * (vf + vf_next) * dt
+        t += dt
+        if k + 1 >= n_cycle and (protocol is EvalProtocol.PAPER or not follow):
+            break
+        if k + 1 >= n_cycle and _trip_done(v, gap0 + x_front - x, sim.trip_stop_gap_m):
+            completed = True
+            break
+    _log_state(log, t, gap0 + x_front - x, v, _front_speeds(trace, k + 1)[0], x, x_front)
+    trajectory = {key: np.asarray(values) for key, values in log.items()}
+    metrics = run_metrics(trajectory, config, follow)
+    if protocol is EvalProtocol.TRIP:
+        metrics["trip_completed"] = completed if follow else True
+    return SimResult(policy.name, cycle.name, protocol.value, trajectory, metrics)
+
+
+def _front_speeds(trace: DriveCycle, k: int) -> tuple[float, float]:
+    """Front speed at sample k and k+1; parked (0) once the trace has ended."""
+    n = trace.speed_mps.size
+    now = float(trace.speed_mps[k]) if k < n else 0.0
+    nxt = float(trace.speed_mps[k + 1]) if k + 1 < n else 0.0
+    return now, nxt
+
+
+def _trip_done(speed_mps: float, gap_m: float, stop_gap_m: float) -> bool:
+    return speed_mps == 0.0 and 0.0 < gap_m <= stop_gap_m
+
+
+def _to_motor_brake(models: Models, action: Action, v: float, dt: float) -> tuple[float, float]:
+    """(F_m, F_b) of an action; a net force is split optimally at the step's mean speed."""
+    if isinstance(action, MotorBrake):
+        return float(action.motor_force_N), float(action.brake_force_N)
+    if not isinstance(action, NetForce):
+        raise TypeError(f"policy returned {type(action).__name__}, not NetForce or MotorBrake")
+    force = float(action.force_N)
+    if not math.isfinite(force):
+        return force, 0.0  # step_vehicle rejects it and counts the violation
+    v_next = float(ex.mean_speed_step(v, force, models.vehicle, dt, ex.NUMPY))
+    motor, brake = models.controller.split(0.5 * (v + max(v_next, 0.0)), force)
+    return float(motor), float(brake)
+
+
+def _log_state(
+    log: dict[str, list[Any]], t: float, gap: float, v: float, vf: float, x: float, x_front: float
+) -> None:
+    for key, value in zip(_STATE_KEYS, (t, gap, v, vf, x, x_front), strict=True):
+        log[key].append(value)
+
+
+def _log_step(log: dict[str, list[Any]], step: StepResult) -> None:
+    log["motor_force_N"].append(step.motor_force_N)
+    log["brake_force_N"].append(step.brake_force_N)
+    log["plant_energy_J"].append(step.plant_energy_J)
+    log["model_energy_J"].append(step.model_energy_J)
+    log["road_load_N"].append(step.road_load_N)
+    log["step_distance_m"].append(step.distance_m)
+    log["limited"].append(step.limited)

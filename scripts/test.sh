@@ -1,0 +1,10 @@
+#!/usr/bin/env bash
+# The whole test suite: set up, lint (ruff), then every test (slow ones included).
+set -euo pipefail
+ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+bash "$ROOT/scripts/setup.sh"
+VENV=${ECOACC_VENV:-$ROOT/.venv}
+cd "$ROOT"
+"$VENV/bin/ruff" check ecoacc_codegen tests
+"$VENV/bin/ruff" format --check -q ecoacc_codegen tests
+exec "$VENV/bin/python" -m pytest "$@"
