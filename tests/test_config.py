@@ -202,15 +202,16 @@ def test_directory_instead_of_file(tmp_path: Path) -> None:
     assert config_error(tmp_path).startswith(f"{tmp_path}: cannot read")
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=UnicodeDecodeError,
-    reason="bug: load_config catches only OSError, a non-UTF-8 file escapes as UnicodeDecodeError",
-)
 def test_non_utf8_file_is_a_config_error(tmp_path: Path) -> None:
     path = tmp_path / "latin1.toml"
     path.write_bytes(b"# \xe9t\xe9\n[vehicle]\nmass_kg = 1600.0\n")
-    assert config_error(path).startswith(f"{path}: ")
+    assert config_error(path).startswith(f"{path}: not UTF-8")
+
+
+def test_byte_order_mark_is_accepted(tmp_path: Path) -> None:
+    path = tmp_path / "bom.toml"
+    path.write_bytes(b"\xef\xbb\xbf[vehicle]\nmass_kg = 1500.0\n")
+    assert load_config(path).vehicle.mass_kg == 1500.0
 
 
 def test_config_error_is_an_ecoacc_error() -> None:

@@ -50,8 +50,9 @@ def test_limit_fit_beats_the_paper(models):
     assert fit.limit_rrmse < 0.03  # measured 0.021
     assert fit.force_bar_N == pytest.approx(271.1368 * 7.4 / 0.326, rel=1e-6)
     v = np.linspace(15.0, 40.0, 50)  # constant-power region: within 3 % of the map
-    np.testing.assert_allclose(models.controller.force_max_N(v), models.plant.force_max_N(v),
-                               rtol=0.03)
+    np.testing.assert_allclose(
+        models.controller.force_max_N(v), models.plant.force_max_N(v), rtol=0.03
+    )
 
 
 def test_fitted_losses_are_never_negative(models):
@@ -85,8 +86,12 @@ def test_numpy_and_casadi_evaluate_the_same_model(models):
     fns = ctrl.casadi_functions
     v, fm = operating_points(models, n=200, seed=1)
     force = fm * 1.5
-    np.testing.assert_allclose(np.array(fns["motor_power_W"](v, fm)).ravel(),
-                               ctrl.motor_power_W(v, fm), rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(
+        np.array(fns["motor_power_W"](v, fm)).ravel(),
+        ctrl.motor_power_W(v, fm),
+        rtol=1e-12,
+        atol=1e-9,
+    )
     np.testing.assert_allclose(np.array(fns["force_max_N"](v)).ravel(), ctrl.force_max_N(v))
     motor_ca, brake_ca = fns["split"](v, force)
     motor, brake = ctrl.split(v, force)
@@ -97,12 +102,16 @@ def test_numpy_and_casadi_evaluate_the_same_model(models):
 def test_mean_speed_step_is_the_same_in_casadi(models):
     veh = models.vehicle
     v_sym, f_sym = ca.SX.sym("v"), ca.SX.sym("F")
-    step = ca.Function("step", [v_sym, f_sym], [ex.mean_speed_step(v_sym, f_sym, veh, 1.0,
-                                                                   ex.CASADI)])
+    step = ca.Function(
+        "step", [v_sym, f_sym], [ex.mean_speed_step(v_sym, f_sym, veh, 1.0, ex.CASADI)]
+    )
     v = np.linspace(0.0, 40.0, 9)
     force = np.linspace(-8000.0, 6000.0, 9)
-    np.testing.assert_allclose(np.array(step(v, force)).ravel(),
-                               ex.mean_speed_step(v, force, veh, 1.0, ex.NUMPY), rtol=1e-12)
+    np.testing.assert_allclose(
+        np.array(step(v, force)).ravel(),
+        ex.mean_speed_step(v, force, veh, 1.0, ex.NUMPY),
+        rtol=1e-12,
+    )
 
 
 def brute_force_split(ctrl, v: float, net_force: float, f_b_max: float, n: int = 20001):
@@ -140,8 +149,9 @@ def test_split_equals_the_papers_quantised_input_grid(models):
     fb_grid = np.linspace(0.0, 5000.0, 11)
     pairs = [(fm, fb) for fm in fm_grid for fb in fb_grid if fm * fb <= 0.0]
     for net in sorted({round(fm - fb, 6) for fm, fb in pairs}):
-        best = min(float(ctrl.motor_power_W(v, fm)) for fm, fb in pairs
-                   if abs(fm - fb - net) < 1e-6)
+        best = min(
+            float(ctrl.motor_power_W(v, fm)) for fm, fb in pairs if abs(fm - fb - net) < 1e-6
+        )
         fm_split, _ = ctrl.split(v, net)
         on_grid = fm_grid[np.argmin(np.abs(fm_grid - fm_split))]  # the grid's nearest F_m
         assert float(ctrl.motor_power_W(v, fm_split)) <= best + 1e-9
@@ -158,8 +168,9 @@ def test_mean_speed_step_conserves_energy(models):
     v, force, v_next = v[keep], force[keep], v_next[keep]
     dx = 0.5 * (v + v_next)
     kinetic = 0.5 * veh.mass_kg * (v_next**2 - v**2)
-    np.testing.assert_allclose(force * dx, kinetic + ex.road_load_N(dx, veh) * dx, rtol=1e-9,
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        force * dx, kinetic + ex.road_load_N(dx, veh) * dx, rtol=1e-9, atol=1e-6
+    )
 
 
 def test_battery_energy_balance_over_a_drive(models):

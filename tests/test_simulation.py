@@ -105,9 +105,18 @@ def test_observation_carries_only_measurements(models, config):
 
 @pytest.mark.parametrize(
     "action",
-    [NetForce(1e9), NetForce(-1e9), NetForce(math.nan), NetForce(math.inf),
-     MotorBrake(1e9, 0.0), MotorBrake(-1e9, 0.0), MotorBrake(3000.0, 3000.0),
-     MotorBrake(0.0, 1e9), MotorBrake(0.0, -500.0), MotorBrake(math.nan, math.nan)],
+    [
+        NetForce(1e9),
+        NetForce(-1e9),
+        NetForce(math.nan),
+        NetForce(math.inf),
+        MotorBrake(1e9, 0.0),
+        MotorBrake(-1e9, 0.0),
+        MotorBrake(3000.0, 3000.0),
+        MotorBrake(0.0, 1e9),
+        MotorBrake(0.0, -500.0),
+        MotorBrake(math.nan, math.nan),
+    ],
     ids=lambda a: repr(a),
 )
 def test_simulator_enforces_actuator_limits(action, models, config):
@@ -135,13 +144,17 @@ def test_standing_still_costs_nothing(models, config):
 
 
 def test_evaluation_rows_have_the_json_contract(models, config):
-    result = evaluate(["front", "idm"], ["us06"], ["paper", "trip"], config, models,
-                      progress=False)
+    result = evaluate(["front", "idm"], ["us06"], ["paper", "trip"], config, models, progress=False)
     assert [(r["policy"], r["protocol"]) for r in result.rows] == [
-        ("front", "paper"), ("idm", "paper"), ("front", "trip"), ("idm", "trip")]
+        ("front", "paper"),
+        ("idm", "paper"),
+        ("front", "trip"),
+        ("idm", "trip"),
+    ]
     for row in result.rows:
         assert list(row)[: len(HEADLINE_KEYS)] == list(HEADLINE_KEYS)
     assert result.rows[0]["ratio_vs_front_pct"] == pytest.approx(100.0)
     idm = result.rows[1]
     assert idm["ratio_vs_front_pct"] == pytest.approx(
-        100.0 * idm["km_per_kWh"] / result.rows[0]["km_per_kWh"])
+        100.0 * idm["km_per_kWh"] / result.rows[0]["km_per_kWh"]
+    )

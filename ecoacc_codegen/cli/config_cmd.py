@@ -26,6 +26,7 @@ def _show(args: argparse.Namespace) -> int:
 
 
 def _keys(args: argparse.Namespace) -> int:
+    load_config(args.config)  # a bad --config is reported, not ignored
     rows = describe_keys()
     width = max(len(key) for key, _, _ in rows)
     for key, default, doc in rows:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from ..config import load_config
 from ..cycles import list_cycles, load_cycle
 from ..tables import Column, text_table
 
@@ -21,6 +22,7 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
 
 
 def _run(args: argparse.Namespace) -> int:
+    load_config(args.config)  # validated like everywhere, though cycles need none of it
     rows = []
     for spec in args.files or list_cycles():
         cycle = load_cycle(spec)
