@@ -117,6 +117,63 @@ class IdmConfig:
     exponent: float = _key(4.0, _positive, "acceleration exponent delta")
 
 
+def _unit_interval_open(value: float) -> str | None:
+    return None if 0 < value < 1 else "must be in (0, 1)"
+
+
+def _cycle_list(value: tuple[str, ...]) -> str | None:
+    return None if value else "must name at least one cycle"
+
+
+def _training_mode(value: str) -> str | None:
+    return None if value in TRAINING_MODES else f"must be one of {', '.join(TRAINING_MODES)}"
+
+
+TRAINING_MODES = ("all", "leave-one-out")
+
+
+@dataclass(frozen=True)
+class DpConfig:
+    """DP-Backward value table V(d, v, v_f) and the DP-Forward controllers (paper section V-A)."""
+
+    gap_step_m: float = _key(10.0, _positive, "gap grid step (grid 0 .. gap_max_m)")
+    speed_step_mps: float = _key(
+        1.0, _positive, "host and front speed grid step (grid 0 .. speed_max_mps)"
+    )
+    discount: float = _key(0.99, _unit_interval_open, "discount factor per step of value iteration")
+    gap_weight_W_per_m: float = _key(
+        0.0, _non_negative, "gap-keeping term: extra stage cost w * d per second (0 = paper)"
+    )
+    tolerance_J: float = _key(1.0, _positive, "value iteration stops at this Bellman residual")
+    max_iterations: int = _key(5000, _positive_int, "value iteration sweeps at most")
+    evaluation_sweeps: int = _key(
+        15, _positive_int, "policy-evaluation sweeps between two greedy improvements"
+    )
+    train_cycles: tuple[str, ...] = _key(
+        ("hwfet", "us06", "wltc3b"), _cycle_list, "cycles the front-speed Markov chain is fitted to"
+    )
+    training: str = _key(
+        "all", _training_mode, "all: train on train_cycles; leave-one-out: drop the evaluated one"
+    )
+    forward_speed_step_mps: float = _key(
+        0.05, _positive, "DP-Forward I: resolution of the candidate next speeds"
+    )
+    forward2_speed_step_mps: float = _key(
+        0.1, _positive, "DP-Forward II: resolution of the candidate speeds of both steps"
+    )
+
+
+@dataclass(frozen=True)
+class OracleConfig:
+    """Oracle DP: time-indexed, the whole front profile known (the bound)."""
+
+    gap_step_m: float = _key(5.0, _positive, "gap grid step")
+    speed_step_mps: float = _key(0.5, _positive, "host speed grid step")
+    trip_extra_s: float = _key(
+        300.0, _positive, "trip protocol: horizon after the cycle to reach the parked front car"
+    )
+
+
 @dataclass(frozen=True)
 class Config:
     """The effective configuration."""
@@ -126,6 +183,8 @@ class Config:
     constraints: ConstraintsConfig = field(default_factory=ConstraintsConfig)
     simulation: SimulationConfig = field(default_factory=SimulationConfig)
     idm: IdmConfig = field(default_factory=IdmConfig)
+    dp: DpConfig = field(default_factory=DpConfig)
+    oracle: OracleConfig = field(default_factory=OracleConfig)
     source: str = field(default="<defaults>", compare=False)
 
     def replace(self, **sections: Any) -> Config:
@@ -138,7 +197,7 @@ SECTIONS: dict[str, type] = {
     for f in dataclasses.fields(Config)
     if f.name != "source"
 }
-_TYPES: dict[str, type] = {"float": float, "str": str, "int": int}
+_TYPES: dict[str, type] = {"float": float, "str": str, "int": int, "tuple[str, ...]": tuple}
 _PATH_KEYS = {("motor", "efficiency_map"), ("motor", "torque_limits")}
 
 
@@ -193,9 +252,12 @@ def _coerce(qualified: str, fld: dataclasses.Field, value: Any, source: str) -> 
     expected = _TYPES[fld.type] if isinstance(fld.type, str) else fld.type
     if expected is float and isinstance(value, int) and not isinstance(value, bool):
         value = float(value)
+    if expected is tuple and isinstance(value, list) and all(isinstance(v, str) for v in value):
+        value = tuple(value)
     if not isinstance(value, expected) or isinstance(value, bool):
         got = type(value).__name__
-        raise ConfigError(f"{source}: '{qualified}' must be {expected.__name__}, got {got}")
+        want = "a list of strings" if expected is tuple else expected.__name__
+        raise ConfigError(f"{source}: '{qualified}' must be {want}, got {got}")
     if isinstance(value, float) and not math.isfinite(value):
         raise ConfigError(f"{source}: '{qualified}' must be finite, got {value}")
     check = fld.metadata.get("check")
@@ -213,8 +275,13 @@ def _resolve_data_path(value: str, base_dir: Path) -> str:
 
 def config_to_toml(config: Config) -> str:
     """The effective config as TOML text (reloadable with :func:`load_config`)."""
-    body = {name: dataclasses.asdict(getattr(config, name)) for name in SECTIONS}
+    body = {name: _as_toml_table(getattr(config, name)) for name in SECTIONS}
     return f"# effective ecoacc configuration (source: {config.source})\n" + tomli_w.dumps(body)
+
+
+def _as_toml_table(section: Any) -> dict[str, Any]:
+    items = dataclasses.asdict(section).items()
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in items}
 
 
 def describe_keys() -> list[tuple[str, Any, str]]:

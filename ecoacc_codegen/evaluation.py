@@ -1,23 +1,32 @@
 """Evaluate named policies on drive cycles: one row of figures per (policy, cycle, protocol).
 
-Every cycle's front-vehicle run is computed once and is the reference for
-``ratio_vs_front_pct``.
+Every (cycle, protocol)'s front-vehicle run is computed once and is the
+reference for ``ratio_vs_front_pct``; the oracle's run, likewise, for
+``oracle_gain_share``: the share of the oracle's saving a controller achieves,
+``(c_front - c) / (c_front - c_oracle)`` with ``c`` the consumption in kWh/km
+(per km, so that a host ending far behind gains nothing by it).
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from tqdm import tqdm
 
 from .config import Config
 from .cycles import DriveCycle, load_cycle
-from .errors import EcoAccError
 from .model import Models, build_models
-from .simulation.metrics import ratio_vs_front_pct
-from .simulation.registry import FRONT, PolicyContext, make_policy, policy_names
+from .simulation.metrics import oracle_gain_share, ratio_vs_front_pct
+from .simulation.registry import (
+    FRONT,
+    ORACLE,
+    PolicyContext,
+    check_policy_names,
+    make_policy,
+)
 from .simulation.simulator import EvalProtocol, SimResult, simulate, simulate_front
 
 #: The keys every result row starts with (the JSON contract of ``ecoacc evaluate``).
@@ -30,6 +39,7 @@ HEADLINE_KEYS = (
     "model_energy_kWh",
     "km_per_kWh",
     "ratio_vs_front_pct",
+    "oracle_gain_share",
     "min_gap_m",
     "max_gap_m",
     "collisions",
@@ -45,6 +55,12 @@ class Evaluation:
     rows: list[dict[str, Any]]
 
 
+@dataclass
+class _References:
+    front: SimResult
+    oracle: SimResult | None
+
+
 def evaluate(
     policies: Sequence[str],
     cycles: Sequence[str | DriveCycle],
@@ -52,46 +68,53 @@ def evaluate(
     config: Config,
     models: Models | None = None,
     progress: bool = True,
+    artifacts_dir: str | Path = "artifacts",
+    with_oracle: bool = True,
 ) -> Evaluation:
     """Run every policy on every cycle under every protocol."""
-    _check_policy_names(policies)
+    check_policy_names(list(policies))
     models = models or build_models(config)
     loaded = [c if isinstance(c, DriveCycle) else load_cycle(c) for c in cycles]
     jobs = [(c, EvalProtocol(p), name) for c in loaded for p in protocols for name in policies]
     runs, rows = [], []
-    fronts: dict[tuple[str, str], SimResult] = {}
+    refs: dict[tuple[str, str], _References] = {}
+
+    def run_named(name: str, cycle: DriveCycle, protocol: EvalProtocol) -> SimResult:
+        context = PolicyContext(
+            models, config, cycle, protocol.value, Path(artifacts_dir), progress
+        )
+        return simulate(make_policy(name, context), cycle, models, config, protocol)
+
     for cycle, protocol, name in tqdm(
         jobs, desc="evaluate", unit="run", disable=not progress, leave=False
     ):
         key = (cycle.source, protocol.value)
-        if key not in fronts:
-            fronts[key] = simulate_front(cycle, models, config, protocol)
-        run = (
-            fronts[key] if name == FRONT else _simulate_named(name, cycle, protocol, models, config)
-        )
+        if key not in refs:
+            front = simulate_front(cycle, models, config, protocol)
+            wants_oracle = with_oracle or ORACLE in policies
+            oracle = run_named(ORACLE, cycle, protocol) if wants_oracle else None
+            refs[key] = _References(front, oracle)
+        ref = refs[key]
+        if name == FRONT:
+            run = ref.front
+        elif name == ORACLE and ref.oracle is not None:
+            run = ref.oracle
+        else:
+            run = run_named(name, cycle, protocol)
         runs.append(run)
-        rows.append(result_row(run, fronts[key]))
+        rows.append(result_row(run, ref.front, ref.oracle))
     return Evaluation(runs, rows)
 
 
-def _check_policy_names(policies: Sequence[str]) -> None:
-    known = policy_names()
-    for name in policies:
-        if name not in known:
-            raise EcoAccError(f"unknown policy '{name}' (known: {', '.join(known)})")
-
-
-def _simulate_named(
-    name: str, cycle: DriveCycle, protocol: EvalProtocol, models: Models, config: Config
-) -> SimResult:
-    policy = make_policy(name, PolicyContext(models, config, cycle))
-    return simulate(policy, cycle, models, config, protocol)
-
-
-def result_row(run: SimResult, front: SimResult) -> dict[str, Any]:
+def result_row(run: SimResult, front: SimResult, oracle: SimResult | None = None) -> dict[str, Any]:
     """The JSON row of a run: headline keys first, then every other metric."""
     metrics = dict(run.metrics)
     metrics["ratio_vs_front_pct"] = ratio_vs_front_pct(run.metrics, front.metrics)
+    metrics["oracle_gain_share"] = (
+        oracle_gain_share(run.metrics, front.metrics, oracle.metrics)
+        if oracle is not None
+        else None
+    )
     row: dict[str, Any] = {"policy": run.policy, "cycle": run.cycle, "protocol": run.protocol}
     row.update({key: metrics.pop(key, None) for key in HEADLINE_KEYS[3:]})
     row.update(metrics)

@@ -31,6 +31,7 @@ EVALUATION_COLUMNS = (
     Column("model_energy_kWh", "model [kWh]", ".4f"),
     Column("km_per_kWh", "km/kWh", ".4f"),
     Column("ratio_vs_front_pct", "ratio [%]", ".1f"),
+    Column("oracle_gain_share", "oracle share", ".2f"),
     Column("min_gap_m", "min gap [m]", ".1f"),
     Column("max_gap_m", "max gap [m]", ".1f"),
     Column("min_time_gap_s", "min time gap [s]", ".2f"),

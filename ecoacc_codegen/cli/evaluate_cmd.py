@@ -5,13 +5,13 @@ from __future__ import annotations
 import argparse
 import json
 
-from ..config import load_config
 from ..cycles import list_cycles
 from ..evaluation import evaluate
 from ..plots import plot_runs
 from ..simulation.registry import policy_descriptions
 from ..simulation.simulator import EvalProtocol
 from ..tables import EVALUATION_COLUMNS, text_table
+from .dp_cmd import add_training_arguments, config_with_training
 
 
 def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -49,14 +49,32 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         "--json", action="store_true", help="print JSON (an object for one run, a list for several)"
     )
     parser.add_argument("--plot", metavar="FILE.png", help="plot speed, distance and gap")
+    parser.add_argument(
+        "--artifacts",
+        default="artifacts",
+        metavar="DIR",
+        help="where DP tables are found or cached (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--no-oracle",
+        action="store_true",
+        help="skip the oracle DP run that gives oracle_gain_share",
+    )
+    add_training_arguments(parser)
     parser.set_defaults(handler=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
-    config = load_config(args.config)
+    config = config_with_training(args)
     protocols = [p.value for p in EvalProtocol] if args.protocol == "both" else [args.protocol]
     result = evaluate(
-        _split(args.policy), _split(args.cycle), protocols, config, progress=not args.json
+        _split(args.policy),
+        _split(args.cycle),
+        protocols,
+        config,
+        progress=not args.json,
+        artifacts_dir=args.artifacts,
+        with_oracle=not args.no_oracle,
     )
     if args.json:
         payload = result.rows[0] if len(result.rows) == 1 else result.rows

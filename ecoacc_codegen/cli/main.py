@@ -8,16 +8,17 @@ from collections.abc import Sequence
 
 from .. import __version__
 from ..errors import EcoAccError
-from . import config_cmd, cycles_cmd, evaluate_cmd, fit_motor_cmd, pipeline_cmd
+from . import config_cmd, cycles_cmd, dp_cmd, evaluate_cmd, fit_motor_cmd, pipeline_cmd
 
-SUBCOMMANDS = (config_cmd, cycles_cmd, fit_motor_cmd, evaluate_cmd, pipeline_cmd)
+SUBCOMMANDS = (config_cmd, cycles_cmd, fit_motor_cmd, dp_cmd, evaluate_cmd, pipeline_cmd)
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="ecoacc",
-        description="Eco-ACC for a battery-electric car: models, drive cycles, closed-loop "
-        "evaluation of controllers (DP, ADP, RL arrive as later stages).",
+        description="Eco-ACC for a battery-electric car: models, drive cycles, DP value "
+        "tables and closed-loop evaluation of controllers (ADP, RL, C export and HiL arrive "
+        "as later stages).",
         epilog="Every subcommand takes --config FILE (TOML); 'ecoacc config show' prints the "
         "effective configuration.",
     )

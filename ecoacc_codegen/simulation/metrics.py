@@ -79,3 +79,13 @@ def ratio_vs_front_pct(metrics: dict[str, Any], front: dict[str, Any]) -> float 
     """km/kWh as a percentage of the front vehicle's."""
     own, ref = metrics.get("km_per_kWh"), front.get("km_per_kWh")
     return 100.0 * own / ref if own is not None and ref else None
+
+
+def oracle_gain_share(
+    metrics: dict[str, Any], front: dict[str, Any], oracle: dict[str, Any]
+) -> float | None:
+    """``(c_front - c) / (c_front - c_oracle)`` with ``c`` the consumption in kWh/km."""
+    own, ref, best = (m.get("km_per_kWh") for m in (metrics, front, oracle))
+    if not (own and ref and best) or best == ref:
+        return None
+    return (1.0 / ref - 1.0 / own) / (1.0 / ref - 1.0 / best)

@@ -65,6 +65,20 @@ def net_force_bounds_N(models: Models, speed_mps: float) -> tuple[float, float]:
     return low, float(ctrl.force_max_N(speed_mps))
 
 
+def command_for_speed(
+    models: Models, speed_mps: float, next_speed_mps: float, dt_s: float
+) -> Action:
+    """The net force that reaches ``next_speed_mps`` in one mean-speed step.
+
+    Staying at rest asks for no force at all (a held motor torque would draw its
+    stall losses and move nothing).
+    """
+    if speed_mps <= 0.0 and next_speed_mps <= 0.0:
+        return MotorBrake(0.0, 0.0)
+    force = ex.net_force_for_speed_N(speed_mps, next_speed_mps, models.vehicle, dt_s)
+    return NetForce(float(force))
+
+
 class IdmPolicy:
     """Intelligent Driver Model (Treiber, Hennecke, Helbing 2000) as the conventional ACC.
 
@@ -99,9 +113,11 @@ class IdmPolicy:
     def act(self, obs: Observation) -> Action:
         v = obs.speed_mps
         v_next = max(v + self.acceleration_mps2(obs) * self.dt_s, 0.0)
-        force = float(ex.net_force_for_speed_N(v, v_next, self.models.vehicle, self.dt_s))
-        low, high = net_force_bounds_N(self.models, v)
-        return NetForce(float(np.clip(force, low, high)))
+        command = command_for_speed(self.models, v, v_next, self.dt_s)
+        if isinstance(command, NetForce):
+            low, high = net_force_bounds_N(self.models, v)
+            command = NetForce(float(np.clip(command.force_N, low, high)))
+        return command
 
 
 class FrontTrackingPolicy:

@@ -1,12 +1,15 @@
 """Named policies for ``ecoacc evaluate``: each name maps to a factory.
 
-Later stages (DP, ADP, RL) add their policies with :func:`register_policy`.
+A factory gets a :class:`PolicyContext` (models, config, the cycle to drive,
+the protocol, where artefacts live). Stages with heavy dependencies (DP) are
+imported only when their policy is built, so the CLI starts fast.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 from ..config import Config
 from ..cycles import DriveCycle
@@ -21,13 +24,18 @@ class PolicyContext:
 
     models: Models
     config: Config
-    cycle: DriveCycle  # the cycle to be driven (only for a protocol that trains on it)
+    cycle: DriveCycle  # the cycle to be driven (leave-one-out training drops it; oracle reads it)
+    protocol: str = "paper"
+    artifacts_dir: Path = Path("artifacts")
+    progress: bool = True
 
 
 PolicyFactory = Callable[[PolicyContext], Policy]
 
 #: The front vehicle's own run: not a follower, evaluated by ``simulate_front``.
 FRONT = "front"
+#: The full-preview bound: it reads the cycle ahead, unlike every deployable policy.
+ORACLE = "oracle"
 _FACTORIES: dict[str, tuple[PolicyFactory, str]] = {}
 
 
@@ -48,16 +56,55 @@ def policy_descriptions() -> dict[str, str]:
     }
 
 
+def check_policy_names(names: list[str]) -> None:
+    """Reject unknown names before any work is done."""
+    known = policy_names()
+    for name in names:
+        if name not in known:
+            raise EcoAccError(f"unknown policy '{name}' (known: {', '.join(known)})")
+
+
 def make_policy(name: str, context: PolicyContext) -> Policy:
     """Build the named follower policy."""
-    if name not in _FACTORIES:
-        known = ", ".join(policy_names())
-        raise EcoAccError(f"unknown policy '{name}' (known: {known})")
+    check_policy_names([name])
+    if name == FRONT:
+        raise EcoAccError("'front' is the reference run, not a follower policy")
     return _FACTORIES[name][0](context)
 
 
-register_policy(
-    "idm",
-    lambda ctx: IdmPolicy(ctx.config.idm, ctx.models, ctx.config.simulation.time_step_s),
-    "Intelligent Driver Model: the conventional ACC baseline ([idm] in the config)",
-)
+def _idm(ctx: PolicyContext) -> Policy:
+    return IdmPolicy(ctx.config.idm, ctx.models, ctx.config.simulation.time_step_s)
+
+
+def _value_table(ctx: PolicyContext):  # the type lives in dp, imported lazily
+    from ..dp.table import ensure_value_table, training_cycles
+
+    train = training_cycles(ctx.config, ctx.cycle.name)
+    return ensure_value_table(
+        ctx.config, ctx.models, train, ctx.artifacts_dir / "dp", progress=ctx.progress
+    )
+
+
+def _dp1(ctx: PolicyContext) -> Policy:
+    from ..dp.policies import DpForward1Policy
+
+    return DpForward1Policy(_value_table(ctx), ctx.models, ctx.config)
+
+
+def _dp2(ctx: PolicyContext) -> Policy:
+    from ..dp.policies import DpForward2Policy
+
+    return DpForward2Policy(_value_table(ctx), ctx.models, ctx.config)
+
+
+def _oracle(ctx: PolicyContext) -> Policy:
+    from ..dp.oracle import OraclePolicy, solve_oracle
+
+    solution = solve_oracle(ctx.cycle, ctx.models, ctx.config, ctx.protocol, ctx.progress)
+    return OraclePolicy(solution, ctx.models, ctx.config)
+
+
+register_policy("idm", _idm, "Intelligent Driver Model: the conventional ACC baseline ([idm])")
+register_policy("dp1", _dp1, "DP-Forward I: one-step look-ahead on the DP value table ([dp])")
+register_policy("dp2", _dp2, "DP-Forward II: two-step look-ahead, front speed extrapolated")
+register_policy(ORACLE, _oracle, "oracle DP: full preview of the front profile (the bound)")

@@ -1,0 +1,105 @@
+"""``ecoacc dp solve``: compute the DP-Backward value table and write it as an artefact."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+
+from ..config import Config, load_config
+from ..model import build_models
+
+DEFAULT_DP_DIR = Path("artifacts") / "dp"
+
+
+def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    parser = sub.add_parser(
+        "dp",
+        help="dynamic programming: the DP-Backward value table",
+        description="Dynamic programming (paper section V-A).",
+    )
+    actions = parser.add_subparsers(dest="action", required=True, metavar="ACTION")
+    solve = actions.add_parser(
+        "solve",
+        parents=[common],
+        help="solve V(d, v, v_f) and write it (.npz + .json)",
+        description="Value iteration (discounted, modified policy iteration) on the grid of "
+        "[dp] with the front-speed Markov chain fitted to the training cycles. Writes "
+        "value_table-<cycles>-<hash>.npz and .json; evaluate reuses a table with the same "
+        "inputs hash.",
+    )
+    solve.add_argument(
+        "--out",
+        default=str(DEFAULT_DP_DIR),
+        metavar="DIR",
+        help="output folder (default: %(default)s)",
+    )
+    add_training_arguments(solve)
+    solve.set_defaults(handler=_solve)
+
+
+def add_training_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--train-cycles",
+        metavar="NAMES",
+        help="comma-separated cycles for the front-speed chain "
+        "(default: dp.train_cycles, all three built-ins)",
+    )
+    parser.add_argument(
+        "--leave-one-out",
+        action="store_true",
+        help="train without the evaluated cycle (dp solve: one table per cycle left out)",
+    )
+
+
+def config_with_training(args: argparse.Namespace) -> Config:
+    """The config with the command line's training choices applied."""
+    config = load_config(args.config)
+    dp = config.dp
+    if args.train_cycles:
+        names = tuple(n.strip() for n in args.train_cycles.split(",") if n.strip())
+        dp = dataclasses.replace(dp, train_cycles=names)
+    if args.leave_one_out:
+        dp = dataclasses.replace(dp, training="leave-one-out")
+    return config.replace(dp=dp)
+
+
+def _solve(args: argparse.Namespace) -> int:
+    from ..cycles import load_cycle
+    from ..dp.table import save_value_table, solve_value_table
+
+    config = config_with_training(args)
+    for name in config.dp.train_cycles:
+        load_cycle(name)  # a bad name fails before minutes of work
+    models = build_models(config)
+    train = list(config.dp.train_cycles)
+    sets = (
+        [tuple(c for c in train if c != left) for left in train]
+        if config.dp.training == "leave-one-out"
+        else [tuple(train)]
+    )
+    for cycles in sets:
+        print(f"solving the value table, front-speed chain trained on {', '.join(cycles)}")
+        table = solve_value_table(config, models, cycles)
+        path = save_value_table(table, args.out)
+        print(describe_table(table.metadata))
+        print(f"wrote {path} and {path.with_suffix('.json')}")
+    return 0
+
+
+def describe_table(meta: dict) -> str:
+    """Summary lines of a table's metadata."""
+    conv = meta["convergence"]
+    axes = meta["axes"]
+    grid = " x ".join(f"{name} {a['n']} (step {a['step']:g})" for name, a in axes.items())
+    return "\n".join(
+        [
+            f"  grid: {grid}; {meta['feasible_states']} of {meta['states']} states feasible",
+            f"  {meta['formulation']}, discount {meta['discount']}",
+            f"  iterations {conv['iterations']} ({conv['sweeps']} sweeps), Bellman residual "
+            f"{conv['residual_J']:.3g} J (tolerance {conv['tolerance_J']:g}), "
+            f"{'converged' if conv['converged'] else 'NOT converged'}",
+            f"  {conv['seconds']:.1f} s, {conv['evaluations_per_second'] / 1e6:.1f} million "
+            "state-action evaluations per second",
+        ]
+    )

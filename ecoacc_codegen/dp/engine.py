@@ -1,0 +1,201 @@
+"""Vectorised DP engine for the car-following problem family (in the style of DPM / DynaProg).
+
+State: gap ``d`` (interpolated linearly on a uniform grid), host speed ``v``
+(on its grid: the input is the next grid speed, see :mod:`.moves`) and, for
+the stationary problem, the front speed ``v_f`` (a Markov chain). Two solvers
+share one backup:
+
+- :func:`value_iteration`: stationary, discounted value iteration
+  ``V = min_u C + gamma E[V+]`` solved by modified policy iteration (a greedy
+  sweep, then a few sweeps evaluating that policy; the greedy sweep's
+  residual ``max |TV - V|`` is the reported Bellman residual).
+- :func:`backward_induction`: time-indexed, front profile known, finite
+  horizon with a terminal cost.
+
+Infeasible states (collision or inside the safety margin, gap > gap_max, no
+admissible input) carry :data:`~.moves.INFEASIBLE_COST_J` explicitly: a next
+gap outside the feasible set costs exactly that, and grid nodes inside it are
+pinned to it. Interpolating next to such a node mixes that cost in, so the
+feasible set is resolved to one gap cell (conservative).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from tqdm import tqdm
+
+from ..config import ConstraintsConfig
+from . import kernels
+from .grid import UniformAxis
+from .markov import FrontSpeedChain
+from .moves import INFEASIBLE_COST_J, INFEASIBLE_THRESHOLD_J, GridMoves
+
+
+@dataclass(frozen=True)
+class CarFollowingGrid:
+    """The DP's state grid and what it needs of the problem."""
+
+    gap: UniformAxis
+    speed: UniformAxis
+    moves: GridMoves
+    constraints: ConstraintsConfig
+    dt_s: float
+    gap_weight_W_per_m: float = 0.0
+
+    def kernel_arguments(self) -> dict[str, np.ndarray | float]:
+        """The arrays the compiled sweeps take, in their units."""
+        speeds = self.speed.points
+        return {
+            "cost": self.moves.cost_J,
+            "offsets": self.moves.offsets.astype(np.int64),
+            "host_dx": self.moves.host_dx_m,
+            "move_ok": self.moves.feasible,
+            "gap_points": self.gap.points,
+            "gap_cost": self.gap_weight_W_per_m * self.gap.points * self.dt_s,
+            "margin": self.constraints.standstill_gap_m + self.constraints.time_gap_s * speeds,
+            "gap_max": float(self.constraints.gap_max_m),
+        }
+
+
+def chain_arguments(chain: FrontSpeedChain, dt_s: float) -> dict[str, np.ndarray]:
+    """The chain as per-row lists of (probability, next index, front displacement)."""
+    n = chain.axis.n
+    width = max(1, int(np.max(np.count_nonzero(chain.matrix, axis=1))))
+    p = np.zeros((n, width))
+    nxt = np.zeros((n, width), dtype=np.int64)
+    for row in range(n):
+        cols = np.flatnonzero(chain.matrix[row])
+        p[row, : cols.size] = chain.matrix[row, cols]
+        nxt[row, : cols.size] = cols
+    f = chain.axis.points
+    return {"chain_p": p, "chain_next": nxt, "front_dx": 0.5 * (f[:, None] + f[nxt]) * dt_s}
+
+
+@dataclass
+class StationarySolution:
+    """Value table V(d, v, v_f) and optimal-input map of the stationary problem."""
+
+    value_J: np.ndarray  # (nd, nv, nvf)
+    policy: np.ndarray  # (nd, nv, nvf) move index into grid.moves.offsets
+    feasible: np.ndarray  # (nd, nv, nvf) bool
+    residual_J: float
+    iterations: int
+    sweeps: int
+    seconds: float
+    state_action_evaluations: int
+    converged: bool
+    residual_history: list[float] = field(default_factory=list)
+
+
+def value_iteration(
+    grid: CarFollowingGrid,
+    chain: FrontSpeedChain,
+    discount: float,
+    tolerance_J: float,
+    max_iterations: int,
+    evaluation_sweeps: int,
+    progress: bool = True,
+) -> StationarySolution:
+    """Stationary discounted DP by modified policy iteration."""
+    args = {**grid.kernel_arguments(), **chain_arguments(chain, grid.dt_s), "discount": discount}
+    shape = (grid.gap.n, grid.speed.n, chain.axis.n)
+    value, policy = np.zeros(shape), np.zeros(shape, dtype=np.int64)
+    new_value, new_policy = np.empty(shape), np.empty(shape, dtype=np.int64)
+    n_moves = grid.moves.offsets.size
+    history: list[float] = []
+    evaluations = 0
+    converged = False
+    iteration = 0  # the sweeps done, for the report
+    start = time.perf_counter()
+    with tqdm(
+        total=max_iterations,
+        desc="DP value iteration",
+        unit="it",
+        disable=not progress,
+        leave=False,
+    ) as bar:
+        for iteration in range(1, max_iterations + 1):  # noqa: B007 (reported after the loop)
+            kernels.stationary_sweep(
+                value, policy, True, **args, out_value=new_value, out_policy=new_policy
+            )
+            evaluations += value.size * n_moves
+            residual = _residual(new_value, value)
+            history.append(residual)
+            value, new_value = new_value, value
+            policy, new_policy = new_policy, policy
+            bar.update(1)
+            bar.set_postfix(residual_J=f"{residual:.3g}")
+            if residual < tolerance_J:
+                converged = True
+                break
+            for _ in range(evaluation_sweeps):
+                kernels.stationary_sweep(
+                    value, policy, False, **args, out_value=new_value, out_policy=new_policy
+                )
+                value, new_value = new_value, value
+                evaluations += value.size
+    return StationarySolution(
+        value_J=value,
+        policy=policy.astype(np.int16),
+        feasible=value < INFEASIBLE_THRESHOLD_J,
+        residual_J=history[-1] if history else 0.0,
+        iterations=iteration,
+        sweeps=iteration + (iteration - 1) * evaluation_sweeps,
+        seconds=time.perf_counter() - start,
+        state_action_evaluations=evaluations,
+        converged=converged,
+        residual_history=history,
+    )
+
+
+def _residual(new: np.ndarray, old: np.ndarray) -> float:
+    """max |TV - V| over the states feasible in both."""
+    both = (new < INFEASIBLE_THRESHOLD_J) & (old < INFEASIBLE_THRESHOLD_J)
+    return float(np.max(np.abs(new - old)[both])) if both.any() else 0.0
+
+
+@dataclass
+class TimeIndexedSolution:
+    """V_k(d, v) for k = 0..N (float32) and the optimal moves for k = 0..N-1."""
+
+    value_J: np.ndarray  # (N+1, nd, nv)
+    policy: np.ndarray  # (N, nd, nv) move index
+    seconds: float
+    state_action_evaluations: int
+
+
+def backward_induction(
+    grid: CarFollowingGrid,
+    front_speed_mps: np.ndarray,
+    terminal_J: np.ndarray,
+    progress: bool = True,
+) -> TimeIndexedSolution:
+    """Finite-horizon DP with the front profile known (``front_speed_mps``: N+1 samples)."""
+    args = grid.kernel_arguments()
+    n_steps = front_speed_mps.size - 1
+    nd, nv = grid.gap.n, grid.speed.n
+    values = np.empty((n_steps + 1, nd, nv), dtype=np.float32)
+    policy = np.empty((n_steps, nd, nv), dtype=np.int16)
+    infeasible = args["gap_points"][:, None] <= args["margin"][None, :]
+    value = np.where(infeasible, INFEASIBLE_COST_J, np.minimum(terminal_J, INFEASIBLE_COST_J))
+    values[n_steps] = value
+    out_value, out_policy = np.empty((nd, nv)), np.empty((nd, nv), dtype=np.int64)
+    start = time.perf_counter()
+    for k in tqdm(
+        range(n_steps - 1, -1, -1), desc="oracle DP", unit="step", disable=not progress, leave=False
+    ):
+        front_dx = 0.5 * (front_speed_mps[k] + front_speed_mps[k + 1]) * grid.dt_s
+        kernels.time_step_sweep(
+            value[:, :, None],
+            front_dx=float(front_dx),
+            **args,
+            out_value=out_value,
+            out_policy=out_policy,
+        )
+        value = out_value.copy()
+        values[k], policy[k] = value, out_policy
+    evaluations = n_steps * nd * nv * grid.moves.offsets.size
+    return TimeIndexedSolution(values, policy, time.perf_counter() - start, evaluations)

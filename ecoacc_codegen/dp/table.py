@@ -1,0 +1,260 @@
+"""DP-Backward (paper section V-A-1): the value table V(d, v, v_f) as an artefact.
+
+The table is solved by discounted value iteration (:func:`.engine.value_iteration`)
+with the front-speed Markov chain fitted to the training cycles, and stored as
+``<name>.npz`` (arrays) plus ``<name>.json`` (grids, units, model coefficients,
+transition model, training cycles, convergence, hashes). ``inputs_hash``
+identifies what the table was computed from (config, model, chain), so a
+table is reused instead of recomputed; ``content_hash`` guards the arrays.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .. import __version__
+from ..config import Config
+from ..cycles import load_cycle
+from ..errors import EcoAccError
+from ..fileio import write_atomic, write_json_atomic
+from ..model import Models
+from .engine import CarFollowingGrid, StationarySolution, value_iteration
+from .grid import UniformAxis
+from .markov import FrontSpeedChain, fit_front_speed_chain
+from .moves import INFEASIBLE_COST_J, grid_moves
+
+FORMAT_VERSION = 1
+
+
+@dataclass
+class ValueTable:
+    """A solved DP-Backward table and what it was computed from."""
+
+    gap: UniformAxis
+    speed: UniformAxis
+    front_speed: UniformAxis
+    value_J: np.ndarray  # (nd, nv, nvf)
+    policy_offsets: np.ndarray  # (nd, nv, nvf) optimal next-speed index change (int16)
+    feasible: np.ndarray  # (nd, nv, nvf)
+    chain: FrontSpeedChain
+    discount: float
+    metadata: dict[str, Any]
+
+    @property
+    def axes(self) -> tuple[UniformAxis, UniformAxis, UniformAxis]:
+        return self.gap, self.speed, self.front_speed
+
+    @property
+    def content_hash(self) -> str:
+        return _content_hash(self.value_J, self.policy_offsets, self.chain.matrix)
+
+
+def table_grids(config: Config) -> tuple[UniformAxis, UniformAxis]:
+    """(gap axis, speed axis) of the DP table; the front speed shares the speed axis."""
+    gap = UniformAxis.spanning(0.0, config.constraints.gap_max_m, config.dp.gap_step_m)
+    speed = UniformAxis.spanning(0.0, config.constraints.speed_max_mps, config.dp.speed_step_mps)
+    return gap, speed
+
+
+def training_cycles(config: Config, evaluated: str | None = None) -> tuple[str, ...]:
+    """The training set: ``dp.train_cycles``, minus the evaluated cycle in leave-one-out mode."""
+    names = tuple(config.dp.train_cycles)
+    if config.dp.training == "leave-one-out" and evaluated is not None:
+        names = tuple(n for n in names if n != evaluated)
+        if not names:
+            raise EcoAccError(f"leave-one-out leaves no training cycle for '{evaluated}'")
+    return names
+
+
+def solve_value_table(
+    config: Config, models: Models, train_cycles: Sequence[str], progress: bool = True
+) -> ValueTable:
+    """Fit the chain and solve the stationary DP."""
+    gap, speed = table_grids(config)
+    dt = config.simulation.time_step_s
+    chain = fit_front_speed_chain([load_cycle(c) for c in train_cycles], speed, dt)
+    moves = grid_moves(models, speed, dt, config.constraints.speed_max_mps)
+    grid = CarFollowingGrid(gap, speed, moves, config.constraints, dt, config.dp.gap_weight_W_per_m)
+    dp = config.dp
+    solution = value_iteration(
+        grid,
+        chain,
+        dp.discount,
+        dp.tolerance_J,
+        dp.max_iterations,
+        dp.evaluation_sweeps,
+        progress=progress,
+    )
+    offsets = moves.offsets[solution.policy].astype(np.int16)
+    offsets[~solution.feasible] = 0
+    metadata = _metadata(config, models, chain, solution, inputs_hash(config, models, chain))
+    table = ValueTable(
+        gap,
+        speed,
+        speed,
+        solution.value_J,
+        offsets,
+        solution.feasible,
+        chain,
+        dp.discount,
+        metadata,
+    )
+    table.metadata["content_hash"] = table.content_hash
+    return table
+
+
+def inputs_hash(config: Config, models: Models, chain: FrontSpeedChain) -> str:
+    """Hash of everything the table depends on (reuse key)."""
+    keys = {
+        "format": FORMAT_VERSION,
+        "dp": {
+            k: v
+            for k, v in asdict(config.dp).items()
+            if k
+            not in ("train_cycles", "training", "forward_speed_step_mps", "forward2_speed_step_mps")
+        },
+        "constraints": asdict(config.constraints),
+        "vehicle": asdict(config.vehicle),
+        "time_step_s": config.simulation.time_step_s,
+        "controller_model": asdict(models.controller.fit),
+    }
+    digest = hashlib.sha256(json.dumps(keys, sort_keys=True).encode())
+    digest.update(np.ascontiguousarray(chain.matrix).tobytes())
+    return digest.hexdigest()
+
+
+def _content_hash(*arrays: np.ndarray) -> str:
+    digest = hashlib.sha256()
+    for array in arrays:
+        digest.update(np.ascontiguousarray(array).tobytes())
+    return digest.hexdigest()
+
+
+def _metadata(
+    config: Config, models: Models, chain: FrontSpeedChain, solution: StationarySolution, key: str
+) -> dict[str, Any]:
+    gap, speed = table_grids(config)
+    return {
+        "kind": "ecoacc.dp_value_table",
+        "format": FORMAT_VERSION,
+        "toolkit_version": __version__,
+        "axes": {
+            "gap_m": gap.to_dict(),
+            "speed_mps": speed.to_dict(),
+            "front_speed_mps": speed.to_dict(),
+        },
+        "value_units": "J (controller-model battery energy, discounted cost-to-go)",
+        "policy_units": "next host speed as an index change on the speed axis",
+        "formulation": "discounted value iteration (modified policy iteration)",
+        "discount": config.dp.discount,
+        "infeasible_cost_J": INFEASIBLE_COST_J,
+        "time_step_s": config.simulation.time_step_s,
+        "gap_weight_W_per_m": config.dp.gap_weight_W_per_m,
+        "constraints": asdict(config.constraints),
+        "controller_model": asdict(models.controller.fit),
+        "transition_model": {
+            "kind": "Markov chain P(v_f+ | v_f) on the speed axis",
+            "train_cycles": list(chain.cycles),
+        },
+        "convergence": {
+            "iterations": solution.iterations,
+            "sweeps": solution.sweeps,
+            "residual_J": solution.residual_J,
+            "tolerance_J": config.dp.tolerance_J,
+            "converged": solution.converged,
+            "seconds": solution.seconds,
+            "state_action_evaluations": solution.state_action_evaluations,
+            "evaluations_per_second": solution.state_action_evaluations
+            / max(solution.seconds, 1e-9),
+        },
+        "feasible_states": int(solution.feasible.sum()),
+        "states": int(solution.feasible.size),
+        "inputs_hash": key,
+    }
+
+
+def table_stem(train_cycles: Sequence[str], key: str) -> str:
+    return f"value_table-{'+'.join(train_cycles)}-{key[:12]}"
+
+
+def save_value_table(table: ValueTable, folder: str | Path) -> Path:
+    """Write ``<stem>.npz`` and ``<stem>.json`` atomically; returns the npz path."""
+    folder = Path(folder)
+    stem = table_stem(table.chain.cycles, table.metadata["inputs_hash"])
+    npz = folder / f"{stem}.npz"
+
+    def write_npz(tmp: Path) -> None:
+        with tmp.open("wb") as handle:
+            np.savez_compressed(
+                handle,
+                value_J=table.value_J,
+                policy_offsets=table.policy_offsets,
+                feasible=table.feasible,
+                chain_matrix=table.chain.matrix,
+                chain_counts=table.chain.counts,
+            )
+
+    write_atomic(npz, write_npz)
+    write_json_atomic(folder / f"{stem}.json", table.metadata)
+    return npz
+
+
+def load_value_table(npz_path: str | Path) -> ValueTable:
+    """Read a table written by :func:`save_value_table`, checking its content hash."""
+    npz_path = Path(npz_path)
+    json_path = npz_path.with_suffix(".json")
+    try:
+        metadata = json.loads(json_path.read_text(encoding="utf-8"))
+        with np.load(npz_path) as data:
+            arrays = {k: data[k] for k in data.files}
+    except (OSError, ValueError, KeyError) as exc:
+        raise EcoAccError(f"{npz_path}: cannot read value table: {exc}") from None
+    axes = metadata["axes"]
+    gap, speed, front = (UniformAxis(**axes[k]) for k in ("gap_m", "speed_mps", "front_speed_mps"))
+    chain = FrontSpeedChain(
+        front,
+        arrays["chain_matrix"],
+        arrays["chain_counts"],
+        tuple(metadata["transition_model"]["train_cycles"]),
+    )
+    discount = float(metadata["discount"])
+    table = ValueTable(
+        gap,
+        speed,
+        front,
+        arrays["value_J"],
+        arrays["policy_offsets"],
+        arrays["feasible"],
+        chain,
+        discount,
+        metadata,
+    )
+    if table.content_hash != metadata.get("content_hash"):
+        raise EcoAccError(f"{npz_path}: content hash mismatch (corrupted or edited table)")
+    return table
+
+
+def ensure_value_table(
+    config: Config,
+    models: Models,
+    train_cycles: Sequence[str],
+    folder: str | Path,
+    progress: bool = True,
+) -> ValueTable:
+    """The table for these inputs: loaded from ``folder`` if there, else solved and saved."""
+    _, speed = table_grids(config)
+    dt = config.simulation.time_step_s
+    chain = fit_front_speed_chain([load_cycle(c) for c in train_cycles], speed, dt)
+    path = Path(folder) / f"{table_stem(chain.cycles, inputs_hash(config, models, chain))}.npz"
+    if path.is_file():
+        return load_value_table(path)
+    table = solve_value_table(config, models, train_cycles, progress=progress)
+    save_value_table(table, folder)
+    return table
