@@ -140,14 +140,16 @@ class DpConfig:
     speed_step_mps: float = _key(
         1.0, _positive, "host and front speed grid step (grid 0 .. speed_max_mps)"
     )
-    discount: float = _key(0.99, _unit_interval_open, "discount factor per step of value iteration")
+    discount: float = _key(
+        0.999, _unit_interval_open, "discount factor per step (0.999: a horizon of ~1000 s)"
+    )
     gap_weight_W_per_m: float = _key(
         0.0, _non_negative, "gap-keeping term: extra stage cost w * d per second (0 = paper)"
     )
-    tolerance_J: float = _key(1.0, _positive, "value iteration stops at this Bellman residual")
+    tolerance_J: float = _key(20.0, _positive, "value iteration stops at this Bellman residual")
     max_iterations: int = _key(5000, _positive_int, "value iteration sweeps at most")
     evaluation_sweeps: int = _key(
-        15, _positive_int, "policy-evaluation sweeps between two greedy improvements"
+        100, _positive_int, "policy-evaluation sweeps between two greedy improvements"
     )
     train_cycles: tuple[str, ...] = _key(
         ("hwfet", "us06", "wltc3b"), _cycle_list, "cycles the front-speed Markov chain is fitted to"

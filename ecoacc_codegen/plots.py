@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -81,6 +82,42 @@ def plot_motor_fit(models: Models, path: str | Path) -> Path:
         ax.set_xlabel("speed [m/s]")
         ax.set_ylabel("motor wheel force [kN]")
         ax.grid(alpha=0.3)
+    fig.tight_layout()
+    try:
+        return save_figure_atomic(fig, path)
+    finally:
+        plt.close(fig)
+
+
+def plot_value_table(
+    table: Any, path: str | Path, front_speeds_mps: Sequence[float] = (0, 10, 20, 30)
+) -> Path:
+    """Slices of V(d, v) and of the optimal acceleration at a few front speeds."""
+    fig, axes = plt.subplots(
+        2, len(front_speeds_mps), figsize=(4.5 * len(front_speeds_mps), 8), squeeze=False
+    )
+    gap, speed = table.gap.points, table.speed.points
+    accel = table.policy_offsets * table.speed.step / table.metadata["time_step_s"]
+    for col, vf in enumerate(front_speeds_mps):
+        f = int(np.argmin(np.abs(table.front_speed.points - vf)))
+        value = np.where(table.feasible[:, :, f], table.value_J[:, :, f] / 3.6e6, np.nan)
+        top = float(np.nanpercentile(value, 95)) if np.isfinite(value).any() else 1.0
+        cs = axes[0, col].pcolormesh(
+            gap, speed, value.T, shading="nearest", cmap="viridis", vmax=top
+        )  # the barrier next to infeasible states saturates
+        fig.colorbar(cs, ax=axes[0, col], label="V [kWh]")
+        act = np.where(table.feasible[:, :, f], accel[:, :, f], np.nan)
+        lim = float(np.nanmax(np.abs(act))) if np.isfinite(act).any() else 1.0
+        cp = axes[1, col].pcolormesh(
+            gap, speed, act.T, shading="nearest", cmap="RdBu_r", vmin=-lim, vmax=lim
+        )
+        fig.colorbar(cp, ax=axes[1, col], label="optimal dv/dt [m/s²]")
+        axes[0, col].set_title(f"value, front speed {table.front_speed.points[f]:.0f} m/s")
+        axes[1, col].set_title("optimal input (grey: infeasible)")
+        for ax in axes[:, col]:
+            ax.set_xlabel("gap [m]")
+            ax.set_ylabel("host speed [m/s]")
+            ax.set_facecolor("0.85")
     fig.tight_layout()
     try:
         return save_figure_atomic(fig, path)

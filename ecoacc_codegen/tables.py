@@ -37,6 +37,7 @@ EVALUATION_COLUMNS = (
     Column("min_time_gap_s", "min time gap [s]", ".2f"),
     Column("collisions", "collisions", "d"),
     Column("limit_violations", "limited", "d"),
+    Column("trip_completed", "trip done"),
 )
 
 

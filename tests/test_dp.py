@@ -23,8 +23,16 @@ from ecoacc_codegen.evaluation import evaluate
 from ecoacc_codegen.model import build_models
 
 #: A coarse grid that solves in seconds: for tests of behaviour, not of the figures.
-COARSE = {"dp": {"gap_step_m": 40.0, "speed_step_mps": 2.0, "tolerance_J": 50.0},
-          "oracle": {"gap_step_m": 10.0, "speed_step_mps": 1.0}}
+COARSE = {
+    "dp": {
+        "gap_step_m": 40.0,
+        "speed_step_mps": 2.0,
+        "tolerance_J": 50.0,
+        "discount": 0.99,
+        "evaluation_sweeps": 15,
+    },
+    "oracle": {"gap_step_m": 10.0, "speed_step_mps": 1.0},
+}
 
 
 @pytest.fixture(scope="module")
@@ -73,8 +81,9 @@ def test_step_cost_is_the_controller_model(models):
     v, v_next = np.array([10.0, 20.0]), np.array([11.0, 19.0])
     cost = step_cost(models, v, v_next, 1.0, 40.0)
     v_mean = 0.5 * (v + v_next)
-    np.testing.assert_allclose(cost.cost_J, models.controller.motor_power_W(
-        v_mean, cost.motor_force_N) * 1.0)
+    np.testing.assert_allclose(
+        cost.cost_J, models.controller.motor_power_W(v_mean, cost.motor_force_N) * 1.0
+    )
     assert cost.feasible.all()
     too_fast = step_cost(models, 30.0, 36.0, 1.0, 40.0)  # 6 m/s^2 at 30 m/s: beyond 75 kW
     assert not too_fast.feasible and too_fast.cost_J == INFEASIBLE_COST_J
@@ -88,8 +97,9 @@ def brute_force_cost(models, constraints, front, gap0, speed_axis, horizon):
     for seq in itertools.product(range(speed_axis.n), repeat=horizon):
         d, j, total = gap0, 0, 0.0
         for k, j_next in enumerate(seq):
-            move = step_cost(models, speed_axis.points[j], speed_axis.points[j_next], 1.0,
-                             speed_axis.max)
+            move = step_cost(
+                models, speed_axis.points[j], speed_axis.points[j_next], 1.0, speed_axis.max
+            )
             if not move.feasible:
                 total = np.inf
                 break
@@ -133,8 +143,9 @@ def test_value_iteration_converges_to_a_fixed_point(models, coarse):
 
     args = {**grid.kernel_arguments(), **chain_arguments(chain, 1.0), "discount": 0.99}
     again, pol = np.empty_like(sol.value_J), np.empty(sol.value_J.shape, dtype=np.int64)
-    stationary_sweep(sol.value_J, sol.policy.astype(np.int64), True, **args, out_value=again,
-                     out_policy=pol)
+    stationary_sweep(
+        sol.value_J, sol.policy.astype(np.int64), True, **args, out_value=again, out_policy=pol
+    )
     feasible = sol.feasible & (again < INFEASIBLE_COST_J / 2)
     assert np.max(np.abs(again - sol.value_J)[feasible]) < 1.0
     # collision states are infeasible, comfortable ones feasible
@@ -143,8 +154,9 @@ def test_value_iteration_converges_to_a_fixed_point(models, coarse):
 
 
 def test_safety_margin_marks_close_states_infeasible(models):
-    config = config_from_mapping({**COARSE, "constraints": {"standstill_gap_m": 2.0,
-                                                            "time_gap_s": 1.0}})
+    config = config_from_mapping(
+        {**COARSE, "constraints": {"standstill_gap_m": 2.0, "time_gap_s": 1.0}}
+    )
     table = dp_table.solve_value_table(config, models, ["us06"], progress=False)
     gap, speed = table.gap.points, table.speed.points
     too_close = gap[:, None] <= 2.0 + speed[None, :]
@@ -195,8 +207,15 @@ def test_leave_one_out_drops_the_evaluated_cycle(coarse):
 @pytest.mark.slow
 @pytest.mark.parametrize("protocol", ["paper", "trip"])
 def test_dp_policies_and_oracle_in_closed_loop(tmp_path, models, coarse, protocol):
-    result = evaluate(["front", "idm", "dp1", "dp2", "oracle"], ["us06"], [protocol], coarse,
-                      models, progress=False, artifacts_dir=tmp_path)
+    result = evaluate(
+        ["front", "idm", "dp1", "dp2", "oracle"],
+        ["us06"],
+        [protocol],
+        coarse,
+        models,
+        progress=False,
+        artifacts_dir=tmp_path,
+    )
     rows = {r["policy"]: r for r in result.rows}
     for name in ("dp1", "dp2", "oracle"):
         assert rows[name]["collisions"] == 0
@@ -228,17 +247,49 @@ def test_dp_forward_sees_only_measurements(models, coarse, tmp_path):
 
 def test_dp_cli_solve_and_evaluate(tmp_path, capsys):
     config = tmp_path / "coarse.toml"
-    config.write_text('[dp]\ngap_step_m = 40.0\nspeed_step_mps = 2.0\ntolerance_J = 50.0\n')
+    config.write_text(
+        "[dp]\ngap_step_m = 40.0\nspeed_step_mps = 2.0\ntolerance_J = 50.0\ndiscount = 0.99\n"
+    )
     out = tmp_path / "dp"
-    assert main(["dp", "solve", "--config", str(config), "--out", str(out),
-                 "--train-cycles", "hwfet,us06"]) == 0
+    assert (
+        main(
+            [
+                "dp",
+                "solve",
+                "--config",
+                str(config),
+                "--out",
+                str(out),
+                "--train-cycles",
+                "hwfet,us06",
+            ]
+        )
+        == 0
+    )
     text = capsys.readouterr().out
     assert "Bellman residual" in text and "converged" in text
     assert "state-action evaluations per second" in text
     assert len(list(out.glob("value_table-hwfet+us06-*.npz"))) == 1
-    assert main(["evaluate", "--config", str(config), "--policy", "dp1", "--cycle", "hwfet",
-                 "--artifacts", str(tmp_path), "--train-cycles", "hwfet,us06", "--no-oracle",
-                 "--json"]) == 0
+    assert (
+        main(
+            [
+                "evaluate",
+                "--config",
+                str(config),
+                "--policy",
+                "dp1",
+                "--cycle",
+                "hwfet",
+                "--artifacts",
+                str(tmp_path),
+                "--train-cycles",
+                "hwfet,us06",
+                "--no-oracle",
+                "--json",
+            ]
+        )
+        == 0
+    )
     row = json.loads(capsys.readouterr().out)
     assert row["policy"] == "dp1" and row["collisions"] == 0
 

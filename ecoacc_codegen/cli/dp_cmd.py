@@ -7,6 +7,7 @@ import dataclasses
 from pathlib import Path
 
 from ..config import Config, load_config
+from ..errors import EcoAccError
 from ..model import build_models
 
 DEFAULT_DP_DIR = Path("artifacts") / "dp"
@@ -36,6 +37,29 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
     )
     add_training_arguments(solve)
     solve.set_defaults(handler=_solve)
+    refine = actions.add_parser(
+        "refine",
+        parents=[common],
+        help="grid refinement study: closed loop vs grid",
+        description="Solve the table on several grids (GAPxSPEED steps, e.g. 20x2) and run "
+        "DP-I and DP-II on the cycles (paper protocol): how the closed-loop result changes as "
+        "the grid is refined. Writes refinement.md and refinement.json to --out.",
+    )
+    refine.add_argument(
+        "--grids",
+        default="20x2,10x1,5x1,10x0.5",
+        metavar="LIST",
+        help="comma-separated gap_step_m x speed_step_mps (default: %(default)s)",
+    )
+    refine.add_argument("--cycle", default="hwfet,us06,wltc3b", metavar="NAMES")
+    refine.add_argument("--out", default="results", metavar="DIR")
+    refine.add_argument(
+        "--artifacts",
+        default="artifacts",
+        metavar="DIR",
+        help="where tables are cached (default: %(default)s)",
+    )
+    refine.set_defaults(handler=_refine)
 
 
 def add_training_arguments(parser: argparse.ArgumentParser) -> None:
@@ -103,3 +127,62 @@ def describe_table(meta: dict) -> str:
             "state-action evaluations per second",
         ]
     )
+
+
+def _parse_grids(text: str) -> list[tuple[float, float]]:
+    grids = []
+    for item in (t.strip() for t in text.split(",") if t.strip()):
+        try:
+            gap, speed = (float(x) for x in item.lower().split("x"))
+        except ValueError:
+            raise EcoAccError(f"--grids: '{item}' is not GAPxSPEED (e.g. 10x1)") from None
+        if gap <= 0 or speed <= 0:
+            raise EcoAccError(f"--grids: '{item}': steps must be > 0")
+        grids.append((gap, speed))
+    return grids
+
+
+def _refine(args: argparse.Namespace) -> int:
+    from ..evaluation import evaluate
+    from ..fileio import write_json_atomic, write_text_atomic
+    from ..tables import Column, markdown_table, text_table
+
+    base = load_config(args.config)
+    grids = _parse_grids(args.grids)
+    cycles = [c.strip() for c in args.cycle.split(",") if c.strip()]
+    models = build_models(base)
+    rows = []
+    for gap_step, speed_step in grids:
+        config = base.replace(
+            dp=dataclasses.replace(base.dp, gap_step_m=gap_step, speed_step_mps=speed_step)
+        )
+        print(f"grid {gap_step:g} m x {speed_step:g} m/s")
+        result = evaluate(
+            ["dp1", "dp2"],
+            cycles,
+            ["paper"],
+            config,
+            models=models,
+            artifacts_dir=args.artifacts,
+            with_oracle=False,
+        )
+        for row in result.rows:
+            rows.append({"grid": f"{gap_step:g} m x {speed_step:g} m/s", **row})
+    columns = (
+        Column("grid", "grid"),
+        Column("policy", "policy"),
+        Column("cycle", "cycle"),
+        Column("distance_m", "distance [m]", ".1f"),
+        Column("km_per_kWh", "km/kWh", ".4f"),
+        Column("ratio_vs_front_pct", "ratio [%]", ".1f"),
+        Column("min_gap_m", "min gap [m]", ".1f"),
+    )
+    out = Path(args.out)
+    write_json_atomic(out / "refinement.json", rows)
+    write_text_atomic(
+        out / "refinement.md",
+        "# DP grid refinement (paper protocol)\n\n" + markdown_table(rows, columns) + "\n",
+    )
+    print(text_table(rows, columns))
+    print(f"wrote {out / 'refinement.md'} and refinement.json")
+    return 0

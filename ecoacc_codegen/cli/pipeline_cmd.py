@@ -1,8 +1,9 @@
 """``ecoacc pipeline``: the main job on the shipped defaults, end to end.
 
-Today: fit the controller model, evaluate every built-in policy on the three
-built-in cycles under both protocols, write the results table and figures.
-Later stages (DP table, ADP/RL artefacts, C export, HiL) join here.
+Today: fit the controller model, compute (or reuse, by inputs hash) the DP
+value table, evaluate every policy (front, IDM, DP-I, DP-II, oracle) on the
+three built-in cycles under both protocols, write the results and figures.
+Later stages (ADP/RL artefacts, C export, HiL) join here.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from ..cycles import list_cycles
 from ..evaluation import evaluate
 from ..fileio import write_json_atomic, write_text_atomic
 from ..model import build_models
-from ..plots import plot_motor_fit, plot_runs
+from ..plots import plot_motor_fit, plot_runs, plot_value_table
 from ..simulation.registry import policy_names
 from ..simulation.simulator import EvalProtocol
 from ..tables import EVALUATION_COLUMNS, markdown_table, text_table
@@ -44,17 +45,26 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
 
 
 def _run(args: argparse.Namespace) -> int:
+    from ..dp.table import ensure_value_table, training_cycles
+    from .dp_cmd import describe_table
+
     config = load_config(args.config)
     out = Path(args.out)
-    print("[1/2] fitting the controller model to the motor map")
+    print("[1/3] fitting the controller model to the motor map")
     models = build_models(config)
     write_text_atomic(out / "motor_fit.json", models.controller.fit.to_json())
     plot_motor_fit(models, out / "motor_fit.png")
     print(describe_fit(models.controller.fit))
-    print("[2/2] closed-loop evaluation of every policy on every cycle, both protocols")
+    print("[2/3] DP-Backward value table (reused when its inputs hash matches)")
+    table = ensure_value_table(config, models, training_cycles(config), Path(args.artifacts) / "dp")
+    print(describe_table(table.metadata))
+    plot_value_table(table, out / "value_table.png")
+    print("[3/3] closed-loop evaluation of every policy on every cycle, both protocols")
     cycles = [c.strip() for c in args.cycle.split(",") if c.strip()]
     protocols = [p.value for p in EvalProtocol]
-    result = evaluate(policy_names(), cycles, protocols, config, models=models)
+    result = evaluate(
+        policy_names(), cycles, protocols, config, models=models, artifacts_dir=args.artifacts
+    )
     write_json_atomic(out / "results.json", result.rows)
     for protocol in protocols:
         plot_runs(
@@ -62,7 +72,7 @@ def _run(args: argparse.Namespace) -> int:
         )
     write_text_atomic(out / "results.md", _markdown_report(result.rows, config.source))
     print(text_table(result.rows, EVALUATION_COLUMNS))
-    print(f"wrote {out}/results.md, results.json, motor_fit.json/.png, closed_loop_*.png")
+    print(f"wrote {out}/results.md, results.json, motor_fit.*, value_table.png, closed_loop_*.png")
     return 0
 
 

@@ -19,6 +19,8 @@ from ..model import expressions as ex
 
 #: Fixed-point iterations for "force limits at the mean speed" (the limit depends on v+).
 LIMIT_ITERATIONS = 4
+#: A speed below this after a step is standstill (round-off of a stop that ends the step).
+STANDSTILL_SPEED_MPS = 1e-6
 
 
 @dataclass(frozen=True)
@@ -59,7 +61,7 @@ def step_vehicle(
         fm = float(ex.net_force_for_speed_N(speed_mps, speed_max_mps, veh, dt_s)) + fb
         v_next, limited = speed_max_mps, True
     moving_time = dt_s
-    if v_next < 0.0:
+    if v_next < STANDSTILL_SPEED_MPS:
         v_next, fm, fb, moving_time = _stop_within_step(models, speed_mps, fm, fb, dt_s)
     v_mean = 0.5 * (speed_mps + v_next) if moving_time > 0.0 else 0.0
     # energy while moving; at rest only a holding torque draws (stall losses)
