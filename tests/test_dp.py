@@ -124,7 +124,7 @@ def test_backward_induction_equals_brute_force(models):
     solution = backward_induction(grid, front, np.zeros((gap.n, speed.n)), progress=False)
     for gap0 in (1.0, 6.0, 20.0):
         expected = brute_force_cost(models, constraints, front, gap0, speed, front.size - 1)
-        i = int(round(gap0 / gap.step))
+        i = round(gap0 / gap.step)
         assert solution.value_J[0, i, 0] == pytest.approx(expected, rel=1e-6, abs=1e-3)
     # a state from which every sequence collides is marked infeasible
     assert solution.value_J[0, 0, 4] >= INFEASIBLE_COST_J * 0.99
