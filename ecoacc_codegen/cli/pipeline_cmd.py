@@ -29,8 +29,9 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         "pipeline",
         parents=[common],
         help="the main job: fit, evaluate, tabulate, plot",
-        description="Run the whole pipeline on the config (default: shipped defaults) and "
-        "write results.md, results.json, motor_fit.* and closed_loop_*.png to --out.",
+        description="Run the whole pipeline on the config (default: shipped defaults): fit "
+        "the motor model, solve or reuse the DP table, evaluate every policy, and write "
+        "results.md, results.json, motor_fit.*, value_table.png and closed_loop_*.png to --out.",
     )
     parser.add_argument(
         "--out", default="results", metavar="DIR", help="output folder (default: %(default)s)"
@@ -40,6 +41,12 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         default=",".join(list_cycles()),
         metavar="NAMES",
         help="comma-separated cycles (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--artifacts",
+        default="artifacts",
+        metavar="DIR",
+        help="where the DP table is found or cached (default: %(default)s)",
     )
     parser.set_defaults(handler=_run)
 
