@@ -172,7 +172,7 @@ class OracleConfig:
     gap_step_m: float = _key(5.0, _positive, "gap grid step")
     speed_step_mps: float = _key(0.5, _positive, "host speed grid step")
     trip_extra_s: float = _key(
-        300.0, _positive, "trip protocol: horizon after the cycle to reach the parked front car"
+        300.0, _non_negative, "trip protocol: horizon after the cycle to reach the parked front car"
     )
 
 

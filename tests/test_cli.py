@@ -308,18 +308,56 @@ def test_fit_motor_json_prints_the_fit(capsys, tmp_path: Path) -> None:
 # --- pipeline ---------------------------------------------------------------------------------
 
 
+COARSE_TOML = """
+[dp]
+gap_step_m = 40.0
+speed_step_mps = 2.0
+discount = 0.99
+evaluation_sweeps = 15
+tolerance_J = 50.0
+[oracle]
+gap_step_m = 10.0
+speed_step_mps = 1.0
+"""
+
+
 @pytest.mark.slow
 def test_pipeline_writes_every_artefact(capsys, tmp_path: Path) -> None:
     out = tmp_path / "results"
-    status, _, err = run_cli(capsys, "pipeline", "--out", str(out), "--cycle", "us06")
+    config = tmp_path / "coarse.toml"
+    config.write_text(COARSE_TOML, encoding="utf-8")
+    argv = [
+        "pipeline",
+        "--out",
+        str(out),
+        "--cycle",
+        "us06",
+        "--config",
+        str(config),
+        "--artifacts",
+        str(tmp_path / "artifacts"),
+    ]
+    status, text, err = run_cli(capsys, *argv)
     assert status == 0, err
+    assert "Bellman residual" in text
     for name in ("results.md", "results.json", "motor_fit.json"):
         assert (out / name).is_file(), name
-    for name in ("motor_fit.png", "closed_loop_paper.png", "closed_loop_trip.png"):
+    for name in (
+        "motor_fit.png",
+        "value_table.png",
+        "closed_loop_paper.png",
+        "closed_loop_trip.png",
+    ):
         assert_png(out / name)
+    assert len(list((tmp_path / "artifacts" / "dp").glob("value_table-*.npz"))) == 1
     rows = json.loads((out / "results.json").read_text(encoding="utf-8"))
     found = {(r["policy"], r["protocol"]) for r in rows}
-    assert {("front", "paper"), ("idm", "paper"), ("front", "trip"), ("idm", "trip")} <= found
+    expected = {
+        (p, protocol)
+        for p in ("front", "idm", "dp1", "dp2", "oracle")
+        for protocol in ("paper", "trip")
+    }
+    assert found == expected
     assert all(r["cycle"] == "us06" for r in rows)
     report = (out / "results.md").read_text(encoding="utf-8")
     assert "## paper protocol" in report
