@@ -61,8 +61,10 @@ def step_vehicle(
         fm = float(ex.net_force_for_speed_N(speed_mps, speed_max_mps, veh, dt_s)) + fb
         v_next, limited = speed_max_mps, True
     moving_time = dt_s
-    if v_next < STANDSTILL_SPEED_MPS:
+    if v_next < 0.0:
         v_next, fm, fb, moving_time = _stop_within_step(models, speed_mps, fm, fb, dt_s)
+    elif v_next < STANDSTILL_SPEED_MPS:
+        v_next = 0.0  # a commanded stop at the end of the step, less its round-off
     v_mean = 0.5 * (speed_mps + v_next) if moving_time > 0.0 else 0.0
     # energy while moving; at rest only a holding torque draws (stall losses)
     charged_time = moving_time if moving_time > 0.0 else dt_s
