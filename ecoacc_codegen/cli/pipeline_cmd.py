@@ -20,7 +20,7 @@ from ..model import build_models
 from ..plots import plot_motor_fit, plot_runs, plot_value_table
 from ..simulation.registry import policy_names
 from ..simulation.simulator import EvalProtocol
-from ..tables import EVALUATION_COLUMNS, markdown_table, text_table
+from ..tables import EVALUATION_COLUMNS, headline_table, markdown_table, text_table
 from .fit_motor_cmd import describe_fit
 
 
@@ -89,6 +89,12 @@ def _markdown_report(rows: list[dict], config_source: str) -> str:
         "",
         f"ecoacc-codegen {__version__}, config: {config_source}. Energy is the plant's (motor "
         "map); 'model' is the controller model's energy for the same commands.",
+    ]
+    parts += [
+        "",
+        "## Headline: km/kWh ratio to the front vehicle in % (oracle share)",
+        "",
+        headline_table(rows),
     ]
     for protocol in EvalProtocol:
         selected = [r for r in rows if r["protocol"] == protocol.value]
