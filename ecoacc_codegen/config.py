@@ -176,6 +176,43 @@ class OracleConfig:
     )
 
 
+def _activation(value: str) -> str | None:
+    return None if value in ACTIVATIONS else f"must be one of {', '.join(ACTIVATIONS)}"
+
+
+ACTIVATIONS = ("sigmoid", "tanh", "relu")
+
+
+@dataclass(frozen=True)
+class AdpConfig:
+    """ADP (paper section V-B): value network fitted to the DP table, N-step look-ahead."""
+
+    hidden_layers: int = _key(3, _positive_int, "hidden layers of the value network (paper: 3)")
+    hidden_units: int = _key(70, _positive_int, "units per hidden layer (paper: 70)")
+    activation: str = _key("sigmoid", _activation, "hidden activation (paper: sigmoid)")
+    epochs: int = _key(300, _positive_int, "training epochs (Adam, one-cycle learning rate)")
+    batch_size: int = _key(4096, _positive_int, "training batch size")
+    learning_rate: float = _key(1e-2, _positive, "peak learning rate")
+    holdout_fraction: float = _key(0.1, _fraction, "grid points held out for the RRMSE")
+    feasible_value_cap: float = _key(
+        0.02,
+        _unit_interval_open,
+        "states whose DP value exceeds this share of the infeasible cost count as infeasible",
+    )
+    seed: int = _key(0, None, "seed of the split, the initial weights and the batches")
+    horizon_steps: int = _key(2, _positive_int, "ADP-Forward look-ahead N (paper: 2)")
+    search_points: int = _key(
+        17, _positive_int, "bounded optimiser: candidate speeds per step and level"
+    )
+    search_levels: int = _key(3, _positive_int, "bounded optimiser: coarse-to-fine levels")
+    safety_host_decel_mps2: float = _key(
+        5.0, _positive, "end state must let the host stop braking this hard behind the front car"
+    )
+    safety_front_decel_mps2: float = _key(
+        4.0, _positive, "... while the front car brakes this hard (a check beside the network's)"
+    )
+
+
 @dataclass(frozen=True)
 class Config:
     """The effective configuration."""
@@ -187,6 +224,7 @@ class Config:
     idm: IdmConfig = field(default_factory=IdmConfig)
     dp: DpConfig = field(default_factory=DpConfig)
     oracle: OracleConfig = field(default_factory=OracleConfig)
+    adp: AdpConfig = field(default_factory=AdpConfig)
     source: str = field(default="<defaults>", compare=False)
 
     def replace(self, **sections: Any) -> Config:

@@ -123,3 +123,21 @@ def plot_value_table(
         return save_figure_atomic(fig, path)
     finally:
         plt.close(fig)
+
+
+def plot_loss_curve(report: Any, path: str | Path) -> Path:
+    """Training and held-out loss per epoch (log scale)."""
+    fig, ax = plt.subplots(figsize=(7, 4))
+    epochs = np.arange(1, len(report.train_loss) + 1)
+    ax.semilogy(epochs, report.train_loss, label="training")
+    ax.semilogy(epochs, report.holdout_loss, label="held out")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("loss (standardised value MSE + 0.1 feasibility BCE)")
+    ax.set_title(f"ADP value network: held-out RRMSE {report.holdout_rrmse:.4f}")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend()
+    fig.tight_layout()
+    try:
+        return save_figure_atomic(fig, path)
+    finally:
+        plt.close(fig)

@@ -8,9 +8,17 @@ from collections.abc import Sequence
 
 from .. import __version__
 from ..errors import EcoAccError
-from . import config_cmd, cycles_cmd, dp_cmd, evaluate_cmd, fit_motor_cmd, pipeline_cmd
+from . import adp_cmd, config_cmd, cycles_cmd, dp_cmd, evaluate_cmd, fit_motor_cmd, pipeline_cmd
 
-SUBCOMMANDS = (config_cmd, cycles_cmd, fit_motor_cmd, dp_cmd, evaluate_cmd, pipeline_cmd)
+SUBCOMMANDS = (
+    config_cmd,
+    cycles_cmd,
+    fit_motor_cmd,
+    dp_cmd,
+    adp_cmd,
+    evaluate_cmd,
+    pipeline_cmd,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

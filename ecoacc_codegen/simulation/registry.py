@@ -104,7 +104,18 @@ def _oracle(ctx: PolicyContext) -> Policy:
     return OraclePolicy(solution, ctx.models, ctx.config)
 
 
+def _adp(ctx: PolicyContext) -> Policy:
+    from ..adp.artifact import ensure_adp_model
+    from ..adp.controller import AdpForwardPolicy
+
+    value_fn = ensure_adp_model(
+        _value_table(ctx), ctx.config, ctx.artifacts_dir / "adp", progress=ctx.progress
+    )
+    return AdpForwardPolicy(value_fn, ctx.models, ctx.config)
+
+
 register_policy("idm", _idm, "Intelligent Driver Model: the conventional ACC baseline ([idm])")
 register_policy("dp1", _dp1, "DP-Forward I: one-step look-ahead on the DP value table ([dp])")
 register_policy("dp2", _dp2, "DP-Forward II: two-step look-ahead, front speed extrapolated")
+register_policy("adp", _adp, "ADP-Forward: N-step look-ahead on the value network ([adp])")
 register_policy(ORACLE, _oracle, "oracle DP: full preview of the front profile (the bound)")

@@ -1,0 +1,140 @@
+"""ADP-Forward (paper section V-B): N-step look-ahead with the value network as cost-to-go.
+
+The host chooses its next N speeds (continuous); each step is charged with the
+controller model, the front speed is extrapolated linearly from its last two
+samples, the network gives the cost-to-go after N steps, and the first speed
+is applied (receding horizon). The optimiser has a bounded, known cost: a
+coarse-to-fine grid search with ``search_points`` candidates per step on each
+of ``search_levels`` levels, i.e. exactly ``levels * points**N`` sequences
+(network evaluations) per control step. Level 0 spans every reachable change
+of speed; each next level spans two cells of the previous one around its best.
+An end state must pass the network's
+feasibility test and a closed-form one (the host can still stop behind a
+braking front car), so a poorly trained network cannot steer into a collision.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+
+from ..config import Config
+from ..dp.moves import INFEASIBLE_COST_J, gap_infeasible, step_cost
+from ..model import Models
+from ..simulation.policy import Action, Observation, command_for_speed
+from .onnx_model import OnnxValueFunction
+
+
+class AdpForwardPolicy:
+    """Receding-horizon N-step look-ahead on the ONNX value network."""
+
+    name = "adp"
+
+    def __init__(self, value_fn: OnnxValueFunction, models: Models, config: Config) -> None:
+        self.value_fn, self.models, self.config = value_fn, models, config
+        self.dt = config.simulation.time_step_s
+        self.speed_max = config.constraints.speed_max_mps
+        self.discount = float(value_fn.metadata.get("discount", config.dp.discount))
+        self.steps = config.adp.horizon_steps
+        self.points = config.adp.search_points
+        self.levels = config.adp.search_levels
+        veh = models.vehicle
+        f_bar = models.controller.fit.force_bar_N
+        self.max_down_mps = (veh.brake_force_max_N + f_bar) / veh.mass_kg * self.dt
+        self.max_up_mps = f_bar / veh.mass_kg * self.dt
+        self.previous_front_mps: float | None = None
+
+    @property
+    def sequences_per_step(self) -> int:
+        """Network evaluations per control step (the optimiser's fixed cost)."""
+        return self.levels * self.points**self.steps
+
+    def reset(self) -> None:
+        self.previous_front_mps = None
+
+    def act(self, obs: Observation) -> Action:
+        v = float(np.clip(obs.speed_mps, 0.0, self.speed_max))
+        vf = float(np.clip(obs.front_speed_mps, 0.0, self.speed_max))
+        previous = vf if self.previous_front_mps is None else self.previous_front_mps
+        self.previous_front_mps = vf
+        front = np.clip(vf + (vf - previous) * np.arange(self.steps + 1), 0.0, self.speed_max)
+        best = self.optimise(float(obs.gap_m), v, front)
+        return command_for_speed(self.models, v, float(best[0]), self.dt)
+
+    def optimise(self, gap_m: float, speed_mps: float, front_mps: np.ndarray) -> np.ndarray:
+        """The best sequence of N next speeds by coarse-to-fine search."""
+        offsets = np.linspace(-self.max_down_mps, self.max_up_mps, self.points)
+        sequences = np.clip(
+            speed_mps + np.cumsum(_product(offsets, self.steps), axis=1), 0.0, self.speed_max
+        )
+        half_width = np.full(self.steps, offsets[1] - offsets[0])
+        best, _ = self._best(gap_m, speed_mps, front_mps, sequences)
+        for _ in range(1, self.levels):
+            grids = [
+                np.clip(
+                    best[k] + np.linspace(-half_width[k], half_width[k], self.points),
+                    0.0,
+                    self.speed_max,
+                )
+                for k in range(self.steps)
+            ]
+            sequences = np.array(list(itertools.product(*grids)))
+            half_width = half_width * 2.0 / (self.points - 1)
+            best, _ = self._best(gap_m, speed_mps, front_mps, sequences)
+        return best
+
+    def sequence_cost(
+        self, gap_m: float, speed_mps: float, front_mps: np.ndarray, sequences: np.ndarray
+    ) -> np.ndarray:
+        """Look-ahead cost of each sequence of speeds (M, N); the infeasible cost if any step is."""
+        gamma, dt = self.discount, self.dt
+        weight = self.config.dp.gap_weight_W_per_m * dt
+        total = np.full(len(sequences), weight * gap_m)
+        feasible = np.ones(len(sequences), dtype=bool)
+        gap = np.full(len(sequences), gap_m)
+        previous = np.full(len(sequences), speed_mps)
+        for k in range(self.steps):
+            move = step_cost(self.models, previous, sequences[:, k], dt, self.speed_max)
+            gap = gap + 0.5 * (front_mps[k] + front_mps[k + 1]) * dt - move.host_dx_m
+            feasible &= move.feasible & ~gap_infeasible(
+                self.config.constraints, gap, sequences[:, k]
+            )
+            total += gamma**k * move.cost_J + (
+                gamma ** (k + 1) * weight * gap if k < self.steps - 1 else 0.0
+            )
+            previous = sequences[:, k]
+        value, logit = self.value_fn(gap, previous, np.full(len(sequences), front_mps[-1]))
+        feasible &= (logit > 0.0) & self.can_stop_behind(gap, previous, front_mps[-1])
+        return np.where(feasible, total + gamma**self.steps * value, INFEASIBLE_COST_J)
+
+    def can_stop_behind(
+        self, gap_m: np.ndarray, speed_mps: np.ndarray, front_mps: float
+    ) -> np.ndarray:
+        """Closed-form safety check of the end state, independent of the learned one.
+
+        If the front car brakes at ``safety_front_decel_mps2`` now, the host, reacting one
+        control step later and then braking at ``safety_host_decel_mps2``, still stops
+        outside the safety margin (a responsibility-sensitive-safety style rule).
+        """
+        adp, c = self.config.adp, self.config.constraints
+        stopping = (
+            gap_m
+            + front_mps**2 / (2.0 * adp.safety_front_decel_mps2)
+            - speed_mps * self.dt
+            - speed_mps**2 / (2.0 * adp.safety_host_decel_mps2)
+        )
+        return stopping > c.standstill_gap_m
+
+    def _best(
+        self, gap_m: float, speed_mps: float, front_mps: np.ndarray, sequences: np.ndarray
+    ) -> tuple[np.ndarray, float]:
+        cost = self.sequence_cost(gap_m, speed_mps, front_mps, sequences)
+        i = int(np.argmin(cost))
+        if cost[i] >= INFEASIBLE_COST_J:  # nothing feasible: brake hardest, keep the most gap
+            i = int(np.argmin(sequences[:, 0]))
+        return sequences[i], float(cost[i])
+
+
+def _product(values: np.ndarray, repeat: int) -> np.ndarray:
+    return np.array(list(itertools.product(values, repeat=repeat)))

@@ -1,0 +1,130 @@
+"""``ecoacc adp train``: fit the value network to a DP table and export it as ONNX."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from ..config import load_config
+from ..model import build_models
+
+
+def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    parser = sub.add_parser(
+        "adp",
+        help="approximate DP: the value network",
+        description="Approximate dynamic programming (paper section V-B).",
+    )
+    actions = parser.add_subparsers(dest="action", required=True, metavar="ACTION")
+    train = actions.add_parser(
+        "train",
+        parents=[common],
+        help="fit the value network, export and validate ONNX",
+        description="Fit the [adp] MLP to the DP-Backward table (masked value head, "
+        "feasibility classifier head), export it as ONNX with the normalisation folded in, "
+        "check it with onnx.checker and validate it against torch with onnxruntime.",
+    )
+    train.add_argument(
+        "--table",
+        metavar="FILE.npz",
+        help="DP table (default: the config's table, solved if missing)",
+    )
+    train.add_argument(
+        "--out",
+        default=str(Path("artifacts") / "adp"),
+        metavar="DIR",
+        help="output folder (default: %(default)s)",
+    )
+    train.add_argument(
+        "--artifacts",
+        default="artifacts",
+        metavar="DIR",
+        help="where the default DP table is found or cached (default: %(default)s)",
+    )
+    train.set_defaults(handler=_train)
+    check = actions.add_parser(
+        "check-optimizer",
+        parents=[common],
+        help="bounded look-ahead search vs the CasADi/IPOPT reference, whole cycles",
+        description="Run ADP-Forward on each cycle with the bounded coarse-to-fine search and "
+        "with IPOPT polishing every step (the reference NLP), and compare the energies.",
+    )
+    check.add_argument("--cycle", default="hwfet,us06,wltc3b", metavar="NAMES")
+    check.add_argument("--protocol", default="paper", choices=["paper", "trip"])
+    check.add_argument("--artifacts", default="artifacts", metavar="DIR")
+    check.set_defaults(handler=_check)
+
+
+def _train(args: argparse.Namespace) -> int:
+    from ..adp.artifact import train_adp_model
+    from ..dp.table import ensure_value_table, load_value_table, training_cycles
+
+    config = load_config(args.config)
+    if args.table:
+        table = load_value_table(args.table)
+    else:
+        table = ensure_value_table(
+            config, build_models(config), training_cycles(config), Path(args.artifacts) / "dp"
+        )
+    path, summary = train_adp_model(table, config, args.out)
+    report, check = summary["training"], summary["onnx_validation"]
+    print(
+        f"value network {summary['metadata']['architecture']}, {report['epochs']} epochs "
+        f"in {report['seconds']:.0f} s on {report['train_points']} grid points"
+    )
+    print(
+        f"  held out ({report['holdout_points']} points): RRMSE "
+        f"{report['holdout_rrmse']:.4f} (paper 0.0955), RMSE {report['holdout_rmse_J']:.0f} J, "
+        f"feasibility accuracy {report['holdout_feasibility_accuracy']:.4f}"
+    )
+    print(
+        f"  onnxruntime vs torch on {check['points']} states: max abs "
+        f"{check['max_abs_error_value_J']:.3g} J, max rel {check['max_rel_error_value']:.2e}"
+    )
+    print(f"wrote {path}, {path.with_suffix('.json').name}, {path.stem}_loss.png")
+    return 0
+
+
+def _check(args: argparse.Namespace) -> int:
+    import time
+
+    from ..adp.artifact import ensure_adp_model
+    from ..adp.controller import AdpForwardPolicy
+    from ..adp.nlp import NlpAdpPolicy
+    from ..cycles import load_cycle
+    from ..dp.table import ensure_value_table, training_cycles
+    from ..simulation.simulator import simulate
+
+    config = load_config(args.config)
+    models = build_models(config)
+    artifacts = Path(args.artifacts)
+    table = ensure_value_table(config, models, training_cycles(config), artifacts / "dp")
+    value_fn = ensure_adp_model(table, config, artifacts / "adp")
+    for name in (c.strip() for c in args.cycle.split(",") if c.strip()):
+        cycle = load_cycle(name)
+        runs = {}
+        for policy in (
+            AdpForwardPolicy(value_fn, models, config),
+            NlpAdpPolicy(value_fn, models, config),
+        ):
+            start = time.perf_counter()
+            run = simulate(policy, cycle, models, config, args.protocol)
+            runs[policy.name] = (run, time.perf_counter() - start, policy)
+        bounded, nlp = runs["adp"][0].metrics, runs["adp-nlp"][0].metrics
+        gaps = runs["adp-nlp"][2].objective_gaps
+        diff = 100.0 * (bounded["model_energy_kWh"] / nlp["model_energy_kWh"] - 1.0)
+        print(
+            f"{name}: bounded {bounded['model_energy_kWh']:.5f} kWh (model), "
+            f"{bounded['energy_kWh']:.5f} kWh (plant); NLP {nlp['model_energy_kWh']:.5f} / "
+            f"{nlp['energy_kWh']:.5f} kWh; bounded - NLP = {diff:+.3f} % (model energy)"
+        )
+        steps = len(runs["adp"][0].trajectory["motor_force_N"])
+        print(
+            f"  IPOPT improved {len(gaps)} of {steps} steps' look-ahead objective, mean "
+            f"{np.mean(gaps) if gaps else 0.0:.1f} J, max {max(gaps, default=0.0):.1f} J; "
+            f"time per step: bounded {1e3 * runs['adp'][1] / steps:.1f} ms, with IPOPT "
+            f"{1e3 * runs['adp-nlp'][1] / steps:.1f} ms"
+        )
+    return 0

@@ -1,0 +1,222 @@
+"""ADP: value network training, ONNX artefact, ADP-Forward's bounded optimiser vs IPOPT."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch
+
+from ecoacc_codegen.adp.artifact import ensure_adp_model, train_adp_model
+from ecoacc_codegen.adp.controller import AdpForwardPolicy
+from ecoacc_codegen.adp.network import train_value_network
+from ecoacc_codegen.adp.nlp import NlpReference
+from ecoacc_codegen.adp.onnx_model import INPUT_NAME, OnnxValueFunction, folded_sequential
+from ecoacc_codegen.cli.main import main
+from ecoacc_codegen.config import config_from_mapping
+from ecoacc_codegen.dp.moves import INFEASIBLE_COST_J
+from ecoacc_codegen.dp.table import save_value_table, solve_value_table
+from ecoacc_codegen.errors import EcoAccError
+from ecoacc_codegen.evaluation import evaluate
+from ecoacc_codegen.model import build_models
+
+TINY = {
+    "dp": {
+        "gap_step_m": 40.0,
+        "speed_step_mps": 2.0,
+        "tolerance_J": 50.0,
+        "discount": 0.99,
+        "evaluation_sweeps": 15,
+    },
+    # a coarse grid blurs the infeasibility barrier wide: count every DP-feasible state
+    "adp": {"epochs": 30, "hidden_units": 24, "batch_size": 1024, "feasible_value_cap": 0.4},
+}
+
+
+@pytest.fixture(scope="module")
+def config():
+    return config_from_mapping(TINY)
+
+
+@pytest.fixture(scope="module")
+def models(config):
+    return build_models(config)
+
+
+@pytest.fixture(scope="module")
+def table(config, models):
+    return solve_value_table(config, models, ["us06"], progress=False)
+
+
+@pytest.fixture(scope="module")
+def artefact(tmp_path_factory, table, config):
+    folder = tmp_path_factory.mktemp("adp")
+    path, summary = train_adp_model(table, config, folder, progress=False)
+    return path, summary
+
+
+def random_states(table, n=2000, seed=1):
+    lows = np.array([a.min for a in table.axes])
+    highs = np.array([a.max for a in table.axes])
+    return np.random.default_rng(seed).uniform(lows, highs, size=(n, 3))
+
+
+def test_training_is_seeded_and_reports_holdout_errors(table, config):
+    net_a, report = train_value_network(table, config.adp, progress=False)
+    net_b, _ = train_value_network(table, config.adp, progress=False)
+    for a, b in zip(net_a.state_dict().values(), net_b.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    assert len(report.train_loss) == config.adp.epochs
+    assert report.train_loss[-1] < report.train_loss[0]
+    assert 0.0 < report.holdout_rrmse < 1.0
+    assert report.holdout_points == pytest.approx(0.1 * table.value_J.size, abs=1)
+
+
+def test_folding_the_normalisation_keeps_the_function(table, config):
+    net, _ = train_value_network(table, config.adp, progress=False)
+    states = torch.tensor(random_states(table), dtype=torch.float32)
+    with torch.no_grad():
+        want = net(states).numpy()
+        got = folded_sequential(net)(states).numpy()
+    scale = np.abs(want[:, 0]).max()  # float32 round-off is relative to the value's scale
+    np.testing.assert_allclose(got[:, 0], want[:, 0], rtol=1e-5, atol=1e-5 * scale)
+    np.testing.assert_allclose(got[:, 1], want[:, 1], atol=1e-4)
+
+
+def test_onnx_artefact_is_checked_validated_and_described(artefact, table):
+    path, summary = artefact
+    model = onnx.load(str(path))
+    onnx.checker.check_model(model, full_check=True)
+    assert {n.op_type for n in model.graph.node} <= {"Gemm", "Sigmoid"}
+    meta = {p.key: p.value for p in model.metadata_props}
+    assert meta["table_content_hash"] == table.content_hash
+    assert json.loads(meta["input_ranges"])["gap_m"] == [0.0, 2000.0]
+    assert "toolkit_version" in meta and "J" in meta["outputs"]
+    assert summary["onnx_validation"]["max_rel_error_value"] <= 1e-5
+    assert path.with_suffix(".json").is_file()
+    assert (path.parent / f"{path.stem}_loss.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_numpy_evaluator_matches_onnxruntime(artefact, table):
+    path, _ = artefact
+    states = random_states(table).astype(np.float32)
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    want = session.run(None, {INPUT_NAME: states})[0]
+    value, logit = OnnxValueFunction(path)(states[:, 0], states[:, 1], states[:, 2])
+    np.testing.assert_allclose(value, want[:, 0], rtol=1e-5, atol=1e-5 * np.abs(want[:, 0]).max())
+    np.testing.assert_allclose(logit, want[:, 1], atol=1e-3)
+
+
+def test_bad_onnx_files_are_refused(tmp_path, artefact):
+    broken = tmp_path / "broken.onnx"
+    broken.write_bytes(b"not a model")
+    with pytest.raises(EcoAccError, match="not a valid ONNX model"):
+        OnnxValueFunction(broken)
+    model = onnx.load(str(artefact[0]))
+    relu = next(n for n in model.graph.node if n.op_type == "Sigmoid")
+    relu.op_type = "Softplus"
+    odd = tmp_path / "softplus.onnx"
+    onnx.save(model, str(odd))
+    with pytest.raises(EcoAccError, match="unsupported operator Softplus"):
+        OnnxValueFunction(odd)
+
+
+def test_bounded_search_has_a_fixed_cost_and_beats_its_coarse_level(artefact, models, config):
+    policy = AdpForwardPolicy(OnnxValueFunction(artefact[0]), models, config)
+    assert policy.sequences_per_step == config.adp.search_levels * config.adp.search_points**2
+    calls = []
+    original = policy.sequence_cost
+
+    def counting(*args):
+        calls.append(len(args[-1]))
+        return original(*args)
+
+    policy.sequence_cost = counting
+    front = np.array([20.0, 20.5, 21.0])
+    best = policy.optimise(300.0, 18.0, front)
+    assert sum(calls) == policy.sequences_per_step
+    coarse = dataclasses.replace(config.adp, search_levels=1)
+    coarse_policy = AdpForwardPolicy(policy.value_fn, models, config.replace(adp=coarse))
+    coarse_best = coarse_policy.optimise(300.0, 18.0, front)
+    cost = original(300.0, 18.0, front, np.array([best, coarse_best]))
+    assert cost[0] <= cost[1]
+
+
+def test_ipopt_reference_polishes_the_bounded_answer(artefact, models, config):
+    policy = AdpForwardPolicy(OnnxValueFunction(artefact[0]), models, config)
+    reference = NlpReference(policy)
+    checked = 0
+    for gap, speed, front_speed in [
+        (300.0, 18.0, 20.0),
+        (600.0, 24.0, 22.0),
+        (150.0, 10.0, 12.0),
+        (900.0, 20.0, 26.0),
+    ]:
+        front = np.array([front_speed, front_speed + 0.5, front_speed + 1.0])
+        bounded = policy.optimise(gap, speed, front)
+        bounded_cost = policy.sequence_cost(gap, speed, front, bounded[None])[0]
+        if bounded_cost >= INFEASIBLE_COST_J:
+            continue  # the tiny test network calls this state infeasible
+        speeds, objective, solved = reference.solve(gap, speed, front, bounded)
+        assert solved
+        polished = policy.sequence_cost(gap, speed, front, speeds[None])[0]
+        assert objective == pytest.approx(polished, rel=1e-6, abs=1.0)
+        assert polished <= bounded_cost + 1.0  # (how close: `ecoacc adp check-optimizer`)
+        checked += 1
+    assert checked >= 2
+
+
+def test_model_is_found_by_table_hash(tmp_path, artefact, table, config, monkeypatch):
+    folder = artefact[0].parent
+    found = ensure_adp_model(table, config, folder, progress=False)
+    assert found.path == artefact[0]
+    import ecoacc_codegen.adp.artifact as artifact_module
+
+    monkeypatch.setattr(artifact_module, "train_value_network", lambda *a, **k: 1 / 0)
+    with pytest.raises(ZeroDivisionError):  # other settings: not found, so it would train
+        other = config.replace(adp=dataclasses.replace(config.adp, seed=7))
+        ensure_adp_model(table, other, folder, progress=False)
+
+
+@pytest.mark.slow
+def test_adp_cli_and_closed_loop(tmp_path, capsys, table, config, models):
+    npz = save_value_table(table, tmp_path / "dp")
+    toml = tmp_path / "tiny.toml"
+    toml.write_text(
+        "[dp]\ngap_step_m = 40.0\nspeed_step_mps = 2.0\ntolerance_J = 50.0\n"
+        "discount = 0.99\nevaluation_sweeps = 15\n"
+        "[adp]\nepochs = 30\nhidden_units = 24\nbatch_size = 1024\nfeasible_value_cap = 0.4\n"
+    )
+    assert (
+        main(
+            [
+                "adp",
+                "train",
+                "--config",
+                str(toml),
+                "--table",
+                str(npz),
+                "--out",
+                str(tmp_path / "adp"),
+            ]
+        )
+        == 0
+    )
+    text = capsys.readouterr().out
+    assert "RRMSE" in text and "onnxruntime vs torch" in text
+    result = evaluate(
+        ["adp"],
+        ["us06"],
+        ["paper"],
+        config.replace(dp=dataclasses.replace(config.dp, train_cycles=("us06",))),
+        models,
+        progress=False,
+        artifacts_dir=tmp_path,
+        with_oracle=False,
+    )
+    row = result.rows[0]
+    assert row["policy"] == "adp" and row["collisions"] == 0 and row["gap_violations"] == 0
