@@ -318,6 +318,11 @@ tolerance_J = 50.0
 [oracle]
 gap_step_m = 10.0
 speed_step_mps = 1.0
+[adp]
+epochs = 20
+hidden_units = 24
+batch_size = 1024
+feasible_value_cap = 0.4
 """
 
 

@@ -121,6 +121,7 @@ def _check(args: argparse.Namespace) -> int:
             f"{nlp['energy_kWh']:.5f} kWh; bounded - NLP = {diff:+.3f} % (model energy)"
         )
         steps = len(runs["adp"][0].trajectory["motor_force_N"])
+        print("  " + trajectory_error(table, value_fn, runs["adp"][0].trajectory))
         print(
             f"  IPOPT improved {len(gaps)} of {steps} steps' look-ahead objective, mean "
             f"{np.mean(gaps) if gaps else 0.0:.1f} J, max {max(gaps, default=0.0):.1f} J; "
@@ -128,3 +129,22 @@ def _check(args: argparse.Namespace) -> int:
             f"{1e3 * runs['adp-nlp'][1] / steps:.1f} ms"
         )
     return 0
+
+
+def trajectory_error(table, value_fn, trajectory: dict) -> str:
+    """The network against the table (trilinear) at the states a closed-loop run visited."""
+    from ..dp.grid import interp_trilinear
+    from ..dp.moves import INFEASIBLE_THRESHOLD_J
+
+    gap, speed, front = (trajectory[k] for k in ("gap_m", "speed_mps", "front_speed_mps"))
+    inside = (gap > 0) & (gap <= table.gap.max)
+    truth = interp_trilinear(table.value_J, table.axes, gap[inside], speed[inside], front[inside])
+    net, _ = value_fn(gap[inside], speed[inside], front[inside])
+    ok = truth < INFEASIBLE_THRESHOLD_J * 0.04
+    err = net[ok] - truth[ok]
+    rmse = float(np.sqrt(np.mean(err**2)))
+    rrmse = rmse / float(np.sqrt(np.mean(truth[ok] ** 2)))
+    return (
+        f"network vs table along the trajectory ({ok.sum()} states): RMSE {rmse:.0f} J, "
+        f"RRMSE {rrmse:.4f}, max |error| {np.max(np.abs(err)):.0f} J"
+    )

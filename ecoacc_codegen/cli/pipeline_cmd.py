@@ -18,10 +18,12 @@ from ..evaluation import evaluate
 from ..fileio import write_json_atomic, write_text_atomic
 from ..model import build_models
 from ..plots import plot_motor_fit, plot_runs, plot_value_table
-from ..simulation.registry import policy_names
 from ..simulation.simulator import EvalProtocol
 from ..tables import EVALUATION_COLUMNS, headline_table, markdown_table, text_table
 from .fit_motor_cmd import describe_fit
+
+#: The policies of the stages that have landed (ADP joins once it meets its targets).
+PIPELINE_POLICIES = ("front", "idm", "dp1", "dp2", "oracle")
 
 
 def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -70,7 +72,12 @@ def _run(args: argparse.Namespace) -> int:
     cycles = [c.strip() for c in args.cycle.split(",") if c.strip()]
     protocols = [p.value for p in EvalProtocol]
     result = evaluate(
-        policy_names(), cycles, protocols, config, models=models, artifacts_dir=args.artifacts
+        list(PIPELINE_POLICIES),
+        cycles,
+        protocols,
+        config,
+        models=models,
+        artifacts_dir=args.artifacts,
     )
     write_json_atomic(out / "results.json", result.rows)
     for protocol in protocols:
