@@ -9,6 +9,7 @@ import numpy as np
 
 from ..config import load_config
 from ..model import build_models
+from .common import add_artifacts_argument, split_names
 
 
 def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -37,12 +38,7 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         metavar="DIR",
         help="output folder (default: %(default)s)",
     )
-    train.add_argument(
-        "--artifacts",
-        default="artifacts",
-        metavar="DIR",
-        help="where the default DP table is found or cached (default: %(default)s)",
-    )
+    add_artifacts_argument(train)
     train.set_defaults(handler=_train)
     check = actions.add_parser(
         "check-optimizer",
@@ -53,7 +49,7 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
     )
     check.add_argument("--cycle", default="hwfet,us06,wltc3b", metavar="NAMES")
     check.add_argument("--protocol", default="paper", choices=["paper", "trip"])
-    check.add_argument("--artifacts", default="artifacts", metavar="DIR")
+    add_artifacts_argument(check)
     check.set_defaults(handler=_check)
 
 
@@ -102,7 +98,7 @@ def _check(args: argparse.Namespace) -> int:
     artifacts = Path(args.artifacts)
     table = ensure_value_table(config, models, training_cycles(config), artifacts / "dp")
     value_fn = ensure_adp_model(table, config, artifacts / "adp")
-    for name in (c.strip() for c in args.cycle.split(",") if c.strip()):
+    for name in split_names(args.cycle):
         cycle = load_cycle(name)
         runs = {}
         for policy in (

@@ -9,6 +9,7 @@ from pathlib import Path
 from ..config import Config, load_config
 from ..errors import EcoAccError
 from ..model import build_models
+from .common import add_artifacts_argument, split_names
 
 DEFAULT_DP_DIR = Path("artifacts") / "dp"
 
@@ -53,12 +54,7 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
     )
     refine.add_argument("--cycle", default="hwfet,us06,wltc3b", metavar="NAMES")
     refine.add_argument("--out", default="results", metavar="DIR")
-    refine.add_argument(
-        "--artifacts",
-        default="artifacts",
-        metavar="DIR",
-        help="where tables are cached (default: %(default)s)",
-    )
+    add_artifacts_argument(refine)
     refine.set_defaults(handler=_refine)
 
 
@@ -81,7 +77,7 @@ def config_with_training(args: argparse.Namespace) -> Config:
     config = load_config(args.config)
     dp = config.dp
     if args.train_cycles:
-        names = tuple(n.strip() for n in args.train_cycles.split(",") if n.strip())
+        names = tuple(split_names(args.train_cycles))
         dp = dataclasses.replace(dp, train_cycles=names)
     if args.leave_one_out:
         dp = dataclasses.replace(dp, training="leave-one-out")
@@ -131,7 +127,7 @@ def describe_table(meta: dict) -> str:
 
 def _parse_grids(text: str) -> list[tuple[float, float]]:
     grids = []
-    for item in (t.strip() for t in text.split(",") if t.strip()):
+    for item in split_names(text):
         try:
             gap, speed = (float(x) for x in item.lower().split("x"))
         except ValueError:
@@ -149,7 +145,7 @@ def _refine(args: argparse.Namespace) -> int:
 
     base = load_config(args.config)
     grids = _parse_grids(args.grids)
-    cycles = [c.strip() for c in args.cycle.split(",") if c.strip()]
+    cycles = split_names(args.cycle)
     models = build_models(base)
     rows = []
     for gap_step, speed_step in grids:

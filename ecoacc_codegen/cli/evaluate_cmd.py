@@ -11,6 +11,7 @@ from ..plots import plot_runs
 from ..simulation.registry import policy_descriptions
 from ..simulation.simulator import EvalProtocol
 from ..tables import EVALUATION_COLUMNS, text_table
+from .common import add_artifacts_argument, split_names
 from .dp_cmd import add_training_arguments, config_with_training
 
 
@@ -49,12 +50,7 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         "--json", action="store_true", help="print JSON (an object for one run, a list for several)"
     )
     parser.add_argument("--plot", metavar="FILE.png", help="plot speed, distance and gap")
-    parser.add_argument(
-        "--artifacts",
-        default="artifacts",
-        metavar="DIR",
-        help="where DP tables are found or cached (default: %(default)s)",
-    )
+    add_artifacts_argument(parser)
     parser.add_argument(
         "--no-oracle",
         action="store_true",
@@ -68,8 +64,8 @@ def _run(args: argparse.Namespace) -> int:
     config = config_with_training(args)
     protocols = [p.value for p in EvalProtocol] if args.protocol == "both" else [args.protocol]
     result = evaluate(
-        _split(args.policy),
-        _split(args.cycle),
+        split_names(args.policy),
+        split_names(args.cycle),
         protocols,
         config,
         progress=not args.json,
@@ -86,7 +82,3 @@ def _run(args: argparse.Namespace) -> int:
         if not args.json:
             print(f"wrote {path}")
     return 0
-
-
-def _split(names: str) -> list[str]:
-    return [n.strip() for n in names.split(",") if n.strip()]

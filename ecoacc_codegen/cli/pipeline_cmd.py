@@ -20,6 +20,7 @@ from ..model import build_models
 from ..plots import plot_motor_fit, plot_runs, plot_value_table
 from ..simulation.simulator import EvalProtocol
 from ..tables import EVALUATION_COLUMNS, headline_table, markdown_table, text_table
+from .common import add_artifacts_argument, split_names
 from .fit_motor_cmd import describe_fit
 
 #: The policies of the stages that have landed (ADP joins once it meets its targets).
@@ -44,12 +45,7 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         metavar="NAMES",
         help="comma-separated cycles (default: %(default)s)",
     )
-    parser.add_argument(
-        "--artifacts",
-        default="artifacts",
-        metavar="DIR",
-        help="where the DP table is found or cached (default: %(default)s)",
-    )
+    add_artifacts_argument(parser)
     parser.set_defaults(handler=_run)
 
 
@@ -69,7 +65,7 @@ def _run(args: argparse.Namespace) -> int:
     print(describe_table(table.metadata))
     plot_value_table(table, out / "value_table.png")
     print("[3/3] closed-loop evaluation of every policy on every cycle, both protocols")
-    cycles = [c.strip() for c in args.cycle.split(",") if c.strip()]
+    cycles = split_names(args.cycle)
     protocols = [p.value for p in EvalProtocol]
     result = evaluate(
         list(PIPELINE_POLICIES),
