@@ -10,6 +10,7 @@ import onnx
 import onnxruntime as ort
 import pytest
 import torch
+from coarse_config import TINY_ADP
 
 from ecoacc_codegen.adp.artifact import ensure_adp_model, train_adp_model
 from ecoacc_codegen.adp.controller import AdpForwardPolicy
@@ -24,22 +25,10 @@ from ecoacc_codegen.errors import EcoAccError
 from ecoacc_codegen.evaluation import evaluate
 from ecoacc_codegen.model import build_models
 
-TINY = {
-    "dp": {
-        "gap_step_m": 40.0,
-        "speed_step_mps": 2.0,
-        "tolerance_J": 50.0,
-        "discount": 0.99,
-        "evaluation_sweeps": 15,
-    },
-    # a coarse grid blurs the infeasibility barrier wide: count every DP-feasible state
-    "adp": {"epochs": 30, "hidden_units": 24, "batch_size": 1024, "feasible_value_cap": 0.4},
-}
-
 
 @pytest.fixture(scope="module")
 def config():
-    return config_from_mapping(TINY)
+    return config_from_mapping(TINY_ADP)
 
 
 @pytest.fixture(scope="module")

@@ -8,6 +8,7 @@ import json
 
 import numpy as np
 import pytest
+from coarse_config import COARSE
 
 from ecoacc_codegen.cli.main import main
 from ecoacc_codegen.config import Config, config_from_mapping
@@ -21,18 +22,6 @@ from ecoacc_codegen.dp.moves import INFEASIBLE_COST_J, gap_infeasible, grid_move
 from ecoacc_codegen.errors import EcoAccError
 from ecoacc_codegen.evaluation import evaluate
 from ecoacc_codegen.model import build_models
-
-#: A coarse grid that solves in seconds: for tests of behaviour, not of the figures.
-COARSE = {
-    "dp": {
-        "gap_step_m": 40.0,
-        "speed_step_mps": 2.0,
-        "tolerance_J": 50.0,
-        "discount": 0.99,
-        "evaluation_sweeps": 15,
-    },
-    "oracle": {"gap_step_m": 10.0, "speed_step_mps": 1.0},
-}
 
 
 @pytest.fixture(scope="module")
