@@ -44,13 +44,6 @@ class UniformAxis:
         return {"min": self.min, "step": self.step, "n": self.n}
 
 
-def interp_linear(values: np.ndarray, axis: UniformAxis, x: np.ndarray) -> np.ndarray:
-    """``values`` (first dimension on ``axis``) interpolated at ``x``, clamped at the ends."""
-    k, w = axis.locate(x)
-    w = w.reshape(w.shape + (1,) * (values.ndim - 1))
-    return (1.0 - w) * values[k] + w * values[k + 1]
-
-
 def interp_trilinear(
     table: np.ndarray,
     axes: tuple[UniformAxis, UniformAxis, UniformAxis],

@@ -73,13 +73,24 @@ def training_cycles(config: Config, evaluated: str | None = None) -> tuple[str, 
     return names
 
 
+def training_chain(config: Config, train_cycles: Sequence[str]) -> FrontSpeedChain:
+    """The front-speed chain of the training cycles on the table's speed axis."""
+    _, speed = table_grids(config)
+    cycles = [load_cycle(c) for c in train_cycles]
+    return fit_front_speed_chain(cycles, speed, config.simulation.time_step_s)
+
+
 def solve_value_table(
-    config: Config, models: Models, train_cycles: Sequence[str], progress: bool = True
+    config: Config,
+    models: Models,
+    train_cycles: Sequence[str],
+    progress: bool = True,
+    chain: FrontSpeedChain | None = None,
 ) -> ValueTable:
-    """Fit the chain and solve the stationary DP."""
+    """Fit the chain (unless given) and solve the stationary DP."""
     gap, speed = table_grids(config)
     dt = config.simulation.time_step_s
-    chain = fit_front_speed_chain([load_cycle(c) for c in train_cycles], speed, dt)
+    chain = chain or training_chain(config, train_cycles)
     moves = grid_moves(models, speed, dt, config.constraints.speed_max_mps)
     grid = CarFollowingGrid(gap, speed, moves, config.constraints, dt, config.dp.gap_weight_W_per_m)
     dp = config.dp
@@ -249,12 +260,10 @@ def ensure_value_table(
     progress: bool = True,
 ) -> ValueTable:
     """The table for these inputs: loaded from ``folder`` if there, else solved and saved."""
-    _, speed = table_grids(config)
-    dt = config.simulation.time_step_s
-    chain = fit_front_speed_chain([load_cycle(c) for c in train_cycles], speed, dt)
+    chain = training_chain(config, train_cycles)
     path = Path(folder) / f"{table_stem(chain.cycles, inputs_hash(config, models, chain))}.npz"
     if path.is_file():
         return load_value_table(path)
-    table = solve_value_table(config, models, train_cycles, progress=progress)
+    table = solve_value_table(config, models, train_cycles, progress=progress, chain=chain)
     save_value_table(table, folder)
     return table
