@@ -6,8 +6,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from .paper import PAPER_RATIOS_PCT
-
 
 @dataclass(frozen=True)
 class Column:
@@ -66,31 +64,4 @@ def markdown_table(rows: Sequence[dict[str, Any]], columns: Sequence[Column]) ->
     align = ["---:" if c.fmt else ":---" for c in columns]
     lines = ["| " + " | ".join(c.header for c in columns) + " |", "| " + " | ".join(align) + " |"]
     lines += ["| " + " | ".join(c.cell(r) for c in columns) + " |" for r in rows]
-    return "\n".join(lines)
-
-
-def headline_table(rows: Sequence[dict[str, Any]]) -> str:
-    """Markdown: one row per policy, ratio % (oracle share) per cycle and protocol."""
-    policies = list(dict.fromkeys(r["policy"] for r in rows))
-    protocols = list(dict.fromkeys(r["protocol"] for r in rows))
-    cycles = list(dict.fromkeys(r["cycle"] for r in rows))
-    columns = [(p, c) for p in protocols for c in cycles]
-    index = {(r["policy"], r["protocol"], r["cycle"]): r for r in rows}
-
-    def cell(row: dict[str, Any] | None) -> str:
-        if row is None or row.get("ratio_vs_front_pct") is None:
-            return "-"
-        share = row.get("oracle_gain_share")
-        text = f"{row['ratio_vs_front_pct']:.1f}" + (f" ({share:.2f})" if share is not None else "")
-        return text + (" incomplete" if row.get("trip_completed") is False else "")
-
-    header = "| policy | " + " | ".join(f"{c} ({p})" for p, c in columns) + " |"
-    lines = [header, "| :--- |" + " ---: |" * len(columns)]
-    for policy in policies:
-        cells = [cell(index.get((policy, p, c))) for p, c in columns]
-        lines.append(f"| {policy} | " + " | ".join(cells) + " |")
-        if policy in PAPER_RATIOS_PCT:
-            paper = PAPER_RATIOS_PCT[policy]
-            ref = [f"{paper[c]:.1f}" if p == "paper" and c in paper else "" for p, c in columns]
-            lines.append(f"| *{policy}, paper (CarMaker)* | " + " | ".join(ref) + " |")
     return "\n".join(lines)

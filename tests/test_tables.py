@@ -1,8 +1,8 @@
-"""Result tables: text and Markdown cells, the headline table beside the paper."""
+"""Result tables: text and Markdown cells."""
 
 from __future__ import annotations
 
-from ecoacc_codegen.tables import EVALUATION_COLUMNS, headline_table, markdown_table, text_table
+from ecoacc_codegen.tables import EVALUATION_COLUMNS, markdown_table, text_table
 
 
 def rows():
@@ -44,11 +44,3 @@ def test_text_and_markdown_tables_format_every_row():
     assert md[0].startswith("| policy | cycle |") and len(md) == 2 + 3
     assert "| no |" in md[4]  # trip not completed
     assert "| - |" in md[2]  # missing values
-
-
-def test_headline_table_puts_the_papers_ratio_beside_ours():
-    lines = headline_table(rows()).splitlines()
-    assert lines[0] == "| policy | us06 (paper) | us06 (trip) |"
-    assert lines[2] == "| front | 100.0 (0.00) | - |"
-    assert lines[3] == "| dp1 | 120.4 (0.57) | 95.0 incomplete |"
-    assert lines[4] == "| *dp1, paper (CarMaker)* | 119.1 |  |"

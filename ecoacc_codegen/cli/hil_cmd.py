@@ -10,7 +10,9 @@ from pathlib import Path
 
 from ..config import config_from_mapping, load_config
 from ..errors import EcoAccError
+from ..fileio import write_json_atomic
 from ..tables import EVALUATION_COLUMNS, Column, text_table
+from .common import split_names
 
 HIL_COLUMNS = (
     Column("frames_tx", "tx"),
@@ -40,8 +42,12 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         "and restarted), seed=S. Where the kernel has no CAN, --uml auto runs it all inside "
         "user-mode Linux (apt-get install user-mode-linux kmod).",
     )
-    parser.add_argument("--policy", required=True, help="exported policy (dp1, dp2, adp, ...)")
-    parser.add_argument("--cycle", required=True, help="built-in cycle (hwfet, us06, wltc3b)")
+    parser.add_argument(
+        "--policy", required=True, help="exported policy or policies, comma-separated (dp1,adp)"
+    )
+    parser.add_argument(
+        "--cycle", required=True, help="built-in cycle(s), comma-separated (hwfet,us06,wltc3b)"
+    )
     parser.add_argument("--channel", help="SocketCAN interface (default: [hil] channel, vcan0)")
     parser.add_argument(
         "--realtime",
@@ -55,7 +61,9 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         "--generated", default="generated", metavar="DIR", help="the export (default: %(default)s)"
     )
     parser.add_argument(
-        "--out", metavar="DIR", help="write the frame log (.asc/.blf) and the trajectory CSV here"
+        "--out",
+        metavar="DIR",
+        help="write each run's frame log (.asc/.blf), trajectory CSV and JSON result here",
     )
     parser.add_argument(
         "--uml",
@@ -80,31 +88,70 @@ def _run(args: argparse.Namespace) -> int:
     generated = Path(args.generated)
     if not (generated / "manifest.json").is_file():
         raise EcoAccError(f"{generated}: no export here (run ecoacc-export)")
+    policies, cycles = _checked_names(args, generated)
     if want_uml(args.uml):
         build_ecu(generated)  # faster on the host; the guest reuses it
         return _run_in_uml(args, config.hil.channel)
-    request = HilRequest(
-        policy=args.policy,
-        cycle=args.cycle,
-        generated=generated,
-        protocol=args.protocol,
-        realtime=args.realtime,
-        faults=faults,
-        out_dir=Path(args.out) if args.out else None,
-    )
-    row = run_hil(config, request)
+    rows = []
+    for policy in policies:
+        for cycle in cycles:
+            request = HilRequest(
+                policy=policy,
+                cycle=cycle,
+                generated=generated,
+                protocol=args.protocol,
+                realtime=args.realtime,
+                faults=faults,
+                out_dir=Path(args.out) if args.out else None,
+            )
+            row = run_hil(config, request)
+            if args.out:
+                write_json_atomic(Path(args.out) / f"hil-{policy}-{cycle}.json", row)
+            rows.append(row)
+            if not args.json:
+                _print_line(row) if len(policies) * len(cycles) > 1 else _print_row(row)
     if args.json:
-        print(json.dumps(row, indent=2))
-    else:
-        print(text_table([row], EVALUATION_COLUMNS + HIL_COLUMNS))
-        agreement = row["sil_agreement"]
-        print(
-            f"SIL agreement: {agreement['identical_steps']}/{agreement['steps_compared']} "
-            f"identical commands, largest difference {agreement['max_command_difference_N']} N, "
-            f"km/kWh {agreement['km_per_kWh_difference_pct']:+.4f} %"
-        )
-        print(f"dropped: {row['dropped']}; injected: {row['injected']}")
+        print(json.dumps(rows[0] if len(rows) == 1 else rows, indent=2))
     return 0
+
+
+def _checked_names(args: argparse.Namespace, generated: Path) -> tuple[list[str], list[str]]:
+    """The policies and cycles asked for, checked before any ECU or user-mode Linux starts."""
+    from ..cycles import load_cycle
+
+    components = json.loads((generated / "manifest.json").read_text())["components"]
+    policies, cycles = split_names(args.policy), split_names(args.cycle)
+    for policy in policies:
+        if components.get(policy, {}).get("role") != "controller step function":
+            raise EcoAccError(f"{generated}: no exported policy '{policy}'")
+    for cycle in cycles:
+        load_cycle(cycle)
+    if not policies or not cycles:
+        raise EcoAccError("--policy and --cycle need at least one name each")
+    return policies, cycles
+
+
+def _print_line(row: dict) -> None:
+    """One line per run where a command runs several."""
+    agreement = row["sil_agreement"]
+    print(
+        f"hil {row['policy']} {row['cycle']}: {row['km_per_kWh']:.4f} km/kWh "
+        f"({row['ratio_vs_front_pct']:.1f} %), {row['collisions']} collisions, "
+        f"{row['steps_per_second']:.0f} steps/s, latency p99 {row['latency_p99_ms']:.2f} ms, "
+        f"SIL {agreement['identical_steps']}/{agreement['steps_compared']} identical",
+        flush=True,
+    )
+
+
+def _print_row(row: dict) -> None:
+    print(text_table([row], EVALUATION_COLUMNS + HIL_COLUMNS))
+    agreement = row["sil_agreement"]
+    print(
+        f"SIL agreement: {agreement['identical_steps']}/{agreement['steps_compared']} "
+        f"identical commands, largest difference {agreement['max_command_difference_N']} N, "
+        f"km/kWh {agreement['km_per_kWh_difference_pct']:+.4f} %"
+    )
+    print(f"dropped: {row['dropped']}; injected: {row['injected']}")
 
 
 def _run_in_uml(args: argparse.Namespace, channel: str) -> int:

@@ -17,6 +17,7 @@ from . import (
     fit_motor_cmd,
     hil_cmd,
     pipeline_cmd,
+    report_cmd,
     rl_cmd,
 )
 
@@ -30,6 +31,7 @@ SUBCOMMANDS = (
     evaluate_cmd,
     hil_cmd,
     pipeline_cmd,
+    report_cmd,
 )
 
 
@@ -37,8 +39,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="ecoacc",
         description="Eco-ACC for a battery-electric car: models, drive cycles, DP value "
-        "tables and closed-loop evaluation of controllers (ADP, RL, C export and HiL arrive "
-        "as later stages).",
+        "tables, the ADP value network, DQN/DDPG agents, closed-loop evaluation, HiL runs of "
+        "the exported C over SocketCAN and the results report ('ecoacc-export' writes the C).",
         epilog="Every subcommand takes --config FILE (TOML); 'ecoacc config show' prints the "
         "effective configuration.",
     )

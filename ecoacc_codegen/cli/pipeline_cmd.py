@@ -1,40 +1,26 @@
-"""``ecoacc pipeline``: the main job on the shipped defaults, end to end.
-
-Today: fit the controller model, compute (or reuse, by inputs hash) the DP
-value table, evaluate every policy (front, IDM, DP-I, DP-II, oracle) on the
-three built-in cycles under both protocols, write the results and figures.
-Later stages (ADP/RL artefacts, C export, HiL) join here.
-"""
+"""``ecoacc pipeline``: the main job on the shipped defaults, end to end (see ``pipeline.py``)."""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
-from .. import __version__
 from ..config import load_config
-from ..cycles import list_cycles
-from ..evaluation import evaluate
-from ..fileio import write_json_atomic, write_text_atomic
-from ..model import build_models
-from ..plots import plot_motor_fit, plot_runs, plot_value_table
-from ..simulation.simulator import EvalProtocol
-from ..tables import EVALUATION_COLUMNS, headline_table, markdown_table, text_table
+from ..cycles import list_cycles, load_cycle
 from .common import add_artifacts_argument, split_names
-from .fit_motor_cmd import describe_fit
-
-#: The policies of the stages that have landed (ADP joins once it meets its targets).
-PIPELINE_POLICIES = ("front", "idm", "dp1", "dp2", "oracle")
 
 
 def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     parser = sub.add_parser(
         "pipeline",
         parents=[common],
-        help="the main job: fit, evaluate, tabulate, plot",
+        help="the main job: fit, DP, evaluate, export, build, footprint, HiL, report",
         description="Run the whole pipeline on the config (default: shipped defaults): fit "
-        "the motor model, solve or reuse the DP table, evaluate every policy, and write "
-        "results.md, results.json, motor_fit.*, value_table.png and closed_loop_*.png to --out.",
+        "the motor model, solve or reuse the DP table, evaluate every policy with an artefact "
+        "(front, idm, dp1, dp2, adp, dqn, ddpg, oracle) on every cycle under both protocols, "
+        "export the C with ecoacc-export, build it, measure its footprint, run every exported "
+        "policy over vcan0 (HiL), and write report.md to --out. Each stage is skipped when its "
+        "inputs (config, toolkit sources, artefacts) have not changed since the last run.",
     )
     parser.add_argument(
         "--out", default="results", metavar="DIR", help="output folder (default: %(default)s)"
@@ -45,66 +31,44 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         metavar="NAMES",
         help="comma-separated cycles (default: %(default)s)",
     )
+    parser.add_argument(
+        "--generated",
+        default="generated",
+        metavar="DIR",
+        help="where ecoacc-export writes the C (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--train",
+        action="store_true",
+        help="train the ADP/DQN/DDPG artefacts that are missing for the config (default: "
+        "use the shipped or cached ones and leave out a policy that has none)",
+    )
+    parser.add_argument("--no-hil", action="store_true", help="leave out the HiL runs")
+    parser.add_argument(
+        "--no-footprint", action="store_true", help="leave out the footprint measurement"
+    )
+    parser.add_argument(
+        "--force", action="store_true", help="redo every stage even if its inputs are unchanged"
+    )
     add_artifacts_argument(parser)
     parser.set_defaults(handler=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
-    from ..dp.table import ensure_value_table, training_cycles
-    from .dp_cmd import describe_table
+    from ..pipeline import PipelineOptions, run_pipeline
 
-    config = load_config(args.config)
-    out = Path(args.out)
-    print("[1/3] fitting the controller model to the motor map")
-    models = build_models(config)
-    write_text_atomic(out / "motor_fit.json", models.controller.fit.to_json())
-    plot_motor_fit(models, out / "motor_fit.png")
-    print(describe_fit(models.controller.fit))
-    print("[2/3] DP-Backward value table (reused when its inputs hash matches)")
-    table = ensure_value_table(config, models, training_cycles(config), Path(args.artifacts) / "dp")
-    print(describe_table(table.metadata))
-    plot_value_table(table, out / "value_table.png")
-    print("[3/3] closed-loop evaluation of every policy on every cycle, both protocols")
     cycles = split_names(args.cycle)
-    protocols = [p.value for p in EvalProtocol]
-    result = evaluate(
-        list(PIPELINE_POLICIES),
-        cycles,
-        protocols,
-        config,
-        models=models,
-        artifacts_dir=args.artifacts,
+    for name in cycles:
+        load_cycle(name)  # a bad name fails now, not after the DP solve
+    options = PipelineOptions(
+        out=Path(args.out),
+        cycles=cycles,
+        artifacts=Path(args.artifacts),
+        generated=Path(args.generated),
+        train=args.train,
+        hil=not args.no_hil,
+        footprint=not args.no_footprint,
+        force=args.force,
+        config_path=str(Path(args.config).resolve()) if args.config else None,
     )
-    write_json_atomic(out / "results.json", result.rows)
-    for protocol in protocols:
-        plot_runs(
-            [r for r in result.runs if r.protocol == protocol], out / f"closed_loop_{protocol}.png"
-        )
-    write_text_atomic(out / "results.md", _markdown_report(result.rows, config.source))
-    print(text_table(result.rows, EVALUATION_COLUMNS))
-    print(f"wrote {out}/results.md, results.json, motor_fit.*, value_table.png, closed_loop_*.png")
-    return 0
-
-
-def _markdown_report(rows: list[dict], config_source: str) -> str:
-    parts = [
-        "# ecoacc results",
-        "",
-        f"ecoacc-codegen {__version__}, config: {config_source}. Energy is the plant's (motor "
-        "map); 'model' is the controller model's energy for the same commands.",
-    ]
-    parts += [
-        "",
-        "## Headline: km/kWh ratio to the front vehicle in % (oracle share)",
-        "",
-        headline_table(rows),
-    ]
-    for protocol in EvalProtocol:
-        selected = [r for r in rows if r["protocol"] == protocol.value]
-        parts += [
-            "",
-            f"## {protocol.value} protocol",
-            "",
-            markdown_table(selected, EVALUATION_COLUMNS),
-        ]
-    return "\n".join(parts) + "\n"
+    return run_pipeline(load_config(args.config), options)

@@ -1,0 +1,45 @@
+"""``ecoacc report``: report.md (and its figures) from a results folder of ``ecoacc pipeline``."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    parser = sub.add_parser(
+        "report",
+        parents=[common],
+        help="write report.md from the pipeline's result files",
+        description="Write report.md into a results folder of 'ecoacc pipeline': the paper's "
+        "Table 'Comparisons of energy efficiency' for every cycle under both protocols beside "
+        "the paper's figures, oracle shares, the motor fit, speed/distance/gap figures, value "
+        "table slices, the ADP and RL training curves, the C footprint and the HiL runs. "
+        "Every table number is read from a result file; report_sources.json says which.",
+    )
+    parser.add_argument(
+        "--out",
+        default="results",
+        metavar="DIR",
+        help="the pipeline's results folder; report.md goes there (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--readme",
+        metavar="FILE",
+        help="also put the headline table and figure into FILE between the "
+        "'<!-- results:start -->' and '<!-- results:end -->' markers (the figure goes to "
+        "docs/ beside FILE)",
+    )
+    parser.set_defaults(handler=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from ..report import write_report
+    from ..report.readme import update_readme
+
+    path = write_report(Path(args.out))
+    print(f"wrote {path} (+ report_sources.json and the figures)")
+    if args.readme:
+        update_readme(Path(args.out), Path(args.readme))
+        print(f"updated the results block of {args.readme}")
+    return 0

@@ -1,0 +1,332 @@
+"""The main job as stages, each skipped when its inputs have not changed since the last run.
+
+Stages: fit the controller model, solve (or reuse) the DP table, find the learned artefacts,
+evaluate every policy on every cycle under both protocols, export the C, build it, measure its
+footprint, run it over the bus (HiL), write the report. A stage's *key* is a hash of what it
+depends on: the effective config, the toolkit's own sources (code, templates, package data) and
+the artefacts it reads; ``pipeline.json`` in the results folder remembers the keys, so a second
+run with nothing changed redoes only the report.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import subprocess
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import __version__
+from .config import Config, config_to_toml
+from .errors import EcoAccError
+from .fileio import write_atomic, write_json_atomic, write_text_atomic
+
+#: Every row of the paper's comparison, in the report's order.
+ALL_POLICIES = ("front", "idm", "dp1", "dp2", "adp", "dqn", "ddpg", "oracle")
+LEARNED = ("adp", "dqn", "ddpg")
+STATE_FILE = "pipeline.json"
+TRAJECTORY_KEYS = ("time_s", "speed_mps", "distance_m", "gap_m", "front_speed_mps")
+_PACKAGE = Path(__file__).resolve().parent
+
+
+@dataclass
+class PipelineOptions:
+    out: Path
+    cycles: Sequence[str]
+    artifacts: Path
+    generated: Path = Path("generated")
+    train: bool = False  # train learned artefacts that are missing (else: skip those policies)
+    hil: bool = True
+    footprint: bool = True
+    force: bool = False  # ignore the stage keys: redo everything
+    config_path: str | None = None  # the --config file, passed on to ecoacc-export and hil
+
+
+@dataclass
+class Stages:
+    """``pipeline.json``: the stage keys of the last run and what the report needs to know."""
+
+    path: Path
+    data: dict[str, Any] = field(default_factory=dict)
+    force: bool = False
+
+    @classmethod
+    def load(cls, out: Path, force: bool) -> Stages:
+        path = out / STATE_FILE
+        data = json.loads(path.read_text(encoding="utf-8")) if path.is_file() else {}
+        return cls(path, data, force)
+
+    def run(self, name: str, key: str, outputs: Sequence[Path], work: Callable[[], Any]) -> bool:
+        """Run ``work`` unless the stage's key and outputs are as left by the last run."""
+        previous = self.data.get("stages", {}).get(name, {})
+        if not self.force and previous.get("key") == key and all(p.exists() for p in outputs):
+            print(f"      unchanged since the last run (key {key[:12]}): reused")
+            return False
+        started = time.monotonic()
+        result = work()
+        stage = {"key": key, "seconds": round(time.monotonic() - started, 1)}
+        if isinstance(result, dict):
+            stage.update(result)
+        self.data.setdefault("stages", {})[name] = stage
+        self.save()
+        return True
+
+    def info(self, name: str) -> dict[str, Any]:
+        return self.data.get("stages", {}).get(name, {})
+
+    def save(self) -> None:
+        write_json_atomic(self.path, self.data)
+
+
+def digest(*parts: Any) -> str:
+    """SHA-256 over JSON-encoded parts (paths as their file contents' hashes)."""
+    h = hashlib.sha256()
+    for part in parts:
+        h.update(json.dumps(part, sort_keys=True, default=str).encode())
+    return h.hexdigest()
+
+
+def file_sha256(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def toolkit_hash() -> str:
+    """The toolkit's own inputs to every result: its code, templates, DBC and package data.
+
+    The report's code is left out: the report stage runs every time anyway."""
+    from .export.render import templates_dir
+    from .hil.can_layout import default_dbc_path
+
+    skip = {"__pycache__", "report"}
+    files = sorted(
+        p
+        for p in _PACKAGE.rglob("*")
+        if p.is_file() and not skip & set(p.relative_to(_PACKAGE).parts)
+    )
+    files += sorted(p for p in templates_dir().rglob("*") if p.is_file())
+    files.append(default_dbc_path())
+    return digest(__version__, [(p.name, file_sha256(p)) for p in files])
+
+
+def run_pipeline(config: Config, options: PipelineOptions) -> int:
+    """The main job; the report is ``options.out / report.md``."""
+    from .dp.table import ensure_value_table, training_cycles
+    from .model import build_models
+
+    out = options.out
+    out.mkdir(parents=True, exist_ok=True)
+    stages = Stages.load(out, options.force)
+    base = digest(toolkit_hash(), config_to_toml(config))
+    total = 9
+    step = _Progress(total)
+
+    step("fitting the controller model to the motor map")
+    models = build_models(config)
+    write_text_atomic(out / "motor_fit.json", models.controller.fit.to_json())
+    write_text_atomic(out / "config.toml", config_to_toml(config))
+
+    step("DP-Backward value table (reused when its inputs hash matches)")
+    table = ensure_value_table(config, models, training_cycles(config), options.artifacts / "dp")
+    table_path = _table_path(table, options.artifacts / "dp")
+    print(f"      {table_path} (content {table.content_hash[:12]})")
+
+    step("learned artefacts (ADP value network, DQN and DDPG policies)")
+    artefacts, skipped = find_artefacts(config, table, options)
+    for name, why in skipped.items():
+        print(f"      {name}: skipped, {why}")
+    stages.data.update(
+        toolkit_version=__version__,
+        config_source=config.source,
+        cycles=list(options.cycles),
+        value_table={"npz": str(table_path.resolve()), "content_hash": table.content_hash},
+        artefacts={k: [str(p.resolve()) for p in v] for k, v in artefacts.items()},
+        skipped=skipped,
+    )
+    stages.save()
+    policies = [p for p in ALL_POLICIES if p not in skipped]
+    artefact_key = {k: [file_sha256(p) for p in v] for k, v in artefacts.items()}
+
+    step(f"closed-loop evaluation: {', '.join(policies)} x {len(options.cycles)} cycles x 2")
+    eval_key = digest(base, table.content_hash, artefact_key, policies, list(options.cycles))
+    stages.run(
+        "evaluate",
+        eval_key,
+        [out / "results.json", out / "trajectories.npz"],
+        lambda: _evaluate(config, models, policies, options),
+    )
+
+    step(f"C export (ecoacc-export) into {options.generated}/")
+    export_key = digest(base, table.content_hash, artefact_key)
+    manifest = options.generated / "manifest.json"
+    stages.run("export", export_key, [manifest], lambda: _export(options))
+
+    step("build: make (library, harness, ECU program)")
+    _build(options)
+    manifest_sha = file_sha256(manifest)
+
+    step("footprint: ROM, RAM, stack, instructions per call (callgrind)")
+    if options.footprint:
+        stages.run(
+            "footprint",
+            digest(manifest_sha, toolkit_hash()),
+            [out / "footprint.json"],
+            lambda: _footprint(config, options),
+        )
+    else:
+        print("      skipped (--no-footprint)")
+
+    step("HiL: the exported C as an ECU process over SocketCAN, every policy and cycle")
+    why_not = None if options.hil else "--no-hil"
+    if why_not is None:
+        from .hil.batch import hil_unavailable
+
+        why_not = hil_unavailable(config.hil.channel)
+    if why_not is None:
+        hil_key = digest(manifest_sha, base, list(options.cycles))
+        stages.run("hil", hil_key, [out / "hil"], lambda: _hil(options))
+    else:
+        print(f"      skipped: {why_not}")
+        stages.data.setdefault("stages", {})["hil"] = {"skipped": why_not}
+        stages.save()
+
+    step("report")
+    from .report import write_report
+
+    path = write_report(out)
+    print(f"      {path}")
+    return 0
+
+
+class _Progress:
+    def __init__(self, total: int) -> None:
+        self.total, self.k, self.started = total, 0, time.monotonic()
+
+    def __call__(self, text: str) -> None:
+        self.k += 1
+        print(f"[{self.k}/{self.total}] {text}  ({time.monotonic() - self.started:.0f} s)")
+
+
+def _table_path(table, folder: Path) -> Path:
+    from .dp.table import table_stem
+
+    stem = table_stem(table.chain.cycles, table.metadata["inputs_hash"])
+    return folder / f"{stem}.npz"
+
+
+def find_artefacts(
+    config: Config, table, options: PipelineOptions
+) -> tuple[dict[str, list[Path]], dict[str, str]]:
+    """The metrics JSON of each learned policy's artefact(s); the reason for each one missing.
+
+    With ``options.train`` a missing artefact is trained now (the config's settings)."""
+    from .adp.artifact import find_adp_model, train_adp_model
+    from .cycles import select_training_cycles
+    from .rl.artifact import find_rl_model, train_rl_model
+
+    found: dict[str, list[Path]] = {}
+    skipped: dict[str, str] = {}
+    adp = find_adp_model(table, config, options.artifacts / "adp")
+    if adp is None and options.train:
+        adp, _ = train_adp_model(table, config, options.artifacts / "adp")
+    if adp is None:
+        skipped["adp"] = "no value network for this table (ecoacc adp train, or --train)"
+    else:
+        found["adp"] = [adp.with_suffix(".json")]
+    rl = config.rl
+    for algo in ("dqn", "ddpg"):
+        trainings = {
+            select_training_cycles(rl.train_cycles, rl.training, c) for c in options.cycles
+        }
+        paths = []
+        for cycles in sorted(trainings):
+            path = find_rl_model(algo, cycles, config, options.artifacts / "rl")
+            if path is None and options.train:
+                path, _ = train_rl_model(algo, config, cycles, options.artifacts / "rl")
+            if path is None:
+                skipped[algo] = (
+                    f"no trained {algo} model for these settings "
+                    f"(ecoacc rl train --algo {algo}, or --train)"
+                )
+                break
+            paths.append(path.with_suffix(".json"))
+        else:
+            found[algo] = paths
+    return found, skipped
+
+
+def _evaluate(config: Config, models, policies: list[str], options: PipelineOptions) -> None:
+    from .evaluation import evaluate
+    from .simulation.simulator import EvalProtocol
+    from .tables import EVALUATION_COLUMNS, text_table
+
+    result = evaluate(
+        policies,
+        list(options.cycles),
+        [p.value for p in EvalProtocol],
+        config,
+        models=models,
+        artifacts_dir=options.artifacts,
+    )
+    write_json_atomic(options.out / "results.json", result.rows)
+    arrays = {
+        f"{r.policy}|{r.cycle}|{r.protocol}|{key}": np.asarray(r.trajectory[key])
+        for r in result.runs
+        for key in TRAJECTORY_KEYS
+    }
+    write_atomic(options.out / "trajectories.npz", lambda tmp: _save_npz(tmp, arrays))
+    print(text_table(result.rows, EVALUATION_COLUMNS))
+
+
+def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    with path.open("wb") as f:
+        np.savez_compressed(f, **arrays)
+
+
+def _export(options: PipelineOptions) -> None:
+    from .cli.export_cmd import main as export_main
+
+    argv = ["--out", str(options.generated), "--artifacts", str(options.artifacts)]
+    if options.config_path:
+        argv += ["--config", options.config_path]
+    if export_main(argv) != 0:
+        raise EcoAccError("the C export failed (see above)")
+
+
+def _build(options: PipelineOptions) -> None:
+    build = (options.out / "c-build").resolve()
+    done = subprocess.run(
+        ["make", "-s", "-C", str(options.generated), f"BUILD={build}", "all", "ecu"],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    if done.returncode != 0:
+        raise EcoAccError(f"make failed in {options.generated}:\n{done.stdout}{done.stderr}")
+    print(f"      built into {build}/")
+
+
+def _footprint(config: Config, options: PipelineOptions) -> None:
+    from .export.footprint import footprint_inputs, format_footprint, measure_footprint
+
+    rows, networks = footprint_inputs(options.generated, config, options.artifacts)
+    footprints = measure_footprint(options.generated, rows, networks)
+    print(format_footprint(footprints))
+    write_json_atomic(options.out / "footprint.json", {fp.name: fp.as_dict() for fp in footprints})
+
+
+def _hil(options: PipelineOptions) -> dict[str, Any]:
+    """Every exported policy on every cycle over vcan0 (in user-mode Linux where needed)."""
+    from .hil.batch import run_hil_batch
+
+    manifest = json.loads((options.generated / "manifest.json").read_text(encoding="utf-8"))
+    policies = [
+        n for n, c in manifest["components"].items() if c["role"] == "controller step function"
+    ]
+    return run_hil_batch(
+        policies, list(options.cycles), options.generated, options.out / "hil", options.config_path
+    )

@@ -1,0 +1,437 @@
+"""``report.md``: the paper's comparison and everything behind it, from the result files.
+
+Every number in a table is a :class:`~.ledger.Cell` cited from a JSON result file; the figures
+are drawn from ``trajectories.npz``, the DP table and the artefacts' metrics files.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from ..errors import EcoAccError
+from ..fileio import write_json_atomic, write_text_atomic
+from ..paper import paper_results_path
+from ..pipeline import ALL_POLICIES, STATE_FILE, file_sha256
+from . import figures
+from .ledger import Cell, Ledger, pointer
+
+PROTOCOLS = ("paper", "trip")
+CYCLE_TITLES = {"hwfet": "HWFET", "us06": "US06", "wltc3b": "WLTC class 3b"}
+POLICY_TITLES = {
+    "front": "front vehicle",
+    "idm": "IDM (conventional ACC)",
+    "dp1": "DP-I",
+    "dp2": "DP-II",
+    "adp": "ADP",
+    "dqn": "DQN",
+    "ddpg": "DDPG",
+    "oracle": "oracle (whole cycle known)",
+}
+HEADLINE_FIGURE = "cycle_us06.png"
+
+
+class Report:
+    """Builds the sections of one results folder."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+        self.ledger = Ledger(folder)
+        state_path = folder / STATE_FILE
+        if not state_path.is_file():
+            raise EcoAccError(f"{folder}: no {STATE_FILE} (run 'ecoacc pipeline --out {folder}')")
+        self.state = self.ledger.load(STATE_FILE)
+        self.paper = str(paper_results_path())
+        self.rows = self.ledger.load("results.json")
+        self.index = {(r["policy"], r["cycle"], r["protocol"]): i for i, r in enumerate(self.rows)}
+        self.cycles = [c for c in self.state["cycles"]]
+        self.policies = [p for p in ALL_POLICIES if any(k[0] == p for k in self.index)]
+        self.files_used: list[Path] = []
+
+    # --- cells --------------------------------------------------------------------------
+
+    def result(self, policy: str, cycle: str, protocol: str, key: str, fmt: str) -> Cell:
+        i = self.index.get((policy, cycle, protocol))
+        if i is None:
+            return Cell("-")
+        return self.ledger.num("results.json", pointer(i, key), fmt)
+
+    def ratio_share(self, policy: str, cycle: str, protocol: str) -> Cell:
+        i = self.index.get((policy, cycle, protocol))
+        if i is None:
+            return Cell("-")
+        row = self.rows[i]
+        parts = [("results.json", pointer(i, "ratio_vs_front_pct"), ".1f")]
+        template = "{}"
+        if row.get("oracle_gain_share") is not None:
+            parts.append(("results.json", pointer(i, "oracle_gain_share"), ".2f"))
+            template = "{} ({})"
+        if row.get("trip_completed") is False:
+            template += " incomplete"
+        return self.ledger.cells(template, parts)
+
+    def paper_cell(self, cycle: str, car: str, key: str, fmt: str) -> Cell:
+        if car not in self.ledger.load(self.paper)["cycles"].get(cycle, {}):
+            return Cell("")
+        return self.ledger.num(self.paper, pointer("cycles", cycle, car, key), fmt)
+
+    # --- sections -----------------------------------------------------------------------
+
+    def headline(self) -> str:
+        """Ratio % (oracle share) per cycle, trip and paper protocol side by side."""
+        columns = [(p, c) for p in ("trip", "paper") for c in self.cycles]
+        headers = ["policy"] + [f"{c} ({p})" for p, c in columns]
+        rows: list[list[Any]] = []
+        for policy in self.rows_in_order():
+            rows.append([policy] + [self.ratio_share(policy, c, p) for p, c in columns])
+            if policy == "front":
+                continue
+            paper = [
+                self.paper_cell(c, policy, "ratio_pct", ".1f") if p == "paper" else ""
+                for p, c in columns
+            ]
+            if any(isinstance(x, Cell) and x.refs for x in paper):
+                rows.append([f"*{policy}, Kim & Kim (CarMaker)*", *paper])
+        return self.ledger.table(headers, rows)
+
+    def rows_in_order(self) -> list[str]:
+        """The paper's rows: the evaluated policies and, as empty rows, the skipped ones."""
+        return [p for p in ALL_POLICIES if p in self.policies or p in self.skipped]
+
+    @property
+    def skipped(self) -> dict[str, str]:
+        return self.state.get("skipped", {})
+
+    def motor_fit(self) -> str:
+        fit = "motor_fit.json"
+        rows = [
+            [
+                "P_mot(v, F_m)",
+                self.ledger.num(fit, "/power_rrmse", ".4f"),
+                self.ledger.num(self.paper, "/fits/power_rrmse", ".4f"),
+            ],
+            [
+                "F_m,max / F_m,min",
+                self.ledger.num(fit, "/limit_rrmse", ".4f"),
+                self.ledger.num(self.paper, "/fits/limit_rrmse", ".4f"),
+            ],
+        ]
+        table = self.ledger.table(["fit", "RRMSE (ours)", "RRMSE (paper)"], rows)
+        coeffs = self.ledger.table(
+            ["c1", "c2", "c3", "c4", "c5", "c6", "F_bar [N]", "c0 [N]", "c1 [W]"],
+            [
+                [self.ledger.num(fit, pointer("power_coeffs", k), ".6g") for k in range(6)]
+                + [
+                    self.ledger.num(fit, "/force_bar_N", ".1f"),
+                    self.ledger.num(fit, "/limit_c0_N", ".2f"),
+                    self.ledger.num(fit, "/limit_c1_W", ".0f"),
+                ]
+            ],
+        )
+        self.figure(
+            "motor_fit.png", lambda p: figures.motor_fit_figure(self.folder / "config.toml", p)
+        )
+        return "\n\n".join(
+            [
+                "`P_mot = c1 v + c2 v^3 + c3 v^5 + c4 v F_m + c5 v F_m^2 + c6 v^3 F_m`, "
+                "`F_m,max(v) = min(F_bar, c0 + c1/v)`, least squares on the ADVISOR map.",
+                table,
+                coeffs,
+                "![motor fit](motor_fit.png)",
+            ]
+        )
+
+    def comparison(self, cycle: str) -> str:
+        """The paper's Table "Comparisons of energy efficiency" for one cycle, both protocols."""
+        headers = ["car"]
+        for protocol in PROTOCOLS:
+            headers += [
+                f"{protocol}: distance [m]",
+                f"{protocol}: km/kWh",
+                f"{protocol}: ratio [%]",
+                f"{protocol}: oracle share",
+                f"{protocol}: collisions",
+            ]
+        headers += ["Kim & Kim: distance [m]", "Kim & Kim: km/kWh", "Kim & Kim: ratio [%]"]
+        rows = []
+        for policy in self.rows_in_order():
+            row: list[Any] = [POLICY_TITLES.get(policy, policy)]
+            for protocol in PROTOCOLS:
+                row += [
+                    self.result(policy, cycle, protocol, "distance_m", ".1f"),
+                    self.result(policy, cycle, protocol, "km_per_kWh", ".4f"),
+                    self.result(policy, cycle, protocol, "ratio_vs_front_pct", ".1f"),
+                    self.result(policy, cycle, protocol, "oracle_gain_share", ".2f"),
+                    self.result(policy, cycle, protocol, "collisions", "d")
+                    if policy != "front"
+                    else Cell("-"),
+                ]
+            row += [
+                self.paper_cell(cycle, policy, "distance_m", ".2f"),
+                self.paper_cell(cycle, policy, "km_per_kWh", ".4f"),
+                self.paper_cell(cycle, policy, "ratio_pct", ".1f"),
+            ]
+            rows.append(row)
+        return self.ledger.table(headers, rows)
+
+    def cycle_figures(self) -> str:
+        runs = figures.load_runs(self.folder / "trajectories.npz")
+        parts = []
+        for cycle in self.cycles:
+            name = f"cycle_{cycle}.png"
+            self.figure(name, lambda p, c=cycle: figures.cycle_figure(runs, c, p))
+            parts.append(f"![{cycle}: speed, travel distance and gap]({name})")
+        self.files_used.append(self.folder / "trajectories.npz")
+        return "\n\n".join(parts)
+
+    def value_table(self) -> str:
+        npz = Path(self.state["value_table"]["npz"])
+        meta = npz.with_suffix(".json")
+        self.figure("value_table.png", lambda p: figures.value_table_figure(npz, p))
+        self.files_used.append(npz)
+        axes = [("gap_m", "gap [m]"), ("speed_mps", "host speed [m/s]")]
+        axes.append(("front_speed_mps", "front speed [m/s]"))
+        rows = [
+            [
+                label,
+                self.ledger.num(meta, pointer("axes", key, "n"), "d"),
+                self.ledger.num(meta, pointer("axes", key, "step"), "g"),
+            ]
+            for key, label in axes
+        ]
+        grid = self.ledger.table(["axis", "points", "step"], rows)
+        solve = self.ledger.table(
+            ["discount", "iterations", "residual [J]", "solve time [s]", "evaluations per s"],
+            [
+                [
+                    self.ledger.num(meta, "/discount", "g"),
+                    self.ledger.num(meta, "/convergence/iterations", "d"),
+                    self.ledger.num(meta, "/convergence/residual_J", ".1f"),
+                    self.ledger.num(meta, "/convergence/seconds", ".0f"),
+                    self.ledger.num(meta, "/convergence/evaluations_per_second", ".3g"),
+                ]
+            ],
+        )
+        return "\n\n".join([grid, solve, "![value table slices](value_table.png)"])
+
+    def adp(self) -> str:
+        paths = self.state.get("artefacts", {}).get("adp")
+        if not paths:
+            return f"Not evaluated: {self.skipped.get('adp', 'no model')}."
+        path = paths[0]
+        metrics = self.ledger.load(path)
+        self.figure("adp_loss.png", lambda p: figures.loss_figure(metrics, p))
+        table = self.ledger.table(
+            [
+                "held-out RRMSE",
+                "paper RRMSE",
+                "held-out RMSE [J]",
+                "feasibility accuracy",
+                "epochs",
+                "ONNX vs torch, max rel. error",
+            ],
+            [
+                [
+                    self.ledger.num(path, "/training/holdout_rrmse", ".4f"),
+                    self.ledger.num(self.paper, "/fits/adp_value_rrmse", ".4f"),
+                    self.ledger.num(path, "/training/holdout_rmse_J", ".3g"),
+                    self.ledger.num(path, "/training/holdout_feasibility_accuracy", ".4f"),
+                    self.ledger.num(path, "/training/epochs", "d"),
+                    self.ledger.num(path, "/onnx_validation/max_rel_error_value", ".2g"),
+                ]
+            ],
+        )
+        return f"Model `{Path(path).stem}`.\n\n{table}\n\n![ADP loss curve](adp_loss.png)"
+
+    def rl(self) -> str:
+        parts = []
+        for algo in ("dqn", "ddpg"):
+            paths = self.state.get("artefacts", {}).get(algo)
+            if not paths:
+                parts.append(f"**{algo.upper()}**: not evaluated: {self.skipped.get(algo)}.")
+                continue
+            rows, images = [], []
+            for path in paths:
+                metrics = self.ledger.load(path)
+                trained_on = "+".join(metrics["metadata"]["train_cycles"])
+                name = f"rewards_{Path(path).stem}.png"
+                title = f"{algo.upper()} on {trained_on}"
+                self.figure(name, lambda p, m=metrics, t=title: figures.reward_figure(m, t, p))
+                images.append(f"![{title}: episodic rewards]({name})")
+                rows.append([trained_on, *self._training_cells(path, metrics)])
+            headers = ["trained on", "episodes", "env steps", "env steps/s", "seconds"]
+            headers += ["best episode (kept)", "stopped by"]
+            parts += [f"**{algo.upper()}**", self.ledger.table(headers, rows), *images]
+        return "\n\n".join(parts)
+
+    def _training_cells(self, path: str, metrics: dict[str, Any]) -> list[Any]:
+        keys = [("episodes", "d"), ("env_steps", "d"), ("env_steps_per_second", ".0f")]
+        keys += [("seconds", ".0f"), ("best_evaluated_episode", "d")]
+        cells: list[Any] = [self.ledger.num(path, pointer("training", k), f) for k, f in keys]
+        return [*cells, str(metrics["training"].get("stopped_by", ""))]
+
+    def footprint(self) -> str:
+        if not (self.folder / "footprint.json").is_file():
+            return "Not measured in this run (`ecoacc pipeline --no-footprint`)."
+        data = self.ledger.load("footprint.json")
+        f = "footprint.json"
+        rows = [
+            [
+                f"`{entry['entry']}`",
+                self.ledger.num(f, pointer(name, "rom_bytes"), ",d"),
+                self.ledger.cells(
+                    "{} + {}",
+                    [(f, pointer(name, "ram_bytes"), "d"), (f, pointer(name, "state_bytes"), "d")],
+                ),
+                self.ledger.num(f, pointer(name, "stack_bytes"), ",d"),
+                self.ledger.cells(
+                    "{} / {}",
+                    [
+                        (f, pointer(name, "instructions_max"), ",d"),
+                        (f, pointer(name, "instructions_mean"), ",.0f"),
+                    ],
+                )
+                if entry["calls_measured"]
+                else Cell("-"),
+                self.ledger.num(f, pointer(name, "ppc750_estimate_us"), ".2f", 1e-3)
+                if entry["calls_measured"]
+                else Cell("-"),
+            ]
+            for name, entry in sorted(data.items(), key=lambda item: _entry_order(item[0]))
+        ]
+        headers = ["entry", "ROM [B]", "RAM static + state [B]", "worst stack [B]"]
+        headers += ["instructions per call, max / mean", "PPC750 @ 900 MHz [ms] (estimate)"]
+        return (
+            self.ledger.table(headers, rows)
+            + "\n\ngcc `-O2`, x86-64; instructions from callgrind over the golden input vectors; "
+            "the PPC750 time is the x86 count at one instruction per cycle, an estimate."
+        )
+
+    def hil(self) -> str:
+        info = self.state.get("stages", {}).get("hil", {})
+        if "skipped" in info or not info:
+            return f"Not run: {info.get('skipped', 'no HiL stage in this run')}."
+        rows = []
+        for name in sorted(info["runs"], key=_hil_order):
+            f = f"hil/{name}"
+            run = self.ledger.load(f)
+            rows.append(
+                [
+                    run["policy"],
+                    run["cycle"],
+                    run["transport"],
+                    self.ledger.num(f, "/km_per_kWh", ".4f"),
+                    self.ledger.num(f, "/ratio_vs_front_pct", ".1f"),
+                    self.ledger.num(f, "/collisions", "d"),
+                    self.ledger.num(f, "/steps_per_second", ".0f"),
+                    self.ledger.cells(
+                        "{} / {} / {}",
+                        [
+                            (f, "/latency_median_ms", ".2f"),
+                            (f, "/latency_p99_ms", ".2f"),
+                            (f, "/latency_max_ms", ".2f"),
+                        ],
+                    ),
+                    self.ledger.cells(
+                        "{}/{}",
+                        [
+                            (f, "/sil_agreement/identical_steps", "d"),
+                            (f, "/sil_agreement/steps_compared", "d"),
+                        ],
+                    ),
+                    self.ledger.num(f, "/sil_agreement/km_per_kWh_difference_pct", "+.4f"),
+                ]
+            )
+        headers = ["policy", "cycle", "transport", "km/kWh", "ratio [%]", "collisions"]
+        headers += ["steps/s", "latency median / p99 / max [ms]", "SIL: identical commands"]
+        headers += ["km/kWh HiL - SIL [%]"]
+        return (
+            self.ledger.table(headers, rows)
+            + "\n\nLock-step mode, paper protocol; the plant integrates at `[hil] plant_substeps` "
+            "per control period; the latency includes the controller's step."
+        )
+
+    def sources(self) -> str:
+        files = sorted({Path(p).resolve() for p in self._cited_files() + self.files_used})
+        lines = [f"- `{self.ledger.relative(p)}` sha256 `{file_sha256(p)[:16]}`" for p in files]
+        return "\n".join(lines)
+
+    def _cited_files(self) -> list[Path]:
+        files = []
+        for table in self.ledger.tables:
+            for row in table["rows"]:
+                files += [self.folder / ref["file"] for cell in row for ref in cell["refs"]]
+        return files
+
+    def figure(self, name: str, draw: Callable[[Path], Path]) -> None:
+        draw(self.folder / name)
+
+    # --- the document -------------------------------------------------------------------
+
+    def markdown(self) -> str:
+        version, source = self.state["toolkit_version"], self.state["config_source"]
+        parts = [
+            "# Eco-ACC results: the paper's comparison, reproduced",
+            f"ecoacc-codegen {version}, config: {source}. Every number in a table below is "
+            "read from a result file of this folder (`report_sources.json` says which file "
+            "and key); energy is the plant's (ADVISOR motor map).",
+            "Protocols: **paper**, the run ends with the cycle wherever the host is; **trip**, "
+            "the run goes on until the host has stopped within 50 m behind the parked front car. "
+            "Ratio: km/kWh in % of the front vehicle's; oracle share: the share of the oracle's "
+            "saving in kWh/km a controller achieves.",
+            "## Headline: ratio to the front vehicle [%] (oracle share)",
+            self.headline(),
+            f"![US06: speed, travel distance and gap]({HEADLINE_FIGURE})",
+        ]
+        if self.skipped:
+            parts.append(
+                "Not evaluated: "
+                + "; ".join(f"{p}: {why}" for p, why in self.skipped.items())
+                + "."
+            )
+        parts += ["## Motor model fit", self.motor_fit()]
+        for cycle in self.cycles:
+            parts += [
+                f"## Energy efficiency: {CYCLE_TITLES.get(cycle, cycle)}",
+                self.comparison(cycle),
+            ]
+        parts += ["## Speed, travel distance and gap per cycle", self.cycle_figures()]
+        parts += ["## DP-Backward value table", self.value_table()]
+        parts += ["## ADP value network", self.adp()]
+        parts += ["## Reinforcement learning: episodic rewards", self.rl()]
+        parts += ["## Footprint of the exported C", self.footprint()]
+        parts += ["## HiL over virtual SocketCAN", self.hil()]
+        parts += ["## Result files", self.sources()]
+        return "\n\n".join(parts) + "\n"
+
+
+def _entry_order(name: str) -> tuple[int, str]:
+    """Policies in the paper's order, then the networks."""
+    return (ALL_POLICIES.index(name), name) if name in ALL_POLICIES else (len(ALL_POLICIES), name)
+
+
+def _hil_order(run_file: str) -> tuple[tuple[int, str], int]:
+    policy, cycle = Path(run_file).stem.split("-")[1:3]
+    order = list(CYCLE_TITLES)
+    return _entry_order(policy), order.index(cycle) if cycle in order else len(order)
+
+
+def write_report(folder: str | Path) -> Path:
+    """Write ``report.md``, its PNGs and ``report_sources.json`` into ``folder``."""
+    folder = Path(folder)
+    report = Report(folder)
+    text = report.markdown()
+    write_json_atomic(folder / "report_sources.json", report.ledger.sources())
+    return write_text_atomic(folder / "report.md", text)
+
+
+def headline_block(folder: str | Path) -> str:
+    """The README's results block: the headline table and figure of a report folder."""
+    report = Report(Path(folder))
+    return report.headline()
+
+
+def load_sources(folder: Path) -> dict[str, Any]:
+    return json.loads((folder / "report_sources.json").read_text(encoding="utf-8"))

@@ -1,0 +1,205 @@
+"""The main job and its report: a tiny configuration end to end, every table number traced."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import re
+import shutil
+import tomllib
+from pathlib import Path
+
+import pytest
+from coarse_config import TINY_ADP
+
+from ecoacc_codegen.cli.main import main
+from ecoacc_codegen.errors import EcoAccError
+from ecoacc_codegen.hil.batch import hil_unavailable
+from ecoacc_codegen.report.ledger import Ledger, check_sources, pointer, resolve_pointer
+
+#: TINY_ADP plus a few-episode RL run: everything trains in seconds and learns nothing.
+TINY_TOML = """
+[dp]
+gap_step_m = 40.0
+speed_step_mps = 2.0
+discount = 0.99
+evaluation_sweeps = 15
+tolerance_J = 50.0
+[oracle]
+gap_step_m = 10.0
+speed_step_mps = 1.0
+[adp]
+epochs = 30
+hidden_units = 24
+batch_size = 1024
+feasible_value_cap = 0.4
+[rl]
+episodes = 3
+learning_starts = 50
+buffer_size = 2000
+actor_units = 16
+critic_units = 16
+eval_every_episodes = 3
+exploring_starts = 1.0
+"""
+
+TABLE_LINE = re.compile(r"^\|.*\|$")
+
+
+def test_tiny_toml_is_the_shared_tiny_adp_config() -> None:
+    parsed = tomllib.loads(TINY_TOML)
+    for section in ("dp", "oracle", "adp"):
+        assert parsed[section] == TINY_ADP[section]
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path | str]:
+    """``ecoacc pipeline --train`` on the tiny config and one cycle, run twice."""
+    root = tmp_path_factory.mktemp("pipeline")
+    config = root / "tiny.toml"
+    config.write_text(TINY_TOML, encoding="utf-8")
+    out = root / "results"
+    argv = ["pipeline", "--config", str(config), "--cycle", "us06", "--out", str(out)]
+    argv += ["--artifacts", str(root / "artifacts"), "--generated", str(root / "generated")]
+    argv += ["--train", "--no-footprint"]
+    logs = []
+    for _ in range(2):
+        buffer = io.StringIO()
+        with contextlib.redirect_stdout(buffer):
+            status = main(argv)
+        assert status == 0, buffer.getvalue()[-3000:]
+        logs.append(buffer.getvalue())
+    return {"out": out, "root": root, "first": logs[0], "second": logs[1]}
+
+
+def markdown_tables(text: str) -> list[list[list[str]]]:
+    """The tables of a Markdown document: rows of cell texts, header and rule left out."""
+    tables, current = [], []
+    for line in [*text.splitlines(), ""]:
+        if TABLE_LINE.match(line):
+            current.append([c.strip() for c in line.strip()[1:-1].split(" | ")])
+        elif current:
+            tables.append([row for row in current[2:]])
+            current = []
+    return tables
+
+
+@pytest.mark.slow
+def test_the_report_has_every_row_of_the_papers_table(tiny_run) -> None:
+    out = tiny_run["out"]
+    report = (out / "report.md").read_text(encoding="utf-8")
+    for section in (
+        "## Headline",
+        "## Motor model fit",
+        "## Energy efficiency: US06",
+        "## DP-Backward value table",
+        "## ADP value network",
+        "## Reinforcement learning",
+        "## Footprint of the exported C",
+        "## HiL over virtual SocketCAN",
+    ):
+        assert section in report, section
+    comparison = report.split("## Energy efficiency: US06")[1].split("##")[0]
+    for car in ("front vehicle", "IDM", "DP-I", "DP-II", "ADP", "DQN", "DDPG", "oracle"):
+        assert f"| {car}" in comparison, car
+    for png in re.findall(r"\]\(([^)]+\.png)\)", report):
+        assert (out / png).read_bytes().startswith(b"\x89PNG"), png
+    rows = json.loads((out / "results.json").read_text(encoding="utf-8"))
+    assert {r["policy"] for r in rows} == {
+        "front",
+        "idm",
+        "dp1",
+        "dp2",
+        "adp",
+        "dqn",
+        "ddpg",
+        "oracle",
+    }
+
+
+@pytest.mark.slow
+def test_every_number_in_the_report_tables_is_traceable(tiny_run) -> None:
+    out = tiny_run["out"]
+    sources = json.loads((out / "report_sources.json").read_text(encoding="utf-8"))
+    assert check_sources(out, sources) == []
+    md_tables = markdown_tables((out / "report.md").read_text(encoding="utf-8"))
+    ledger_tables = [[[c["text"] for c in row] for row in t["rows"]] for t in sources["tables"]]
+    assert md_tables == ledger_tables  # every table of report.md is one the ledger cited
+    cited = sum(bool(c["refs"]) for t in sources["tables"] for row in t["rows"] for c in row)
+    assert cited > 200
+    cells = [c for t in sources["tables"] for row in t["rows"] for c in row]
+    files = {r["file"] for c in cells for r in c["refs"]}
+    assert "results.json" in files and "motor_fit.json" in files
+    assert any(f.endswith("paper_results.json") for f in files)
+
+
+@pytest.mark.slow
+def test_a_changed_result_file_is_caught(tiny_run, tmp_path: Path) -> None:
+    copy = tmp_path / "results"
+    shutil.copytree(tiny_run["out"], copy)
+    sources = json.loads((copy / "report_sources.json").read_text(encoding="utf-8"))
+    # the relative paths to files outside the folder no longer resolve from the copy
+    for table in sources["tables"]:
+        for row in table["rows"]:
+            for cell in row:
+                for ref in cell["refs"]:
+                    if ref["file"].startswith(".."):
+                        ref["file"] = str((tiny_run["out"] / ref["file"]).resolve())
+    assert check_sources(copy, sources) == []
+    rows = json.loads((copy / "results.json").read_text(encoding="utf-8"))
+    rows[0]["km_per_kWh"] += 0.5
+    (copy / "results.json").write_text(json.dumps(rows), encoding="utf-8")
+    problems = check_sources(copy, sources)
+    assert problems and all("table" in p for p in problems)
+
+
+@pytest.mark.slow
+def test_a_second_run_reuses_every_stage(tiny_run) -> None:
+    second = tiny_run["second"]
+    reused = second.count("unchanged since the last run")
+    assert reused >= 2 + (hil_unavailable("vcan0") is None), second
+    state = json.loads((tiny_run["out"] / "pipeline.json").read_text(encoding="utf-8"))
+    assert {"evaluate", "export", "hil"} <= set(state["stages"])
+
+
+@pytest.mark.slow
+def test_hil_section_comes_from_the_runs_or_says_why_not(tiny_run) -> None:
+    out = tiny_run["out"]
+    report = (out / "report.md").read_text(encoding="utf-8")
+    hil = report.split("## HiL over virtual SocketCAN")[1].split("##")[0]
+    why = hil_unavailable("vcan0")
+    if why is None:
+        runs = sorted((out / "hil").glob("hil-*.json"))
+        assert len(runs) == 5  # dp1, dp2, adp, dqn, ddpg on us06
+        assert hil.count("socketcan:vcan0") == len(runs)
+    else:
+        assert why in hil
+
+
+def test_report_without_a_pipeline_run_says_so(capsys, tmp_path: Path) -> None:
+    assert main(["report", "--out", str(tmp_path)]) == 2
+    assert "run 'ecoacc pipeline" in capsys.readouterr().err
+
+
+def test_an_uncited_number_is_refused(tmp_path: Path) -> None:
+    ledger = Ledger(tmp_path)
+    (tmp_path / "r.json").write_text('{"a": [1.25, null]}', encoding="utf-8")
+    cell = ledger.num("r.json", "/a/0", ".1f")
+    assert cell.text == "1.2" and ledger.num("r.json", "/a/1", ".1f").text == "-"
+    assert "| 1.2 |" in ledger.table(["x", "y"], [["dp1", cell]])
+    with pytest.raises(EcoAccError, match="uncited number"):
+        ledger.table(["x"], [["about 3.5 kWh"]])
+
+
+def test_json_pointers_escape_slashes() -> None:
+    doc = {"a/b": {"c~d": [10, 20]}}
+    assert resolve_pointer(doc, pointer("a/b", "c~d", 1)) == 20
+    with pytest.raises(EcoAccError):
+        resolve_pointer(doc, "/missing")
+
+
+def test_pipeline_rejects_a_bad_cycle_before_any_work(capsys, tmp_path: Path) -> None:
+    assert main(["pipeline", "--cycle", "nope", "--out", str(tmp_path / "r")]) == 2
+    assert "nope" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
