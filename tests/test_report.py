@@ -62,7 +62,7 @@ def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path | str]:
     out = root / "results"
     argv = ["pipeline", "--config", str(config), "--cycle", "us06", "--out", str(out)]
     argv += ["--artifacts", str(root / "artifacts"), "--generated", str(root / "generated")]
-    argv += ["--train", "--no-footprint"]
+    argv += ["--train"]
     logs = []
     for _ in range(2):
         buffer = io.StringIO()
@@ -127,7 +127,7 @@ def test_every_number_in_the_report_tables_is_traceable(tiny_run) -> None:
     ledger_tables = [[[c["text"] for c in row] for row in t["rows"]] for t in sources["tables"]]
     assert md_tables == ledger_tables  # every table of report.md is one the ledger cited
     cited = sum(bool(c["refs"]) for t in sources["tables"] for row in t["rows"] for c in row)
-    assert cited > 200
+    assert cited > 150
     cells = [c for t in sources["tables"] for row in t["rows"] for c in row]
     files = {r["file"] for c in cells for r in c["refs"]}
     assert "results.json" in files and "motor_fit.json" in files

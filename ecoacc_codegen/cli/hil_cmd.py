@@ -134,11 +134,15 @@ def _checked_names(args: argparse.Namespace, generated: Path) -> tuple[list[str]
 def _print_line(row: dict) -> None:
     """One line per run where a command runs several."""
     agreement = row["sil_agreement"]
+
+    def fmt(key: str, spec: str) -> str:
+        return "-" if row.get(key) is None else format(row[key], spec)
+
     print(
-        f"hil {row['policy']} {row['cycle']}: {row['km_per_kWh']:.4f} km/kWh "
-        f"({row['ratio_vs_front_pct']:.1f} %), {row['collisions']} collisions, "
-        f"{row['steps_per_second']:.0f} steps/s, latency p99 {row['latency_p99_ms']:.2f} ms, "
-        f"SIL {agreement['identical_steps']}/{agreement['steps_compared']} identical",
+        f"hil {row['policy']} {row['cycle']}: {fmt('km_per_kWh', '.4f')} km/kWh "
+        f"({fmt('ratio_vs_front_pct', '.1f')} %), {row['collisions']} collisions, "
+        f"{fmt('steps_per_second', '.0f')} steps/s, latency p99 {fmt('latency_p99_ms', '.2f')} "
+        f"ms, SIL {agreement['identical_steps']}/{agreement['steps_compared']} identical",
         flush=True,
     )
 

@@ -141,6 +141,11 @@ class TrainingMonitor(BaseCallback):
         done = len(self.log.returns) / max(self.episodes * self.eps_fraction, 1.0)
         return 1.0 + min(done, 1.0) * (self.eps_final - 1.0)
 
+    def __getstate__(self) -> dict[str, Any]:
+        # SB3 pickles DQN's exploration_schedule (this object's bound method) into its zip;
+        # the progress bar holds the terminal stream, which need not be picklable
+        return {**self.__dict__, "_bar": None}
+
     def _on_training_start(self) -> None:
         if self.progress:
             from tqdm import tqdm
