@@ -320,5 +320,5 @@ def test_console_script_help() -> None:
     )
     assert done.returncode == 0, done.stderr
     assert done.stdout.startswith("usage: ecoacc")
-    for command in ("config", "cycles", "fit-motor", "evaluate", "pipeline"):
+    for command in ("config", "cycles", "fit-motor", "evaluate", "pipeline", "report", "hil"):
         assert command in done.stdout

@@ -203,3 +203,19 @@ def test_pipeline_rejects_a_bad_cycle_before_any_work(capsys, tmp_path: Path) ->
     assert main(["pipeline", "--cycle", "nope", "--out", str(tmp_path / "r")]) == 2
     assert "nope" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.slow
+def test_report_fills_the_readme_block(tiny_run, capsys, tmp_path: Path) -> None:
+    readme = tmp_path / "README.md"
+    readme.write_text("# x\n\nbefore\n<!-- results:start -->\nold\n<!-- results:end -->\nafter\n")
+    out = str(tiny_run["out"])
+    assert main(["report", "--out", out, "--readme", str(readme)]) == 0
+    text = readme.read_text(encoding="utf-8")
+    assert "old" not in text and text.startswith("# x\n\nbefore\n") and text.endswith("after\n")
+    assert "| policy | us06 (trip) | us06 (paper) |" in text
+    assert "| dp1 |" in text and "*dp1, Kim & Kim (CarMaker)*" in text
+    assert (tmp_path / "docs" / "results_cycle_us06.png").read_bytes().startswith(b"\x89PNG")
+    readme.write_text("no markers\n")
+    assert main(["report", "--out", out, "--readme", str(readme)]) == 2
+    assert "results:start" in capsys.readouterr().err
