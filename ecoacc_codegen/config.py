@@ -328,6 +328,10 @@ def _log_format(value: str) -> str | None:
     return None if value in ("asc", "blf") else "must be asc or blf"
 
 
+def _plan_steps(value: int) -> str | None:
+    return None if value in (0, 2) else "must be 0 (no plan) or 2"
+
+
 def _interface_name(value: str) -> str | None:
     return None if 0 < len(value) < 16 and value.isascii() else "must be an interface name"
 
@@ -350,6 +354,12 @@ class HilConfig:
         3.0, _positive, "ECU: no valid state frame for this long gives the fallback command"
     )
     log_format: str = _key("asc", _log_format, "frame log format (python-can): asc or blf")
+    plan_steps: int = _key(
+        2,
+        _plan_steps,
+        "command plan: the ECU also sends its commands for the next 2 periods (predicted "
+        "states), applied by the plant when a command is missing; 0: hold the last command",
+    )
 
 
 @dataclass(frozen=True)

@@ -22,9 +22,9 @@ CFLAGS ?= $(OPT) -ffp-contract=off
 LDFLAGS ?=
 BUILD ?= build
 
-SOURCES = ecoacc_adp.c ecoacc_can.c ecoacc_common.c ecoacc_ddpg.c ecoacc_dp1.c ecoacc_dp2.c ecoacc_e2e.c ecoacc_model.c ecoacc_net_adp_value.c ecoacc_net_ddpg.c ecoacc_value_table.c
+SOURCES = ecoacc_adp.c ecoacc_can.c ecoacc_common.c ecoacc_ddpg.c ecoacc_dp1.c ecoacc_dp2.c ecoacc_dqn.c ecoacc_e2e.c ecoacc_model.c ecoacc_net_adp_value.c ecoacc_net_ddpg.c ecoacc_net_dqn.c ecoacc_value_table.c
 OBJECTS = $(SOURCES:%.c=$(BUILD)/%.o)
-CHECK_SOURCES = ecoacc_adp.c ecoacc_common.c ecoacc_ddpg.c ecoacc_dp1.c ecoacc_dp2.c ecoacc_e2e.c ecoacc_model.c ecoacc_net_adp_value.c ecoacc_net_ddpg.c ecoacc_value_table.c
+CHECK_SOURCES = ecoacc_adp.c ecoacc_common.c ecoacc_ddpg.c ecoacc_dp1.c ecoacc_dp2.c ecoacc_dqn.c ecoacc_e2e.c ecoacc_model.c ecoacc_net_adp_value.c ecoacc_net_ddpg.c ecoacc_net_dqn.c ecoacc_value_table.c
 
 CPPCHECK ?= cppcheck
 CPPCHECK_FLAGS = --std=c99 --enable=all --inconclusive --addon=misra --quiet \
@@ -36,7 +36,7 @@ FUZZ_CC ?= clang
 FUZZ_BUILD ?= build-fuzz
 FUZZ_FLAGS ?= -g -O1 -ffp-contract=off -fsanitize=fuzzer,address,undefined -fno-sanitize-recover=all
 FUZZ_SECONDS ?= 30
-FUZZ_TARGETS = fuzz_dp1 fuzz_dp2 fuzz_adp fuzz_ddpg fuzz_net_adp_value fuzz_net_ddpg
+FUZZ_TARGETS = fuzz_dp1 fuzz_dp2 fuzz_adp fuzz_dqn fuzz_ddpg fuzz_net_adp_value fuzz_net_dqn fuzz_net_ddpg
 
 all: $(BUILD)/libecoacc.a $(BUILD)/harness
 

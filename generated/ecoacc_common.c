@@ -74,6 +74,20 @@ void ecoacc_fallback_command(const ecoacc_input_t *input, ecoacc_output_t *outpu
     ecoacc_limit_output(speed_mps, output);
 }
 
+void ecoacc_predict_input(const ecoacc_input_t *now, double previous_front_mps,
+                          const ecoacc_output_t *command, ecoacc_input_t *next)
+{
+    const double net_force_N = command->motor_force_N - command->brake_force_N;
+    const double next_mps = fmax(ecoacc_mean_speed_step_mps(now->speed_mps, net_force_N), 0.0);
+    const double front_next_mps = fmax(2.0 * now->front_speed_mps - previous_front_mps, 0.0);
+    const double closing_mps = 0.5 * ((now->speed_mps + next_mps)
+                                      - (now->front_speed_mps + front_next_mps));
+    next->gap_m = now->gap_m - ECOACC_TIME_STEP_S * closing_mps;
+    next->speed_mps = next_mps;
+    next->front_speed_mps = front_next_mps;
+    next->valid = now->valid;
+}
+
 void ecoacc_limit_output(double speed_mps, ecoacc_output_t *output)
 {
     double motor = output->motor_force_N;

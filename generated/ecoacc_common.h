@@ -49,6 +49,15 @@ void ecoacc_command_for_force(double speed_mps, double net_force_N, ecoacc_outpu
  */
 void ecoacc_limit_output(double speed_mps, ecoacc_output_t *output);
 
+/*
+ * The next control period's input as the controller model predicts it, for a command
+ * plan: host speed after `command` under the mean-speed rule (a stop ends at 0 m/s),
+ * front speed extrapolated linearly from previous_front_mps (not below 0), the gap
+ * changed by the mean speeds of both over one step. `now` must be finite.
+ */
+void ecoacc_predict_input(const ecoacc_input_t *now, double previous_front_mps,
+                          const ecoacc_output_t *command, ecoacc_input_t *next);
+
 /* A move v -> v_next of one step, charged with the controller model (dp/moves.py). */
 typedef struct {
     double cost_J;     /* battery energy, J (ECOACC_INFEASIBLE_J if not feasible) */

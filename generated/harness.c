@@ -10,9 +10,12 @@
  *   reset dp2                       -> (re-initialises its state)
  *   adp GAP SPEED FRONT VALID       -> motor_force_N brake_force_N status  (state kept)
  *   reset adp                       -> (re-initialises its state)
+ *   dqn GAP SPEED FRONT VALID       -> motor_force_N brake_force_N status  (state kept)
+ *   reset dqn                       -> (re-initialises its state)
  *   ddpg GAP SPEED FRONT VALID       -> motor_force_N brake_force_N status  (state kept)
  *   reset ddpg                       -> (re-initialises its state)
  *   net_adp_value X0 .. X2  -> status Y0 .. Y1
+ *   net_dqn X0 .. X3  -> status Y0 .. Y0
  *   net_ddpg X0 .. X3  -> status Y0 .. Y1
  *
  * Numbers may be written in any strtod format, including nan and inf.
@@ -27,8 +30,10 @@
 #include "ecoacc_dp1.h"
 #include "ecoacc_dp2.h"
 #include "ecoacc_adp.h"
+#include "ecoacc_dqn.h"
 #include "ecoacc_ddpg.h"
 #include "ecoacc_net_adp_value.h"
+#include "ecoacc_net_dqn.h"
 #include "ecoacc_net_ddpg.h"
 
 #define MAX_FIELDS 16
@@ -68,10 +73,12 @@ int main(void)
     ecoacc_dp1_state_t dp1_state;
     ecoacc_dp2_state_t dp2_state;
     ecoacc_adp_state_t adp_state;
+    ecoacc_dqn_state_t dqn_state;
     ecoacc_ddpg_state_t ddpg_state;
     ecoacc_dp1_init(&dp1_state);
     ecoacc_dp2_init(&dp2_state);
     ecoacc_adp_init(&adp_state);
+    ecoacc_dqn_init(&dqn_state);
     ecoacc_ddpg_init(&ddpg_state);
     while (fgets(line, sizeof line, stdin) != NULL) {
         const int n = split_fields(line, fields);
@@ -117,6 +124,16 @@ int main(void)
             printf("ok\n");
             continue;
         }
+        if (strcmp(fields[0], "dqn") == 0 && read_input(fields, n, &in)) {
+            ecoacc_dqn_step(&dqn_state, &in, &out);
+            print_output(&out);
+            continue;
+        }
+        if (strcmp(fields[0], "reset") == 0 && n == 2 && strcmp(fields[1], "dqn") == 0) {
+            ecoacc_dqn_init(&dqn_state);
+            printf("ok\n");
+            continue;
+        }
         if (strcmp(fields[0], "ddpg") == 0 && read_input(fields, n, &in)) {
             ecoacc_ddpg_step(&ddpg_state, &in, &out);
             print_output(&out);
@@ -138,6 +155,22 @@ int main(void)
             status = ecoacc_net_adp_value_infer(x, y);
             printf("%ld", (long)status);
             for (i = 0; i < 2; ++i) {
+                printf(" %a", (double)y[i]);
+            }
+            printf("\n");
+            continue;
+        }
+        if (strcmp(fields[0], "net_dqn") == 0 && n == 5) {
+            float x[4];
+            float y[1];
+            int i;
+            int32_t status;
+            for (i = 0; i < 4; ++i) {
+                x[i] = strtof(fields[i + 1], NULL);
+            }
+            status = ecoacc_net_dqn_infer(x, y);
+            printf("%ld", (long)status);
+            for (i = 0; i < 1; ++i) {
                 printf(" %a", (double)y[i]);
             }
             printf("\n");

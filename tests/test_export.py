@@ -201,7 +201,8 @@ def test_failed_export_leaves_the_previous_output(tmp_path, coarse_config, monke
     ],
 )
 def test_bad_requests_fail_with_one_line(tmp_path, capsys, argv, message, write_file):
-    config = write_file("[dp]\n" + "".join(f"{k} = {v}\n" for k, v in COARSE["dp"].items()))
+    dp = "".join(f"{k} = {v}\n" for k, v in COARSE["dp"].items())
+    config = write_file(f"[dp]\n{dp}[rl]\nseed = 12345\n")  # no shipped model fits these
     args = [
         "--config",
         str(config),

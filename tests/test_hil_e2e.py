@@ -9,7 +9,13 @@ import pytest
 from c_harness import GENERATED, have
 
 from ecoacc_codegen.errors import EcoAccError
-from ecoacc_codegen.hil.can_layout import CanLayout, CommandValues, StateValues, c_round
+from ecoacc_codegen.hil.can_layout import (
+    CanLayout,
+    CommandValues,
+    PlanValues,
+    StateValues,
+    c_round,
+)
 from ecoacc_codegen.hil.e2e import (
     CRC8_TEST_VECTORS,
     E2EReceiver,
@@ -83,6 +89,17 @@ def test_state_and_command_round_trip_within_half_a_raw_step():
     assert abs(e.motor_force_N - c.motor_force_N) <= 0.01 and e.status == 0x0A
     assert e.state_counter == 7 and e.counter == 3
     assert frame_crc(LAYOUT.state.frame_id, LAYOUT.encode_state(s)) == LAYOUT.encode_state(s)[0]
+
+
+def test_command_plan_round_trips_within_half_a_raw_step():
+    p = PlanValues(((-6150.0, 0.0), (12.4, 11997.6)), counter=9, state_counter=4)
+    data = LAYOUT.encode_plan(p)
+    assert frame_crc(LAYOUT.plan.frame_id, data) == data[0] and len(data) == 8
+    d = LAYOUT.decode_plan(data)
+    assert (d.counter, d.state_counter) == (9, 4)
+    for (motor, brake), (m, b) in zip(d.commands, p.commands, strict=True):
+        assert abs(motor - m) <= 2.5 and abs(brake - b) <= 2.5
+    assert d.commands[0][1] == 0.0  # brake over throttle survives the rounding
 
 
 def test_rounding_is_cs_round_half_away_from_zero():

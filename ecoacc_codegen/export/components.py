@@ -478,6 +478,7 @@ def hil_component(env: jinja2.Environment, dbc_path: Path, policies: list[str]) 
         layout.db, "ecoacc_can", "ecoacc_can.h", "ecoacc_can.c", "fuzz.c", use_round=True
     )
     ranges = {s.name: (s.minimum, s.maximum) for s in layout.command.signals}
+    plan_ranges = {s.name: (s.minimum, s.maximum) for s in layout.plan.signals}
     banner_text = banner(f"hil/ecoacc.dbc ({layout.sha256[:12]})")
     context = {
         "banner": banner_text,
@@ -487,6 +488,10 @@ def hil_component(env: jinja2.Environment, dbc_path: Path, policies: list[str]) 
         "motor_min": c_double(ranges["MotorForce"][0]),
         "motor_max": c_double(ranges["MotorForce"][1]),
         "brake_max": c_double(ranges["BrakeForce"][1]),
+        "plan_id": f"0x{layout.plan.frame_id:03X}",
+        "plan_motor_min": c_double(plan_ranges["MotorForce1"][0]),
+        "plan_motor_max": c_double(plan_ranges["MotorForce1"][1]),
+        "plan_brake_max": c_double(plan_ranges["BrakeForce1"][1]),
     }
     files = {
         "ecoacc_can.h": _without_timestamp(header, banner_text),
@@ -498,6 +503,7 @@ def hil_component(env: jinja2.Environment, dbc_path: Path, policies: list[str]) 
     details = {
         "state_id": layout.state.frame_id,
         "command_id": layout.command.frame_id,
+        "plan_id": layout.plan.frame_id,
         "signal_scales": layout.signal_scales(),
     }
     return Component(

@@ -20,6 +20,7 @@ from .e2e import protect
 
 STATE_MESSAGE = "EcoAccState"
 COMMAND_MESSAGE = "EcoAccCommand"
+PLAN_MESSAGE = "EcoAccCommandPlan"
 #: ECU status bit (beside the step function's ECOACC_STATUS_* bits): in fallback
 ECU_STATUS_FALLBACK = 0x80
 
@@ -46,8 +47,17 @@ class CommandValues:
     state_counter: int = 0
 
 
+@dataclass(frozen=True)
+class PlanValues:
+    """The ECU's commands for the next two periods, ``(F_m, F_b)`` each, from one state."""
+
+    commands: tuple[tuple[float, float], tuple[float, float]]
+    counter: int = 0
+    state_counter: int = 0
+
+
 class CanLayout:
-    """Encode and decode the two HiL messages (raw-value rounding, E2E protection)."""
+    """Encode and decode the HiL messages (raw-value rounding, E2E protection)."""
 
     def __init__(self, dbc: str | Path | None = None) -> None:
         path = Path(dbc) if dbc else default_dbc_path()
@@ -60,6 +70,7 @@ class CanLayout:
         self.path = path
         self.state = self._message(STATE_MESSAGE)
         self.command = self._message(COMMAND_MESSAGE)
+        self.plan = self._message(PLAN_MESSAGE)
 
     def _message(self, name: str):
         try:
@@ -124,11 +135,30 @@ class CanLayout:
     def quantise_command(self, c: CommandValues) -> CommandValues:
         return self.decode_command(self.encode_command(c))
 
+    # -- command plan: ECU -> plant ------------------------------------------------------
+    def encode_plan(self, p: PlanValues) -> bytes:
+        raw = {"Crc": 0, "AliveCounter": p.counter % 16, "StateCounter": p.state_counter % 16}
+        for k, (motor, brake) in enumerate(p.commands, start=1):
+            raw[f"MotorForce{k}"] = raw_value(self.plan, f"MotorForce{k}", motor)
+            raw[f"BrakeForce{k}"] = raw_value(self.plan, f"BrakeForce{k}", brake)
+        return protect(self.plan.frame_id, self.plan.encode(raw, scaling=False), p.counter)
+
+    def decode_plan(self, data: bytes) -> PlanValues:
+        raw = self.plan.decode(data, scaling=False)
+        commands = tuple(
+            (
+                physical(self.plan, f"MotorForce{k}", raw[f"MotorForce{k}"]),
+                physical(self.plan, f"BrakeForce{k}", raw[f"BrakeForce{k}"]),
+            )
+            for k in (1, 2)
+        )
+        return PlanValues(commands, int(raw["AliveCounter"]), int(raw["StateCounter"]))  # type: ignore[arg-type]
+
     def signal_scales(self) -> dict[str, float]:
         """``<Message>_<Signal>`` -> scale, for the C templates."""
         return {
             f"{m.name}_{s.name}": float(s.scale)
-            for m in (self.state, self.command)
+            for m in (self.state, self.command, self.plan)
             for s in m.signals
         }
 

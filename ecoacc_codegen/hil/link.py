@@ -12,8 +12,10 @@ of metrics:
 Reactions of the plant, each counted: a command frame with a bad CRC, a repeated or
 skipped counter, the wrong length or an unknown ID is dropped; one answering an older
 state frame is stale and dropped; when no command arrives by the deadline the plant
-applies the ECU's latest fallback frame of this period if there is one, else it holds
-the last command (a deadline miss).
+applies the ECU's latest fallback frame of this period if there is one, else the command
+the ECU planned for this period (EcoAccCommandPlan: its commands for the two periods after
+each state, on predicted states; packetized predictive control), else it holds the last
+command (a deadline miss either way).
 """
 
 from __future__ import annotations
@@ -93,6 +95,9 @@ class LinkStats:
     injected: Counter = field(default_factory=Counter)
     fallback_frames: int = 0
     fallback_steps: int = 0  # control periods driven on the ECU's fallback command
+    plan_frames: int = 0  # command plans accepted
+    plan_steps: int = 0  # control periods driven on a planned command (the command missing)
+    held_steps: int = 0  # control periods that held the last command (no command, no plan)
     commands: list[tuple[float, float]] = field(default_factory=list)  # (F_m, F_b) per step
 
     def latency_ms(self) -> dict[str, float | None]:
@@ -129,16 +134,22 @@ class BusPolicy:
         self.stats = LinkStats()
         self._rng = np.random.default_rng(self.faults.seed)
         self._rx = E2EReceiver(layout.command.frame_id)
+        self._rx_plan = E2EReceiver(layout.plan.frame_id)
         self._counter = 0
         self._step = 0
         self._last = MotorBrake(0.0, 0.0)
         self._next_period: float | None = None
+        self._sent: dict[int, int] = {}  # alive counter -> the step whose state carried it
+        self._plan: dict[int, MotorBrake] = {}  # step -> the newest planned command for it
 
     def reset(self) -> None:
         self._counter, self._step = 0, 0
         self._last = MotorBrake(0.0, 0.0)
         self._rx.reset()
+        self._rx_plan.reset()
         self._next_period = None
+        self._sent.clear()
+        self._plan.clear()
 
     def act(self, obs: Observation) -> Action:
         if self.on_step is not None:
@@ -148,11 +159,19 @@ class BusPolicy:
         counter = self._counter
         self._counter = (self._counter + 1) % 16
         state = StateValues(obs.gap_m, obs.speed_mps, obs.front_speed_mps, 1, counter)
+        self._sent[counter] = self._step
         sent_at = time.monotonic()
         self._send_state(state)
         command = self._receive(counter, sent_at)
+        planned = self._plan.pop(self._step, None)
+        self._plan = {k: v for k, v in self._plan.items() if k > self._step}
         if command is not None:
             self._last = MotorBrake(command.motor_force_N, command.brake_force_N)
+        elif planned is not None:  # the command went missing: what the ECU planned for now
+            self._last = planned
+            self.stats.plan_steps += 1
+        else:
+            self.stats.held_steps += 1
         self.stats.commands.append((self._last.motor_force_N, self._last.brake_force_N))
         return self._last
 
@@ -208,6 +227,9 @@ class BusPolicy:
             self.stats.frames_rx += 1
             if self.listener is not None:
                 self.listener(msg)
+            if msg.arbitration_id == self.layout.plan.frame_id and not msg.is_remote_frame:
+                self._accept_plan(msg)
+                continue
             command = self._accept(msg)
             if command is None:
                 continue
@@ -237,6 +259,27 @@ class BusPolicy:
             self.stats.dropped[verdict.value] += 1
             return None
         return self.layout.decode_command(bytes(msg.data))
+
+    def _accept_plan(self, msg: Any) -> None:
+        """A plan covers the two steps after the state it answers; a newer plan wins.
+
+        Its counter may skip (a lost plan is no reason to distrust the next one); a bad
+        CRC, a wrong length or a repeated counter drop it."""
+        if self.faults.drop and self._rng.random() < self.faults.drop:
+            self.stats.injected["drop"] += 1
+            return
+        verdict = self._rx_plan.check(bytes(msg.data))
+        if verdict not in (Verdict.OK, Verdict.SKIPPED):
+            self.stats.dropped[f"plan_{verdict.value}"] += 1
+            return
+        plan = self.layout.decode_plan(bytes(msg.data))
+        origin = self._sent.get(plan.state_counter)
+        if origin is None:
+            self.stats.dropped["plan_unknown_state"] += 1
+            return
+        self.stats.plan_frames += 1
+        for ahead, (motor, brake) in enumerate(plan.commands, start=1):
+            self._plan[origin + ahead] = MotorBrake(motor, brake)
 
     def _wait_for_period(self) -> None:
         """Real-time mode: every state frame leaves at a fixed period."""

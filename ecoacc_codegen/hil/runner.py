@@ -72,6 +72,8 @@ class EcuProcess:
             str(round(config.hil.ecu_timeout_s * 1000)),
             "--fallback-period-ms",
             str(max(1, round(1000 * config.hil.realtime_period_s))),
+            "--plan-steps",
+            str(config.hil.plan_steps),
         ]
         if faults.delay_every:
             self.args += [
@@ -225,6 +227,9 @@ def _report(
             "fallback_s": float(ecu_counts.get("fallback_s", 0.0))
             + stats.fallback_steps * config.simulation.time_step_s,
             "injected": dict(sorted(stats.injected.items())),
+            "plan_frames": stats.plan_frames,
+            "plan_steps": stats.plan_steps,
+            "held_steps": stats.held_steps,
             "ecu": {"instances": ecu.finished, "restarts": ecu.restarts},
             "steps_per_second": steps / elapsed_s if elapsed_s > 0 else None,
             "sil_agreement": sil_agreement(stats.commands, sil_commands, run, sil),

@@ -37,7 +37,11 @@ def test_policy_over_vcan0_agrees_with_the_software_loop(policy):
     agreement = row["sil_agreement"]
     assert agreement["identical_steps"] == agreement["steps_compared"] == agreement["steps_hil"]
     assert agreement["km_per_kWh_difference_pct"] == 0.0
-    assert row["deadline_misses"] == 0 and row["frames_rx"] == row["frames_tx"]
+    assert row["deadline_misses"] == 0 and row["plan_steps"] == row["held_steps"] == 0
+    # every state frame is answered by a command and a command plan (the last plan comes
+    # after the run's last step: not read)
+    assert row["frames_rx"] == row["frames_tx"] + row["plan_frames"]
+    assert row["plan_frames"] == row["frames_tx"] - 1
     print(
         f"{policy}: {row['steps_per_second']:.0f} steps/s, latency median "
         f"{row['latency_median_ms']:.3f} ms, p99 {row['latency_p99_ms']:.3f} ms"
@@ -49,13 +53,26 @@ def _ecu(row):
     return instance
 
 
-def test_five_percent_frame_loss_costs_under_one_percent():
-    row = _run("dp1", "drop=0.05,seed=1")
+@pytest.mark.parametrize("policy", POLICIES)
+def test_five_percent_frame_loss_costs_under_one_percent(policy):
+    row = _run(policy, "drop=0.05,seed=1")
     ecu = _ecu(row)
-    assert row["collisions"] == 0 and row["injected"]["drop"] > 0
-    assert row["deadline_misses"] >= row["injected"]["drop"] - 1
+    assert row["collisions"] == 0 and row["gap_violations"] == 0
+    assert row["injected"]["drop"] > 0
+    assert row["deadline_misses"] >= row["injected"]["drop"] // 2
     assert ecu["skipped_counter"] > 0  # the frame after a loss is dropped, then resync
+    # a missing command is replaced by the ECU's plan for that period where one arrived
+    assert row["plan_steps"] > 2 * row["held_steps"]
+    assert row["plan_steps"] + row["held_steps"] == row["deadline_misses"]
     assert abs(row["sil_agreement"]["km_per_kWh_difference_pct"]) < 1.0
+
+
+def test_without_the_plan_a_missing_command_is_held():
+    config = config_from_mapping({"hil": {"plan_steps": 0}})
+    row = _run("dp1", "drop=0.05,seed=1", config=config)
+    assert row["plan_frames"] == row["plan_steps"] == 0
+    assert row["held_steps"] == row["deadline_misses"] > 0
+    assert row["collisions"] == 0
 
 
 @pytest.mark.parametrize(
@@ -158,7 +175,7 @@ def test_frames_captured_by_candump_decode_with_the_dbc(tmp_path):
         msg.decode(payload)
         assert payload[0] == frame_crc(int(frame_id, 16), payload)
         decoded += 1
-    assert decoded == 2 * 600
+    assert decoded == 3 * 600  # state, command and command plan per control period
     assert (tmp_path / f"hil-dp1-{CYCLE}.asc").stat().st_size > 0
     assert (tmp_path / f"hil-dp1-{CYCLE}.csv").read_text().startswith("time_s,")
 
@@ -175,6 +192,8 @@ def test_the_hil_command_prints_the_documented_json_keys(capsys):
         "transport",
         "frames_tx",
         "frames_rx",
+        "plan_steps",
+        "held_steps",
         "latency_p99_ms",
         "deadline_misses",
         "dropped",
