@@ -2,7 +2,7 @@
 
 Stages: fit the controller model, solve (or reuse) the DP table, find the learned artefacts,
 evaluate every policy on every cycle under both protocols, export the C, build it, measure its
-footprint, run it over the bus (HiL), write the report. A stage's *key* is a hash of what it
+footprint while it runs over the bus (HiL), write the report. A stage's *key* is a hash of what it
 depends on: the effective config, the toolkit's own sources (code, templates, package data) and
 the artefacts it reads; ``pipeline.json`` in the results folder remembers the keys, so a second
 run with nothing changed redoes only the report.
@@ -13,8 +13,10 @@ from __future__ import annotations
 import hashlib
 import json
 import subprocess
+import threading
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -54,6 +56,7 @@ class Stages:
     path: Path
     data: dict[str, Any] = field(default_factory=dict)
     force: bool = False
+    _lock: threading.RLock = field(default_factory=threading.RLock)  # stages run side by side
 
     @classmethod
     def load(cls, out: Path, force: bool) -> Stages:
@@ -72,15 +75,20 @@ class Stages:
         stage = {"key": key, "seconds": round(time.monotonic() - started, 1)}
         if isinstance(result, dict):
             stage.update(result)
-        self.data.setdefault("stages", {})[name] = stage
-        self.save()
+        self.record(name, stage)
         return True
+
+    def record(self, name: str, stage: dict[str, Any]) -> None:
+        with self._lock:
+            self.data.setdefault("stages", {})[name] = stage
+            self.save()
 
     def info(self, name: str) -> dict[str, Any]:
         return self.data.get("stages", {}).get(name, {})
 
     def save(self) -> None:
-        write_json_atomic(self.path, self.data)
+        with self._lock:
+            write_json_atomic(self.path, self.data)
 
 
 def digest(*parts: Any) -> str:
@@ -122,7 +130,7 @@ def run_pipeline(config: Config, options: PipelineOptions) -> int:
     out.mkdir(parents=True, exist_ok=True)
     stages = Stages.load(out, options.force)
     base = digest(toolkit_hash(), config_to_toml(config))
-    total = 9
+    total = 8
     step = _Progress(total)
 
     step("fitting the controller model to the motor map")
@@ -169,30 +177,22 @@ def run_pipeline(config: Config, options: PipelineOptions) -> int:
     _build(options)
     manifest_sha = file_sha256(manifest)
 
-    step("footprint: ROM, RAM, stack, instructions per call (callgrind)")
-    if options.footprint:
-        stages.run(
-            "footprint",
-            digest(manifest_sha, toolkit_hash()),
-            [out / "footprint.json"],
-            lambda: _footprint(config, options),
-        )
-    else:
-        print("      skipped (--no-footprint)")
-
-    step("HiL: the exported C as an ECU process over SocketCAN, every policy and cycle")
-    why_not = None if options.hil else "--no-hil"
-    if why_not is None:
-        from .hil.batch import hil_unavailable
-
-        why_not = hil_unavailable(config.hil.channel)
-    if why_not is None:
-        hil_key = digest(manifest_sha, base, list(options.cycles))
-        stages.run("hil", hil_key, [out / "hil"], lambda: _hil(options))
-    else:
-        print(f"      skipped: {why_not}")
-        stages.data.setdefault("stages", {})["hil"] = {"skipped": why_not}
-        stages.save()
+    step("footprint (callgrind) beside the HiL runs over vcan0 (one core each)")
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        footprint = None
+        if options.footprint:
+            footprint = pool.submit(
+                stages.run,
+                "footprint",
+                digest(manifest_sha, toolkit_hash()),
+                [out / "footprint.json"],
+                lambda: _footprint(config, options),
+            )
+        else:
+            print("      footprint skipped (--no-footprint)")
+        _hil_stage(config, options, stages, digest(manifest_sha, base, list(options.cycles)))
+        if footprint is not None:
+            footprint.result()
 
     step("report")
     from .report import write_report
@@ -317,6 +317,18 @@ def _footprint(config: Config, options: PipelineOptions) -> None:
     footprints = measure_footprint(options.generated, rows, networks)
     print(format_footprint(footprints))
     write_json_atomic(options.out / "footprint.json", {fp.name: fp.as_dict() for fp in footprints})
+
+
+def _hil_stage(config: Config, options: PipelineOptions, stages: Stages, key: str) -> None:
+    """The HiL runs, or the reason they cannot run here (recorded for the report)."""
+    from .hil.batch import hil_unavailable
+
+    why_not = "--no-hil" if not options.hil else hil_unavailable(config.hil.channel)
+    if why_not is None:
+        stages.run("hil", key, [options.out / "hil"], lambda: _hil(options))
+    else:
+        print(f"      HiL skipped: {why_not}")
+        stages.record("hil", {"skipped": why_not})
 
 
 def _hil(options: PipelineOptions) -> dict[str, Any]:

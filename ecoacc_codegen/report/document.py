@@ -6,7 +6,6 @@ are drawn from ``trajectories.npz``, the DP table and the artefacts' metrics fil
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -46,7 +45,7 @@ class Report:
         self.paper = str(paper_results_path())
         self.rows = self.ledger.load("results.json")
         self.index = {(r["policy"], r["cycle"], r["protocol"]): i for i, r in enumerate(self.rows)}
-        self.cycles = [c for c in self.state["cycles"]]
+        self.cycles = list(self.state["cycles"])
         self.policies = [p for p in ALL_POLICIES if any(k[0] == p for k in self.index)]
         self.files_used: list[Path] = []
 
@@ -425,13 +424,3 @@ def write_report(folder: str | Path) -> Path:
     text = report.markdown()
     write_json_atomic(folder / "report_sources.json", report.ledger.sources())
     return write_text_atomic(folder / "report.md", text)
-
-
-def headline_block(folder: str | Path) -> str:
-    """The README's results block: the headline table and figure of a report folder."""
-    report = Report(Path(folder))
-    return report.headline()
-
-
-def load_sources(folder: Path) -> dict[str, Any]:
-    return json.loads((folder / "report_sources.json").read_text(encoding="utf-8"))
