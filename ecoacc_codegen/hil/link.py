@@ -140,7 +140,7 @@ class BusPolicy:
         self._last = MotorBrake(0.0, 0.0)
         self._next_period: float | None = None
         self._sent: dict[int, int] = {}  # alive counter -> the step whose state carried it
-        self._plan: dict[int, MotorBrake] = {}  # step -> the newest planned command for it
+        self._plan: dict[int, tuple[int, MotorBrake]] = {}  # step -> (origin step, command)
 
     def reset(self) -> None:
         self._counter, self._step = 0, 0
@@ -163,7 +163,8 @@ class BusPolicy:
         sent_at = time.monotonic()
         self._send_state(state)
         command = self._receive(counter, sent_at)
-        planned = self._plan.pop(self._step, None)
+        entry = self._plan.pop(self._step, None)
+        planned = entry[1] if entry is not None else None
         self._plan = {k: v for k, v in self._plan.items() if k > self._step}
         if command is not None:
             self._last = MotorBrake(command.motor_force_N, command.brake_force_N)
@@ -279,7 +280,9 @@ class BusPolicy:
             return
         self.stats.plan_frames += 1
         for ahead, (motor, brake) in enumerate(plan.commands, start=1):
-            self._plan[origin + ahead] = MotorBrake(motor, brake)
+            known = self._plan.get(origin + ahead)
+            if known is None or known[0] < origin:  # a plan from a later state wins
+                self._plan[origin + ahead] = (origin, MotorBrake(motor, brake))
 
     def _wait_for_period(self) -> None:
         """Real-time mode: every state frame leaves at a fixed period."""
