@@ -35,6 +35,10 @@ ANALYZER ?= clang
 FUZZ_CC ?= clang
 FUZZ_BUILD ?= build-fuzz
 FUZZ_FLAGS ?= -g -O1 -ffp-contract=off -fsanitize=fuzzer,address,undefined -fno-sanitize-recover=all
+# the library objects are instrumented the same way, compiled once for every target
+comma := ,
+FUZZ_LIB_FLAGS = $(subst -fsanitize=fuzzer$(comma),-fsanitize=fuzzer-no-link$(comma),$(FUZZ_FLAGS))
+FUZZ_OBJECTS = $(SOURCES:%.c=$(FUZZ_BUILD)/lib/%.o)
 FUZZ_SECONDS ?= 30
 FUZZ_TARGETS = fuzz_dp1 fuzz_dp2 fuzz_adp fuzz_dqn fuzz_ddpg fuzz_net_adp_value fuzz_net_dqn fuzz_net_ddpg
 
@@ -65,8 +69,11 @@ $(BUILD)/ecu: ecu/ecu_main.c $(BUILD)/libecoacc.a $(wildcard *.h)
 
 fuzz: $(FUZZ_TARGETS:%=$(FUZZ_BUILD)/%)
 
-$(FUZZ_BUILD)/%: fuzz/%.c $(SOURCES) $(wildcard *.h) | $(FUZZ_BUILD)
-	$(FUZZ_CC) $(WARN) $(FUZZ_FLAGS) -o $@ $< $(SOURCES) -lm
+$(FUZZ_BUILD)/lib/%.o: %.c $(wildcard *.h) | $(FUZZ_BUILD)/lib
+	$(FUZZ_CC) $(WARN) $(FUZZ_LIB_FLAGS) -c -o $@ $<
+
+$(FUZZ_BUILD)/%: fuzz/%.c $(FUZZ_OBJECTS) $(wildcard *.h) | $(FUZZ_BUILD)
+	$(FUZZ_CC) $(WARN) $(FUZZ_FLAGS) -o $@ $< $(FUZZ_OBJECTS) -lm
 
 fuzz-run: fuzz
 	for t in $(FUZZ_TARGETS); do \
@@ -75,8 +82,8 @@ fuzz-run: fuzz
 	        $(FUZZ_BUILD)/corpus-$$t || exit 1; \
 	done
 
-$(FUZZ_BUILD):
-	mkdir -p $(FUZZ_BUILD)
+$(FUZZ_BUILD) $(FUZZ_BUILD)/lib:
+	mkdir -p $@
 
 clean:
 	rm -rf $(BUILD) $(FUZZ_BUILD)

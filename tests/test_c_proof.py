@@ -39,7 +39,7 @@ def _require(*tools: str) -> None:
 def _make(target: str, **variables: str) -> subprocess.CompletedProcess:
     args = [f"{k}={v}" for k, v in variables.items()]
     return subprocess.run(
-        ["make", "-s", "-C", str(GENERATED), target, *args], capture_output=True, text=True
+        ["make", "-s", "-j2", "-C", str(GENERATED), target, *args], capture_output=True, text=True
     )
 
 
