@@ -123,13 +123,14 @@ def toolkit_hash() -> str:
 
 def run_pipeline(config: Config, options: PipelineOptions) -> int:
     """The main job; the report is ``options.out / report.md``."""
-    from .dp.table import ensure_value_table, training_cycles
+    from .dp.table import ensure_value_table, training_cycles, value_table_path
     from .model import build_models
 
     out = options.out
     out.mkdir(parents=True, exist_ok=True)
     stages = Stages.load(out, options.force)
-    base = digest(toolkit_hash(), config_to_toml(config))
+    toolkit = toolkit_hash()
+    base = digest(toolkit, config_to_toml(config))
     total = 8
     step = _Progress(total)
 
@@ -140,7 +141,7 @@ def run_pipeline(config: Config, options: PipelineOptions) -> int:
 
     step("DP-Backward value table (reused when its inputs hash matches)")
     table = ensure_value_table(config, models, training_cycles(config), options.artifacts / "dp")
-    table_path = _table_path(table, options.artifacts / "dp")
+    table_path = value_table_path(table, options.artifacts / "dp")
     print(f"      {table_path} (content {table.content_hash[:12]})")
 
     step("learned artefacts (ADP value network, DQN and DDPG policies)")
@@ -184,7 +185,7 @@ def run_pipeline(config: Config, options: PipelineOptions) -> int:
             footprint = pool.submit(
                 stages.run,
                 "footprint",
-                digest(manifest_sha, toolkit_hash()),
+                digest(manifest_sha, toolkit),
                 [out / "footprint.json"],
                 lambda: _footprint(config, options),
             )
@@ -209,13 +210,6 @@ class _Progress:
     def __call__(self, text: str) -> None:
         self.k += 1
         print(f"[{self.k}/{self.total}] {text}  ({time.monotonic() - self.started:.0f} s)")
-
-
-def _table_path(table, folder: Path) -> Path:
-    from .dp.table import table_stem
-
-    stem = table_stem(table.chain.cycles, table.metadata["inputs_hash"])
-    return folder / f"{stem}.npz"
 
 
 def find_artefacts(

@@ -190,11 +190,14 @@ def table_stem(train_cycles: Sequence[str], key: str) -> str:
     return f"value_table-{'+'.join(train_cycles)}-{key[:12]}"
 
 
+def value_table_path(table: ValueTable, folder: str | Path) -> Path:
+    """Where ``save_value_table`` keeps this table: ``<folder>/<stem>.npz``."""
+    return Path(folder) / f"{table_stem(table.chain.cycles, table.metadata['inputs_hash'])}.npz"
+
+
 def save_value_table(table: ValueTable, folder: str | Path) -> Path:
     """Write ``<stem>.npz`` and ``<stem>.json`` atomically; returns the npz path."""
-    folder = Path(folder)
-    stem = table_stem(table.chain.cycles, table.metadata["inputs_hash"])
-    npz = folder / f"{stem}.npz"
+    npz = value_table_path(table, folder)
 
     def write_npz(tmp: Path) -> None:
         with tmp.open("wb") as handle:
@@ -208,7 +211,7 @@ def save_value_table(table: ValueTable, folder: str | Path) -> Path:
             )
 
     write_atomic(npz, write_npz)
-    write_json_atomic(folder / f"{stem}.json", table.metadata)
+    write_json_atomic(npz.with_suffix(".json"), table.metadata)
     return npz
 
 

@@ -179,9 +179,7 @@ class BusPolicy:
     # -- sending, with the injected faults ---------------------------------------------
     def _send_state(self, state: StateValues) -> None:
         f, rng = self.faults, self._rng
-        if f.drop and rng.random() < f.drop:
-            self.stats.injected["drop"] += 1  # lost: the ECU sees the counter jump next time
-        else:
+        if not self._lost():  # a lost state: the ECU sees the counter jump next time
             self._send(self.layout.state.frame_id, self._faulty_payload(state))
         if f.unknown and rng.random() < f.unknown:
             self._send(0x7F0, bytes(8))
@@ -189,6 +187,13 @@ class BusPolicy:
         if f.length and rng.random() < f.length:
             self._send(self.layout.state.frame_id, self.layout.encode_state(state)[:5])
             self.stats.injected["length"] += 1
+
+    def _lost(self) -> bool:
+        """Whether the injected frame loss takes this frame (counted)."""
+        if self.faults.drop and self._rng.random() < self.faults.drop:
+            self.stats.injected["drop"] += 1
+            return True
+        return False
 
     def _faulty_payload(self, state: StateValues) -> bytes:
         """The state frame as sent: at most one counter fault, then maybe a bad CRC."""
@@ -241,8 +246,7 @@ class BusPolicy:
             if command.state_counter != counter:
                 self.stats.dropped["stale"] += 1
                 continue
-            if self.faults.drop and self._rng.random() < self.faults.drop:
-                self.stats.injected["drop"] += 1
+            if self._lost():
                 continue
             self.stats.latencies_s.append(time.monotonic() - sent_at)
             return command
@@ -266,8 +270,7 @@ class BusPolicy:
 
         Its counter may skip (a lost plan is no reason to distrust the next one); a bad
         CRC, a wrong length or a repeated counter drop it."""
-        if self.faults.drop and self._rng.random() < self.faults.drop:
-            self.stats.injected["drop"] += 1
+        if self._lost():
             return
         verdict = self._rx_plan.check(bytes(msg.data))
         if verdict not in (Verdict.OK, Verdict.SKIPPED):

@@ -6,7 +6,6 @@ are drawn from ``trajectories.npz``, the DP table and the artefacts' metrics fil
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -129,9 +128,7 @@ class Report:
                 ]
             ],
         )
-        self.figure(
-            "motor_fit.png", lambda p: figures.motor_fit_figure(self.folder / "config.toml", p)
-        )
+        figures.motor_fit_figure(self.folder / "config.toml", self.folder / "motor_fit.png")
         return "\n\n".join(
             [
                 "`P_mot = c1 v + c2 v^3 + c3 v^5 + c4 v F_m + c5 v F_m^2 + c6 v^3 F_m`, "
@@ -180,7 +177,7 @@ class Report:
         parts = []
         for cycle in self.cycles:
             name = f"cycle_{cycle}.png"
-            self.figure(name, lambda p, c=cycle: figures.cycle_figure(runs, c, p))
+            figures.cycle_figure(runs, cycle, self.folder / name)
             parts.append(f"![{cycle}: speed, travel distance and gap]({name})")
         self.files_used.append(self.folder / "trajectories.npz")
         return "\n\n".join(parts)
@@ -188,7 +185,7 @@ class Report:
     def value_table(self) -> str:
         npz = Path(self.state["value_table"]["npz"])
         meta = npz.with_suffix(".json")
-        self.figure("value_table.png", lambda p: figures.value_table_figure(npz, p))
+        figures.value_table_figure(npz, self.folder / "value_table.png")
         self.files_used.append(npz)
         axes = [("gap_m", "gap [m]"), ("speed_mps", "host speed [m/s]")]
         axes.append(("front_speed_mps", "front speed [m/s]"))
@@ -221,7 +218,7 @@ class Report:
             return f"Not evaluated: {self.skipped.get('adp', 'no model')}."
         path = paths[0]
         metrics = self.ledger.load(path)
-        self.figure("adp_loss.png", lambda p: figures.loss_figure(metrics, p))
+        figures.loss_figure(metrics, self.folder / "adp_loss.png")
         table = self.ledger.table(
             [
                 "held-out RRMSE",
@@ -257,7 +254,7 @@ class Report:
                 trained_on = "+".join(metrics["metadata"]["train_cycles"])
                 name = f"rewards_{Path(path).stem}.png"
                 title = f"{algo.upper()} on {trained_on}"
-                self.figure(name, lambda p, m=metrics, t=title: figures.reward_figure(m, t, p))
+                figures.reward_figure(metrics, title, self.folder / name)
                 images.append(f"![{title}: episodic rewards]({name})")
                 rows.append([trained_on, *self._training_cells(path, metrics)])
             headers = ["trained on", "episodes", "env steps", "env steps/s", "seconds"]
@@ -363,9 +360,6 @@ class Report:
             for row in table["rows"]:
                 files += [self.folder / ref["file"] for cell in row for ref in cell["refs"]]
         return files
-
-    def figure(self, name: str, draw: Callable[[Path], Path]) -> None:
-        draw(self.folder / name)
 
     # --- the document -------------------------------------------------------------------
 

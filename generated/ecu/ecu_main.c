@@ -202,6 +202,15 @@ static void decode_state(const uint8_t data[8], ecoacc_input_t *in, uint8_t *cou
     *counter = msg.alive_counter;
 }
 
+/* Fills in the E2E CRC and alive counter of a packed 8-byte frame and sends it. */
+static int send_protected(int s, struct can_frame *frame, uint32_t id, uint8_t counter)
+{
+    ecoacc_e2e_protect((uint16_t)id, counter, frame->data);
+    frame->can_id = id;
+    frame->can_dlc = 8u;
+    return write(s, frame, sizeof *frame) == (ssize_t)sizeof *frame ? 0 : -1;
+}
+
 static int send_command(int s, const ecoacc_output_t *out, uint8_t counter, uint8_t state_counter)
 {
     struct ecoacc_can_eco_acc_command_t msg;
@@ -217,10 +226,7 @@ static int send_command(int s, const ecoacc_output_t *out, uint8_t counter, uint
         clamp(out->brake_force_N, 0.0, 20971.5));
     msg.state_counter = (uint8_t)(state_counter & 0x0Fu);
     ecoacc_can_eco_acc_command_pack(frame.data, &msg, 8u);
-    ecoacc_e2e_protect((uint16_t)COMMAND_ID, counter, frame.data);
-    frame.can_id = COMMAND_ID;
-    frame.can_dlc = 8u;
-    return write(s, &frame, sizeof frame) == (ssize_t)sizeof frame ? 0 : -1;
+    return send_protected(s, &frame, COMMAND_ID, counter);
 }
 
 static int send_plan(int s, const ecoacc_output_t plan[PLAN_STEPS], uint8_t counter,
@@ -241,10 +247,7 @@ static int send_plan(int s, const ecoacc_output_t plan[PLAN_STEPS], uint8_t coun
     msg.brake_force2 = ecoacc_can_eco_acc_command_plan_brake_force2_encode(
         clamp(plan[1].brake_force_N, 0.0, 20475.0));
     ecoacc_can_eco_acc_command_plan_pack(frame.data, &msg, 8u);
-    ecoacc_e2e_protect((uint16_t)PLAN_ID, counter, frame.data);
-    frame.can_id = PLAN_ID;
-    frame.can_dlc = 8u;
-    return write(s, &frame, sizeof frame) == (ssize_t)sizeof frame ? 0 : -1;
+    return send_protected(s, &frame, PLAN_ID, counter);
 }
 
 /*
