@@ -165,10 +165,16 @@ class DpConfig:
         "all", _training_mode, "all: train on train_cycles; leave-one-out: drop the evaluated one"
     )
     forward_speed_step_mps: float = _key(
-        0.05, _positive, "DP-Forward I: resolution of the candidate next speeds"
+        0.5, _positive, "DP-Forward I: coarse grid of the candidate next speeds"
+    )
+    forward_refine_step_mps: float = _key(
+        0.05, _positive, "DP-Forward I: fine grid, one coarse step either side of the best"
     )
     forward2_speed_step_mps: float = _key(
-        0.1, _positive, "DP-Forward II: resolution of the candidate speeds of both steps"
+        0.5, _positive, "DP-Forward II: coarse grid of the candidate speeds of both steps"
+    )
+    forward2_refine_step_mps: float = _key(
+        0.1, _positive, "DP-Forward II: fine grid, one coarse step either side of the best pair"
     )
 
 
@@ -181,6 +187,11 @@ class OracleConfig:
     trip_extra_s: float = _key(
         300.0, _non_negative, "trip protocol: horizon after the cycle to reach the parked front car"
     )
+
+
+def _search_points(value: int) -> str | None:
+    # each level spans two cells of the one before: 3 points would not refine at all
+    return None if value >= 4 else "must be a whole number >= 4 (each level must refine)"
 
 
 def _activation(value: str) -> str | None:
@@ -209,9 +220,11 @@ class AdpConfig:
     seed: int = _key(0, None, "seed of the split, the initial weights and the batches")
     horizon_steps: int = _key(2, _positive_int, "ADP-Forward look-ahead N (paper: 2)")
     search_points: int = _key(
-        17, _positive_int, "bounded optimiser: candidate speeds per step and level"
+        5, _search_points, "bounded optimiser: candidate speeds per step and level"
     )
-    search_levels: int = _key(3, _positive_int, "bounded optimiser: coarse-to-fine levels")
+    search_levels: int = _key(
+        6, _positive_int, "bounded optimiser: coarse-to-fine levels (each halves the spacing)"
+    )
     safety_host_decel_mps2: float = _key(
         5.0, _positive, "end state must let the host stop braking this hard behind the front car"
     )

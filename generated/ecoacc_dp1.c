@@ -11,10 +11,17 @@
 #include "ecoacc_model.h"
 #include "ecoacc_value_table.h"
 
-/* Candidate next speeds v + DELTA_MIN + i DELTA_STEP, i < N_CANDIDATES (clipped to [0, v_max]). */
-#define N_CANDIDATES 321
+/*
+ * Search with a fixed cost: the coarse candidates v + DELTA_MIN + i DELTA_STEP, i < N_CANDIDATES
+ * (clipped to [0, v_max]), then N_FINE fine ones spanning one coarse step either side of the
+ * best (33 + 21 candidate speeds x at most 12 front-speed transitions, one table lookup each).
+ */
+#define N_CANDIDATES 33
 static const double DELTA_MIN_MPS = -12.0;
-static const double DELTA_STEP_MPS = 0.050000000000000711;
+static const double DELTA_STEP_MPS = 0.5;
+#define N_FINE 21
+static const double FINE_MIN_MPS = -0.5;
+static const double FINE_STEP_MPS = 0.050000000000000003;
 static const double DISCOUNT = 0.999;
 static const double GAP_WEIGHT_W_PER_M = 0.0;
 static const double INFEASIBLE_J = ECOACC_INFEASIBLE_J;
@@ -467,6 +474,13 @@ static double candidate_mps(double speed_mps, int32_t i)
     return fmin(fmax(c, 0.0), ECOACC_SPEED_MAX_MPS);
 }
 
+/* Fine grid around a coarse best speed: centre + FINE_MIN + i FINE_STEP, i < N_FINE (clipped). */
+static double fine_mps(double centre_mps, int32_t i)
+{
+    const double c = centre_mps + (FINE_MIN_MPS + (double)i * FINE_STEP_MPS);
+    return fmin(fmax(c, 0.0), ECOACC_SPEED_MAX_MPS);
+}
+
 /* Expected cost-to-go E[V(d+, v+, v_f+)] under the chain row of v_f (two rows blended). */
 static double expected_value_J(double gap_m, double speed_mps, double front_mps, double host_dx_m,
                                double next_mps)
@@ -511,11 +525,25 @@ void ecoacc_dp1_init(ecoacc_dp1_state_t *state)
     state->steps = 0u;
 }
 
+/* Q of the move v -> next; INFINITY and *feasible = 0 if the move itself is infeasible. */
+static double candidate_q_J(const ecoacc_measurement_t *m, double next_mps, int *feasible)
+{
+    const ecoacc_move_t move = ecoacc_step_cost(m->speed_mps, next_mps);
+    *feasible = move.feasible;
+    if (!move.feasible) {
+        return INFINITY;
+    }
+    return move.cost_J + GAP_WEIGHT_W_PER_M * m->gap_m * ECOACC_TIME_STEP_S
+           + DISCOUNT * expected_value_J(m->gap_m, m->speed_mps, m->front_speed_mps, move.host_dx_m,
+                                         next_mps);
+}
+
 void ecoacc_dp1_step(ecoacc_dp1_state_t *state, const ecoacc_input_t *input,
                      ecoacc_output_t *output)
 {
     ecoacc_measurement_t m;
     double best_q = INFINITY;
+    double chosen_mps;
     int32_t best = -1;
     int32_t slowest_feasible = -1;
     int32_t i;
@@ -526,18 +554,14 @@ void ecoacc_dp1_step(ecoacc_dp1_state_t *state, const ecoacc_input_t *input,
         return;
     }
     for (i = 0; i < N_CANDIDATES; ++i) {
-        const double next_mps = candidate_mps(m.speed_mps, i);
-        const ecoacc_move_t move = ecoacc_step_cost(m.speed_mps, next_mps);
-        double q;
-        if (!move.feasible) {
+        int feasible;
+        const double q = candidate_q_J(&m, candidate_mps(m.speed_mps, i), &feasible);
+        if (feasible == 0) {
             continue;
         }
         if (slowest_feasible < 0) {
             slowest_feasible = i;
         }
-        q = move.cost_J + GAP_WEIGHT_W_PER_M * m.gap_m * ECOACC_TIME_STEP_S
-            + DISCOUNT * expected_value_J(m.gap_m, m.speed_mps, m.front_speed_mps, move.host_dx_m,
-                                          next_mps);
         if (q < best_q) {
             best_q = q;
             best = i;
@@ -545,8 +569,22 @@ void ecoacc_dp1_step(ecoacc_dp1_state_t *state, const ecoacc_input_t *input,
     }
     if (best < 0 || !(best_q < INFEASIBLE_THRESHOLD_J)) {
         output->status |= ECOACC_STATUS_NO_FEASIBLE;
-        best = slowest_feasible >= 0 ? slowest_feasible : 0;
+        chosen_mps = candidate_mps(m.speed_mps, slowest_feasible >= 0 ? slowest_feasible : 0);
+    } else {
+        /* the first cheapest of the fine grid, which holds the coarse best itself */
+        const double centre_mps = candidate_mps(m.speed_mps, best);
+        double best_fine_q = INFINITY;
+        chosen_mps = centre_mps;
+        for (i = 0; i < N_FINE; ++i) {
+            int feasible;
+            const double next_mps = fine_mps(centre_mps, i);
+            const double q = candidate_q_J(&m, next_mps, &feasible);
+            if (q < best_fine_q) {
+                best_fine_q = q;
+                chosen_mps = next_mps;
+            }
+        }
     }
-    ecoacc_command_for_speed(m.speed_mps, candidate_mps(m.speed_mps, best), output);
+    ecoacc_command_for_speed(m.speed_mps, chosen_mps, output);
     ecoacc_limit_output(m.speed_mps, output);
 }

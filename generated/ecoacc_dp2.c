@@ -11,10 +11,17 @@
 #include "ecoacc_model.h"
 #include "ecoacc_value_table.h"
 
-/* Candidate next speeds v + DELTA_MIN + i DELTA_STEP, i < N_CANDIDATES (clipped to [0, v_max]). */
-#define N_CANDIDATES 161
+/*
+ * Search with a fixed cost: the coarse candidates v + DELTA_MIN + i DELTA_STEP, i < N_CANDIDATES
+ * (clipped to [0, v_max]), then N_FINE fine ones spanning one coarse step either side of the
+ * best (33 x 33 + 11 x 11 candidate speed pairs, one table lookup each).
+ */
+#define N_CANDIDATES 33
 static const double DELTA_MIN_MPS = -12.0;
-static const double DELTA_STEP_MPS = 0.099999999999999645;
+static const double DELTA_STEP_MPS = 0.5;
+#define N_FINE 11
+static const double FINE_MIN_MPS = -0.5;
+static const double FINE_STEP_MPS = 0.10000000000000001;
 static const double DISCOUNT = 0.999;
 static const double GAP_WEIGHT_W_PER_M = 0.0;
 static const double INFEASIBLE_J = ECOACC_INFEASIBLE_J;
@@ -37,6 +44,13 @@ static double candidate_mps(double speed_mps, int32_t i)
     return fmin(fmax(c, 0.0), ECOACC_SPEED_MAX_MPS);
 }
 
+/* Fine grid around a coarse best speed: centre + FINE_MIN + i FINE_STEP, i < N_FINE (clipped). */
+static double fine_mps(double centre_mps, int32_t i)
+{
+    const double c = centre_mps + (FINE_MIN_MPS + (double)i * FINE_STEP_MPS);
+    return fmin(fmax(c, 0.0), ECOACC_SPEED_MAX_MPS);
+}
+
 static const double DISCOUNT_SQUARED = 0.99800100000000003;
 
 void ecoacc_dp2_init(ecoacc_dp2_state_t *state)
@@ -45,31 +59,43 @@ void ecoacc_dp2_init(ecoacc_dp2_state_t *state)
     state->has_previous = 0u;
 }
 
-/* Best two-step cost starting with the move v -> first (INFINITY if none is feasible). */
-static double best_second_move_J(const ecoacc_measurement_t *m, double first_mps,
-                                 const ecoacc_move_t *move1, double gap1_m, double front1_mps,
-                                 double front2_mps)
+/* Two-step Q of the moves v -> first -> second (INFINITY if the second move is infeasible). */
+static double pair_q_J(const ecoacc_measurement_t *m, double first_mps, const ecoacc_move_t *move1,
+                       double gap1_m, const double front_mps[3], double second_mps)
 {
+    const ecoacc_move_t move2 = ecoacc_step_cost(first_mps, second_mps);
+    double gap2_m;
+    if (!move2.feasible) {
+        return INFINITY;
+    }
+    if (ecoacc_gap_infeasible(gap1_m, first_mps) != 0) {
+        return INFEASIBLE_J;
+    }
+    gap2_m = gap1_m + 0.5 * (front_mps[1] + front_mps[2]) * ECOACC_TIME_STEP_S - move2.host_dx_m;
+    return move1->cost_J + GAP_WEIGHT_W_PER_M * m->gap_m * ECOACC_TIME_STEP_S
+           + DISCOUNT * (move2.cost_J + GAP_WEIGHT_W_PER_M * gap1_m * ECOACC_TIME_STEP_S)
+           + DISCOUNT_SQUARED * value_J(gap2_m, second_mps, front_mps[2]);
+}
+
+/*
+ * The first cheapest second move after v -> first: the coarse candidates from first, or
+ * (fine != 0) the fine grid around centre_mps. INFINITY if none is feasible.
+ */
+static double best_second_J(const ecoacc_measurement_t *m, double first_mps,
+                            const ecoacc_move_t *move1, const double front_mps[3], int fine,
+                            double centre_mps, double *best_second_mps)
+{
+    const double gap1_m = m->gap_m + 0.5 * (front_mps[0] + front_mps[1]) * ECOACC_TIME_STEP_S
+                          - move1->host_dx_m;
+    const int32_t n = fine != 0 ? N_FINE : N_CANDIDATES;
     double best = INFINITY;
     int32_t j;
-    const int first_bad = ecoacc_gap_infeasible(gap1_m, first_mps);
-    for (j = 0; j < N_CANDIDATES; ++j) {
-        const double second_mps = candidate_mps(first_mps, j);
-        const ecoacc_move_t move2 = ecoacc_step_cost(first_mps, second_mps);
-        double q;
-        if (!move2.feasible) {
-            continue;
-        }
-        if (first_bad != 0) {
-            q = INFEASIBLE_J;
-        } else {
-            const double gap2_m = gap1_m + 0.5 * (front1_mps + front2_mps) * ECOACC_TIME_STEP_S - move2.host_dx_m;
-            q = move1->cost_J + GAP_WEIGHT_W_PER_M * m->gap_m * ECOACC_TIME_STEP_S
-                + DISCOUNT * (move2.cost_J + GAP_WEIGHT_W_PER_M * gap1_m * ECOACC_TIME_STEP_S)
-                + DISCOUNT_SQUARED * value_J(gap2_m, second_mps, front2_mps);
-        }
+    for (j = 0; j < n; ++j) {
+        const double second_mps = fine != 0 ? fine_mps(centre_mps, j) : candidate_mps(first_mps, j);
+        const double q = pair_q_J(m, first_mps, move1, gap1_m, front_mps, second_mps);
         if (q < best) {
             best = q;
+            *best_second_mps = second_mps;
         }
     }
     return best;
@@ -81,9 +107,10 @@ void ecoacc_dp2_step(ecoacc_dp2_state_t *state, const ecoacc_input_t *input,
     ecoacc_measurement_t m;
     double previous;
     double trend;
-    double front1_mps;
-    double front2_mps;
+    double front_mps[3];
     double best_q = INFINITY;
+    double best_second_mps = 0.0;
+    double chosen_mps;
     int32_t best = -1;
     int32_t slowest_feasible = -1;
     int32_t i;
@@ -97,12 +124,13 @@ void ecoacc_dp2_step(ecoacc_dp2_state_t *state, const ecoacc_input_t *input,
     state->previous_front_mps = m.front_speed_mps;
     state->has_previous = 1u;
     trend = m.front_speed_mps - previous;
-    front1_mps = fmin(fmax(m.front_speed_mps + trend, 0.0), ECOACC_SPEED_MAX_MPS);
-    front2_mps = fmin(fmax(m.front_speed_mps + 2.0 * trend, 0.0), ECOACC_SPEED_MAX_MPS);
+    front_mps[0] = m.front_speed_mps;
+    front_mps[1] = fmin(fmax(m.front_speed_mps + trend, 0.0), ECOACC_SPEED_MAX_MPS);
+    front_mps[2] = fmin(fmax(m.front_speed_mps + 2.0 * trend, 0.0), ECOACC_SPEED_MAX_MPS);
     for (i = 0; i < N_CANDIDATES; ++i) {
         const double first_mps = candidate_mps(m.speed_mps, i);
         const ecoacc_move_t move1 = ecoacc_step_cost(m.speed_mps, first_mps);
-        double gap1_m;
+        double second_mps = first_mps;
         double q;
         if (!move1.feasible) {
             continue;
@@ -110,18 +138,36 @@ void ecoacc_dp2_step(ecoacc_dp2_state_t *state, const ecoacc_input_t *input,
         if (slowest_feasible < 0) {
             slowest_feasible = i;
         }
-        gap1_m = m.gap_m + 0.5 * (m.front_speed_mps + front1_mps) * ECOACC_TIME_STEP_S
-                 - move1.host_dx_m;
-        q = best_second_move_J(&m, first_mps, &move1, gap1_m, front1_mps, front2_mps);
+        q = best_second_J(&m, first_mps, &move1, front_mps, 0, 0.0, &second_mps);
         if (q < best_q) {
             best_q = q;
             best = i;
+            best_second_mps = second_mps;
         }
     }
     if (best < 0 || !(best_q < INFEASIBLE_THRESHOLD_J)) {
         output->status |= ECOACC_STATUS_NO_FEASIBLE;
-        best = slowest_feasible >= 0 ? slowest_feasible : 0;
+        chosen_mps = candidate_mps(m.speed_mps, slowest_feasible >= 0 ? slowest_feasible : 0);
+    } else {
+        /* the fine grid around the best pair, which holds the pair itself */
+        const double centre_mps = candidate_mps(m.speed_mps, best);
+        double best_fine_q = INFINITY;
+        chosen_mps = centre_mps;
+        for (i = 0; i < N_FINE; ++i) {
+            const double first_mps = fine_mps(centre_mps, i);
+            const ecoacc_move_t move1 = ecoacc_step_cost(m.speed_mps, first_mps);
+            double second_mps = best_second_mps;
+            double q;
+            if (!move1.feasible) {
+                continue;
+            }
+            q = best_second_J(&m, first_mps, &move1, front_mps, 1, best_second_mps, &second_mps);
+            if (q < best_fine_q) {
+                best_fine_q = q;
+                chosen_mps = first_mps;
+            }
+        }
     }
-    ecoacc_command_for_speed(m.speed_mps, candidate_mps(m.speed_mps, best), output);
+    ecoacc_command_for_speed(m.speed_mps, chosen_mps, output);
     ecoacc_limit_output(m.speed_mps, output);
 }

@@ -4,7 +4,7 @@
  *
  * Reentrant: all state lives in the caller's ecoacc_dp2_state_t; no heap, no
  * mutable globals, loops bounded by compile-time constants.
- * Worst-case work per step: 161 x 161 candidate speed pairs, one table lookup each.
+ * Worst-case work per step: 33 x 33 + 11 x 11 candidate speed pairs, one table lookup each.
  */
 #ifndef ECOACC_DP2_H
 #define ECOACC_DP2_H

@@ -2188,7 +2188,7 @@ static int32_t locate(double x, double min, double step, int32_t n, double *weig
     if (pos > ((double)n - 1.0)) {
         pos = ((double)n - 1.0);
     }
-    k = (int32_t)floor(pos);
+    k = (int32_t)pos; /* pos is in [0, n - 1] here: truncation is floor, without libm */
     if (k > n - 2) {
         k = n - 2;
     }

@@ -1,10 +1,16 @@
 """DP-Forward I and II (paper sections V-A-2, V-A-3): look-ahead on the value table.
 
 Both see only what a car measures (gap, own speed, front speed now; DP-II also
-the front speed one step before) and choose the next host speed from a fine
-set of candidates, each charged with the controller model; the table gives the
+the front speed one step before) and choose the next host speed from a set of
+candidates, each charged with the controller model; the table gives the
 cost-to-go at the continuous next state (trilinear interpolation). The chosen
 speed becomes a net force (the simulator and the target split it optimally).
+
+The search has a fixed cost: every reachable speed change on a coarse grid
+(``forward*_speed_step_mps``), then a fine grid (``forward*_refine_step_mps``)
+spanning one coarse step either side of the best (for DP-II: of the best pair).
+The fine grid contains the coarse best, so the refinement never does worse; a
+full fine grid costs 6-20 times as much for the same closed-loop efficiency.
 
 - DP-I: ``min C(v, v+) + gamma E[V(d+, v+, v_f+)]``, the expectation under the
   table's own front-speed chain.
@@ -34,7 +40,12 @@ class _TableLookAhead:
     """What both DP-Forward policies share: the table, the model and the candidate speeds."""
 
     def __init__(
-        self, table: ValueTable, models: Models, config: Config, speed_step_mps: float
+        self,
+        table: ValueTable,
+        models: Models,
+        config: Config,
+        speed_step_mps: float,
+        refine_step_mps: float,
     ) -> None:
         self.table, self.models, self.config = table, models, config
         self.dt = config.simulation.time_step_s
@@ -44,6 +55,8 @@ class _TableLookAhead:
         down = (veh.brake_force_max_N + f_bar) / veh.mass_kg * self.dt
         up = f_bar / veh.mass_kg * self.dt
         self.deltas = np.arange(-np.ceil(down), np.ceil(up) + 1e-9, speed_step_mps)
+        self.fine_step_mps = refine_step_mps
+        self.fine_offsets = refine_offsets(speed_step_mps, refine_step_mps)
         self.last_step_infeasible = False  # no candidate kept the state feasible (last act)
 
     def lookup(self, gap_m: np.ndarray, speed_mps: np.ndarray, front_mps: np.ndarray) -> np.ndarray:
@@ -52,6 +65,15 @@ class _TableLookAhead:
 
     def candidates(self, speed_mps: np.ndarray) -> np.ndarray:
         return np.clip(np.asarray(speed_mps)[..., None] + self.deltas, 0.0, self.speed_max)
+
+    def refined(self, speed_mps: float) -> np.ndarray:
+        """The fine grid around a coarse best speed."""
+        return np.clip(speed_mps + self.fine_offsets, 0.0, self.speed_max)
+
+    @property
+    def candidates_per_step(self) -> int:
+        """Candidate speeds per control step (DP-II: of each of its two steps)."""
+        return self.deltas.size + self.fine_offsets.size
 
     def gap_cost_J(self, gap_m: np.ndarray) -> np.ndarray:
         return self.config.dp.gap_weight_W_per_m * np.asarray(gap_m) * self.dt
@@ -76,7 +98,10 @@ class DpForward1Policy(_TableLookAhead):
     name = "dp1"
 
     def __init__(self, table: ValueTable, models: Models, config: Config) -> None:
-        super().__init__(table, models, config, config.dp.forward_speed_step_mps)
+        dp = config.dp
+        super().__init__(
+            table, models, config, dp.forward_speed_step_mps, dp.forward_refine_step_mps
+        )
 
     def reset(self) -> None:
         """DP-I keeps no state."""
@@ -84,6 +109,19 @@ class DpForward1Policy(_TableLookAhead):
     def act(self, obs: Observation) -> Action:
         d, v, vf = self.measured(obs, self.speed_max)
         cand = self.candidates(v)
+        q, feasible = self.costs(d, v, vf, cand)
+        self.last_step_infeasible = not np.min(q) < INFEASIBLE_THRESHOLD_J
+        best = choose_candidate(q, feasible)
+        chosen = float(cand[best])
+        if not self.last_step_infeasible:
+            fine = self.refined(chosen)
+            chosen = float(fine[np.argmin(self.costs(d, v, vf, fine)[0])])
+        return command_for_speed(self.models, v, chosen, self.dt)
+
+    def costs(
+        self, d: float, v: float, vf: float, cand: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(Q of each candidate next speed, inf where the move is infeasible; feasible)."""
         move = step_cost(self.models, v, cand, self.dt, self.speed_max)
         chain = self.table.chain
         row = chain.row(vf)
@@ -96,10 +134,7 @@ class DpForward1Policy(_TableLookAhead):
             np.broadcast_to(front_next[None, :], d_next.shape),
         )
         q = move.cost_J + self.gap_cost_J(d) + self.table.discount * (val @ row[nxt])
-        q = np.where(move.feasible, q, np.inf)
-        self.last_step_infeasible = not np.min(q) < INFEASIBLE_THRESHOLD_J
-        best = choose_candidate(q, move.feasible)
-        return command_for_speed(self.models, v, float(cand[best]), self.dt)
+        return np.where(move.feasible, q, np.inf), move.feasible
 
 
 class DpForward2Policy(_TableLookAhead):
@@ -108,7 +143,10 @@ class DpForward2Policy(_TableLookAhead):
     name = "dp2"
 
     def __init__(self, table: ValueTable, models: Models, config: Config) -> None:
-        super().__init__(table, models, config, config.dp.forward2_speed_step_mps)
+        dp = config.dp
+        super().__init__(
+            table, models, config, dp.forward2_speed_step_mps, dp.forward2_refine_step_mps
+        )
         self.previous_front_mps: float | None = None
 
     def reset(self) -> None:
@@ -119,13 +157,42 @@ class DpForward2Policy(_TableLookAhead):
         previous = vf if self.previous_front_mps is None else self.previous_front_mps
         self.previous_front_mps = vf
         trend = vf - previous
-        vf1 = float(np.clip(vf + trend, 0.0, self.speed_max))
-        vf2 = float(np.clip(vf + 2.0 * trend, 0.0, self.speed_max))
-        gamma, dt = self.table.discount, self.dt
+        front = (
+            vf,
+            float(np.clip(vf + trend, 0.0, self.speed_max)),
+            float(np.clip(vf + 2.0 * trend, 0.0, self.speed_max)),
+        )
         first = self.candidates(v)  # (n1,)
+        second = self.candidates(first)  # (n1, n2)
+        q, feasible1 = self.pair_costs(d, v, front, first, second)
+        best_q = np.min(q, axis=1)
+        self.last_step_infeasible = not np.min(best_q) < INFEASIBLE_THRESHOLD_J
+        best_first = choose_candidate(best_q, feasible1)
+        chosen = float(first[best_first])
+        if not self.last_step_infeasible:
+            best_second = float(second[best_first, np.argmin(q[best_first])])
+            fine_first = self.refined(chosen)
+            fine_second = np.broadcast_to(
+                self.refined(best_second), (fine_first.size, self.fine_offsets.size)
+            )
+            fine_q = self.pair_costs(d, v, front, fine_first, fine_second)[0]
+            chosen = float(fine_first[np.argmin(np.min(fine_q, axis=1))])
+        return command_for_speed(self.models, v, chosen, self.dt)
+
+    def pair_costs(
+        self,
+        d: float,
+        v: float,
+        front: tuple[float, float, float],
+        first: np.ndarray,
+        second: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(Q of each pair first (n1,), second (n1, n2), inf where a move is infeasible;
+        whether each first move is feasible)."""
+        vf, vf1, vf2 = front
+        gamma, dt = self.table.discount, self.dt
         move1 = step_cost(self.models, v, first, dt, self.speed_max)
         d1 = d + 0.5 * (vf + vf1) * dt - move1.host_dx_m
-        second = self.candidates(first)  # (n1, n2)
         move2 = step_cost(self.models, first[:, None], second, dt, self.speed_max)
         d2 = d1[:, None] + 0.5 * (vf1 + vf2) * dt - move2.host_dx_m
         val = self.value(d2, second, np.full(d2.shape, vf2))
@@ -137,8 +204,11 @@ class DpForward2Policy(_TableLookAhead):
         )
         step1_bad = gap_infeasible(self.config.constraints, d1, first)
         q = np.where(step1_bad[:, None], INFEASIBLE_COST_J, q)
-        q = np.where(move1.feasible[:, None] & move2.feasible, q, np.inf)
-        best_q = np.min(q, axis=1)
-        self.last_step_infeasible = not np.min(best_q) < INFEASIBLE_THRESHOLD_J
-        best_first = choose_candidate(best_q, move1.feasible)
-        return command_for_speed(self.models, v, float(first[best_first]), dt)
+        return np.where(move1.feasible[:, None] & move2.feasible, q, np.inf), move1.feasible
+
+
+def refine_offsets(coarse_step_mps: float, fine_step_mps: float) -> np.ndarray:
+    """Speed offsets of the fine grid: one coarse step either side of 0, ``min + i * step``
+    (as the C computes them)."""
+    half = int(round(coarse_step_mps / fine_step_mps))
+    return -half * fine_step_mps + np.arange(2 * half + 1) * fine_step_mps

@@ -116,16 +116,22 @@ def solve_value_table(
     return table
 
 
+#: [dp] keys of the look-ahead controllers and the chain's training set: not the table's
+FORWARD_ONLY_KEYS = (
+    "train_cycles",
+    "training",
+    "forward_speed_step_mps",
+    "forward_refine_step_mps",
+    "forward2_speed_step_mps",
+    "forward2_refine_step_mps",
+)
+
+
 def inputs_hash(config: Config, models: Models, chain: FrontSpeedChain) -> str:
     """Hash of everything the table depends on (reuse key)."""
     keys = {
         "format": FORMAT_VERSION,
-        "dp": {
-            k: v
-            for k, v in asdict(config.dp).items()
-            if k
-            not in ("train_cycles", "training", "forward_speed_step_mps", "forward2_speed_step_mps")
-        },
+        "dp": {k: v for k, v in asdict(config.dp).items() if k not in FORWARD_ONLY_KEYS},
         "constraints": asdict(config.constraints),
         "vehicle": asdict(config.vehicle),
         "time_step_s": config.simulation.time_step_s,

@@ -237,11 +237,13 @@ def dp_policy_component(
         if kind == "dp1"
         else "DP-Forward II: two-step look-ahead, front speed extrapolated linearly"
     )
+    fine = policy.fine_offsets
     work = (
-        f"{n} candidate speeds x at most {int(chain.offsets.max() - chain.offsets.min()) + 2} "
-        "front-speed transitions, one table lookup each"
+        f"{n} + {fine.size} candidate speeds x at most "
+        f"{int(chain.offsets.max() - chain.offsets.min()) + 2} front-speed transitions, "
+        "one table lookup each"
         if kind == "dp1"
-        else f"{n} x {n} candidate speed pairs, one table lookup each"
+        else f"{n} x {n} + {fine.size} x {fine.size} candidate speed pairs, one table lookup each"
     )
     context = {
         "banner": banner(f"DP value table {table.content_hash[:12]}"),
@@ -266,6 +268,9 @@ def dp_policy_component(
         "n_candidates": n,
         "delta_min": c_double(first),
         "delta_step": c_double(step),
+        "n_fine": int(fine.size),
+        "fine_min": c_double(float(fine[0])),
+        "fine_step": c_double(policy.fine_step_mps),
         "discount": c_double(table.discount),
         "discount_squared": c_double(table.discount**2),
         "gap_weight": c_double(config.dp.gap_weight_W_per_m),
@@ -288,7 +293,7 @@ def dp_policy_component(
         f"{prefix}.h": render(env, "ecoacc_policy.h.j2", **context),
         f"{prefix}.c": render(env, "ecoacc_dp_forward.c.j2", **context),
     }
-    details = {"candidates": n, "table": table_name}
+    details = {"candidates": n, "fine_candidates": int(fine.size), "table": table_name}
     return Component(
         kind,
         "controller step function",
@@ -307,12 +312,13 @@ def network_component(
     header, source_name = f"{prefix}.h", f"{prefix}.c"
     constants = []
     for name, values in net.constants.items():
+        stored = _padded_constant(net, name, values)
         constants.append(
             (
                 name,
                 {
-                    "size": values.size,
-                    "body": c_array_body(values.ravel(), "float"),
+                    "size": stored.size,
+                    "body": c_array_body(stored.ravel(), "float"),
                     "doc": _constant_doc(net, name, values),
                 },
             )
@@ -361,12 +367,25 @@ def network_component(
     )
 
 
+def _padded_constant(net: CNetwork, name: str, values: np.ndarray) -> np.ndarray:
+    """A Gemm's weights and bias as the C stores them: columns padded with zeros to the
+    vector width (``stride``); every other constant as it is."""
+    for op in net.ops:
+        if op.kind == "gemm" and name in (op.params["w"], op.params["b"]):
+            pad = op.params["stride"] - op.size
+            widths = ((0, 0), (0, pad)) if values.ndim == 2 else ((0, pad),)
+            return np.pad(values, widths)
+    return values
+
+
 def _constant_doc(net: CNetwork, name: str, values: np.ndarray) -> str:
     for op in net.ops:
+        stride, pad = op.params.get("stride"), op.params.get("stride", 0) - op.size
+        padding = f", {pad} zero columns pad it to whole vectors" if pad > 0 else ""
         if op.params.get("w") == name:
-            return f"Gemm weights, input-major [{op.params['k']}][{op.size}]"
+            return f"Gemm weights, input-major [{op.params['k']}][{stride}]{padding}"
         if op.params.get("b") == name:
-            return f"Gemm bias [{op.size}]"
+            return f"Gemm bias [{stride}]{padding}"
         if op.params.get("table") == name:
             return f"Gather table [{values.size}] (action levels)"
         if op.params.get("c") == name:

@@ -185,6 +185,7 @@ class _GraphWalker:
             "b": self._add_constant(bias),
             "k": x.size,
             "blocks": column_blocks(n),
+            "stride": padded_columns(n),
         }
         self.macs += x.size * n
         out = self._buffer(node.output[0], n)
@@ -268,11 +269,19 @@ VECTOR_LANES = 8
 VECTORS_PER_BLOCK = 4
 
 
+def padded_columns(n: int) -> int:
+    """A Gemm's output columns as stored: whole vectors (zero weights pad the last one)."""
+    return -(-n // VECTOR_LANES) * VECTOR_LANES
+
+
 def column_blocks(n: int) -> list[dict[str, int]]:
-    """Column ranges of a Gemm: wide blocks, then single vectors, then the remainder."""
+    """Column ranges of a Gemm: wide blocks, then single vectors; each stores ``store`` columns.
+
+    A last partial vector is computed whole on zero-padded weights (one vector operation per
+    input instead of scalar code) and stores only its real columns: every output still sums
+    the same products in the same order."""
     wide = VECTOR_LANES * VECTORS_PER_BLOCK
     n_wide = n // wide * wide
-    n_vec = n_wide + (n - n_wide) // VECTOR_LANES * VECTOR_LANES
     blocks = []
     if n_wide:
         blocks.append(
@@ -282,14 +291,24 @@ def column_blocks(n: int) -> list[dict[str, int]]:
                 "width": wide,
                 "lanes": VECTOR_LANES,
                 "sub": VECTORS_PER_BLOCK,
+                "store": VECTOR_LANES,
             }
         )
-    if n_vec > n_wide:
+    for start in range(n_wide, n, VECTOR_LANES):
+        store = min(VECTOR_LANES, n - start)
+        if blocks and blocks[-1]["sub"] == 1 and blocks[-1]["store"] == store == VECTOR_LANES:
+            blocks[-1]["stop"] = start + VECTOR_LANES
+            continue
         blocks.append(
-            {"start": n_wide, "stop": n_vec, "width": VECTOR_LANES, "lanes": VECTOR_LANES, "sub": 1}
+            {
+                "start": start,
+                "stop": start + store,
+                "width": VECTOR_LANES,
+                "lanes": VECTOR_LANES,
+                "sub": 1,
+                "store": store,
+            }
         )
-    if n > n_vec:
-        blocks.append({"start": n_vec, "stop": n, "width": n - n_vec, "lanes": n - n_vec, "sub": 1})
     return blocks
 
 
