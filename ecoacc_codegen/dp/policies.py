@@ -210,5 +210,5 @@ class DpForward2Policy(_TableLookAhead):
 def refine_offsets(coarse_step_mps: float, fine_step_mps: float) -> np.ndarray:
     """Speed offsets of the fine grid: one coarse step either side of 0, ``min + i * step``
     (as the C computes them)."""
-    half = int(round(coarse_step_mps / fine_step_mps))
+    half = round(coarse_step_mps / fine_step_mps)
     return -half * fine_step_mps + np.arange(2 * half + 1) * fine_step_mps
