@@ -220,10 +220,10 @@ class AdpConfig:
     seed: int = _key(0, None, "seed of the split, the initial weights and the batches")
     horizon_steps: int = _key(2, _positive_int, "ADP-Forward look-ahead N (paper: 2)")
     search_points: int = _key(
-        5, _search_points, "bounded optimiser: candidate speeds per step and level"
+        9, _search_points, "bounded optimiser: candidate speeds per step and level"
     )
     search_levels: int = _key(
-        6, _positive_int, "bounded optimiser: coarse-to-fine levels (each halves the spacing)"
+        4, _positive_int, "bounded optimiser: coarse-to-fine levels (each spans 2 cells)"
     )
     safety_host_decel_mps2: float = _key(
         5.0, _positive, "end state must let the host stop braking this hard behind the front car"

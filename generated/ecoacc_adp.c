@@ -15,12 +15,12 @@
 #include "ecoacc_net_adp_value.h"
 
 #define N_STEPS 2
-#define N_POINTS 5
-#define N_LEVELS 6
-#define N_SEQUENCES 25  /* N_POINTS^N_STEPS */
+#define N_POINTS 9
+#define N_LEVELS 4
+#define N_SEQUENCES 81  /* N_POINTS^N_STEPS */
 
 /* Level 0: speed changes per step spanning every reachable change, m/s. */
-static const double LEVEL0_OFFSETS_MPS[N_POINTS] = { -11.346649386503067, -7.5483246932515335, -3.75, 0.048324693251533546, 3.8466493865030675 };
+static const double LEVEL0_OFFSETS_MPS[N_POINTS] = { -11.346649386503067, -9.4474870398773003, -7.5483246932515335, -5.6491623466257668, -3.75, -1.8508376533742332, 0.048324693251533546, 1.9474870398773003, 3.8466493865030675 };
 /* gamma^k, k = 0 .. N_STEPS */
 static const double DISCOUNT_POW[N_STEPS + 1] = { 1.0, 0.999, 0.99800100000000003 };
 static const double GAP_WEIGHT_J_PER_M = 0.0;
