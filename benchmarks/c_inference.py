@@ -112,6 +112,14 @@ def reference_c(net: CNetwork, prefix: str) -> str:
             sym, c = ("*" if op.kind == "mul_const" else "+"), f"R{op.params['c']}"
             loop = f"for (i = 0; i < {op.size}; ++i)"
             lines.append(f"    {loop} {op.out}[i] = {src}[i] {sym} {c}[i];")
+        elif op.kind == "argmax":  # the first largest, as the generated code
+            lines += [
+                f"    {op.out}[0] = 0;",
+                f"    for (i = 1; i < {op.params['n']}; ++i)",
+                f"        if ({src}[i] > {src}[{op.out}[0]]) {op.out}[0] = i;",
+            ]
+        elif op.kind == "gather":
+            lines.append(f"    {op.out}[0] = R{op.params['table']}[{src}[0]];")
         else:
             raise SystemExit(f"reference loop: op {op.kind} not in the benchmark's reference")
     lines.append(f"    for (i = 0; i < {net.n_outputs}; ++i) out[i] = {net.output_name}[i];")
