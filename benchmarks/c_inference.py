@@ -28,10 +28,10 @@ sys.path.insert(0, str(ROOT))
 
 from ecoacc_codegen.config import Config  # noqa: E402
 from ecoacc_codegen.export.cformat import c_float  # noqa: E402
-from ecoacc_codegen.export.components import network_component  # noqa: E402
+from ecoacc_codegen.export.components import network_component, sigmoid_constants  # noqa: E402
 from ecoacc_codegen.export.golden import find_onnx  # noqa: E402
 from ecoacc_codegen.export.onnx_c import CNetwork, load_network  # noqa: E402
-from ecoacc_codegen.export.render import environment  # noqa: E402
+from ecoacc_codegen.export.render import environment, render  # noqa: E402
 
 CALLS = 200
 CFLAGS = ["-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Werror", "-ffp-contract=off"]
@@ -68,7 +68,10 @@ def synthetic_actor(path: Path) -> Path:
 
 def reference_c(net: CNetwork, prefix: str) -> str:
     """The plain loop: weights [N][K] as ONNX stores them, one sequential sum per output."""
-    lines = ["#include <math.h>", "#include <stdint.h>", ""]
+    lines = ["#include <math.h>", "#include <stdint.h>", "#include <string.h>", ""]
+    constants = sigmoid_constants(net)
+    if constants is not None:
+        lines.append(render(environment(), "ecoacc_sigmoid.inc.j2", sigmoid=constants))
     weights = {op.params["w"] for op in net.ops if op.kind == "gemm"}
     for name, values in net.constants.items():
         # ONNX's [N][K] layout for the reference: contiguous along its inner loop
@@ -101,9 +104,8 @@ def reference_c(net: CNetwork, prefix: str) -> str:
         elif op.kind == "tanh":
             tanh = f"(float)tanh((double){src}[i])"
             lines.append(f"    for (i = 0; i < {op.size}; ++i) {op.out}[i] = {tanh};")
-        elif op.kind == "sigmoid":
-            sigmoid = f"(float)(1.0 / (1.0 + exp(-(double){src}[i])))"
-            lines.append(f"    for (i = 0; i < {op.size}; ++i) {op.out}[i] = {sigmoid};")
+        elif op.kind == "sigmoid":  # the generated sigmoid function, included above
+            lines.append(f"    for (i = 0; i < {op.size}; ++i) {op.out}[i] = sigmoid({src}[i]);")
         elif op.kind in ("mul", "add"):
             sym, other = ("*" if op.kind == "mul" else "+"), op.inputs[1]
             loop = f"for (i = 0; i < {op.size}; ++i)"

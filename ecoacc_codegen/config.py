@@ -190,8 +190,7 @@ class OracleConfig:
 
 
 def _search_points(value: int) -> str | None:
-    # each level spans two cells of the one before: 3 points would not refine at all
-    return None if value >= 4 else "must be a whole number >= 4 (each level must refine)"
+    return None if value >= 2 else "must be a whole number >= 2 (level 0 spans a range)"
 
 
 def _activation(value: str) -> str | None:
@@ -220,10 +219,10 @@ class AdpConfig:
     seed: int = _key(0, None, "seed of the split, the initial weights and the batches")
     horizon_steps: int = _key(2, _positive_int, "ADP-Forward look-ahead N (paper: 2)")
     search_points: int = _key(
-        9, _search_points, "bounded optimiser: candidate speeds per step and level"
+        5, _search_points, "bounded optimiser: level-0 speed changes per step, all reachable"
     )
     search_levels: int = _key(
-        4, _positive_int, "bounded optimiser: coarse-to-fine levels (each spans 2 cells)"
+        8, _positive_int, "bounded optimiser: levels; each next halves the cell (3 per step)"
     )
     safety_host_decel_mps2: float = _key(
         5.0, _positive, "end state must let the host stop braking this hard behind the front car"

@@ -2,9 +2,12 @@
 /*
  * ecoacc_adp.c - ADP-Forward: N-step look-ahead with the value network as cost-to-go
  * Mirrors ecoacc_codegen/adp/controller.py (AdpForwardPolicy): the next N_STEPS host
- * speeds by a coarse-to-fine grid search, N_POINTS candidates per step on each of
- * N_LEVELS levels, i.e. exactly N_LEVELS * N_POINTS^N_STEPS sequences (one network
- * evaluation each) per control step. Receding horizon: the first speed is applied.
+ * speeds by a coarse-to-fine grid search. Level 0 tries N_POINTS speed changes per step
+ * spanning every reachable change (N_POINTS^N_STEPS sequences); each of the next
+ * N_LEVELS - 1 levels halves the cell and tries the best speed and half a cell either
+ * side, per step (3^N_STEPS sequences): exactly N_SEQUENCES + (N_LEVELS - 1) *
+ * N_REFINE_SEQUENCES network evaluations per control step. Receding horizon: the first
+ * speed is applied.
  */
 #include "ecoacc_adp.h"
 
@@ -15,12 +18,14 @@
 #include "ecoacc_net_adp_value.h"
 
 #define N_STEPS 2
-#define N_POINTS 9
-#define N_LEVELS 4
-#define N_SEQUENCES 81  /* N_POINTS^N_STEPS */
+#define N_POINTS 5
+#define N_LEVELS 8
+#define N_SEQUENCES 25  /* N_POINTS^N_STEPS */
+#define N_REFINE_POINTS 3
+#define N_REFINE_SEQUENCES 9  /* 3^N_STEPS */
 
 /* Level 0: speed changes per step spanning every reachable change, m/s. */
-static const double LEVEL0_OFFSETS_MPS[N_POINTS] = { -11.346649386503067, -9.4474870398773003, -7.5483246932515335, -5.6491623466257668, -3.75, -1.8508376533742332, 0.048324693251533546, 1.9474870398773003, 3.8466493865030675 };
+static const double LEVEL0_OFFSETS_MPS[N_POINTS] = { -11.346649386503067, -7.5483246932515335, -3.75, 0.048324693251533546, 3.8466493865030675 };
 /* gamma^k, k = 0 .. N_STEPS */
 static const double DISCOUNT_POW[N_STEPS + 1] = { 1.0, 0.999, 0.99800100000000003 };
 static const double GAP_WEIGHT_J_PER_M = 0.0;
@@ -33,7 +38,7 @@ static double clip_speed(double v)
     return fmin(fmax(v, 0.0), ECOACC_SPEED_MAX_MPS);
 }
 
-/* Closed-form check of the end state: the host can still stop behind a braking front car. */
+/* Closed-form check of a planned state: the host can still stop behind a braking front car. */
 static int can_stop_behind(double gap_m, double speed_mps, double front_mps)
 {
     const double stopping = gap_m + front_mps * front_mps / (2.0 * SAFETY_FRONT_DECEL_MPS2)
@@ -56,7 +61,8 @@ static double sequence_cost(double gap0_m, double speed_mps, const double front_
     for (k = 0; k < N_STEPS; ++k) {
         const ecoacc_move_t move = ecoacc_step_cost(previous, seq[k]);
         gap = gap + 0.5 * (front_mps[k] + front_mps[k + 1]) * ECOACC_TIME_STEP_S - move.host_dx_m;
-        if (move.feasible == 0 || ecoacc_gap_infeasible(gap, seq[k]) != 0) {
+        if (move.feasible == 0 || ecoacc_gap_infeasible(gap, seq[k]) != 0
+            || can_stop_behind(gap, seq[k], front_mps[k + 1]) == 0) {
             feasible = 0;
         }
         total = total + (DISCOUNT_POW[k] * move.cost_J
@@ -70,22 +76,23 @@ static double sequence_cost(double gap0_m, double speed_mps, const double front_
         *status |= ECOACC_STATUS_MODEL_ERROR;
         return ECOACC_INFEASIBLE_J;
     }
-    if (!((double)out[1] > 0.0) || can_stop_behind(gap, previous, front_mps[N_STEPS]) == 0) {
+    if (!((double)out[1] > 0.0)) {
         feasible = 0;
     }
     return feasible != 0 ? total + DISCOUNT_POW[N_STEPS] * (double)out[0] : ECOACC_INFEASIBLE_J;
 }
 
 /* Candidate speeds of sequence number n (last step varies fastest, as itertools.product). */
-static void sequence_at(int32_t n, double speed_mps, double grids[N_STEPS][N_POINTS], int level0,
-                        double seq[N_STEPS])
+static void sequence_at(int32_t n, double speed_mps, double grids[N_STEPS][N_REFINE_POINTS],
+                        int level0, double seq[N_STEPS])
 {
+    const int32_t base = level0 != 0 ? N_POINTS : N_REFINE_POINTS;
     int32_t rest = n;
     int32_t digits[N_STEPS];
     int32_t k;
     for (k = N_STEPS - 1; k >= 0; --k) {
-        digits[k] = rest % N_POINTS;
-        rest /= N_POINTS;
+        digits[k] = rest % base;
+        rest /= base;
     }
     if (level0 != 0) {
         double sum = 0.0;
@@ -102,9 +109,10 @@ static void sequence_at(int32_t n, double speed_mps, double grids[N_STEPS][N_POI
 
 /* The best sequence of a level; falls back to the slowest first speed if none is feasible. */
 static double best_sequence(double gap_m, double speed_mps, const double front_mps[N_STEPS + 1],
-                            double grids[N_STEPS][N_POINTS], int level0, double best[N_STEPS],
-                            uint32_t *status)
+                            double grids[N_STEPS][N_REFINE_POINTS], int level0,
+                            double best[N_STEPS], uint32_t *status)
 {
+    const int32_t count = level0 != 0 ? N_SEQUENCES : N_REFINE_SEQUENCES;
     double best_cost = INFINITY;
     double slowest = INFINITY;
     double seq[N_STEPS];
@@ -115,7 +123,7 @@ static double best_sequence(double gap_m, double speed_mps, const double front_m
         slowest_seq[k] = speed_mps; /* overwritten by the first sequence */
         best[k] = speed_mps;
     }
-    for (n = 0; n < N_SEQUENCES; ++n) {
+    for (n = 0; n < count; ++n) {
         double cost;
         sequence_at(n, speed_mps, grids, level0, seq);
         cost = sequence_cost(gap_m, speed_mps, front_mps, seq, status);
@@ -151,14 +159,13 @@ void ecoacc_adp_step(ecoacc_adp_state_t *state, const ecoacc_input_t *input,
 {
     ecoacc_measurement_t m;
     double front_mps[N_STEPS + 1];
-    double grids[N_STEPS][N_POINTS];
-    double half_width[N_STEPS];
+    double grids[N_STEPS][N_REFINE_POINTS];
     double best[N_STEPS];
     double previous;
     double cost;
+    double cell_mps;
     int32_t level;
     int32_t k;
-    int32_t i;
     output->status = ECOACC_STATUS_OK;
     if (!ecoacc_sanitise_input(input, &m, &output->status)) {
         state->has_previous = 0u;
@@ -172,18 +179,19 @@ void ecoacc_adp_step(ecoacc_adp_state_t *state, const ecoacc_input_t *input,
         front_mps[k] = clip_speed(m.front_speed_mps + (m.front_speed_mps - previous) * (double)k);
     }
     for (k = 0; k < N_STEPS; ++k) {
-        half_width[k] = LEVEL0_OFFSETS_MPS[1] - LEVEL0_OFFSETS_MPS[0];
+        grids[k][0] = 0.0; /* level 0 reads LEVEL0_OFFSETS_MPS instead */
+        grids[k][1] = 0.0;
+        grids[k][2] = 0.0;
     }
+    cell_mps = LEVEL0_OFFSETS_MPS[1] - LEVEL0_OFFSETS_MPS[0];
     cost = best_sequence(m.gap_m, m.speed_mps, front_mps, grids, 1, best, &output->status);
     for (level = 1; level < N_LEVELS; ++level) {
+        /* halve the cell; the best and half a cell either side, per step */
+        cell_mps = cell_mps / 2.0;
         for (k = 0; k < N_STEPS; ++k) {
-            /* numpy.linspace(-h, h, N_POINTS) around the best speed, clipped */
-            const double step = (half_width[k] - -half_width[k]) / ((double)N_POINTS - 1.0);
-            for (i = 0; i < N_POINTS - 1; ++i) {
-                grids[k][i] = clip_speed(best[k] + ((double)i * step + -half_width[k]));
-            }
-            grids[k][N_POINTS - 1] = clip_speed(best[k] + half_width[k]);
-            half_width[k] = half_width[k] * 2.0 / ((double)N_POINTS - 1.0);
+            grids[k][0] = clip_speed(best[k] + -cell_mps);
+            grids[k][1] = clip_speed(best[k] + 0.0);
+            grids[k][2] = clip_speed(best[k] + cell_mps);
         }
         cost = best_sequence(m.gap_m, m.speed_mps, front_mps, grids, 0, best, &output->status);
     }

@@ -3,6 +3,7 @@
 #include "ecoacc_net_adp_value.h"
 
 #include <math.h>
+#include <string.h>
 
 /* Gemm weights, input-major [3][72], 2 zero columns pad it to whole vectors */
 static const float K0[216] = {
@@ -1884,6 +1885,34 @@ static const float K7[8] = {
     0.0f, 0.0f,
 };
 
+/*
+ * 1 / (1 + e^-x) in float: e^y (y = -x clamped to [-87.0f, 87.0f]: beyond, the
+ * float sigmoid is 1 or below 1.7e-38 either way) by range reduction y = k ln2 + r,
+ * |r| <= ln2 / 2 (k ln2_hi exact), Cephes' degree-5 minimax polynomial for expf and an
+ * exact power of two. Only + - * / and integer conversions: the same bits on every
+ * IEEE-754 target, no libm (mirrored by ecoacc_codegen.activations.sigmoid_c).
+ * NaN stays NaN.
+ */
+static inline float sigmoid(float x)
+{
+    const float y = -x;
+    const float t = y > -87.0f ? (y < 87.0f ? y : 87.0f) : -87.0f;
+    const int32_t k = (int32_t)(t * 1.44269502f + 128.5f) - 128; /* the sum is > 0: floors */
+    const float kf = (float)k;
+    const float r = (t - kf * 0.693359375f) - kf * -0.000212194442f;
+    const uint32_t bits = (uint32_t)(k + 127) << 23; /* 2^k, |k| <= 126: a normal float */
+    float two_k;
+    float p = 0.000198756912f;
+    p = p * r + 0.00139819994f;
+    p = p * r + 0.00833345205f;
+    p = p * r + 0.0416657962f;
+    p = p * r + 0.166666657f;
+    p = p * r + 0.5f;
+    p = (p * (r * r) + r) + 1.0f;
+    (void)memcpy(&two_k, &bits, sizeof two_k);
+    return isnan(y) ? y : 1.0f / (1.0f + p * two_k);
+}
+
 static int32_t all_finite(const float *x, int32_t n)
 {
     int32_t i;
@@ -1959,7 +1988,7 @@ int32_t ecoacc_net_adp_value_infer(const float in[ECOACC_NET_ADP_VALUE_N_INPUTS]
         }
     }
     for (i = 0; i < 70; ++i) {
-        t1[i] = (float)(1.0 / (1.0 + exp(-(double)t1[i])));
+        t1[i] = sigmoid(t1[i]);
     }
     /* Gemm 70 -> 70: input-major over blocks of output columns held
        in registers; each output sums its products in input order from the bias */
@@ -2016,7 +2045,7 @@ int32_t ecoacc_net_adp_value_infer(const float in[ECOACC_NET_ADP_VALUE_N_INPUTS]
         }
     }
     for (i = 0; i < 70; ++i) {
-        t3[i] = (float)(1.0 / (1.0 + exp(-(double)t3[i])));
+        t3[i] = sigmoid(t3[i]);
     }
     /* Gemm 70 -> 70: input-major over blocks of output columns held
        in registers; each output sums its products in input order from the bias */
@@ -2073,7 +2102,7 @@ int32_t ecoacc_net_adp_value_infer(const float in[ECOACC_NET_ADP_VALUE_N_INPUTS]
         }
     }
     for (i = 0; i < 70; ++i) {
-        t5[i] = (float)(1.0 / (1.0 + exp(-(double)t5[i])));
+        t5[i] = sigmoid(t5[i]);
     }
     /* Gemm 70 -> 2: input-major over blocks of output columns held
        in registers; each output sums its products in input order from the bias */

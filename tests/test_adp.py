@@ -116,7 +116,8 @@ def test_bad_onnx_files_are_refused(tmp_path, artefact):
 
 def test_bounded_search_has_a_fixed_cost_and_beats_its_coarse_level(artefact, models, config):
     policy = AdpForwardPolicy(OnnxValueFunction(artefact[0]), models, config)
-    assert policy.sequences_per_step == config.adp.search_levels * config.adp.search_points**2
+    adp = config.adp
+    assert policy.sequences_per_step == adp.search_points**2 + (adp.search_levels - 1) * 3**2
     calls = []
     original = policy.sequence_cost
 

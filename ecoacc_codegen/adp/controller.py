@@ -4,13 +4,19 @@ The host chooses its next N speeds (continuous); each step is charged with the
 controller model, the front speed is extrapolated linearly from its last two
 samples, the network gives the cost-to-go after N steps, and the first speed
 is applied (receding horizon). The optimiser has a bounded, known cost: a
-coarse-to-fine grid search with ``search_points`` candidates per step on each
-of ``search_levels`` levels, i.e. exactly ``levels * points**N`` sequences
-(network evaluations) per control step. Level 0 spans every reachable change
-of speed; each next level spans two cells of the previous one around its best.
-An end state must pass the network's
-feasibility test and a closed-form one (the host can still stop behind a
-braking front car), so a poorly trained network cannot steer into a collision.
+coarse-to-fine grid search. Level 0 tries ``search_points`` speed changes per
+step spanning every reachable change (``points**N`` sequences); each of the next
+``search_levels - 1`` levels halves the cell and tries the best speed and half a
+cell either side of it, per step (``3**N`` sequences): exactly
+``points**N + (levels - 1) * 3**N`` network evaluations per control step. (The
+optimum lies within one cell of a grid's best where the cost is unimodal there,
+so three points per step at half a cell keep it bracketed: 9 sequences per
+halving, where a 5 x 5 grid over the two cells around the best takes 25.)
+The end state must pass the network's feasibility test, and every state of the
+sequence a closed-form one (the host can still stop behind a braking front
+car), so a poorly trained network cannot steer into a collision: checking the
+end state only let a precise search plan "speed up now, brake in the last
+step" at every step and tailgate.
 """
 
 from __future__ import annotations
@@ -49,7 +55,7 @@ class AdpForwardPolicy:
     @property
     def sequences_per_step(self) -> int:
         """Network evaluations per control step (the optimiser's fixed cost)."""
-        return self.levels * self.points**self.steps
+        return self.points**self.steps + (self.levels - 1) * 3**self.steps
 
     def reset(self) -> None:
         self.previous_front_mps = None
@@ -69,19 +75,13 @@ class AdpForwardPolicy:
         sequences = np.clip(
             speed_mps + np.cumsum(_product(offsets, self.steps), axis=1), 0.0, self.speed_max
         )
-        half_width = np.full(self.steps, offsets[1] - offsets[0])
+        cell = offsets[1] - offsets[0]
         best, cost = self._best(gap_m, speed_mps, front_mps, sequences)
         for _ in range(1, self.levels):
-            grids = [
-                np.clip(
-                    best[k] + np.linspace(-half_width[k], half_width[k], self.points),
-                    0.0,
-                    self.speed_max,
-                )
-                for k in range(self.steps)
-            ]
+            cell = cell / 2.0
+            around = np.array([-cell, 0.0, cell])
+            grids = [np.clip(best[k] + around, 0.0, self.speed_max) for k in range(self.steps)]
             sequences = np.array(list(itertools.product(*grids)))
-            half_width = half_width * 2.0 / (self.points - 1)
             best, cost = self._best(gap_m, speed_mps, front_mps, sequences)
         self.last_step_infeasible = not cost < INFEASIBLE_COST_J
         return best
@@ -99,21 +99,23 @@ class AdpForwardPolicy:
         for k in range(self.steps):
             move = step_cost(self.models, previous, sequences[:, k], dt, self.speed_max)
             gap = gap + 0.5 * (front_mps[k] + front_mps[k + 1]) * dt - move.host_dx_m
-            feasible &= move.feasible & ~gap_infeasible(
-                self.config.constraints, gap, sequences[:, k]
+            feasible &= (
+                move.feasible
+                & ~gap_infeasible(self.config.constraints, gap, sequences[:, k])
+                & self.can_stop_behind(gap, sequences[:, k], front_mps[k + 1])
             )
             total += gamma**k * move.cost_J + (
                 gamma ** (k + 1) * weight * gap if k < self.steps - 1 else 0.0
             )
             previous = sequences[:, k]
         value, logit = self.value_fn(gap, previous, np.full(len(sequences), front_mps[-1]))
-        feasible &= (logit > 0.0) & self.can_stop_behind(gap, previous, front_mps[-1])
+        feasible &= logit > 0.0
         return np.where(feasible, total + gamma**self.steps * value, INFEASIBLE_COST_J)
 
     def can_stop_behind(
         self, gap_m: np.ndarray, speed_mps: np.ndarray, front_mps: float
     ) -> np.ndarray:
-        """Closed-form safety check of the end state, independent of the learned one.
+        """Closed-form safety check of a planned state, independent of the learned one.
 
         If the front car brakes at ``safety_front_decel_mps2`` now, the host, reacting one
         control step later and then braking at ``safety_host_decel_mps2``, still stops

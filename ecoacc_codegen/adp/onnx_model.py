@@ -22,18 +22,15 @@ import torch
 from onnx import numpy_helper
 from torch import nn
 
+from ..activations import relu_c, sigmoid_c, tanh_c
 from ..errors import EcoAccError
 from ..onnx_io import export_checked_onnx
 from .network import PhysicalValueNet
 
 INPUT_NAME = "state"
 OUTPUT_NAME = "value_and_logit"
-#: float32 activations as the exported C computes them: in double, rounded once to float.
-ACTIVATIONS = {
-    "Sigmoid": lambda x: (1.0 / (1.0 + np.exp(-x.astype(np.float64)))).astype(np.float32),
-    "Tanh": lambda x: np.tanh(x.astype(np.float64)).astype(np.float32),
-    "Relu": lambda x: np.maximum(x, np.float32(0.0)),
-}
+#: float32 activations as the exported C computes them
+ACTIVATIONS = {"Sigmoid": sigmoid_c, "Tanh": tanh_c, "Relu": relu_c}
 
 
 def folded_sequential(net: PhysicalValueNet) -> nn.Sequential:

@@ -15,6 +15,7 @@ from typing import Any
 import jinja2
 import numpy as np
 
+from .. import activations
 from ..config import Config
 from ..dp.moves import INFEASIBLE_COST_J, INFEASIBLE_THRESHOLD_J
 from ..dp.policies import DpForward1Policy, DpForward2Policy
@@ -344,6 +345,7 @@ def network_component(
         "inputs_doc": net.metadata.get("inputs", f"{net.n_inputs} values"),
         "outputs_doc": net.metadata.get("outputs", f"{net.n_outputs} values"),
         "constants": constants,
+        "sigmoid": sigmoid_constants(net),
         "ops": ops,
         "buffers": [b for b in net.buffers.values() if b.name != net.input_name],
     }
@@ -365,6 +367,19 @@ def network_component(
         net.model_hash,
         details,
     )
+
+
+def sigmoid_constants(net: CNetwork) -> dict[str, Any] | None:
+    """The literals of the generated sigmoid (None if the network has none)."""
+    if not any(op.kind == "sigmoid" for op in net.ops):
+        return None
+    return {
+        "clamp": c_float(activations.SIGMOID_CLAMP),
+        "log2e": c_float(activations.LOG2E),
+        "ln2_hi": c_float(activations.LN2_HI),
+        "ln2_lo": c_float(activations.LN2_LO),
+        "poly": [c_float(c) for c in activations.EXP_POLY],
+    }
 
 
 def _padded_constant(net: CNetwork, name: str, values: np.ndarray) -> np.ndarray:
@@ -469,6 +484,7 @@ def adp_policy_component(
         "points": policy.points,
         "levels": policy.levels,
         "sequences": policy.points**policy.steps,
+        "refine_sequences": 3**policy.steps,
         "offsets": [c_double(o) for o in offsets],
         "discount_pow": [c_double(policy.discount**k) for k in range(policy.steps + 1)],
         "gap_weight_dt": c_double(config.dp.gap_weight_W_per_m * policy.dt),

@@ -24,6 +24,7 @@ import numpy as np
 import onnx
 from onnx import numpy_helper
 
+from ..activations import sigmoid_c, tanh_c
 from ..errors import EcoAccError
 
 SUPPORTED_OPS = ("Gemm", "Relu", "Tanh", "Sigmoid", "Mul", "Add", "Clip", "ArgMax", "Gather")
@@ -332,9 +333,9 @@ def _apply(op: Op, values: dict[str, np.ndarray], constants: dict[str, np.ndarra
     if op.kind == "relu":
         return np.maximum(x, np.float32(0.0))
     if op.kind == "tanh":
-        return np.tanh(x.astype(np.float64)).astype(np.float32)
+        return tanh_c(x)
     if op.kind == "sigmoid":
-        return (1.0 / (1.0 + np.exp(-x.astype(np.float64)))).astype(np.float32)
+        return sigmoid_c(x)
     if op.kind == "clip":
         return np.clip(x, np.float32(p["low"]), np.float32(p["high"])).astype(np.float32)
     if op.kind in ("mul", "add"):
