@@ -160,8 +160,11 @@ class BusPolicy:
         self._counter = (self._counter + 1) % 16
         state = StateValues(obs.gap_m, obs.speed_mps, obs.front_speed_mps, 1, counter)
         self._sent[counter] = self._step
-        sent_at = time.monotonic()
-        self._send_state(state)
+        # wall clock, the base of the received frames' kernel timestamps: the receive loop
+        # times itself from those instead of reading the clock (under user-mode Linux a
+        # clock read is a system call of tens of microseconds)
+        sent_at = time.time()
+        self._send_state(state, sent_at)
         command = self._receive(counter, sent_at)
         entry = self._plan.pop(self._step, None)
         planned = entry[1] if entry is not None else None
@@ -177,15 +180,15 @@ class BusPolicy:
         return self._last
 
     # -- sending, with the injected faults ---------------------------------------------
-    def _send_state(self, state: StateValues) -> None:
+    def _send_state(self, state: StateValues, sent_at: float) -> None:
         f, rng = self.faults, self._rng
         if not self._lost():  # a lost state: the ECU sees the counter jump next time
-            self._send(self.layout.state.frame_id, self._faulty_payload(state))
+            self._send(self.layout.state.frame_id, self._faulty_payload(state), sent_at)
         if f.unknown and rng.random() < f.unknown:
-            self._send(0x7F0, bytes(8))
+            self._send(0x7F0, bytes(8), sent_at)
             self.stats.injected["unknown"] += 1
         if f.length and rng.random() < f.length:
-            self._send(self.layout.state.frame_id, self.layout.encode_state(state)[:5])
+            self._send(self.layout.state.frame_id, self.layout.encode_state(state)[:5], sent_at)
             self.stats.injected["length"] += 1
 
     def _lost(self) -> bool:
@@ -214,22 +217,25 @@ class BusPolicy:
             self.stats.injected["crc"] += 1
         return bytes(payload)
 
-    def _send(self, arbitration_id: int, data: bytes) -> None:
+    def _send(self, arbitration_id: int, data: bytes, sent_at: float) -> None:
         msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
         self.bus.send(msg)
         self.stats.frames_tx += 1
         if self.listener is not None:
-            msg.timestamp = time.time()
+            msg.timestamp = sent_at
             self.listener(msg)
 
     # -- receiving ----------------------------------------------------------------------
     def _receive(self, counter: int, sent_at: float) -> CommandValues | None:
-        deadline = sent_at + self.deadline_s
         fallback: CommandValues | None = None
-        while (remaining := deadline - time.monotonic()) > 0.0:
+        remaining = self.deadline_s
+        while remaining > 0.0:
             msg = self.bus.recv(timeout=remaining)
             if msg is None:
                 break
+            # a frame queued before the state went out counts as arriving now
+            elapsed = max(msg.timestamp - sent_at, 0.0)
+            remaining = self.deadline_s - elapsed
             self.stats.frames_rx += 1
             if self.listener is not None:
                 self.listener(msg)
@@ -248,7 +254,7 @@ class BusPolicy:
                 continue
             if self._lost():
                 continue
-            self.stats.latencies_s.append(time.monotonic() - sent_at)
+            self.stats.latencies_s.append(elapsed)
             return command
         self.stats.deadline_misses += 1
         if fallback is not None:

@@ -11,6 +11,7 @@ between grid points at low speed.) Torque is limited by the map's limit curves.
 from __future__ import annotations
 
 import csv
+from bisect import bisect_right
 from dataclasses import dataclass
 from functools import cached_property
 from importlib import resources
@@ -56,6 +57,50 @@ class MotorMap:
         power = t * w + self.loss_at(w, t)
         return np.where((w == 0.0) & (t == 0.0), 0.0, power)
 
+    def electric_power_W_scalar(self, speed_radps: float, torque_Nm: float) -> float:
+        """:meth:`electric_power_W` for one point in plain floats, bit for bit the same
+        (the simulator calls it ten times per control period: numpy and scipy cost tens of
+        microseconds a call on scalars)."""
+        if speed_radps == 0.0 and torque_Nm == 0.0:
+            return 0.0
+        return torque_Nm * speed_radps + self._loss_scalar(speed_radps, torque_Nm)
+
+    def _loss_scalar(self, speed_radps: float, torque_Nm: float) -> float:
+        """scipy's 2-D linear RegularGridInterpolator arithmetic, in the same order."""
+        ws, ts, loss = self._scalar_tables
+        w = min(max(speed_radps, ws[0]), ws[-1])
+        t = min(max(abs(torque_Nm), ts[0]), ts[-1])
+        i, j = _cell(ws, w), _cell(ts, t)
+        y0 = (w - ws[i]) / (ws[i + 1] - ws[i])
+        y1 = (t - ts[j]) / (ts[j + 1] - ts[j])
+        return (
+            loss[i][j] * (1 - y0) * (1 - y1)
+            + loss[i][j + 1] * (1 - y0) * y1
+            + loss[i + 1][j] * y0 * (1 - y1)
+            + loss[i + 1][j + 1] * y0 * y1
+        )
+
+    def torque_limits_Nm_scalar(self, speed_radps: float) -> tuple[float, float]:
+        """(:meth:`torque_min_Nm`, :meth:`torque_max_Nm`) at one speed, numpy.interp's
+        arithmetic in plain floats."""
+        xs = self._scalar_limits[0]
+        return (
+            _interp(speed_radps, xs, self._scalar_limits[2]),
+            _interp(speed_radps, xs, self._scalar_limits[1]),
+        )
+
+    @cached_property
+    def _scalar_tables(self) -> tuple[list[float], list[float], list[list[float]]]:
+        return self.speed_radps.tolist(), self.torque_Nm.tolist(), self.loss_W.tolist()
+
+    @cached_property
+    def _scalar_limits(self) -> tuple[list[float], list[float], list[float]]:
+        return (
+            self.limit_speed_radps.tolist(),
+            self.limit_motor_Nm.tolist(),
+            self.limit_generator_Nm.tolist(),
+        )
+
     def torque_max_Nm(self, speed_radps: np.ndarray) -> np.ndarray:
         """Largest motoring torque at speed ``w`` (linear in the limit table, held at the ends)."""
         return np.interp(speed_radps, self.limit_speed_radps, self.limit_motor_Nm)
@@ -82,6 +127,25 @@ class PlantModel:
         """Battery power in W for wheel force ``F_m`` at vehicle speed ``v``."""
         return self.motor.electric_power_W(
             self.motor_speed_radps(speed_mps), self.motor_torque_Nm(motor_force_N)
+        )
+
+    def electric_power_W_scalar(self, speed_mps: float, motor_force_N: float) -> float:
+        """:meth:`electric_power_W` at one point, in plain floats (bit for bit the same)."""
+        veh = self.vehicle
+        return self.motor.electric_power_W_scalar(
+            speed_mps * veh.gear_ratio / veh.wheel_radius_m,
+            motor_force_N * veh.wheel_radius_m / veh.gear_ratio,
+        )
+
+    def force_limits_N_scalar(self, speed_mps: float) -> tuple[float, float]:
+        """(:meth:`force_min_N`, :meth:`force_max_N`) at one speed, in plain floats."""
+        veh = self.vehicle
+        low, high = self.motor.torque_limits_Nm_scalar(
+            speed_mps * veh.gear_ratio / veh.wheel_radius_m
+        )
+        return (
+            low * veh.gear_ratio / veh.wheel_radius_m,
+            high * veh.gear_ratio / veh.wheel_radius_m,
         )
 
     def force_max_N(self, speed_mps: np.ndarray) -> np.ndarray:
@@ -124,6 +188,24 @@ def load_motor_map(config: MotorConfig) -> MotorMap:
         limit_generator_Nm=limits[:, 2],
         source=f"{eff_path} + {lim_path}",
     )
+
+
+def _cell(grid: list[float], x: float) -> int:
+    """The cell ``grid[i] <= x < grid[i + 1]``, the last one for x at the end (as scipy)."""
+    return min(max(bisect_right(grid, x) - 1, 0), len(grid) - 2)
+
+
+def _interp(x: float, xs: list[float], ys: list[float]) -> float:
+    """numpy.interp at one point, in its own arithmetic (held at both ends)."""
+    if x < xs[0]:
+        return ys[0]
+    if x >= xs[-1]:
+        return ys[-1]
+    j = bisect_right(xs, x) - 1
+    if xs[j] == x:
+        return ys[j]
+    slope = (ys[j + 1] - ys[j]) / (xs[j + 1] - xs[j])
+    return slope * (x - xs[j]) + ys[j]
 
 
 def _loss_table(speed: np.ndarray, torque: np.ndarray, eff: np.ndarray) -> np.ndarray:

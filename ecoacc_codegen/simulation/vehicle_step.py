@@ -74,7 +74,7 @@ def step_vehicle(
         motor_force_N=fm,
         brake_force_N=fb,
         moving_time_s=moving_time,
-        plant_energy_J=float(models.plant.electric_power_W(v_mean, fm)) * charged_time,
+        plant_energy_J=models.plant.electric_power_W_scalar(v_mean, fm) * charged_time,
         model_energy_J=float(models.controller.motor_power_W(v_mean, fm)) * charged_time,
         road_load_N=float(ex.road_load_N(v_mean, veh)) if v_mean > 0.0 else 0.0,
         limited=bool(limited),
@@ -137,8 +137,8 @@ def _sanitise(fm: float, fb: float, models: Models) -> tuple[float, float, bool]
 
 
 def _clip_motor(models: Models, fm: float, speed_mps: float) -> float:
-    plant = models.plant
-    return float(np.clip(fm, plant.force_min_N(speed_mps), plant.force_max_N(speed_mps)))
+    low, high = models.plant.force_limits_N_scalar(speed_mps)
+    return min(max(fm, low), high)
 
 
 def _stop_within_step(

@@ -24,7 +24,6 @@
  *       [--plan-steps 0|2]
  */
 #include <errno.h>
-#include <poll.h>
 #include <signal.h>
 #include <stdint.h>
 #include <stdio.h>
@@ -38,6 +37,7 @@
 #include <net/if.h>
 #include <sys/ioctl.h>
 #include <sys/socket.h>
+#include <sys/time.h>
 
 #include "../ecoacc_can.h"
 #include "../ecoacc_common.h"
@@ -157,6 +157,16 @@ static double now_s(void)
     struct timespec t;
     clock_gettime(CLOCK_MONOTONIC, &t);
     return (double)t.tv_sec + 1e-9 * (double)t.tv_nsec;
+}
+
+/* Reads on s block at most wait_ms (a timed read instead of poll + read: under user-mode
+   Linux every system call costs tens of microseconds). */
+static int set_read_timeout(int s, long wait_ms)
+{
+    struct timeval tv;
+    tv.tv_sec = (time_t)(wait_ms / 1000);
+    tv.tv_usec = (suseconds_t)((wait_ms % 1000) * 1000);
+    return setsockopt(s, SOL_SOCKET, SO_RCVTIMEO, &tv, sizeof tv);
 }
 
 static int open_can(const char *channel)
@@ -379,15 +389,16 @@ int main(int argc, char **argv)
     ecoacc_e2e_receiver_init(&rx, (uint16_t)STATE_ID);
     last_valid_s = now_s();
     fprintf(stderr, "ecu: %s on %s, timeout %ld ms\n", policy->name, channel, timeout_ms);
+    if (set_read_timeout(s, fallback_period_ms < timeout_ms ? fallback_period_ms : timeout_ms) != 0) {
+        fprintf(stderr, "ecu: setsockopt(SO_RCVTIMEO): %s\n", strerror(errno));
+        close(s);
+        return 1;
+    }
     while (stop_requested == 0) {
-        struct pollfd pfd;
         struct can_frame frame;
-        double t;
-        pfd.fd = s;
-        pfd.events = POLLIN;
-        pfd.revents = 0;
-        if (poll(&pfd, 1, (int)(fallback_period_ms < timeout_ms ? fallback_period_ms : timeout_ms)) > 0
-            && read(s, &frame, sizeof frame) == (ssize_t)sizeof frame) {
+        const ssize_t got = read(s, &frame, sizeof frame);
+        const double t = now_s(); /* one clock read per frame or timeout */
+        if (got == (ssize_t)sizeof frame) {
             ++st.rx_frames;
             if ((frame.can_id & CAN_EFF_MASK) != STATE_ID || (frame.can_id & CAN_RTR_FLAG) != 0u) {
                 ++st.ignored_id;
@@ -418,7 +429,7 @@ int main(int argc, char **argv)
                     policy->step(&state, &in, &out);
                     ++st.steps;
                     last_valid = in;
-                    last_valid_s = now_s();
+                    last_valid_s = t;
                     if (delay_every > 0 && st.steps % (unsigned long)delay_every == 0u) {
                         sleep_ms(delay_ms);
                         ++st.delayed;
@@ -439,7 +450,6 @@ int main(int argc, char **argv)
                 }
             }
         }
-        t = now_s();
         if (t - last_valid_s > 1e-3 * (double)timeout_ms
             && t - last_fallback_s >= 1e-3 * (double)fallback_period_ms) {
             ecoacc_output_t out;
