@@ -1,7 +1,8 @@
 """Reference optimiser for ADP-Forward: the same N-step problem as a CasADi NLP solved by IPOPT.
 
-Decision variables are the N next speeds; the cost, the force limits and the
-gap constraints are built from the same equations as the numpy model
+Decision variables are the N next speeds; the cost, the force limits, the gap
+constraints and the closed-form stopping check of every planned state are built
+from the same equations as the numpy model
 (:mod:`ecoacc_codegen.model.expressions` with the CasADi backend), and the
 value network from the ONNX weights. IPOPT starts from the bounded optimiser's
 answer, so the comparison shows how far the grid search is from the nearest
@@ -64,13 +65,21 @@ class NlpReference:
             motor, _ = ex.optimal_split(v_mean, force, fit.power_coeffs, -f_max, ex.CASADI)
             cost += gamma**k * ex.motor_power_W(v_mean, motor, fit.power_coeffs) * dt
             gap = gap + 0.5 * (params[2 + k] + params[3 + k]) * dt - v_mean * dt
+            front_next = params[3 + k]
+            stopping = (
+                gap
+                + front_next**2 / (2.0 * pol.config.adp.safety_front_decel_mps2)
+                - v_next * dt
+                - v_next**2 / (2.0 * pol.config.adp.safety_host_decel_mps2)
+            )
             constraints += [
                 f_max - force,
                 force + f_max + veh.brake_force_max_N,
                 gap - c.standstill_gap_m - c.time_gap_s * v_next,
+                stopping - c.standstill_gap_m,  # AdpForwardPolicy.can_stop_behind
             ]
-            lower += [1e-6, 1e-6, 1e-3]  # strictly inside, as step_cost checks them
-            upper += [np.inf, np.inf, c.gap_max_m - c.standstill_gap_m]
+            lower += [1e-6, 1e-6, 1e-3, 1e-6]  # strictly inside, as the bounded search checks
+            upper += [np.inf, np.inf, c.gap_max_m - c.standstill_gap_m, np.inf]
             if k < pol.steps - 1:
                 cost += gamma ** (k + 1) * weight * gap
             previous = v_next
