@@ -11,13 +11,19 @@ import numpy as np
 #: The generated sigmoid, 1 / (1 + e^-x) in float: e^y (y = -x clamped to [-87, 87], beyond
 #: which the float sigmoid is 1 or below 1.7e-38 either way) by range reduction y = k ln2 + r,
 #: |r| <= ln2 / 2 (Cody-Waite: k * LN2_HI is exact), Cephes' degree-5 minimax polynomial
-#: for expf (about 1 ulp) and an exact power of two. Only + - * / and integer conversions:
+#: for expf (about 1 ulp) and an exact power of two (a table). Only + - * / and integer conversions:
 #: the same bits on every IEEE-754 target without libm, within a few float ulps of the exact
 #: sigmoid (onnxruntime's own is an approximation too), at a quarter of a double exp call.
 SIGMOID_CLAMP = 87.0
 LOG2E = 1.44269504
 LN2_HI = 0.693359375
 LN2_LO = -2.12194440e-4
+#: the range of k = floor(t log2 e + 0.5) over t in [-SIGMOID_CLAMP, SIGMOID_CLAMP], in float32
+#: arithmetic as the C computes it (-126 .. 126: 2^k stays a normal float)
+K_MIN, K_MAX = (
+    int(np.float32(t) * np.float32(LOG2E) + np.float32(128.5)) - 128
+    for t in (-SIGMOID_CLAMP, SIGMOID_CLAMP)
+)
 EXP_POLY = (
     1.9875691500e-4,
     1.3981999507e-3,
@@ -41,7 +47,7 @@ def sigmoid_c(x: np.ndarray) -> np.ndarray:
     for c in EXP_POLY[1:]:
         p = p * r + f(c)
     e = (p * (r * r) + r) + f(1.0)
-    two_k = ((k + 127).astype(np.uint32) << 23).view(f)
+    two_k = np.ldexp(f(1.0), k).astype(f)  # exact: k in [K_MIN, K_MAX]
     s = f(1.0) / (f(1.0) + e * two_k)
     return np.where(np.isnan(y), y, s).astype(f)
 

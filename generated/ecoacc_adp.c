@@ -86,7 +86,7 @@ static double sequence_cost(double gap0_m, double speed_mps, const double front_
 static void sequence_at(int32_t n, double speed_mps, double grids[N_STEPS][N_REFINE_POINTS],
                         int level0, double seq[N_STEPS])
 {
-    const int32_t base = level0 != 0 ? N_POINTS : N_REFINE_POINTS;
+    const int32_t base = level0 != 0 ? (int32_t)N_POINTS : (int32_t)N_REFINE_POINTS;
     int32_t rest = n;
     int32_t digits[N_STEPS];
     int32_t k;
@@ -112,7 +112,7 @@ static double best_sequence(double gap_m, double speed_mps, const double front_m
                             double grids[N_STEPS][N_REFINE_POINTS], int level0,
                             double best[N_STEPS], uint32_t *status)
 {
-    const int32_t count = level0 != 0 ? N_SEQUENCES : N_REFINE_SEQUENCES;
+    const int32_t count = level0 != 0 ? (int32_t)N_SEQUENCES : (int32_t)N_REFINE_SEQUENCES;
     double best_cost = INFINITY;
     double slowest = INFINITY;
     double seq[N_STEPS];

@@ -87,7 +87,7 @@ static double best_second_J(const ecoacc_measurement_t *m, double first_mps,
 {
     const double gap1_m = m->gap_m + 0.5 * (front_mps[0] + front_mps[1]) * ECOACC_TIME_STEP_S
                           - move1->host_dx_m;
-    const int32_t n = fine != 0 ? N_FINE : N_CANDIDATES;
+    const int32_t n = fine != 0 ? (int32_t)N_FINE : (int32_t)N_CANDIDATES;
     double best = INFINITY;
     int32_t j;
     for (j = 0; j < n; ++j) {

@@ -379,6 +379,11 @@ def sigmoid_constants(net: CNetwork) -> dict[str, Any] | None:
         "ln2_hi": c_float(activations.LN2_HI),
         "ln2_lo": c_float(activations.LN2_LO),
         "poly": [c_float(c) for c in activations.EXP_POLY],
+        "k_min": activations.K_MIN,
+        "k_max": activations.K_MAX,
+        "pow2": c_array_body(
+            np.ldexp(1.0, np.arange(activations.K_MIN, activations.K_MAX + 1)), "float"
+        ),
     }
 
 
