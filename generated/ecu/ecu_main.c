@@ -142,6 +142,7 @@ typedef struct {
     double fallback_s;
     unsigned long delayed;
     unsigned long plan_frames;
+    unsigned long bridged_gaps; /* lost-state gaps bridged with an interpolated state */
 } ecu_stats_t;
 
 static volatile sig_atomic_t stop_requested = 0; /* host process only, set by the signal */
@@ -261,6 +262,25 @@ static int send_plan(int s, const ecoacc_output_t plan[PLAN_STEPS], uint8_t coun
 }
 
 /*
+ * After lost state frames: step the policy (output discarded) on the state interpolated one
+ * period before *now, so that its front-speed history spans one period again instead of
+ * restarting (a restart extrapolates no trend at all on the first step after every gap).
+ * periods: control periods between *before and *now (>= 2). *bridged: the state used.
+ */
+static void bridge_gap(const policy_t *policy, policy_state_t *state, const ecoacc_input_t *before,
+                       const ecoacc_input_t *now, unsigned periods, ecoacc_input_t *bridged)
+{
+    const double w = ((double)periods - 1.0) / (double)periods;
+    ecoacc_output_t ignored;
+    *bridged = *now;
+    bridged->gap_m = before->gap_m + w * (now->gap_m - before->gap_m);
+    bridged->speed_mps = before->speed_mps + w * (now->speed_mps - before->speed_mps);
+    bridged->front_speed_mps =
+        before->front_speed_mps + w * (now->front_speed_mps - before->front_speed_mps);
+    policy->step(state, bridged, &ignored);
+}
+
+/*
  * The commands of the next PLAN_STEPS periods: each step on the input the controller
  * model predicts from the one before, with a copy of the policy state (the real one
  * only advances on measured inputs).
@@ -299,10 +319,11 @@ static void print_stats(FILE *f, const char *policy, const ecu_stats_t *st)
             "\"ignored_id\": %lu, \"wrong_length\": %lu, \"bad_crc\": %lu, "
             "\"repeated_counter\": %lu, \"skipped_counter\": %lu, \"timeouts\": %lu, "
             "\"fallback_frames\": %lu, \"fallback_s\": %.3f, \"delayed\": %lu, "
-            "\"plan_frames\": %lu}\n",
+            "\"plan_frames\": %lu, \"bridged_gaps\": %lu}\n",
             policy, st->rx_frames, st->tx_frames, st->steps, st->ignored_id, st->wrong_length,
             st->bad_crc, st->repeated_counter, st->skipped_counter, st->timeouts,
-            st->fallback_frames, st->fallback_s, st->delayed, st->plan_frames);
+            st->fallback_frames, st->fallback_s, st->delayed, st->plan_frames,
+            st->bridged_gaps);
     fflush(f);
 }
 
@@ -347,6 +368,7 @@ int main(int argc, char **argv)
     double last_fallback_s = 0.0;
     int in_fallback = 0;
     int history_gap = 0;
+    uint8_t last_state_counter = 0u;
     uint8_t tx_counter = 0u;
     uint8_t plan_counter = 0u;
     int s;
@@ -419,11 +441,21 @@ int main(int argc, char **argv)
                     uint8_t state_counter;
                     double previous_front_mps;
                     decode_state(frame.data, &in, &state_counter);
-                    if (in_fallback != 0 || history_gap != 0 || st.steps == 0u) {
-                        policy->init(&state); /* stale history: a timeout or a lost frame */
+                    {
+                        /* control periods since the last valid state: 1, or more after losses */
+                        const unsigned periods = (unsigned)((state_counter - last_state_counter) & 0x0Fu);
+                        if (in_fallback != 0 || st.steps == 0u || (history_gap != 0 && periods < 2u)) {
+                            policy->init(&state); /* stale history: a timeout (or a counter wrap) */
+                            last_valid = in; /* no front speed history to extrapolate from */
+                        } else if (history_gap != 0) {
+                            ecoacc_input_t bridged;
+                            bridge_gap(policy, &state, &last_valid, &in, periods, &bridged);
+                            last_valid = bridged;
+                            ++st.bridged_gaps;
+                        }
                         in_fallback = 0;
                         history_gap = 0;
-                        last_valid = in; /* no front speed history to extrapolate from */
+                        last_state_counter = state_counter;
                     }
                     previous_front_mps = last_valid.front_speed_mps;
                     policy->step(&state, &in, &out);

@@ -61,6 +61,8 @@ def test_five_percent_frame_loss_costs_under_one_percent(policy):
     assert row["injected"]["drop"] > 0
     assert row["deadline_misses"] >= row["injected"]["drop"] // 2
     assert ecu["skipped_counter"] > 0  # the frame after a loss is dropped, then resync
+    # each resync after lost states bridges the policy's history (no timeout here)
+    assert 0 < ecu["bridged_gaps"] <= ecu["skipped_counter"]
     # a missing command is replaced by the ECU's plan for that period where one arrived
     assert row["plan_steps"] > 2 * row["held_steps"]
     assert row["plan_steps"] + row["held_steps"] == row["deadline_misses"]
