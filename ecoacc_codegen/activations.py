@@ -11,9 +11,10 @@ import numpy as np
 #: The generated sigmoid, 1 / (1 + e^-x) in float: e^y (y = -x clamped to [-87, 87], beyond
 #: which the float sigmoid is 1 or below 1.7e-38 either way) by range reduction y = k ln2 + r,
 #: |r| <= ln2 / 2 (Cody-Waite: k * LN2_HI is exact), Cephes' degree-5 minimax polynomial
-#: for expf (about 1 ulp) and an exact power of two (a table). Only + - * / and integer conversions:
-#: the same bits on every IEEE-754 target without libm, within a few float ulps of the exact
-#: sigmoid (onnxruntime's own is an approximation too), at a quarter of a double exp call.
+#: for expf (about 1 ulp) and an exact power of two (a table). Only + - * / and integer
+#: conversions: the same bits on every IEEE-754 target without libm, within a few float ulps
+#: of the exact sigmoid (onnxruntime's own is an approximation too), at about two thirds of
+#: the instructions of a double exp call.
 SIGMOID_CLAMP = 87.0
 LOG2E = 1.44269504
 LN2_HI = 0.693359375

@@ -70,11 +70,6 @@ class _TableLookAhead:
         """The fine grid around a coarse best speed."""
         return np.clip(speed_mps + self.fine_offsets, 0.0, self.speed_max)
 
-    @property
-    def candidates_per_step(self) -> int:
-        """Candidate speeds per control step (DP-II: of each of its two steps)."""
-        return self.deltas.size + self.fine_offsets.size
-
     def gap_cost_J(self, gap_m: np.ndarray) -> np.ndarray:
         return self.config.dp.gap_weight_W_per_m * np.asarray(gap_m) * self.dt
 
