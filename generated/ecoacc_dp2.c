@@ -101,6 +101,22 @@ static double best_second_J(const ecoacc_measurement_t *m, double first_mps,
     return best;
 }
 
+/*
+ * Best two-step Q starting with the move v -> first (as best_second_J); INFINITY and
+ * *feasible = 0 if that first move itself is infeasible.
+ */
+static double first_move_q_J(const ecoacc_measurement_t *m, double first_mps,
+                             const double front_mps[3], int fine, double centre_mps,
+                             double *best_second_mps, int *feasible)
+{
+    const ecoacc_move_t move1 = ecoacc_step_cost(m->speed_mps, first_mps);
+    *feasible = move1.feasible;
+    if (!move1.feasible) {
+        return INFINITY;
+    }
+    return best_second_J(m, first_mps, &move1, front_mps, fine, centre_mps, best_second_mps);
+}
+
 void ecoacc_dp2_step(ecoacc_dp2_state_t *state, const ecoacc_input_t *input,
                      ecoacc_output_t *output)
 {
@@ -129,16 +145,15 @@ void ecoacc_dp2_step(ecoacc_dp2_state_t *state, const ecoacc_input_t *input,
     front_mps[2] = fmin(fmax(m.front_speed_mps + 2.0 * trend, 0.0), ECOACC_SPEED_MAX_MPS);
     for (i = 0; i < N_CANDIDATES; ++i) {
         const double first_mps = candidate_mps(m.speed_mps, i);
-        const ecoacc_move_t move1 = ecoacc_step_cost(m.speed_mps, first_mps);
         double second_mps = first_mps;
-        double q;
-        if (!move1.feasible) {
+        int feasible;
+        const double q = first_move_q_J(&m, first_mps, front_mps, 0, 0.0, &second_mps, &feasible);
+        if (feasible == 0) {
             continue;
         }
         if (slowest_feasible < 0) {
             slowest_feasible = i;
         }
-        q = best_second_J(&m, first_mps, &move1, front_mps, 0, 0.0, &second_mps);
         if (q < best_q) {
             best_q = q;
             best = i;
@@ -155,13 +170,10 @@ void ecoacc_dp2_step(ecoacc_dp2_state_t *state, const ecoacc_input_t *input,
         chosen_mps = centre_mps;
         for (i = 0; i < N_FINE; ++i) {
             const double first_mps = fine_mps(centre_mps, i);
-            const ecoacc_move_t move1 = ecoacc_step_cost(m.speed_mps, first_mps);
             double second_mps = best_second_mps;
-            double q;
-            if (!move1.feasible) {
-                continue;
-            }
-            q = best_second_J(&m, first_mps, &move1, front_mps, 1, best_second_mps, &second_mps);
+            int feasible;
+            const double q = first_move_q_J(&m, first_mps, front_mps, 1, best_second_mps,
+                                            &second_mps, &feasible);
             if (q < best_fine_q) {
                 best_fine_q = q;
                 chosen_mps = first_mps;
