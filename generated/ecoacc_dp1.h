@@ -4,7 +4,7 @@
  *
  * Reentrant: all state lives in the caller's ecoacc_dp1_state_t; no heap, no
  * mutable globals, loops bounded by compile-time constants.
- * Worst-case work per step: 33 + 21 candidate speeds x at most 12 front-speed transitions, one table lookup each.
+ * Worst-case work per step: 33 + 21 candidate speeds, one lookup of the expected cost-to-go each.
  */
 #ifndef ECOACC_DP1_H
 #define ECOACC_DP1_H

@@ -27,17 +27,6 @@ static const double GAP_WEIGHT_W_PER_M = 0.0;
 static const double INFEASIBLE_J = ECOACC_INFEASIBLE_J;
 static const double INFEASIBLE_THRESHOLD_J = 500000000.0;
 
-/* V at a continuous state; the infeasible cost outside the feasible set. */
-static double value_J(double gap_m, double speed_mps, double front_speed_mps)
-{
-    double v;
-    if (ecoacc_gap_infeasible(gap_m, speed_mps) != 0) {
-        return INFEASIBLE_J;
-    }
-    v = ecoacc_value_table_lookup(gap_m, speed_mps, front_speed_mps);
-    return v < INFEASIBLE_J ? v : INFEASIBLE_J;
-}
-
 static double candidate_mps(double speed_mps, int32_t i)
 {
     const double c = speed_mps + (DELTA_MIN_MPS + (double)i * DELTA_STEP_MPS);
@@ -52,6 +41,17 @@ static double fine_mps(double centre_mps, int32_t i)
 }
 
 static const double DISCOUNT_SQUARED = 0.99800100000000003;
+
+/* V at a continuous state; the infeasible cost outside the feasible set. */
+static double value_J(double gap_m, double speed_mps, double front_speed_mps)
+{
+    double v;
+    if (ecoacc_gap_infeasible(gap_m, speed_mps) != 0) {
+        return INFEASIBLE_J;
+    }
+    v = ecoacc_value_table_lookup(gap_m, speed_mps, front_speed_mps);
+    return v < INFEASIBLE_J ? v : INFEASIBLE_J;
+}
 
 void ecoacc_dp2_init(ecoacc_dp2_state_t *state)
 {

@@ -11,10 +11,10 @@
 
 #include <stdint.h>
 
-#define ECOACC_VALUE_TABLE_N_GAP 30
+#define ECOACC_VALUE_TABLE_N_GAP 41
 #define ECOACC_VALUE_TABLE_N_SPEED 41
 #define ECOACC_VALUE_TABLE_N_FRONT 21
-#define ECOACC_VALUE_TABLE_ROM_BYTES 58384u
+#define ECOACC_VALUE_TABLE_ROM_BYTES 77326u
 /* Value of a state the problem cannot recover from (collision ahead, gap lost), J. */
 #define ECOACC_VALUE_TABLE_INFEASIBLE_J 1000000000.0
 

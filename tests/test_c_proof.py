@@ -138,5 +138,7 @@ def test_footprint_of_every_entry_point(tmp_path):
         assert fp.stack_path[0] == f"ecoacc_{name}_step"
         assert len(fp.instructions) == len(rows) and min(fp.instructions) > 0
         assert fp.ram_bytes == 0  # no mutable globals: all state is the caller's
-    if "value_table" in components and "dp1" in footprints:
-        assert footprints["dp1"].rom_bytes > components["value_table"]["rom_bytes"]
+    tables = MANIFEST["value_table"], MANIFEST["dp1_expected_table"]
+    for kind, table in zip(("dp2", "dp1"), tables, strict=True):
+        if table and kind in footprints:  # each step function links its own table
+            assert footprints[kind].rom_bytes > table["rom_bytes"]

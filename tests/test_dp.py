@@ -219,6 +219,40 @@ def test_dp_policies_and_oracle_in_closed_loop(tmp_path, models, coarse, protoco
         assert rows["oracle"]["trip_completed"] is True
 
 
+def test_expected_table_is_dp1s_expectation(models, coarse, tmp_path):
+    """E(g, v+, v_f) equals the chain's expectation of V' at the grid points, and at an
+    off-grid front speed (the row blend is linear, as the interpolation); outside the
+    axis it is infeasible; DP-I reads it, one lookup per candidate."""
+    from ecoacc_codegen.dp.expected import expected_value_table
+    from ecoacc_codegen.dp.moves import capped_value_J
+    from ecoacc_codegen.dp.policies import DpForward1Policy
+
+    table = dp_table.ensure_value_table(coarse, models, ["us06"], tmp_path, progress=False)
+    expected = expected_value_table(table, coarse)
+    dt, front = coarse.simulation.time_step_s, table.chain.axis
+    assert expected.gap.step == table.gap.step and expected.gap.min <= -0.5 * front.max * dt
+    assert expected.gap.max > coarse.constraints.gap_max_m
+    ends = expected.value_J[[0, -1]]
+    assert (ends >= INFEASIBLE_COST_J * (1 - 1e-12)).all()  # every transition infeasible there
+
+    def direct(g: float, v_next: float, vf: float) -> float:
+        row = table.chain.row(vf)
+        gap_next = g + 0.5 * front.points * dt
+        raw = interp_trilinear(
+            table.value_J, table.axes, gap_next, np.full(front.n, v_next), front.points
+        )
+        return float(capped_value_J(raw, coarse.constraints, gap_next, v_next) @ row)
+
+    policy = DpForward1Policy(table, models, coarse)
+    rng = np.random.default_rng(3)
+    for _ in range(40):
+        i, j = rng.integers(1, expected.gap.n - 1), rng.integers(0, table.speed.n)
+        g, v_next = expected.gap.points[i], table.speed.points[j]
+        vf = rng.uniform(0.0, front.max)
+        got = float(policy.lookup(np.array([g]), np.array([v_next]), np.array([vf]))[0])
+        assert got == pytest.approx(direct(g, v_next, vf), rel=1e-12, abs=1e-6)
+
+
 def test_dp_forward_sees_only_measurements(models, coarse, tmp_path):
     """DP-II predicts the front from its own history: a changed future changes nothing now."""
     from ecoacc_codegen.dp.policies import DpForward2Policy

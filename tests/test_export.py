@@ -405,7 +405,7 @@ def test_generated_folder_matches_a_fresh_export(tmp_path):
     request = exporter.ExportRequest(
         table_dtype=manifest["table_dtype"],
         table_grid=tuple(manifest["table_grid"]) if manifest["table_grid"] else None,
-        closed_loop=manifest["value_table"].get("closed_loop_dp1") is not None,
+        closed_loop=manifest["dp1_expected_table"].get("closed_loop_dp1") is not None,
     )
     out = tmp_path / "fresh"
     exporter.export_policies(Config(), ROOT / "artifacts", out, request, progress=lambda _: None)

@@ -162,13 +162,14 @@ def _print_summary(manifest: dict, out_dir: Path) -> None:
     files = manifest["files"]
     total = sum(f["bytes"] for f in files.values())
     print(f"wrote {len(files) + 1} files ({total} bytes of source) to {out_dir}/")
-    table = manifest.get("value_table")
-    if table:
-        print(
-            f"  value table: {table['storage']}, {table['rom_bytes']} bytes ROM, max |error| "
-            f"{table['max_abs_error_J']:.3g} J, mean {table['mean_abs_error_J']:.3g} J, "
-            f"{table['feasibility_flips']} feasibility flips"
-        )
+    for key, what in (("value_table", "value table"), ("dp1_expected_table", "DP-I table")):
+        table = manifest.get(key)
+        if table:
+            print(
+                f"  {what}: {table['storage']}, {table['rom_bytes']} bytes ROM, max |error| "
+                f"{table['max_abs_error_J']:.3g} J, mean {table['mean_abs_error_J']:.3g} J, "
+                f"{table['feasibility_flips']} feasibility flips"
+            )
     for name, comp in sorted(manifest["components"].items()):
         if "macs" in comp:
             print(f"  {name}: {comp['macs']} MACs, {comp['weight_bytes']} bytes of weights")

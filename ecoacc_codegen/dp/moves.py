@@ -106,6 +106,14 @@ def gap_infeasible(
     return (gap_m <= gap_margin_m(constraints, speed_mps)) | (gap_m > constraints.gap_max_m)
 
 
+def capped_value_J(
+    value_J: np.ndarray, constraints: ConstraintsConfig, gap_m: np.ndarray, speed_mps: np.ndarray
+) -> np.ndarray:
+    """Interpolated values with the infeasible cost outside the feasible set (and as a cap)."""
+    bad = gap_infeasible(constraints, gap_m, speed_mps)
+    return np.where(bad, INFEASIBLE_COST_J, np.minimum(value_J, INFEASIBLE_COST_J))
+
+
 def choose_candidate(q: np.ndarray, feasible: np.ndarray) -> int:
     """The cheapest candidate; if every one leads out of the feasible set, the slowest one.
 

@@ -13,7 +13,8 @@ The fine grid contains the coarse best, so the refinement never does worse; a
 full fine grid costs 6-20 times as much for the same closed-loop efficiency.
 
 - DP-I: ``min C(v, v+) + gamma E[V(d+, v+, v_f+)]``, the expectation under the
-  table's own front-speed chain.
+  table's own front-speed chain, tabulated beforehand (:mod:`.expected`): one lookup
+  per candidate.
 - DP-II: ``min C(v, v+) + gamma C(v+, v++) + gamma^2 V(d++, v++, v_f++)`` with the
   front speed extrapolated linearly from its last two samples; receding horizon.
 """
@@ -25,10 +26,12 @@ import numpy as np
 from ..config import Config
 from ..model import Models
 from ..simulation.policy import Action, Observation, command_for_speed
+from .expected import ExpectedValueTable, expected_value_table
 from .grid import interp_trilinear
 from .moves import (
     INFEASIBLE_COST_J,
     INFEASIBLE_THRESHOLD_J,
+    capped_value_J,
     choose_candidate,
     gap_infeasible,
     step_cost,
@@ -37,7 +40,11 @@ from .table import ValueTable
 
 
 class _TableLookAhead:
-    """What both DP-Forward policies share: the table, the model and the candidate speeds."""
+    """What both DP-Forward policies share: the table, the model and the candidate speeds.
+
+    ``looked_up`` is the table the look-ahead interpolates (V for DP-II, DP-I's expected
+    cost-to-go for DP-I); an exported copy of it may replace :meth:`lookup`.
+    """
 
     def __init__(
         self,
@@ -46,8 +53,10 @@ class _TableLookAhead:
         config: Config,
         speed_step_mps: float,
         refine_step_mps: float,
+        looked_up: ValueTable | ExpectedValueTable | None = None,
     ) -> None:
         self.table, self.models, self.config = table, models, config
+        self.looked_up = table if looked_up is None else looked_up
         self.dt = config.simulation.time_step_s
         self.speed_max = config.constraints.speed_max_mps
         veh = models.vehicle
@@ -60,8 +69,9 @@ class _TableLookAhead:
         self.last_step_infeasible = False  # no candidate kept the state feasible (last act)
 
     def lookup(self, gap_m: np.ndarray, speed_mps: np.ndarray, front_mps: np.ndarray) -> np.ndarray:
-        """The table at continuous states (trilinear; an exported table may replace it)."""
-        return interp_trilinear(self.table.value_J, self.table.axes, gap_m, speed_mps, front_mps)
+        """``looked_up`` at continuous states (trilinear; an exported table may replace it)."""
+        table = self.looked_up
+        return interp_trilinear(table.value_J, table.axes, gap_m, speed_mps, front_mps)
 
     def candidates(self, speed_mps: np.ndarray) -> np.ndarray:
         return np.clip(np.asarray(speed_mps)[..., None] + self.deltas, 0.0, self.speed_max)
@@ -76,8 +86,7 @@ class _TableLookAhead:
     def value(self, gap_m: np.ndarray, speed_mps: np.ndarray, front_mps: np.ndarray) -> np.ndarray:
         """V at continuous states; the infeasible cost outside the feasible set."""
         val = self.lookup(gap_m, speed_mps, front_mps)
-        bad = gap_infeasible(self.config.constraints, gap_m, speed_mps)
-        return np.where(bad, INFEASIBLE_COST_J, np.minimum(val, INFEASIBLE_COST_J))
+        return capped_value_J(val, self.config.constraints, gap_m, speed_mps)
 
     @staticmethod
     def measured(obs: Observation, speed_max: float) -> tuple[float, float, float]:
@@ -95,7 +104,12 @@ class DpForward1Policy(_TableLookAhead):
     def __init__(self, table: ValueTable, models: Models, config: Config) -> None:
         dp = config.dp
         super().__init__(
-            table, models, config, dp.forward_speed_step_mps, dp.forward_refine_step_mps
+            table,
+            models,
+            config,
+            dp.forward_speed_step_mps,
+            dp.forward_refine_step_mps,
+            looked_up=expected_value_table(table, config),
         )
 
     def reset(self) -> None:
@@ -118,17 +132,10 @@ class DpForward1Policy(_TableLookAhead):
     ) -> tuple[np.ndarray, np.ndarray]:
         """(Q of each candidate next speed, inf where the move is infeasible; feasible)."""
         move = step_cost(self.models, v, cand, self.dt, self.speed_max)
-        chain = self.table.chain
-        row = chain.row(vf)
-        nxt = np.flatnonzero(row)
-        front_next = chain.axis.points[nxt]
-        d_next = d + 0.5 * (vf + front_next)[None, :] * self.dt - move.host_dx_m[:, None]
-        val = self.value(
-            d_next,
-            np.broadcast_to(cand[:, None], d_next.shape),
-            np.broadcast_to(front_next[None, :], d_next.shape),
-        )
-        q = move.cost_J + self.gap_cost_J(d) + self.table.discount * (val @ row[nxt])
+        # the gap after the step but for the front car's half of its next speed (in E)
+        gap_m = d + 0.5 * vf * self.dt - move.host_dx_m
+        expected = np.minimum(self.lookup(gap_m, cand, np.full(cand.shape, vf)), INFEASIBLE_COST_J)
+        q = move.cost_J + self.gap_cost_J(d) + self.table.discount * expected
         return np.where(move.feasible, q, np.inf), move.feasible
 
 

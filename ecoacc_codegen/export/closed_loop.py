@@ -1,4 +1,5 @@
-"""What a compressed table costs in closed loop: DP-I on the three cycles, float64 vs exported."""
+"""What a compressed table costs in closed loop: the DP-Forward policy that reads it, on the
+three cycles, float64 table against the exported one."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ from typing import Any
 
 from ..config import Config
 from ..cycles import load_cycle
-from ..dp.policies import DpForward1Policy
+from ..dp.policies import DpForward1Policy, DpForward2Policy
 from ..dp.table import ValueTable
 from ..model import Models
 from ..simulation.simulator import simulate
@@ -16,14 +17,16 @@ CYCLES = ("hwfet", "us06", "wltc3b")
 
 
 def table_closed_loop_change(
-    table: ValueTable, export: TableExport, models: Models, config: Config
+    kind: str, table: ValueTable, export: TableExport, models: Models, config: Config
 ) -> dict[str, dict[str, Any]]:
-    """Per cycle (paper protocol): km/kWh with the float64 table and with the exported one."""
+    """Per cycle (paper protocol): km/kWh of ``kind`` (dp1: ``export`` is its expected
+    cost-to-go table; dp2: the value table) with the float64 table and with the exported one."""
+    cls = DpForward1Policy if kind == "dp1" else DpForward2Policy
     out = {}
     for name in CYCLES:
         cycle = load_cycle(name)
-        base = _km_per_kwh(DpForward1Policy(table, models, config), cycle, models, config)
-        exported = export.attach(DpForward1Policy(table, models, config))
+        base = _km_per_kwh(cls(table, models, config), cycle, models, config)
+        exported = export.attach(cls(table, models, config))
         got = _km_per_kwh(exported, cycle, models, config)
         out[name] = {
             "float64_km_per_kWh": base,

@@ -156,17 +156,22 @@ def model_c_functions(models: Models, config: Config) -> list[CFunction]:
 
 
 def table_component(
-    env: jinja2.Environment, export: TableExport, name: str = "value_table"
+    env: jinja2.Environment,
+    export: TableExport,
+    name: str = "value_table",
+    description: str = "the DP-Backward value table V(gap, speed, front speed), J",
 ) -> Component:
-    """The value table as a static const C array with its trilinear lookup."""
+    """A table on (gap, speed, front speed) as a static const C array with its trilinear
+    lookup: the value table, or DP-I's expected cost-to-go."""
     prefix = f"ecoacc_{name}"
     header, source_name = f"{prefix}.h", f"{prefix}.c"
-    source = f"DP value table {export.source_hash[:12]}"
+    kind = "DP value table" if name == "value_table" else "DP-I expected cost-to-go table"
+    source = f"{kind} {export.source_hash[:12]}"
     context = {
         "banner": banner(source),
         "header_name": header,
         "source_name": source_name,
-        "description": "the DP-Backward value table V(gap, speed, front speed), J",
+        "description": description,
         "storage": export.storage,
         "source_hash": export.source_hash[:12],
         "guard": f"{prefix.upper()}_H",
@@ -227,12 +232,12 @@ def dp_policy_component(
     config: Config,
     table_name: str = "value_table",
 ) -> Component:
-    """DP-Forward I or II as a step function over the exported table."""
+    """DP-Forward I or II as a step function over its exported table (``export``: V for
+    DP-II, DP-I's expected cost-to-go for DP-I; ``table_name`` its component)."""
     cls = DpForward1Policy if kind == "dp1" else DpForward2Policy
     policy = export.attach(cls(table, models, config))
     first, step, n = _candidate_deltas(policy)
     prefix = f"ecoacc_{kind}"
-    chain = table.chain
     description = (
         "DP-Forward I: one-step look-ahead, expected cost-to-go under the front-speed chain"
         if kind == "dp1"
@@ -240,9 +245,7 @@ def dp_policy_component(
     )
     fine = policy.fine_offsets
     work = (
-        f"{n} + {fine.size} candidate speeds x at most "
-        f"{int(chain.offsets.max() - chain.offsets.min()) + 2} front-speed transitions, "
-        "one table lookup each"
+        f"{n} + {fine.size} candidate speeds, one lookup of the expected cost-to-go each"
         if kind == "dp1"
         else f"{n} x {n} + {fine.size} x {fine.size} candidate speed pairs, one table lookup each"
     )
@@ -277,18 +280,6 @@ def dp_policy_component(
         "gap_weight": c_double(config.dp.gap_weight_W_per_m),
         "infeasible_J": c_double(INFEASIBLE_COST_J),
         "infeasible_threshold_J": c_double(INFEASIBLE_THRESHOLD_J),
-        "chain": (
-            {
-                "n": chain.axis.n,
-                "min": c_double(chain.axis.min),
-                "step": c_double(chain.axis.step),
-                "offset_min": int(chain.offsets.min()),
-                "offset_max": int(chain.offsets.max()),
-                "data": c_array_body(chain.matrix.ravel(), "double"),
-            }
-            if kind == "dp1"
-            else None
-        ),
     }
     files = {
         f"{prefix}.h": render(env, "ecoacc_policy.h.j2", **context),

@@ -19,6 +19,7 @@ from typing import Any
 
 from .. import __version__
 from ..config import Config
+from ..dp.expected import expected_value_table
 from ..errors import EcoAccError
 from ..hil.can_layout import default_dbc_path
 from ..model import build_models
@@ -37,12 +38,20 @@ from .onnx_c import load_network
 from .render import banner, environment, render
 
 POLICIES = ("dp1", "dp2", "adp", "dqn", "ddpg")
+#: DP-I's own table (its expected cost-to-go), exported on the value table's grid and storage
+EXPECTED_TABLE = "dp1_expected"
+EXPECTED_DESCRIPTION = (
+    "DP-I's expected cost-to-go E(g, v+, v_f) = sum_l P(v_f,l | v_f) V(g + v_f,l dt/2, v+, "
+    "v_f,l), g = gap + v_f dt/2 - host travel, J"
+)
 TABLE_POLICIES = ("dp1", "dp2", "adp")
 DEFAULT_TABLE_DTYPE = "uint16"
-#: The default table grid (gap m, speed m/s, front speed m/s), split layout: 57 KiB of ROM
-#: for the default 10 m x 1 m/s table, DP-I's km/kWh within 0.2 % of the float64 table on
-#: the three cycles (measured; see the manifest). Tables solved coarser stay as solved.
-DEFAULT_TABLE_GRID = (70.0, 1.0, 2.0)
+#: The default table grid (gap m, speed m/s, front speed m/s), split layout: 76 KiB of ROM
+#: for the default 10 m x 1 m/s value table (and as much for DP-I's expected cost-to-go),
+#: DP-I's and DP-II's km/kWh within 0.3 % of the float64 tables on the three cycles
+#: (measured; see the manifest). 55-70 m cost DP-II 0.7-1.3 % on WLTC. Tables solved
+#: coarser stay as solved.
+DEFAULT_TABLE_GRID = (50.0, 1.0, 2.0)
 
 
 @dataclass(frozen=True)
@@ -78,15 +87,29 @@ def export_policies(
     components: list[Component] = [core_component(env, models, config)]
     skipped: dict[str, str] = {}
     table_info: dict[str, Any] | None = None
+    expected_info: dict[str, Any] | None = None
     networks = []
     if any(p in TABLE_POLICIES for p in request.policies):
         grid = resolve_grid(request.table_grid, config)  # checked before minutes of solving
         table, export = _table(config, models, artifacts_dir, request, grid, progress)
         table_info = _table_report(table, export, grid, models, config, request, progress)
         components.append(table_component(env, export))
-        for kind in ("dp1", "dp2"):
-            if kind in request.policies:
-                components.append(dp_policy_component(env, kind, table, export, models, config))
+        if "dp1" in request.policies:
+            expected = expected_value_table(table, config)
+            expected_export = build_table_export(expected, request.table_dtype, grid)
+            expected_info = _expected_table_report(
+                table, expected, expected_export, grid, models, config, request, progress
+            )
+            components.append(
+                table_component(env, expected_export, EXPECTED_TABLE, EXPECTED_DESCRIPTION)
+            )
+            components.append(
+                dp_policy_component(
+                    env, "dp1", table, expected_export, models, config, EXPECTED_TABLE
+                )
+            )
+        if "dp2" in request.policies:
+            components.append(dp_policy_component(env, "dp2", table, export, models, config))
         if "adp" in request.policies:
             component, net, path = _adp_network(env, table, config, artifacts_dir)
             from ..adp.onnx_model import OnnxValueFunction
@@ -115,9 +138,45 @@ def export_policies(
         components.append(hil_component(env, Path(request.dbc), step_policies))
     components.append(_build_component(env, components, step_policies, networks, table_info))
     components.append(_readme_component(env, components, config))
-    manifest = _manifest(components, config, request, table_info, skipped)
+    manifest = _manifest(components, config, request, table_info, expected_info, skipped)
     _write_folder(out_dir, components, manifest)
     return ExportResult(out_dir, manifest)
+
+
+def _expected_table_report(
+    table, expected, export, grid, models, config, request, progress
+) -> dict[str, Any]:
+    """What ``_table_report`` says of V, for DP-I's expected cost-to-go table."""
+    info: dict[str, Any] = {
+        "source_hash": expected.content_hash,
+        "value_table_hash": table.content_hash,
+        "storage": export.storage,
+        "layout": export.layout,
+        "grid": list(grid) if grid else None,
+        "axes": [a.to_dict() for a in export.axes],
+        "rom_bytes": export.rom_bytes,
+        **table_errors(export, expected),
+    }
+    progress(
+        f"DP-I expected cost-to-go {expected.content_hash[:12]}: {export.storage} "
+        f"({export.layout}), {' x '.join(str(a.n) for a in export.axes)} points, "
+        f"{export.rom_bytes} bytes ROM"
+    )
+    if request.closed_loop:
+        info["closed_loop_dp1"] = _closed_loop("dp1", table, export, models, config, progress)
+    return info
+
+
+def _closed_loop(kind, table, export, models, config, progress) -> dict[str, Any]:
+    from .closed_loop import table_closed_loop_change
+
+    change = table_closed_loop_change(kind, table, export, models, config)
+    for cycle, row in change.items():
+        progress(
+            f"  {kind} on {cycle}: {row['float64_km_per_kWh']:.4f} -> "
+            f"{row['exported_km_per_kWh']:.4f} km/kWh ({row['change_pct']:+.3f} %)"
+        )
+    return change
 
 
 def _table(config, models, artifacts_dir, request, grid, progress) -> tuple[Any, TableExport]:
@@ -153,15 +212,8 @@ def _table_report(table, export, grid, models, config, request, progress) -> dic
         "rom_bytes": export.rom_bytes,
         **table_errors(export, table),
     }
-    if request.closed_loop:
-        from .closed_loop import table_closed_loop_change
-
-        info["closed_loop_dp1"] = table_closed_loop_change(table, export, models, config)
-        for cycle, row in info["closed_loop_dp1"].items():
-            progress(
-                f"  DP-I on {cycle}: {row['float64_km_per_kWh']:.4f} -> "
-                f"{row['exported_km_per_kWh']:.4f} km/kWh ({row['change_pct']:+.3f} %)"
-            )
+    if request.closed_loop and "dp2" in request.policies:
+        info["closed_loop_dp2"] = _closed_loop("dp2", table, export, models, config, progress)
     return info
 
 
@@ -266,7 +318,7 @@ def _readme_component(env, components, config: Config) -> Component:
     return Component("readme", "documentation", {"README.md": text}, "templates", "")
 
 
-def _manifest(components, config, request, table_info, skipped) -> dict[str, Any]:
+def _manifest(components, config, request, table_info, expected_info, skipped) -> dict[str, Any]:
     files = {}
     for component in components:
         for name, text in sorted(component.files.items()):
@@ -286,6 +338,7 @@ def _manifest(components, config, request, table_info, skipped) -> dict[str, Any
             for c in components
         },
         "value_table": table_info,
+        "dp1_expected_table": expected_info,
         "skipped": skipped,
         "files": files,
     }

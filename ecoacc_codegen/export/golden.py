@@ -112,6 +112,7 @@ def _json_float(v: float) -> float | str:
 
 def write_golden(manifest_dir: Path, out_dir: Path, config: Config, artifacts: Path) -> list[Path]:
     """Golden files for what ``manifest_dir`` (an export) contains."""
+    from ..dp.expected import expected_value_table
     from ..dp.policies import DpForward1Policy, DpForward2Policy
     from ..dp.table import ensure_value_table, training_cycles
     from .lut import build_table_export
@@ -126,11 +127,16 @@ def write_golden(manifest_dir: Path, out_dir: Path, config: Config, artifacts: P
     if table_info:
         table = ensure_value_table(config, models, training_cycles(config), artifacts / "dp")
         grid = manifest.get("table_grid")
-        export = build_table_export(table, manifest["table_dtype"], tuple(grid) if grid else None)
+        grid = tuple(grid) if grid else None
+        export = build_table_export(table, manifest["table_dtype"], grid)
         written.append(_write(out_dir / "table.json", table_vectors(export, rng)))
-        for kind, cls in (("dp1", DpForward1Policy), ("dp2", DpForward2Policy)):
+        expected = build_table_export(expected_value_table(table, config), export.storage, grid)
+        for kind, cls, looked_up in (
+            ("dp1", DpForward1Policy, expected),
+            ("dp2", DpForward2Policy, export),
+        ):
             if kind in manifest["components"]:
-                policy = export.attach(cls(table, models, config))
+                policy = looked_up.attach(cls(table, models, config))
                 ref = ReferenceStep(policy, models, config, kind == "dp2")
                 written.append(_write(out_dir / f"{kind}.json", policy_vectors(ref, rows)))
     if "adp" in manifest["components"]:
