@@ -99,6 +99,8 @@ class LinkStats:
     plan_steps: int = 0  # control periods driven on a planned command (the command missing)
     held_steps: int = 0  # control periods that held the last command (no command, no plan)
     commands: list[tuple[float, float]] = field(default_factory=list)  # (F_m, F_b) per step
+    #: per step, what drove it: command, fallback (the ECU's), plan or held
+    sources: list[str] = field(default_factory=list)
 
     def latency_ms(self) -> dict[str, float | None]:
         if not self.latencies_s:
@@ -171,11 +173,15 @@ class BusPolicy:
         self._plan = {k: v for k, v in self._plan.items() if k > self._step}
         if command is not None:
             self._last = MotorBrake(command.motor_force_N, command.brake_force_N)
+            source = "fallback" if command.status & ECU_STATUS_FALLBACK else "command"
         elif planned is not None:  # the command went missing: what the ECU planned for now
             self._last = planned
             self.stats.plan_steps += 1
+            source = "plan"
         else:
             self.stats.held_steps += 1
+            source = "held"
+        self.stats.sources.append(source)
         self.stats.commands.append((self._last.motor_force_N, self._last.brake_force_N))
         return self._last
 

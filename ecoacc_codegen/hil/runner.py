@@ -175,7 +175,8 @@ def run_hil(config: Config, request: HilRequest) -> dict[str, Any]:
     sil = simulate(sil_policy, cycle, models, sim_config, request.protocol)
     front = simulate_front(cycle, models, sim_config, request.protocol)
     if request.out_dir is not None:
-        write_trajectory_csv(run, Path(request.out_dir) / f"hil-{request.policy}-{cycle.name}.csv")
+        path = Path(request.out_dir) / f"hil-{request.policy}-{cycle.name}.csv"
+        write_trajectory_csv(run, path, {"command_source": policy.stats.sources})
     return _report(
         run, sil, front, policy.stats, sil_policy.commands, ecu, elapsed, config, request
     )
@@ -275,19 +276,24 @@ def sil_agreement(
     }
 
 
-def write_trajectory_csv(run: SimResult, path: Path) -> Path:
+def write_trajectory_csv(
+    run: SimResult, path: Path, extra: dict[str, list[str]] | None = None
+) -> Path:
+    """The trajectory, one row per step; ``extra``: more columns of per-step text."""
     path.parent.mkdir(parents=True, exist_ok=True)
+    extra = extra or {}
     keys = list(run.trajectory)
     n = max(len(v) for v in run.trajectory.values())
     with path.open("w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(keys)
+        writer.writerow([*keys, *extra])
         for i in range(n):
             writer.writerow(
                 [
                     repr(float(run.trajectory[k][i])) if i < len(run.trajectory[k]) else ""
                     for k in keys
                 ]
+                + [column[i] if i < len(column) else "" for column in extra.values()]
             )
     return path
 

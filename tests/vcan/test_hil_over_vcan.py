@@ -6,9 +6,11 @@ then the same C in the software loop: commands must be identical step by step.
 
 from __future__ import annotations
 
+import csv
 import json
 import subprocess
 import time
+from collections import Counter
 
 import pytest
 from c_harness import GENERATED
@@ -54,8 +56,8 @@ def _ecu(row):
 
 
 @pytest.mark.parametrize("policy", POLICIES)
-def test_five_percent_frame_loss_costs_under_one_percent(policy):
-    row = _run(policy, "drop=0.05,seed=1")
+def test_five_percent_frame_loss_costs_under_one_percent(policy, tmp_path):
+    row = _run(policy, "drop=0.05,seed=1", out_dir=tmp_path)
     ecu = _ecu(row)
     assert row["collisions"] == 0 and row["gap_violations"] == 0
     assert row["injected"]["drop"] > 0
@@ -67,6 +69,11 @@ def test_five_percent_frame_loss_costs_under_one_percent(policy):
     assert row["plan_steps"] > 2 * row["held_steps"]
     assert row["plan_steps"] + row["held_steps"] == row["deadline_misses"]
     assert abs(row["sil_agreement"]["km_per_kWh_difference_pct"]) < 1.0
+    # the trajectory says what drove each step
+    with (tmp_path / f"hil-{policy}-{CYCLE}.csv").open() as f:
+        sources = Counter(r["command_source"] for r in csv.DictReader(f) if r["command_source"])
+    assert sources["plan"] == row["plan_steps"] and sources["held"] == row["held_steps"]
+    assert sum(sources.values()) == row["sil_agreement"]["steps_hil"]
 
 
 def test_without_the_plan_a_missing_command_is_held():
