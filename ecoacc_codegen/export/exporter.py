@@ -147,24 +147,29 @@ def _expected_table_report(
     table, expected, export, grid, models, config, request, progress
 ) -> dict[str, Any]:
     """What ``_table_report`` says of V, for DP-I's expected cost-to-go table."""
-    info: dict[str, Any] = {
-        "source_hash": expected.content_hash,
-        "value_table_hash": table.content_hash,
+    progress(f"DP-I expected cost-to-go {expected.content_hash[:12]}: {_describe(export)}")
+    info = _table_info(expected, export, grid) | {"value_table_hash": table.content_hash}
+    if request.closed_loop:
+        info["closed_loop_dp1"] = _closed_loop("dp1", table, export, models, config, progress)
+    return info
+
+
+def _table_info(values, export: TableExport, grid) -> dict[str, Any]:
+    """Storage, grid, ROM and errors of ``export`` against the float64 ``values``."""
+    return {
+        "source_hash": values.content_hash,
         "storage": export.storage,
         "layout": export.layout,
         "grid": list(grid) if grid else None,
         "axes": [a.to_dict() for a in export.axes],
         "rom_bytes": export.rom_bytes,
-        **table_errors(export, expected),
+        **table_errors(export, values),
     }
-    progress(
-        f"DP-I expected cost-to-go {expected.content_hash[:12]}: {export.storage} "
-        f"({export.layout}), {' x '.join(str(a.n) for a in export.axes)} points, "
-        f"{export.rom_bytes} bytes ROM"
-    )
-    if request.closed_loop:
-        info["closed_loop_dp1"] = _closed_loop("dp1", table, export, models, config, progress)
-    return info
+
+
+def _describe(export: TableExport) -> str:
+    points = " x ".join(str(a.n) for a in export.axes)
+    return f"{export.storage} ({export.layout}), {points} points, {export.rom_bytes} bytes ROM"
 
 
 def _closed_loop(kind, table, export, models, config, progress) -> dict[str, Any]:
@@ -184,10 +189,7 @@ def _table(config, models, artifacts_dir, request, grid, progress) -> tuple[Any,
 
     table = ensure_value_table(config, models, training_cycles(config), artifacts_dir / "dp")
     export = build_table_export(table, request.table_dtype, grid)
-    progress(
-        f"value table {table.content_hash[:12]}: {request.table_dtype} ({export.layout}), "
-        f"{' x '.join(str(a.n) for a in export.axes)} points, {export.rom_bytes} bytes ROM"
-    )
+    progress(f"value table {table.content_hash[:12]}: {_describe(export)}")
     return table, export
 
 
@@ -203,15 +205,7 @@ def resolve_grid(grid, config: Config) -> tuple[float, ...] | None:
 
 
 def _table_report(table, export, grid, models, config, request, progress) -> dict[str, Any]:
-    info: dict[str, Any] = {
-        "source_hash": table.content_hash,
-        "storage": export.storage,
-        "layout": export.layout,
-        "grid": list(grid) if grid else None,
-        "axes": [a.to_dict() for a in export.axes],
-        "rom_bytes": export.rom_bytes,
-        **table_errors(export, table),
-    }
+    info = _table_info(table, export, grid)
     if request.closed_loop and "dp2" in request.policies:
         info["closed_loop_dp2"] = _closed_loop("dp2", table, export, models, config, progress)
     return info
