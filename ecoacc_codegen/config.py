@@ -211,6 +211,12 @@ class AdpConfig:
     batch_size: int = _key(4096, _positive_int, "training batch size")
     learning_rate: float = _key(1e-2, _positive, "peak learning rate")
     holdout_fraction: float = _key(0.1, _fraction, "grid points held out for the RRMSE")
+    slope_loss_weight: float = _key(
+        10.0,
+        _non_negative,
+        "weight of the fit to the table's differences between neighbouring gap and speed "
+        "points (0: values only)",
+    )
     feasible_value_cap: float = _key(
         0.02,
         _unit_interval_open,

@@ -36,6 +36,7 @@ TRAINING_KEYS = (
     "batch_size",
     "learning_rate",
     "holdout_fraction",
+    "slope_loss_weight",
     "feasible_value_cap",
     "seed",
 )

@@ -8,6 +8,12 @@ feasible states (DP value below ``feasible_value_cap`` of the infeasible cost:
 above it, a state's value is dominated by the infeasibility barrier), and the
 feasibility head is a classifier of that mask trained on every grid point. The
 controller treats a state as infeasible where the logit is negative.
+
+The look-ahead ranks candidate states by *differences* of the value a few metres and
+m/s apart, which a fit to the values alone gets wrong by as much as the differences
+themselves (hold-out RMSE ~180 kJ against ~50 kJ between neighbouring grid points). So
+the loss also matches the table's differences between neighbouring grid points along the
+gap and the host speed (a Sobolev-style term, ``[adp] slope_loss_weight``).
 """
 
 from __future__ import annotations
@@ -27,6 +33,12 @@ from ..dp.table import ValueTable
 ACTIVATION_MODULES = {"sigmoid": nn.Sigmoid, "tanh": nn.Tanh, "relu": nn.ReLU}
 #: Weight of the feasibility classifier's loss beside the value loss.
 FEASIBILITY_LOSS_WEIGHT = 0.1
+#: The slope term's errors are measured in this standardised value step (about 50 kJ on
+#: the default table, the mean difference between neighbouring speeds).
+SLOPE_SCALE = 0.02
+#: Neighbours whose values differ by more than this (standardised; about 500 kJ) sit on
+#: the infeasibility barrier's flank: left to the value and feasibility terms.
+SLOPE_MAX_STEP = 0.2
 
 
 class PhysicalValueNet(nn.Module):
@@ -86,6 +98,7 @@ class _Dataset:
     target: torch.Tensor  # (n,) standardised value
     feasible: torch.Tensor  # (n,) 0/1
     value_J: np.ndarray  # (n,)
+    shape: tuple[int, int, int]  # (gap, speed, front speed) grid points, row-major
 
 
 def table_dataset(table: ValueTable, value_cap_J: float) -> tuple[_Dataset, float, float]:
@@ -100,16 +113,43 @@ def table_dataset(table: ValueTable, value_cap_J: float) -> tuple[_Dataset, floa
         torch.tensor((value - mean) / std, dtype=torch.float32),
         torch.tensor(feasible, dtype=torch.float32),
         value,
+        table.value_J.shape,
     )
     return data, mean, std
 
 
-def _loss(net: PhysicalValueNet, data: _Dataset, rows: torch.Tensor) -> torch.Tensor:
+def _loss(
+    net: PhysicalValueNet, data: _Dataset, rows: torch.Tensor, slope_weight: float
+) -> torch.Tensor:
     out = net.normalised(data.states[rows])
     mask = data.feasible[rows]
     value_loss = ((out[:, 0] - data.target[rows]) ** 2 * mask).sum() / mask.sum().clamp(min=1.0)
     feasibility_loss = nn.functional.binary_cross_entropy_with_logits(out[:, 1], mask)
-    return value_loss + FEASIBILITY_LOSS_WEIGHT * feasibility_loss
+    loss = value_loss + FEASIBILITY_LOSS_WEIGHT * feasibility_loss
+    if slope_weight > 0.0:
+        loss = loss + slope_weight * _slope_loss(net, data, rows)
+    return loss
+
+
+def _slope_loss(net: PhysicalValueNet, data: _Dataset, rows: torch.Tensor) -> torch.Tensor:
+    """Mean squared error of the differences to the next grid point along the speed, plus
+    the same along the gap (feasible pairs off the barrier's flank), in SLOPE_SCALE."""
+    n_gap, n_speed, n_front = data.shape
+    speed_index = (rows // n_front) % n_speed
+    gap_index = rows // (n_speed * n_front)
+    total = torch.zeros(())
+    for stride, has_next in (
+        (n_front, speed_index < n_speed - 1),
+        (n_speed * n_front, gap_index < n_gap - 1),
+    ):
+        here = rows[has_next]
+        there = here + stride
+        step = data.target[there] - data.target[here]
+        pairs = data.feasible[here] * data.feasible[there] * (step.abs() < SLOPE_MAX_STEP).float()
+        fitted = net.normalised(data.states[there])[:, 0] - net.normalised(data.states[here])[:, 0]
+        error = ((fitted - step) / SLOPE_SCALE) ** 2
+        total = total + (error * pairs).sum() / pairs.sum().clamp(min=1.0)
+    return total
 
 
 def train_value_network(
@@ -131,6 +171,7 @@ def train_value_network(
         optimiser, max_lr=config.learning_rate, total_steps=config.epochs * steps_per_epoch
     )
     report = TrainingReport(config.epochs, 0.0, train_points=len(train), holdout_points=n_hold)
+    slope = config.slope_loss_weight
     start = time.perf_counter()
     for _ in tqdm(
         range(config.epochs),
@@ -142,7 +183,7 @@ def train_value_network(
         shuffled = train[torch.randperm(len(train), generator=generator)]
         total = 0.0
         for i in range(0, len(shuffled), config.batch_size):
-            loss = _loss(net, data, shuffled[i : i + config.batch_size])
+            loss = _loss(net, data, shuffled[i : i + config.batch_size], slope)
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
@@ -150,7 +191,7 @@ def train_value_network(
             total += loss.item()
         report.train_loss.append(total / steps_per_epoch)
         with torch.no_grad():
-            report.holdout_loss.append(float(_loss(net, data, hold)) if n_hold else 0.0)
+            report.holdout_loss.append(float(_loss(net, data, hold, slope)) if n_hold else 0.0)
     report.seconds = time.perf_counter() - start
     _holdout_errors(net, data, hold, report)
     return net, report
