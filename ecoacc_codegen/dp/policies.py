@@ -209,6 +209,13 @@ class DpForward2Policy(_TableLookAhead):
         return np.where(move1.feasible[:, None] & move2.feasible, q, np.inf), move1.feasible
 
 
+#: The DP-Forward policies by name (the exporter, its golden data and its closed-loop check).
+FORWARD_POLICIES: dict[str, type[DpForward1Policy] | type[DpForward2Policy]] = {
+    "dp1": DpForward1Policy,
+    "dp2": DpForward2Policy,
+}
+
+
 def refine_offsets(coarse_step_mps: float, fine_step_mps: float) -> np.ndarray:
     """Speed offsets of the fine grid: one coarse step either side of 0, ``min + i * step``
     (as the C computes them)."""

@@ -7,7 +7,7 @@ from typing import Any
 
 from ..config import Config
 from ..cycles import load_cycle
-from ..dp.policies import DpForward1Policy, DpForward2Policy
+from ..dp.policies import FORWARD_POLICIES
 from ..dp.table import ValueTable
 from ..model import Models
 from ..simulation.simulator import simulate
@@ -21,7 +21,7 @@ def table_closed_loop_change(
 ) -> dict[str, dict[str, Any]]:
     """Per cycle (paper protocol): km/kWh of ``kind`` (dp1: ``export`` is its expected
     cost-to-go table; dp2: the value table) with the float64 table and with the exported one."""
-    cls = DpForward1Policy if kind == "dp1" else DpForward2Policy
+    cls = FORWARD_POLICIES[kind]
     out = {}
     for name in CYCLES:
         cycle = load_cycle(name)

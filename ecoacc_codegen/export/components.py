@@ -18,7 +18,7 @@ import numpy as np
 from .. import activations
 from ..config import Config
 from ..dp.moves import INFEASIBLE_COST_J, INFEASIBLE_THRESHOLD_J
-from ..dp.policies import DpForward1Policy, DpForward2Policy
+from ..dp.policies import FORWARD_POLICIES, DpForward1Policy, DpForward2Policy
 from ..dp.table import ValueTable
 from ..errors import EcoAccError
 from ..model import Models
@@ -234,7 +234,7 @@ def dp_policy_component(
 ) -> Component:
     """DP-Forward I or II as a step function over its exported table (``export``: V for
     DP-II, DP-I's expected cost-to-go for DP-I; ``table_name`` its component)."""
-    cls = DpForward1Policy if kind == "dp1" else DpForward2Policy
+    cls = FORWARD_POLICIES[kind]
     policy = export.attach(cls(table, models, config))
     first, step, n = _candidate_deltas(policy)
     prefix = f"ecoacc_{kind}"

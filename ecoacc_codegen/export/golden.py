@@ -113,7 +113,7 @@ def _json_float(v: float) -> float | str:
 def write_golden(manifest_dir: Path, out_dir: Path, config: Config, artifacts: Path) -> list[Path]:
     """Golden files for what ``manifest_dir`` (an export) contains."""
     from ..dp.expected import expected_value_table
-    from ..dp.policies import DpForward1Policy, DpForward2Policy
+    from ..dp.policies import FORWARD_POLICIES
     from ..dp.table import ensure_value_table, training_cycles
     from .lut import build_table_export
     from .reference import ReferenceStep
@@ -131,12 +131,9 @@ def write_golden(manifest_dir: Path, out_dir: Path, config: Config, artifacts: P
         export = build_table_export(table, manifest["table_dtype"], grid)
         written.append(_write(out_dir / "table.json", table_vectors(export, rng)))
         expected = build_table_export(expected_value_table(table, config), export.storage, grid)
-        for kind, cls, looked_up in (
-            ("dp1", DpForward1Policy, expected),
-            ("dp2", DpForward2Policy, export),
-        ):
+        for kind, looked_up in (("dp1", expected), ("dp2", export)):
             if kind in manifest["components"]:
-                policy = looked_up.attach(cls(table, models, config))
+                policy = looked_up.attach(FORWARD_POLICIES[kind](table, models, config))
                 ref = ReferenceStep(policy, models, config, kind == "dp2")
                 written.append(_write(out_dir / f"{kind}.json", policy_vectors(ref, rows)))
     if "adp" in manifest["components"]:

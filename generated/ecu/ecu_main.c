@@ -12,8 +12,9 @@
  * each counted and reported as one JSON line on exit (SIGTERM/SIGINT):
  *   - unknown CAN ID: ignored;            - wrong length: dropped;
  *   - bad CRC, repeated or skipped counter: dropped (the counter resynchronises); after a
- *     skipped counter (a state frame is missing) the policy state is reset before the
- *     next valid step: its front-speed history would span more than one period;
+ *     skipped counter (state frames are missing) the next valid step is preceded by one on
+ *     the state interpolated one period back (bridge_gap, output discarded), so that the
+ *     policy's front-speed history spans one period again;
  *   - no valid state frame for --timeout-ms: the fallback command (2 m/s^2, at the
  *     last valid speed) every --fallback-period-ms with status | 0x80, and the
  *     policy state is reset before the next valid step.
