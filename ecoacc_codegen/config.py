@@ -48,6 +48,10 @@ def _positive_int(value: int) -> str | None:
     return None if value > 0 else "must be a whole number > 0"
 
 
+def _non_negative_int(value: int) -> str | None:
+    return None if value >= 0 else "must be a whole number >= 0"
+
+
 def _key(default: Any, check: Check | None = None, doc: str = "") -> Any:
     """A config key: its default, a value check and a one-line description."""
     return field(default=default, metadata={"check": check, "doc": doc})
@@ -249,6 +253,11 @@ def _rl_training(value: str) -> str | None:
 
 
 RL_TRAINING_MODES = ("all", "leave-one-out")
+RL_TEACHERS = ("dp1", "dp2", "none")
+
+
+def _rl_teacher(value: str) -> str | None:
+    return None if value in RL_TEACHERS else f"must be one of {', '.join(RL_TEACHERS)}"
 
 
 @dataclass(frozen=True)
@@ -258,10 +267,11 @@ class RlConfig:
     Defaults differ from the paper where its values did not learn here (README, section
     Reinforcement learning): learning rates 1e-4 / 1e-3 instead of 0.01 (the actor
     saturated), a 100000-transition buffer instead of 5000 (it forgot the rare states),
-    3-step returns, exploration noise 0.2, P_m in units of 100 W, 1000 episodes or 50 min.
+    3-step returns, exploration noise 0.2, P_m in units of 100 W, and a start from DP-II's
+    demonstrations (``teacher``), after which 300 episodes (or 50 min) of SB3 training follow.
     """
 
-    episodes: int = _key(1000, _positive_int, "training episodes per agent (paper: 5000)")
+    episodes: int = _key(300, _positive_int, "training episodes per agent (paper: 5000)")
     train_cycles: tuple[str, ...] = _key(
         ("hwfet", "us06", "wltc3b"), _cycle_list, "cycles an episode is drawn from"
     )
@@ -287,6 +297,9 @@ class RlConfig:
     )
     exploration_fraction: float = _key(
         0.2, _unit_interval_open, "DQN: share of training over which epsilon falls"
+    )
+    exploration_initial_eps: float = _key(
+        0.1, _share, "DQN: first epsilon (1.0 to train from scratch, teacher = none)"
     )
     exploration_final_eps: float = _key(0.02, _fraction, "DQN: final epsilon")
     dqn_force_levels_N: tuple[float, ...] = _key(
@@ -329,6 +342,23 @@ class RlConfig:
         "share of training episodes that start mid-cycle near the front car (random state)",
     )
     n_step_returns: int = _key(3, _positive_int, "TD targets over this many steps (SB3 n_steps)")
+    teacher: str = _key(
+        "dp2",
+        _rl_teacher,
+        "start from a teacher's demonstrations (DAgger + critic warm-up; not in the paper): "
+        "dp1, dp2 (on a DP table of the training cycles) or none (from scratch)",
+    )
+    dagger_rounds: int = _key(
+        4, _non_negative_int, "DAgger rounds after the teacher's own runs (the agent drives)"
+    )
+    dagger_exploring_starts: int = _key(
+        3, _non_negative_int, "runs from an exploring start per cycle and DAgger round"
+    )
+    bc_epochs: int = _key(30, _positive_int, "epochs of each DAgger round's policy fit")
+    bc_learning_rate: float = _key(1e-3, _positive, "Adam step of the DAgger policy fit")
+    critic_warmup_steps: int = _key(
+        5000, _non_negative_int, "TD updates of the critic on the demonstrations before RL"
+    )
     checkpoint_episodes: int = _key(100, _positive_int, "save a checkpoint every so many episodes")
     eval_every_episodes: int = _key(
         25,

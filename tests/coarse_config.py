@@ -20,3 +20,12 @@ TINY_ADP = {
     **COARSE,
     "adp": {"epochs": 30, "hidden_units": 24, "batch_size": 1024, "feasible_value_cap": 0.4},
 }
+
+#: One short DAgger round (the teacher's runs, then one of the agent's) and a short critic
+#: warm-up: RL tests prove the teacher's path works, they do not learn to drive.
+TINY_DAGGER = {
+    "dagger_rounds": 1,
+    "dagger_exploring_starts": 0,
+    "bc_epochs": 2,
+    "critic_warmup_steps": 50,
+}

@@ -25,7 +25,7 @@ from c_harness import (
     run_harness,
     step_outputs,
 )
-from coarse_config import COARSE
+from coarse_config import COARSE, TINY_DAGGER
 from onnx import TensorProto, helper, numpy_helper
 
 from ecoacc_codegen.cli.export_cmd import main as export_main
@@ -236,6 +236,7 @@ def test_rl_step_functions_follow_the_python_policies(tmp_path, coarse_config):
         "actor_units": 16,
         "critic_units": 16,
         "eval_every_episodes": 3,
+        **TINY_DAGGER,
     }
     config = config_from_mapping({**COARSE, "rl": tiny})
     for algo in ("dqn", "ddpg"):

@@ -11,7 +11,7 @@ import tomllib
 from pathlib import Path
 
 import pytest
-from coarse_config import TINY_ADP
+from coarse_config import TINY_ADP, TINY_DAGGER
 
 from ecoacc_codegen.cli.main import main
 from ecoacc_codegen.errors import EcoAccError
@@ -42,6 +42,10 @@ actor_units = 16
 critic_units = 16
 eval_every_episodes = 3
 exploring_starts = 1.0
+dagger_rounds = 1
+dagger_exploring_starts = 0
+bc_epochs = 2
+critic_warmup_steps = 50
 """
 
 TABLE_LINE = re.compile(r"^\|.*\|$")
@@ -51,6 +55,7 @@ def test_tiny_toml_is_the_shared_tiny_adp_config() -> None:
     parsed = tomllib.loads(TINY_TOML)
     for section in ("dp", "oracle", "adp"):
         assert parsed[section] == TINY_ADP[section]
+    assert {k: parsed["rl"][k] for k in TINY_DAGGER} == TINY_DAGGER
 
 
 @pytest.fixture(scope="module")

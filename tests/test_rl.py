@@ -10,6 +10,7 @@ import gymnasium as gym
 import numpy as np
 import onnx
 import pytest
+from coarse_config import COARSE, TINY_DAGGER
 from gymnasium.utils.env_checker import check_env
 
 from ecoacc_codegen.cli.main import main
@@ -21,8 +22,10 @@ from ecoacc_codegen.rl.env import GAP_BONUS, SPLIT_BONUS, EcoAccEnv
 from ecoacc_codegen.simulation.policy import NetForce
 from ecoacc_codegen.simulation.simulator import simulate
 
-#: A training run of a few short episodes: proves the pipeline, learns nothing.
+#: A training run of a few short episodes from a coarse DP-II teacher: proves the pipeline,
+#: learns nothing.
 TINY_RL = {
+    "dp": COARSE["dp"],
     "rl": {
         "episodes": 4,
         "learning_starts": 50,
@@ -31,7 +34,8 @@ TINY_RL = {
         "critic_units": 16,
         "eval_every_episodes": 2,
         "exploring_starts": 1.0,
-    }
+        **TINY_DAGGER,
+    },
 }
 
 
@@ -125,8 +129,7 @@ def test_ddpg_actions_decode_to_the_actuator_ranges(models):
 @pytest.mark.slow
 @pytest.mark.parametrize("algo", ["dqn", "ddpg"])
 def test_tiny_training_exports_a_validated_onnx_policy(tmp_path, capsys, write_file, algo):
-    lines = "".join(f"{k} = {v}\n" for k, v in TINY_RL["rl"].items())
-    config_path = write_file(f"[rl]\n{lines}")
+    config_path = write_file(_toml(TINY_RL))
     out = tmp_path / "rl"
     status = main(
         [
@@ -150,7 +153,9 @@ def test_tiny_training_exports_a_validated_onnx_policy(tmp_path, capsys, write_f
     assert summary["onnx_validation"]["max_abs_error_N"] < 0.05
     if algo == "dqn":
         assert summary["onnx_validation"]["action_mismatches"] == 0
-    assert summary["evaluations"], "greedy evaluations are recorded"
+    assert summary["evaluations"][0]["episode"] == 0, "the starting policy is evaluated"
+    assert [r["round"] for r in summary["pretraining"]["rounds"]] == [0, 1]
+    assert "teacher dp2: 2 DAgger rounds" in captured.out
     assert (out / f"{onnx_path.stem}_rewards.png").is_file()
     model = onnx.load(str(onnx_path))
     ops = {n.op_type for n in model.graph.node}
@@ -167,6 +172,13 @@ def test_tiny_training_exports_a_validated_onnx_policy(tmp_path, capsys, write_f
     policy = make_policy(algo, context)
     run = simulate(policy, load_cycle("hwfet"), context.models, config)
     assert np.isfinite(run.metrics["energy_kWh"])
+
+
+def _toml(mapping: dict) -> str:
+    return "".join(
+        f"[{section}]\n" + "".join(f"{k} = {v}\n" for k, v in keys.items())
+        for section, keys in mapping.items()
+    )
 
 
 def test_rl_train_rejects_bad_arguments(capsys):

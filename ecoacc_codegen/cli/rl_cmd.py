@@ -91,11 +91,20 @@ def _train(args: argparse.Namespace) -> int:
 def _print_summary(path: Path, summary: dict) -> None:
     tr, check = summary["training"], summary["onnx_validation"]
     ended = summary["episodes"]["ended_by"]
+    pre = summary.get("pretraining")
+    if pre:
+        last = pre["rounds"][-1]
+        print(
+            f"  teacher {pre['teacher']}: {len(pre['rounds'])} DAgger rounds, "
+            f"{last['labelled_states']} labelled states, {pre['transitions']} transitions "
+            f"in the replay buffer"
+        )
     print(
         f"  {tr['episodes']} episodes, {tr['env_steps']} env steps in {tr['seconds']:.0f} s "
         f"({tr['env_steps_per_second']:.0f} steps/s); last 50 episodes: "
         f"{ended[-50:].count('cycle end')} completed, {ended[-50:].count('collision')} "
-        f"collisions, {ended[-50:].count('gap lost')} gap lost"
+        f"collisions, {ended[-50:].count('gap lost')} gap lost; best greedy evaluation at "
+        f"episode {tr['best_evaluated_episode']}"
     )
     mismatch = check.get("action_mismatches")
     extra = f", {mismatch} action mismatches" if mismatch is not None else ""

@@ -125,7 +125,8 @@ class TrainingMonitor(BaseCallback):
         self.episodes, self.checkpoint_every = episodes, rl.checkpoint_episodes
         self.eval_every, self.evaluator = rl.eval_every_episodes, evaluator
         self.deadline = time.monotonic() + 60.0 * rl.max_training_minutes
-        self.eps_final, self.eps_fraction = rl.exploration_final_eps, rl.exploration_fraction
+        self.eps_initial, self.eps_final = rl.exploration_initial_eps, rl.exploration_final_eps
+        self.eps_fraction = rl.exploration_fraction
         self.checkpoint_dir = checkpoint_dir
         self.log = EpisodeLog()
         self.evaluations: list[dict[str, Any]] = []
@@ -137,9 +138,9 @@ class TrainingMonitor(BaseCallback):
         self._len = 0
 
     def epsilon(self, _progress_remaining: float = 0.0) -> float:
-        """DQN exploration rate: 1 -> final over the first share of the episodes."""
+        """DQN exploration rate: initial -> final over the first share of the episodes."""
         done = len(self.log.returns) / max(self.episodes * self.eps_fraction, 1.0)
-        return 1.0 + min(done, 1.0) * (self.eps_final - 1.0)
+        return self.eps_initial + min(done, 1.0) * (self.eps_final - self.eps_initial)
 
     def __getstate__(self) -> dict[str, Any]:
         # SB3 pickles DQN's exploration_schedule (this object's bound method) into its zip;
@@ -151,6 +152,8 @@ class TrainingMonitor(BaseCallback):
             from tqdm import tqdm
 
             self._bar = tqdm(total=self.episodes, unit="episode", desc="training", leave=True)
+        if self.evaluator is not None:
+            self._evaluate(0)  # the starting policy (a teacher's clone) is a candidate too
 
     def _on_step(self) -> bool:
         reward = float(self.locals["rewards"][0])
@@ -231,6 +234,7 @@ class TrainingResult:
     evaluations: list[dict[str, Any]]
     best_episode: int
     stopped_by: str
+    pretraining: dict[str, Any] | None = None
 
     @property
     def steps_per_second(self) -> float:
@@ -245,8 +249,13 @@ def train_agent(
     checkpoint_dir: Path | None = None,
     tensorboard_dir: Path | None = None,
     progress: bool = True,
+    tables_dir: Path = Path("artifacts") / "dp",
 ) -> TrainingResult:
-    """Train ``algo`` on episodes drawn from ``cycles`` until ``episodes`` have ended."""
+    """Train ``algo`` on episodes drawn from ``cycles`` until ``episodes`` have ended,
+    starting from the ``[rl] teacher``'s demonstrations (DP tables found or solved in
+    ``tables_dir``)."""
+    from .demonstrations import make_teacher, pretrain
+
     torch.set_num_threads(config.rl.torch_threads)
     torch.manual_seed(config.rl.seed)
     env = EcoAccEnv(config, cycles, action_kind(algo))
@@ -254,10 +263,18 @@ def train_agent(
     agent = build_agent(algo, env, config, tensorboard_dir)
     if checkpoint_dir is not None:
         checkpoint_dir.mkdir(parents=True, exist_ok=True)
-    monitor = TrainingMonitor(config, episodes, checkpoint_dir, progress, _evaluator(env, config))
+    evaluator = _evaluator(env, config)
+    start = time.perf_counter()
+    teacher = make_teacher(config, env.models, cycles, tables_dir, progress)
+    pretraining = None
+    monitor = TrainingMonitor(config, episodes, checkpoint_dir, progress, evaluator)
+    if teacher is not None:
+        start_from = pretrain(agent, env, teacher, config, progress, _scored(evaluator))
+        pretraining = start_from.report
+        # DAgger's clone competes with every evaluation of the RL phase (as episode 0)
+        monitor.best_score, monitor.best_state = start_from.clone_score, start_from.clone_state
     if algo == "dqn":
         agent.exploration_schedule = monitor.epsilon
-    start = time.perf_counter()
     # SB3 counts its budget (and DQN's epsilon schedule) in steps; training ends on the
     # episode count, and the budget is what that many full-length episodes take
     budget = episodes * max(cycle.speed_mps.size - 1 for cycle in env.cycles)
@@ -271,7 +288,19 @@ def train_agent(
         monitor.evaluations,
         monitor.best_episode,
         monitor.stopped_by,
+        pretraining,
     )
+
+
+def _scored(evaluator: Any):
+    """A DAgger round's greedy figures: the score and each cycle's ratio to the front car."""
+    from .evaluation import score
+
+    def evaluate(agent: BaseAlgorithm) -> dict[str, Any]:
+        results = evaluator(agent)
+        return {"score": score(results), "cycles": [r.__dict__ for r in results]}
+
+    return evaluate
 
 
 def _evaluator(env: EcoAccEnv, config: Config):

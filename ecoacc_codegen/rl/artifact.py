@@ -38,15 +38,16 @@ _NON_LEARNING_SECTION_KEYS = {"simulation": ("plant_substeps",)}
 
 
 def settings_hash(config: Config) -> str:
-    """8 hex digits over the settings that change the learnt policy."""
+    """8 hex digits over the settings that change the learnt policy (a DP teacher's too)."""
     rl = {k: v for k, v in dataclasses.asdict(config.rl).items() if k not in _NON_LEARNING_KEYS}
+    learning = _LEARNING_SECTIONS + (("dp",) if config.rl.teacher != "none" else ())
     sections = {
         name: {
             k: v
             for k, v in dataclasses.asdict(getattr(config, name)).items()
             if k not in _NON_LEARNING_SECTION_KEYS.get(name, ())
         }
-        for name in _LEARNING_SECTIONS
+        for name in learning
     }
     text = json.dumps({"rl": rl, **sections}, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:8]
@@ -67,8 +68,12 @@ def train_rl_model(
     folder: str | Path,
     episodes: int | None = None,
     progress: bool = True,
+    tables_dir: str | Path | None = None,
 ) -> tuple[Path, dict[str, Any]]:
-    """Train with SB3, export the policy as ONNX, validate it; returns the path and report."""
+    """Train with SB3, export the policy as ONNX, validate it; returns the path and report.
+
+    A DP teacher's table is found or solved in ``tables_dir`` (default: ``dp`` beside
+    ``folder``, where the other stages keep theirs)."""
     from ..plots import plot_episode_rewards
 
     folder = Path(folder)
@@ -84,6 +89,7 @@ def train_rl_model(
         checkpoint_dir=folder / "checkpoints" / stem,
         tensorboard_dir=folder / "tensorboard" if _tensorboard_installed() else None,
         progress=progress,
+        tables_dir=Path(tables_dir) if tables_dir is not None else folder.parent / "dp",
     )
     env = EcoAccEnv(config, train_cycles, action_kind(algo))
     metadata = onnx_metadata(algo, env, train_cycles, config, result)
@@ -100,6 +106,7 @@ def train_rl_model(
             "stopped_by": result.stopped_by,
             "best_evaluated_episode": result.best_episode,
         },
+        "pretraining": result.pretraining,
         "evaluations": result.evaluations,
         "onnx_validation": validation,
         "episodes": result.log.as_dict(),

@@ -17,9 +17,10 @@ training set at every reset, and the episode is the paper protocol's run.
   The paper does not state P_m's unit, and it decides what is learnt: in watts
   a step at 10 kW costs 10000 against 2000 of bonus, so ending the episode
   early (falling 2000 m behind) pays best; in kilowatts energy is 0.5 % of the
-  reward and drowns in the critic's error. The default unit, 10 W, keeps
-  following worth more than it costs below 20 kW while energy still weighs
-  half the bonus; the default scale 1e-3 makes each bonus 1 per step.
+  reward and drowns in the critic's error. The default unit, 100 W, keeps
+  following worth far more than it costs (a step at 10 kW costs 100 against
+  2000) while energy is still learnt; the default scale 1e-3 makes each bonus
+  1 per step.
 - A collision (gap at or below the safety margin) or a gap above ``gap_max_m``
   terminates; the end of the cycle truncates.
 """
@@ -37,7 +38,7 @@ from ..config import Config, RlConfig
 from ..cycles import DriveCycle, load_cycle
 from ..dp.moves import gap_margin_m
 from ..model import Models, build_models
-from ..simulation.policy import MotorBrake, NetForce
+from ..simulation.policy import MotorBrake, NetForce, Observation
 from ..simulation.simulator import to_motor_brake
 from ..simulation.vehicle_step import step_vehicle
 
@@ -156,6 +157,16 @@ class EcoAccEnv(gym.Env):
     @property
     def cycle_name(self) -> str:
         return self._cycle.name
+
+    @property
+    def speed_mps(self) -> float:
+        return self._speed
+
+    def measurement(self) -> Observation:
+        """What a controller measures now, in physical units (a teacher's input)."""
+        dt = self.config.simulation.time_step_s
+        front = float(self._cycle.speed_mps[self._k])
+        return Observation(self._k * dt, self._gap, self._speed, front)
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None

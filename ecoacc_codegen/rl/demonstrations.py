@@ -1,0 +1,267 @@
+"""Teacher demonstrations for the RL agents: DAgger, then a critic warm-up.
+
+Not in the paper: trained from scratch, neither agent got near the paper's
+figures here (README, section Reinforcement learning). With ``[rl] teacher``
+set, training starts from a DP-Forward controller's demonstrations:
+
+1. **DAgger** (Ross, Gordon, Bagnell 2011): the teacher drives the training
+   cycles (from their start and from exploring starts); the agent's policy is
+   fitted to the teacher's actions at every visited state (DDPG's actor by mean
+   squared error, DQN's Q-network as a classifier); then the *agent* drives and
+   the teacher labels the states the agent reaches, the data are pooled and the
+   policy refitted, ``dagger_rounds`` times. The teacher's commands are mapped
+   into the agent's action space (nearest net-force level for DQN).
+2. **Critic warm-up**: every driven transition, with the paper's reward, goes
+   into SB3's replay buffer; the critic (DDPG) or Q-network (DQN) is fitted to
+   it with SB3's own TD update before the agent's policy learns from it, so
+   reinforcement learning starts from values that match the teacher-like policy
+   (DQN adds DQfD's large-margin loss, Hester et al. 2018, so that its argmax
+   stays the teacher's action where it was labelled).
+
+SB3's ``learn`` then goes on from there with the paper's reward; the training
+monitor keeps the best greedy evaluation, the DAgger policy (episode 0) included.
+The teacher is built from the training cycles only (its DP table's Markov chain
+too), so the honest protocol stays honest.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.logger import configure as configure_logger
+from tqdm import tqdm
+
+from ..config import Config
+from ..simulation.policy import Policy
+from ..simulation.simulator import to_motor_brake
+from .env import ContinuousActions, DiscreteActions, EcoAccEnv
+
+#: DDPG's brake target where the teacher does not brake: inside the dead band of
+#: ``F_b = max(a1, 0) F_b,max``, so that a small fitting error does not brake.
+BRAKE_OFF_TARGET = -0.25
+#: Batch of the behaviour-cloning fit.
+BC_BATCH = 256
+#: Critic warm-up: the target networks follow the critic every so many updates.
+WARMUP_TARGET_EVERY = 250
+#: DQfD's margin: the labelled action's Q must beat every other by this (reward units).
+DQFD_MARGIN = 0.8
+
+
+def make_teacher(
+    config: Config, models: Any, train_cycles: tuple[str, ...], tables_dir: Path, progress: bool
+) -> Policy | None:
+    """The configured teacher on a DP table of the training cycles (``None``: no teacher)."""
+    name = config.rl.teacher
+    if name == "none":
+        return None
+    from ..dp.policies import FORWARD_POLICIES
+    from ..dp.table import ensure_value_table
+
+    table = ensure_value_table(config, models, train_cycles, tables_dir, progress=progress)
+    return FORWARD_POLICIES[name](table, models, config)
+
+
+def teacher_label(env: EcoAccEnv, teacher: Policy) -> np.ndarray | int:
+    """The teacher's command at the environment's state, in the agent's action space.
+
+    Called once per step of every run (the teacher keeps the front speed's history).
+    """
+    command = teacher.act(env.measurement())
+    dt = env.config.simulation.time_step_s
+    motor, brake = to_motor_brake(env.models, command, env.speed_mps, dt)
+    decoder = env.decoder
+    if isinstance(decoder, DiscreteActions):
+        return int(np.argmin(np.abs(np.asarray(decoder.levels_N) - (motor - brake))))
+    assert isinstance(decoder, ContinuousActions)
+    a_brake = brake / decoder.brake_force_max_N if brake > 0.0 else BRAKE_OFF_TARGET
+    a_motor = np.clip(motor / decoder.motor_force_scale_N, -1.0, 1.0)
+    return np.array([a_motor, a_brake], dtype=np.float32)
+
+
+@dataclass
+class Demonstrations:
+    """Labelled states (for the policy fit) and driven transitions (for the replay buffer)."""
+
+    observations: list[np.ndarray] = field(default_factory=list)
+    labels: list[Any] = field(default_factory=list)
+    transitions: list[tuple[Any, ...]] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.labels)
+
+
+def drive(
+    env: EcoAccEnv,
+    teacher: Policy,
+    agent: BaseAlgorithm | None,
+    cycle: str,
+    exploring_start: bool,
+    demos: Demonstrations,
+) -> None:
+    """One run: the agent drives (the teacher where ``agent`` is None), the teacher labels."""
+    obs, _ = env.reset(options={"cycle": cycle, "exploring_start": exploring_start})
+    teacher.reset()
+    while True:
+        label = teacher_label(env, teacher)
+        action = label if agent is None else agent.predict(obs, deterministic=True)[0]
+        next_obs, reward, terminated, truncated, info = env.step(action)
+        demos.observations.append(obs)
+        demos.labels.append(label)
+        demos.transitions.append((obs, next_obs, action, reward, terminated, truncated, info))
+        obs = next_obs
+        if terminated or truncated:
+            return
+
+
+def policy_network(agent: BaseAlgorithm) -> torch.nn.Module:
+    """The network whose output is the agent's action (DDPG's actor, DQN's Q-network)."""
+    return agent.actor if hasattr(agent, "actor") else agent.q_net
+
+
+def behaviour_clone(agent: BaseAlgorithm, demos: Demonstrations, epochs: int, lr: float) -> float:
+    """Fit the agent's policy to the teacher's labels; returns the last epoch's mean loss."""
+    net = policy_network(agent)
+    x = torch.as_tensor(np.array(demos.observations))
+    discrete = not hasattr(agent, "actor")
+    y = torch.as_tensor(np.array(demos.labels), dtype=torch.long if discrete else torch.float32)
+    optimizer = torch.optim.Adam(net.parameters(), lr=lr)
+    loss_sum = 0.0
+    for _ in range(epochs):
+        loss_sum, order = 0.0, torch.randperm(len(x))
+        for start in range(0, len(x), BC_BATCH):
+            batch = order[start : start + BC_BATCH]
+            out = net(x[batch])
+            loss = F.cross_entropy(out, y[batch]) if discrete else F.mse_loss(out, y[batch])
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            loss_sum += float(loss.detach()) * len(batch)
+    return loss_sum / len(x)
+
+
+def fill_replay_buffer(agent: BaseAlgorithm, demos: Demonstrations) -> None:
+    """Every driven transition into SB3's buffer, as its own collection would add it."""
+    buffer = agent.replay_buffer
+    for obs, next_obs, action, reward, terminated, truncated, info in demos.transitions:
+        done = terminated or truncated
+        info = {**info, "TimeLimit.truncated": truncated and not terminated}
+        buffer.add(
+            obs[None],
+            next_obs[None],
+            np.asarray(action).reshape(1, -1),
+            np.array([reward]),
+            np.array([done]),
+            [info],
+        )
+
+
+def warm_up_critic(agent: BaseAlgorithm, demos: Demonstrations, steps: int) -> None:
+    """Fit the critic / Q-network to the buffer with SB3's TD update, the policy held."""
+    if steps <= 0:
+        return
+    if hasattr(agent, "actor"):
+        _warm_up_ddpg(agent, steps)
+    else:
+        _warm_up_dqn(agent, demos, steps)
+
+
+def _warm_up_ddpg(agent: Any, steps: int) -> None:
+    # SB3's TD3/DDPG update with the actor update delayed past the warm-up; the target
+    # critic follows the critic every WARMUP_TARGET_EVERY updates (fitted Q iteration)
+    delay, agent.policy_delay = agent.policy_delay, steps + 1
+    if not hasattr(agent, "_logger"):  # SB3's train() logs; learn() sets the real logger later
+        agent._logger = configure_logger(folder=None, format_strings=[])
+    agent.actor_target.load_state_dict(agent.actor.state_dict())
+    n_updates = agent._n_updates
+    try:
+        for done in range(0, steps, WARMUP_TARGET_EVERY):
+            agent.train(gradient_steps=min(WARMUP_TARGET_EVERY, steps - done), batch_size=256)
+            agent.critic_target.load_state_dict(agent.critic.state_dict())
+    finally:
+        agent.policy_delay, agent._n_updates = delay, n_updates
+
+
+def _warm_up_dqn(agent: Any, demos: Demonstrations, steps: int) -> None:
+    """DQfD's pre-training: SB3's 1-step TD loss plus the large-margin loss on the labels."""
+    x = torch.as_tensor(np.array(demos.observations))
+    y = torch.as_tensor(np.array(demos.labels), dtype=torch.long)
+    q_net, target = agent.q_net, agent.q_net_target
+    optimizer = agent.policy.optimizer
+    for step in range(steps):
+        data = agent.replay_buffer.sample(agent.batch_size)
+        discounts = data.discounts if data.discounts is not None else agent.gamma
+        with torch.no_grad():
+            next_q = target(data.next_observations).max(dim=1, keepdim=True).values
+            td_target = data.rewards + (1 - data.dones) * discounts * next_q
+        q = q_net(data.observations).gather(1, data.actions.long())
+        batch = torch.randint(len(x), (agent.batch_size,))
+        q_all = q_net(x[batch])
+        margin = torch.full_like(q_all, DQFD_MARGIN).scatter(1, y[batch, None], 0.0)
+        q_label = q_all.gather(1, y[batch, None])
+        large_margin = ((q_all + margin).max(dim=1, keepdim=True).values - q_label).mean()
+        loss = F.smooth_l1_loss(q, td_target) + large_margin
+        optimizer.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(q_net.parameters(), agent.max_grad_norm)
+        optimizer.step()
+        if (step + 1) % WARMUP_TARGET_EVERY == 0:
+            target.load_state_dict(q_net.state_dict())
+    target.load_state_dict(q_net.state_dict())
+
+
+@dataclass
+class Pretraining:
+    """What DAgger left: its report, the clone (SB3 policy state) with its greedy score, and
+    the pooled demonstrations."""
+
+    report: dict[str, Any]
+    clone_state: dict[str, Any]
+    clone_score: float
+    demonstrations: Demonstrations
+
+
+def pretrain(
+    agent: BaseAlgorithm,
+    env: EcoAccEnv,
+    teacher: Policy,
+    config: Config,
+    progress: bool = True,
+    evaluate: Any = None,
+) -> Pretraining:
+    """DAgger rounds, the buffer filled, the critic warmed up."""
+    rl = config.rl
+    demos = Demonstrations()
+    rounds: list[dict[str, Any]] = []
+    bar = tqdm(
+        total=rl.dagger_rounds + 1, desc="DAgger", unit="round", disable=not progress, leave=False
+    )
+    for round_index in range(rl.dagger_rounds + 1):
+        driver = None if round_index == 0 else agent  # round 0: the teacher drives
+        for cycle in env.cycles:
+            drive(env, teacher, driver, cycle.name, False, demos)
+            for _ in range(rl.dagger_exploring_starts):
+                drive(env, teacher, driver, cycle.name, True, demos)
+        loss = behaviour_clone(agent, demos, rl.bc_epochs, rl.bc_learning_rate)
+        report = {"round": round_index, "labelled_states": len(demos), "bc_loss": loss}
+        if evaluate is not None:
+            report["greedy"] = evaluate(agent)
+        rounds.append(report)
+        bar.update(1)
+    bar.close()
+    clone = copy.deepcopy(agent.policy.state_dict())
+    fill_replay_buffer(agent, demos)
+    policy_state = copy.deepcopy(policy_network(agent).state_dict())
+    warm_up_critic(agent, demos, rl.critic_warmup_steps)
+    if hasattr(agent, "actor"):  # the warm-up trains the critic only: the actor is as cloned
+        agent.actor.load_state_dict(policy_state)
+        agent.actor_target.load_state_dict(policy_state)
+    summary = {"teacher": rl.teacher, "rounds": rounds, "transitions": len(demos.transitions)}
+    score = rounds[-1]["greedy"]["score"] if evaluate is not None else -np.inf
+    return Pretraining(summary, clone, float(score), demos)

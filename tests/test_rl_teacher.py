@@ -1,0 +1,139 @@
+"""RL teacher demonstrations: labels in the agent's action space, DAgger's pooled runs, the
+replay buffer and the critic warm-up (IDM stands in for the DP teacher: no table to solve)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from ecoacc_codegen.config import Config, config_from_mapping
+from ecoacc_codegen.model import build_models
+from ecoacc_codegen.rl.agents import build_agent
+from ecoacc_codegen.rl.artifact import model_stem
+from ecoacc_codegen.rl.demonstrations import (
+    BRAKE_OFF_TARGET,
+    Demonstrations,
+    drive,
+    pretrain,
+    teacher_label,
+)
+from ecoacc_codegen.rl.env import EcoAccEnv
+from ecoacc_codegen.simulation.policy import IdmPolicy, MotorBrake, NetForce
+
+#: Small networks and one DAgger round on one cycle: seconds, not minutes.
+SMALL = {
+    "critic_units": 32,
+    "actor_units": 32,
+    "learning_starts": 50,
+    "dagger_rounds": 1,
+    "dagger_exploring_starts": 0,
+    "bc_epochs": 300,
+    "critic_warmup_steps": 300,
+}
+
+
+@pytest.fixture(scope="module")
+def models():
+    return build_models(Config())
+
+
+class Fixed:
+    """A teacher that always answers one command."""
+
+    name = "fixed"
+
+    def __init__(self, command):
+        self.command = command
+
+    def reset(self):
+        pass
+
+    def act(self, obs):
+        return self.command
+
+
+def test_teacher_commands_become_actions_of_the_agent(models):
+    discrete = EcoAccEnv(Config(), ["hwfet"], "discrete", models)
+    discrete.reset(seed=0, options={"exploring_start": False})
+    levels = discrete.decoder.levels_N
+    assert levels[teacher_label(discrete, Fixed(NetForce(1100.0)))] == 1200.0
+    assert levels[teacher_label(discrete, Fixed(NetForce(-250.0)))] == -200.0
+    continuous = EcoAccEnv(Config(), ["hwfet"], "continuous", models)
+    continuous.reset(seed=0, options={"exploring_start": False})
+    scale = continuous.decoder.motor_force_scale_N
+    brake_max = continuous.decoder.brake_force_max_N
+    label = teacher_label(continuous, Fixed(MotorBrake(0.25 * scale, 0.0)))
+    np.testing.assert_allclose(label, [0.25, BRAKE_OFF_TARGET], rtol=1e-6)
+    assert continuous.decoder.decode(label).brake_force_N == 0.0  # inside the dead band
+    label = teacher_label(continuous, Fixed(MotorBrake(-0.1 * scale, 0.5 * brake_max)))
+    np.testing.assert_allclose(label, [-0.1, 0.5], rtol=1e-6)
+
+
+def test_a_run_labels_every_state_it_visits(models):
+    config = Config()
+    env = EcoAccEnv(config, ["hwfet"], "discrete", models)
+    teacher = IdmPolicy(config.idm, models, config.simulation.time_step_s)
+    demos = Demonstrations()
+    drive(env, teacher, None, "hwfet", False, demos)
+    steps = len(demos.transitions)
+    assert len(demos) == steps == env._cycle.speed_mps.size - 1  # IDM follows to the end
+    *_, terminated, truncated, _ = demos.transitions[-1]
+    assert truncated and not terminated
+    # the teacher drove: each executed action is its label
+    assert all(t[2] == label for t, label in zip(demos.transitions, demos.labels, strict=True))
+
+
+@pytest.mark.parametrize("kind", ["discrete", "continuous"])
+def test_pretraining_clones_the_teacher_and_warms_the_critic(models, kind):
+    torch.manual_seed(0)
+    config = config_from_mapping({"rl": SMALL})
+    env = EcoAccEnv(config, ["hwfet"], kind, models)
+    env.reset(seed=0)
+    agent = build_agent("dqn" if kind == "discrete" else "ddpg", env, config)
+    teacher = IdmPolicy(config.idm, models, config.simulation.time_step_s)
+    result = pretrain(agent, env, teacher, config, progress=False)
+    rounds, demos = result.report["rounds"], result.demonstrations
+    assert [r["round"] for r in rounds] == [0, 1]
+    assert rounds[1]["labelled_states"] > rounds[0]["labelled_states"]  # the agent's run pooled
+    assert agent.replay_buffer.size() == result.report["transitions"] == len(demos)
+    assert result.clone_score == -np.inf  # no evaluator given
+    # after the critic's warm-up the agent still acts as its teacher on the labelled states
+    labels = np.array(demos.labels)
+    actions = np.array([agent.predict(o, deterministic=True)[0] for o in demos.observations])
+    if kind == "discrete":  # DQfD's margin keeps the argmax at the teacher's level
+        assert np.mean(actions == labels) > 0.6
+    else:
+        assert np.mean(np.abs(actions[:, 0] - labels[:, 0])) < 0.05
+
+
+def _pretrained_ddpg(models, warmup_steps: int):
+    torch.manual_seed(0)
+    settings = {**SMALL, "dagger_rounds": 0, "bc_epochs": 5, "critic_warmup_steps": warmup_steps}
+    config = config_from_mapping({"rl": settings})
+    env = EcoAccEnv(config, ["hwfet"], "continuous", models)
+    env.reset(seed=0)
+    agent = build_agent("ddpg", env, config)
+    teacher = IdmPolicy(config.idm, models, config.simulation.time_step_s)
+    pretrain(agent, env, teacher, config, progress=False)
+    return agent
+
+
+def test_the_critic_warm_up_trains_the_critic_only(models):
+    cold, warm = _pretrained_ddpg(models, 0), _pretrained_ddpg(models, 300)
+    for name, value in warm.actor.state_dict().items():  # the clone, untouched
+        torch.testing.assert_close(value, cold.actor.state_dict()[name])
+        torch.testing.assert_close(warm.actor_target.state_dict()[name], value)
+    critic = cold.critic.state_dict()
+    assert all(not torch.equal(v, critic[k]) for k, v in warm.critic.state_dict().items())
+
+
+def test_a_dp_teacher_keys_the_model_by_its_dp_settings():
+    coarse = {"dp": {"gap_step_m": 40.0}}
+    assert model_stem("dqn", ("hwfet",), Config()) != model_stem(
+        "dqn", ("hwfet",), config_from_mapping(coarse)
+    )
+    scratch = {"rl": {"teacher": "none"}}
+    assert model_stem("dqn", ("hwfet",), config_from_mapping(scratch)) == model_stem(
+        "dqn", ("hwfet",), config_from_mapping({**scratch, **coarse})
+    )
