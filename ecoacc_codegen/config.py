@@ -359,6 +359,12 @@ class RlConfig:
     critic_warmup_steps: int = _key(
         5000, _non_negative_int, "TD updates of the critic on the demonstrations before RL"
     )
+    teacher_loss_weight: float = _key(
+        1.0,
+        _non_negative,
+        "RL phase: weight of a step on the teacher's labels after each SB3 update "
+        "(DQN: DQfD margin, DDPG: actor imitation; 0 = SB3's updates only)",
+    )
     checkpoint_episodes: int = _key(100, _positive_int, "save a checkpoint every so many episodes")
     eval_every_episodes: int = _key(
         25,

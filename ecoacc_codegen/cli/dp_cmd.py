@@ -68,7 +68,8 @@ def add_training_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--leave-one-out",
         action="store_true",
-        help="train without the evaluated cycle (dp solve: one table per cycle left out)",
+        help="train without the evaluated cycle: DP tables ([dp] training; dp solve: one "
+        "table per cycle left out) and RL models ([rl] training)",
     )
 
 
@@ -81,6 +82,8 @@ def config_with_training(args: argparse.Namespace) -> Config:
         dp = dataclasses.replace(dp, train_cycles=names)
     if args.leave_one_out:
         dp = dataclasses.replace(dp, training="leave-one-out")
+        rl = dataclasses.replace(config.rl, training="leave-one-out")
+        config = config.replace(rl=rl)
     return config.replace(dp=dp)
 
 

@@ -21,13 +21,32 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.noise import NormalActionNoise
 
 from ..config import Config
+from .demonstrations import TeacherLabels
 from .env import EcoAccEnv
 
 ALGORITHMS = ("dqn", "ddpg")
 
 
-class _Ddpg(DDPG):
-    """SB3's DDPG with separate actor and critic learning rates (the paper lists both)."""
+class _TeacherRegularised:
+    """After each batch of SB3's own updates, as many steps on the teacher's labels (none
+    while ``teacher`` is unset: training from scratch, or a weight of 0)."""
+
+    teacher: TeacherLabels | None = None
+
+    def train(self, gradient_steps: int, batch_size: int = 100) -> None:
+        super().train(gradient_steps, batch_size)  # type: ignore[misc]
+        if self.teacher is not None:
+            for _ in range(gradient_steps):
+                self.teacher.step(self, batch_size)
+
+
+class _Dqn(_TeacherRegularised, DQN):
+    """SB3's DQN, with DQfD's margin loss on the teacher's labels during the RL phase."""
+
+
+class _Ddpg(_TeacherRegularised, DDPG):
+    """SB3's DDPG with separate actor and critic learning rates (the paper lists both), and
+    the actor pulled toward the teacher's actions during the RL phase."""
 
     def __init__(self, *args: Any, actor_lr: float, critic_lr: float, **kwargs: Any) -> None:
         self.actor_lr, self.critic_lr = actor_lr, critic_lr
@@ -69,7 +88,7 @@ def build_agent(
         "tensorboard_log": str(tensorboard_dir) if tensorboard_dir else None,
     }
     if algo == "dqn":
-        return DQN(
+        return _Dqn(
             "MlpPolicy",
             env,
             learning_rate=rl.critic_learning_rate,
@@ -273,6 +292,9 @@ def train_agent(
         pretraining = start_from.report
         # DAgger's clone competes with every evaluation of the RL phase (as episode 0)
         monitor.best_score, monitor.best_state = start_from.clone_score, start_from.clone_state
+        if config.rl.teacher_loss_weight > 0.0:
+            weight = config.rl.teacher_loss_weight
+            agent.teacher = TeacherLabels.of(start_from.demonstrations, weight)
     if algo == "dqn":
         agent.exploration_schedule = monitor.epsilon
     # SB3 counts its budget (and DQN's epsilon schedule) in steps; training ends on the

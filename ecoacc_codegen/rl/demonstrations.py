@@ -188,10 +188,17 @@ def _warm_up_ddpg(agent: Any, steps: int) -> None:
         agent.policy_delay, agent._n_updates = delay, n_updates
 
 
+def large_margin_loss(q_net: torch.nn.Module, obs: torch.Tensor, labels: torch.Tensor) -> Any:
+    """DQfD's ``max_a [Q(s, a) + l(a_E, a)] - Q(s, a_E)``, ``l`` = the margin off the label."""
+    q_all = q_net(obs)
+    margin = torch.full_like(q_all, DQFD_MARGIN).scatter(1, labels[:, None], 0.0)
+    q_label = q_all.gather(1, labels[:, None])
+    return ((q_all + margin).max(dim=1, keepdim=True).values - q_label).mean()
+
+
 def _warm_up_dqn(agent: Any, demos: Demonstrations, steps: int) -> None:
-    """DQfD's pre-training: SB3's 1-step TD loss plus the large-margin loss on the labels."""
-    x = torch.as_tensor(np.array(demos.observations))
-    y = torch.as_tensor(np.array(demos.labels), dtype=torch.long)
+    """DQfD's pre-training: SB3's TD loss (n-step, as its buffer samples) plus the margin."""
+    labels = TeacherLabels.of(demos, weight=1.0)
     q_net, target = agent.q_net, agent.q_net_target
     optimizer = agent.policy.optimizer
     for step in range(steps):
@@ -201,12 +208,8 @@ def _warm_up_dqn(agent: Any, demos: Demonstrations, steps: int) -> None:
             next_q = target(data.next_observations).max(dim=1, keepdim=True).values
             td_target = data.rewards + (1 - data.dones) * discounts * next_q
         q = q_net(data.observations).gather(1, data.actions.long())
-        batch = torch.randint(len(x), (agent.batch_size,))
-        q_all = q_net(x[batch])
-        margin = torch.full_like(q_all, DQFD_MARGIN).scatter(1, y[batch, None], 0.0)
-        q_label = q_all.gather(1, y[batch, None])
-        large_margin = ((q_all + margin).max(dim=1, keepdim=True).values - q_label).mean()
-        loss = F.smooth_l1_loss(q, td_target) + large_margin
+        obs, label = labels.sample(agent.batch_size)
+        loss = F.smooth_l1_loss(q, td_target) + large_margin_loss(q_net, obs, label)
         optimizer.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(q_net.parameters(), agent.max_grad_norm)
@@ -214,6 +217,41 @@ def _warm_up_dqn(agent: Any, demos: Demonstrations, steps: int) -> None:
         if (step + 1) % WARMUP_TARGET_EVERY == 0:
             target.load_state_dict(q_net.state_dict())
     target.load_state_dict(q_net.state_dict())
+
+
+@dataclass
+class TeacherLabels:
+    """The teacher's labels kept for the RL phase: after each of SB3's updates the agent
+    takes one step on them (DQN: DQfD's margin loss; DDPG: the actor's squared error to the
+    teacher's action), weighted by ``[rl] teacher_loss_weight``."""
+
+    observations: torch.Tensor
+    labels: torch.Tensor
+    weight: float
+
+    @classmethod
+    def of(cls, demos: Demonstrations, weight: float) -> TeacherLabels:
+        labels = np.array(demos.labels)
+        dtype = torch.long if labels.ndim == 1 else torch.float32
+        obs = torch.as_tensor(np.array(demos.observations))
+        return cls(obs, torch.as_tensor(labels, dtype=dtype), weight)
+
+    def sample(self, batch_size: int) -> tuple[torch.Tensor, torch.Tensor]:
+        index = torch.randint(len(self.labels), (batch_size,))
+        return self.observations[index], self.labels[index]
+
+    def step(self, agent: Any, batch_size: int) -> float:
+        obs, label = self.sample(batch_size)
+        if hasattr(agent, "actor"):
+            net, optimizer = agent.actor, agent.actor.optimizer
+            loss = self.weight * F.mse_loss(net(obs), label)
+        else:
+            net, optimizer = agent.q_net, agent.policy.optimizer
+            loss = self.weight * large_margin_loss(net, obs, label)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        return float(loss.detach())
 
 
 @dataclass
