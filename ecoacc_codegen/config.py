@@ -268,10 +268,10 @@ class RlConfig:
     Reinforcement learning): learning rates 1e-4 / 1e-3 instead of 0.01 (the actor
     saturated), a 100000-transition buffer instead of 5000 (it forgot the rare states),
     3-step returns, exploration noise 0.2, P_m in units of 100 W, and a start from DP-II's
-    demonstrations (``teacher``), after which 300 episodes (or 50 min) of SB3 training follow.
+    demonstrations (``teacher``), after which 100 episodes (or 50 min) of SB3 training follow.
     """
 
-    episodes: int = _key(300, _positive_int, "training episodes per agent (paper: 5000)")
+    episodes: int = _key(100, _positive_int, "training episodes per agent (paper: 5000)")
     train_cycles: tuple[str, ...] = _key(
         ("hwfet", "us06", "wltc3b"), _cycle_list, "cycles an episode is drawn from"
     )

@@ -141,6 +141,8 @@ def test_tiny_training_exports_a_validated_onnx_policy(tmp_path, capsys, write_f
             str(config_path),
             "--out",
             str(out),
+            "--tables",
+            str(tmp_path / "dp"),
             "--no-progress",
         ]
     )
@@ -156,6 +158,7 @@ def test_tiny_training_exports_a_validated_onnx_policy(tmp_path, capsys, write_f
     assert summary["evaluations"][0]["episode"] == 0, "the starting policy is evaluated"
     assert [r["round"] for r in summary["pretraining"]["rounds"]] == [0, 1]
     assert "teacher dp2: 2 DAgger rounds" in captured.out
+    assert list((tmp_path / "dp").glob("value_table-*.npz")), "the teacher's table is cached"
     assert (out / f"{onnx_path.stem}_rewards.png").is_file()
     model = onnx.load(str(onnx_path))
     ops = {n.op_type for n in model.graph.node}

@@ -56,6 +56,13 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         metavar="DIR",
         help="output folder (default: %(default)s)",
     )
+    train.add_argument(
+        "--tables",
+        default=str(Path("artifacts") / "dp"),
+        metavar="DIR",
+        help="where a DP teacher's value table is found or solved ([rl] teacher; default: "
+        "%(default)s, as ecoacc dp solve)",
+    )
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     train.set_defaults(handler=_train)
 
@@ -82,7 +89,13 @@ def _train(args: argparse.Namespace) -> int:
         for train_set in sets:
             print(f"{algo}: training on {', '.join(train_set)}")
             path, summary = train_rl_model(
-                algo, config, train_set, args.out, args.episodes, progress=not args.no_progress
+                algo,
+                config,
+                train_set,
+                args.out,
+                args.episodes,
+                progress=not args.no_progress,
+                tables_dir=args.tables,
             )
             _print_summary(path, summary)
     return 0

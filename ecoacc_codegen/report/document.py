@@ -257,16 +257,24 @@ class Report:
                 figures.reward_figure(metrics, title, self.folder / name)
                 images.append(f"![{title}: episodic rewards]({name})")
                 rows.append([trained_on, *self._training_cells(path, metrics)])
-            headers = ["trained on", "episodes", "env steps", "env steps/s", "seconds"]
-            headers += ["best episode (kept)", "stopped by"]
+            headers = ["trained on", "teacher", "teacher's transitions", "episodes"]
+            headers += ["env steps", "env steps/s", "seconds", "best episode (kept)", "stopped by"]
             parts += [f"**{algo.upper()}**", self.ledger.table(headers, rows), *images]
         return "\n\n".join(parts)
 
     def _training_cells(self, path: str, metrics: dict[str, Any]) -> list[Any]:
+        """Teacher (episode 0 of "best episode" is its DAgger clone), training cost, outcome."""
+        pre = metrics.get("pretraining")
+        teacher: list[Any] = ["none", "-"]
+        if pre:
+            teacher = [
+                pre["teacher"],
+                self.ledger.num(path, pointer("pretraining", "transitions"), "d"),
+            ]
         keys = [("episodes", "d"), ("env_steps", "d"), ("env_steps_per_second", ".0f")]
         keys += [("seconds", ".0f"), ("best_evaluated_episode", "d")]
         cells: list[Any] = [self.ledger.num(path, pointer("training", k), f) for k, f in keys]
-        return [*cells, str(metrics["training"].get("stopped_by", ""))]
+        return [*teacher, *cells, str(metrics["training"].get("stopped_by", ""))]
 
     def footprint(self) -> str:
         if not (self.folder / "footprint.json").is_file():
