@@ -199,3 +199,15 @@ def test_trained_model_path_is_keyed_by_its_settings(tmp_path):
     c = model_stem("dqn", ("hwfet", "us06"), config_from_mapping({"rl": {"torch_threads": 2}}))
     assert a != b and a == c and a.startswith("dqn-hwfet+us06-")
     assert Path(a).name == a
+
+
+def test_leave_one_out_on_the_command_line_applies_to_rl_models():
+    import argparse
+
+    from ecoacc_codegen.cli.dp_cmd import config_with_training
+
+    args = argparse.Namespace(config=None, train_cycles=None, leave_one_out=True)
+    config = config_with_training(args)
+    assert config.dp.training == config.rl.training == "leave-one-out"
+    args.leave_one_out = False
+    assert config_with_training(args).rl.training == "all"

@@ -18,8 +18,12 @@ set, training starts from a DP-Forward controller's demonstrations:
    (DQN adds DQfD's large-margin loss, Hester et al. 2018, so that its argmax
    stays the teacher's action where it was labelled).
 
-SB3's ``learn`` then goes on from there with the paper's reward; the training
-monitor keeps the best greedy evaluation, the DAgger policy (episode 0) included.
+3. **RL phase**: SB3's ``learn`` goes on from there with the paper's reward,
+   and after each of its updates the agent takes one step on the teacher's
+   labels (:class:`TeacherLabels`, ``teacher_loss_weight``). The training
+   monitor keeps the best greedy evaluation, the DAgger clone (episode 0)
+   included: in the measured runs the RL phase never beat it (README).
+
 The teacher is built from the training cycles only (its DP table's Markov chain
 too), so the honest protocol stays honest.
 """
@@ -39,6 +43,7 @@ from stable_baselines3.common.logger import configure as configure_logger
 from tqdm import tqdm
 
 from ..config import Config
+from ..model import Models
 from ..simulation.policy import Policy
 from ..simulation.simulator import to_motor_brake
 from .env import ContinuousActions, DiscreteActions, EcoAccEnv
@@ -55,7 +60,7 @@ DQFD_MARGIN = 0.8
 
 
 def make_teacher(
-    config: Config, models: Any, train_cycles: tuple[str, ...], tables_dir: Path, progress: bool
+    config: Config, models: Models, train_cycles: tuple[str, ...], tables_dir: Path, progress: bool
 ) -> Policy | None:
     """The configured teacher on a DP table of the training cycles (``None``: no teacher)."""
     name = config.rl.teacher
