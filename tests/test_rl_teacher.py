@@ -133,6 +133,11 @@ def test_a_dp_teacher_keys_the_model_by_its_dp_settings():
     assert model_stem("dqn", ("hwfet",), Config()) != model_stem(
         "dqn", ("hwfet",), config_from_mapping(coarse)
     )
+    # the teacher's table is fitted to the agent's training cycles, whatever [dp] trains on
+    honest_dp = {"dp": {"training": "leave-one-out", "train_cycles": ["us06", "wltc3b"]}}
+    assert model_stem("dqn", ("hwfet",), Config()) == model_stem(
+        "dqn", ("hwfet",), config_from_mapping(honest_dp)
+    )
     scratch = {"rl": {"teacher": "none"}}
     assert model_stem("dqn", ("hwfet",), config_from_mapping(scratch)) == model_stem(
         "dqn", ("hwfet",), config_from_mapping({**scratch, **coarse})

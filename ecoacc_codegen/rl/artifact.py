@@ -33,8 +33,12 @@ from .onnx_export import (
 #: [rl] keys that do not change the trained policy.
 _NON_LEARNING_KEYS = ("checkpoint_episodes", "torch_threads", "training", "train_cycles")
 _LEARNING_SECTIONS = ("vehicle", "motor", "constraints", "simulation")
-#: the environment steps at the control period: the HiL plant's sub-steps change nothing learnt
-_NON_LEARNING_SECTION_KEYS = {"simulation": ("plant_substeps",)}
+#: the environment steps at the control period: the HiL plant's sub-steps change nothing learnt;
+#: a DP teacher's table is fitted to the agent's own training cycles, not to [dp]'s
+_NON_LEARNING_SECTION_KEYS = {
+    "simulation": ("plant_substeps",),
+    "dp": ("training", "train_cycles"),
+}
 
 
 def settings_hash(config: Config) -> str:
