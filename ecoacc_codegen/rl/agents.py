@@ -21,7 +21,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.noise import NormalActionNoise
 
 from ..config import Config
-from .demonstrations import TeacherLabels
+from .demonstrations import TeacherLabels, make_teacher, pretrain
 from .env import EcoAccEnv
 
 ALGORITHMS = ("dqn", "ddpg")
@@ -38,6 +38,10 @@ class _TeacherRegularised:
         if self.teacher is not None:
             for _ in range(gradient_steps):
                 self.teacher.step(self, batch_size)
+
+    def _excluded_save_params(self) -> list[str]:
+        # the labels are training data, not part of the agent: checkpoints stay small
+        return [*super()._excluded_save_params(), "teacher"]  # type: ignore[misc]
 
 
 class _Dqn(_TeacherRegularised, DQN):
@@ -273,8 +277,6 @@ def train_agent(
     """Train ``algo`` on episodes drawn from ``cycles`` until ``episodes`` have ended,
     starting from the ``[rl] teacher``'s demonstrations (DP tables found or solved in
     ``tables_dir``)."""
-    from .demonstrations import make_teacher, pretrain
-
     torch.set_num_threads(config.rl.torch_threads)
     torch.manual_seed(config.rl.seed)
     env = EcoAccEnv(config, cycles, action_kind(algo))
