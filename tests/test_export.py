@@ -104,7 +104,11 @@ def test_networks_agree_with_onnxruntime(harness, network):
     answers = np.array([parse_floats(line) for line in run_harness(binary, lines, toolchain)])
     assert np.all(answers[:, 0] == 0), "status must be 0 for finite inputs"
     got, want = answers[:, 1:], np.array(data["outputs"])
-    normwise = np.abs(got - want).max(axis=0) / np.abs(want).max(axis=0)
+    # each output relative to its own largest value; an output that is 0 on every input
+    # (DDPG's brake force where the actor never brakes) relative to the network's largest
+    column_max = np.abs(want).max(axis=0)
+    scale = np.where(column_max > 0.0, column_max, np.abs(want).max())
+    normwise = np.abs(got - want).max(axis=0) / scale
     assert np.all(normwise <= 1e-5), normwise
 
 
