@@ -133,9 +133,9 @@ def policy_network(agent: BaseAlgorithm) -> torch.nn.Module:
 def behaviour_clone(agent: BaseAlgorithm, demos: Demonstrations, epochs: int, lr: float) -> float:
     """Fit the agent's policy to the teacher's labels; returns the last epoch's mean loss."""
     net = policy_network(agent)
-    x = torch.as_tensor(np.array(demos.observations))
+    data = TeacherLabels.of(demos, weight=1.0)
+    x, y = data.observations, data.labels
     discrete = not hasattr(agent, "actor")
-    y = torch.as_tensor(np.array(demos.labels), dtype=torch.long if discrete else torch.float32)
     optimizer = torch.optim.Adam(net.parameters(), lr=lr)
     loss_sum = 0.0
     for _ in range(epochs):
