@@ -140,7 +140,11 @@ def _training_mode(value: str) -> str | None:
     return None if value in TRAINING_MODES else f"must be one of {', '.join(TRAINING_MODES)}"
 
 
-TRAINING_MODES = ("all", "leave-one-out")
+TRAINING_MODES = ("all", "leave-one-out", "per-cycle")
+_TRAINING_HELP = (
+    "all: train on train_cycles; leave-one-out: drop the evaluated one; per-cycle: the "
+    "evaluated cycle alone"
+)
 
 
 @dataclass(frozen=True)
@@ -165,9 +169,7 @@ class DpConfig:
     train_cycles: tuple[str, ...] = _key(
         ("hwfet", "us06", "wltc3b"), _cycle_list, "cycles the front-speed Markov chain is fitted to"
     )
-    training: str = _key(
-        "all", _training_mode, "all: train on train_cycles; leave-one-out: drop the evaluated one"
-    )
+    training: str = _key("all", _training_mode, _TRAINING_HELP)
     forward_speed_step_mps: float = _key(
         0.5, _positive, "DP-Forward I: coarse grid of the candidate next speeds"
     )
@@ -248,12 +250,11 @@ def _float_list(value: tuple[float, ...]) -> str | None:
     return None if 0.0 in value else "must include 0 (coasting)"
 
 
-def _rl_training(value: str) -> str | None:
-    return None if value in RL_TRAINING_MODES else f"must be one of {', '.join(RL_TRAINING_MODES)}"
-
-
-RL_TRAINING_MODES = ("all", "leave-one-out")
 RL_TEACHERS = ("dp1", "dp2", "none")
+
+
+def _rl_teacher_chain(value: str) -> str | None:
+    return None if value in ("own", "best") else "must be own or best"
 
 
 def _rl_teacher(value: str) -> str | None:
@@ -275,9 +276,7 @@ class RlConfig:
     train_cycles: tuple[str, ...] = _key(
         ("hwfet", "us06", "wltc3b"), _cycle_list, "cycles an episode is drawn from"
     )
-    training: str = _key(
-        "all", _rl_training, "all: train on train_cycles; leave-one-out: drop the evaluated one"
-    )
+    training: str = _key("all", _training_mode, _TRAINING_HELP)
     gamma: float = _key(0.99, _unit_interval_open, "discount factor (paper: 0.99)")
     actor_layers: int = _key(2, _positive_int, "DDPG actor hidden layers (paper: 2)")
     actor_units: int = _key(256, _positive_int, "DDPG actor units per layer (paper: 256)")
@@ -341,12 +340,24 @@ class RlConfig:
         _share,
         "share of training episodes that start mid-cycle near the front car (random state)",
     )
+    trip_share: float = _key(
+        0.5,
+        _share,
+        "share of training episodes that go on after the cycle until the host has stopped "
+        "behind the parked front car (the trip protocol)",
+    )
     n_step_returns: int = _key(3, _positive_int, "TD targets over this many steps (SB3 n_steps)")
     teacher: str = _key(
         "dp2",
         _rl_teacher,
         "start from a teacher's demonstrations (DAgger + critic warm-up; not in the paper): "
         "dp1, dp2 (on a DP table of the training cycles) or none (from scratch)",
+    )
+    teacher_chain: str = _key(
+        "best",
+        _rl_teacher_chain,
+        "the teacher table's front-speed chain: own (the agent's training cycles) or best "
+        "(per-cycle agents: own or all train_cycles, whichever teacher drives the cycle better)",
     )
     dagger_rounds: int = _key(
         4, _non_negative_int, "DAgger rounds after the teacher's own runs (the agent drives)"

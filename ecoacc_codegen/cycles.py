@@ -264,8 +264,11 @@ def _parse_number(label: str, line: int, column: str, text: str) -> float:
 def select_training_cycles(
     names: Sequence[str], mode: str, evaluated: str | None = None
 ) -> tuple[str, ...]:
-    """A training set: ``names``, minus the evaluated cycle in ``leave-one-out`` mode."""
+    """A training set: ``names``; minus the evaluated cycle in ``leave-one-out`` mode, the
+    evaluated cycle alone in ``per-cycle`` mode (the paper's one agent per scenario)."""
     chosen = tuple(names)
+    if mode == "per-cycle" and evaluated is not None:
+        return (evaluated,)
     if mode == "leave-one-out" and evaluated is not None:
         chosen = tuple(n for n in chosen if n != evaluated)
         if not chosen:

@@ -16,6 +16,7 @@ from gymnasium.utils.env_checker import check_env
 from ecoacc_codegen.cli.main import main
 from ecoacc_codegen.config import Config, config_from_mapping
 from ecoacc_codegen.cycles import load_cycle
+from ecoacc_codegen.errors import EcoAccError
 from ecoacc_codegen.model import build_models
 from ecoacc_codegen.rl import ENV_ID
 from ecoacc_codegen.rl.env import GAP_BONUS, SPLIT_BONUS, EcoAccEnv
@@ -201,13 +202,19 @@ def test_trained_model_path_is_keyed_by_its_settings(tmp_path):
     assert Path(a).name == a
 
 
-def test_leave_one_out_on_the_command_line_applies_to_rl_models():
+def test_leave_one_out_and_per_cycle_on_the_command_line_apply_to_rl_models():
     import argparse
 
     from ecoacc_codegen.cli.dp_cmd import config_with_training
 
-    args = argparse.Namespace(config=None, train_cycles=None, leave_one_out=True)
+    args = argparse.Namespace(config=None, train_cycles=None, leave_one_out=True, per_cycle=False)
     config = config_with_training(args)
     assert config.dp.training == config.rl.training == "leave-one-out"
-    args.leave_one_out = False
+    args.leave_one_out, args.per_cycle = False, True
+    config = config_with_training(args)
+    assert config.dp.training == config.rl.training == "per-cycle"
+    args.per_cycle = False
     assert config_with_training(args).rl.training == "all"
+    args.leave_one_out = args.per_cycle = True
+    with pytest.raises(EcoAccError, match="exclude each other"):
+        config_with_training(args)

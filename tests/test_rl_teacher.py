@@ -8,18 +8,22 @@ import pytest
 import torch
 
 from ecoacc_codegen.config import Config, config_from_mapping
+from ecoacc_codegen.cycles import load_cycle, select_training_cycles
 from ecoacc_codegen.model import build_models
 from ecoacc_codegen.rl.agents import build_agent
 from ecoacc_codegen.rl.artifact import model_stem
 from ecoacc_codegen.rl.demonstrations import (
     BRAKE_OFF_TARGET,
+    STANDSTILL_BRAKE_TARGET,
     Demonstrations,
     drive,
     pretrain,
+    teacher_chain_candidates,
     teacher_label,
 )
 from ecoacc_codegen.rl.env import EcoAccEnv
 from ecoacc_codegen.simulation.policy import IdmPolicy, MotorBrake, NetForce
+from ecoacc_codegen.simulation.simulator import simulate
 
 #: Small networks and one DAgger round on one cycle: seconds, not minutes.
 SMALL = {
@@ -68,6 +72,13 @@ def test_teacher_commands_become_actions_of_the_agent(models):
     assert continuous.decoder.decode(label).brake_force_N == 0.0  # inside the dead band
     label = teacher_label(continuous, Fixed(MotorBrake(-0.1 * scale, 0.5 * brake_max)))
     np.testing.assert_allclose(label, [-0.1, 0.5], rtol=1e-6)
+    # a stopped car that the teacher does not drive off is held by the brake
+    continuous._speed = 0.0
+    label = teacher_label(continuous, Fixed(MotorBrake(0.0, 0.0)))
+    np.testing.assert_allclose(label, [0.0, STANDSTILL_BRAKE_TARGET])
+    assert continuous.decoder.decode(label).brake_force_N > 0.0
+    label = teacher_label(continuous, Fixed(MotorBrake(0.25 * scale, 0.0)))  # drives off
+    np.testing.assert_allclose(label, [0.25, BRAKE_OFF_TARGET], rtol=1e-6)
 
 
 def test_a_run_labels_every_state_it_visits(models):
@@ -75,13 +86,31 @@ def test_a_run_labels_every_state_it_visits(models):
     env = EcoAccEnv(config, ["hwfet"], "discrete", models)
     teacher = IdmPolicy(config.idm, models, config.simulation.time_step_s)
     demos = Demonstrations()
-    drive(env, teacher, None, "hwfet", False, demos)
+    drive(env, teacher, None, "hwfet", False, demos, trip=False)
     steps = len(demos.transitions)
     assert len(demos) == steps == env._cycle.speed_mps.size - 1  # IDM follows to the end
     *_, terminated, truncated, _ = demos.transitions[-1]
     assert truncated and not terminated
     # the teacher drove: each executed action is its label
     assert all(t[2] == label for t, label in zip(demos.transitions, demos.labels, strict=True))
+
+
+def test_a_trip_run_goes_on_until_the_host_parks_behind_the_front_car(models):
+    config = Config()
+    env = EcoAccEnv(config, ["hwfet"], "discrete", models)
+    teacher = IdmPolicy(config.idm, models, config.simulation.time_step_s)
+    demos = Demonstrations()
+    drive(env, teacher, None, "hwfet", False, demos, trip=True)
+    cycle_steps = env._cycle.speed_mps.size - 1
+    assert env.trip and len(demos) > cycle_steps  # IDM trails the front car at the cycle's end
+    *_, terminated, truncated, _ = demos.transitions[-1]
+    assert truncated and not terminated  # parked: bootstrapped, not a terminal state
+    assert env.speed_mps == 0.0
+    assert 0.0 < env.measurement().gap_m <= config.simulation.trip_stop_gap_m
+    assert env.measurement().front_speed_mps == 0.0  # the front car stays parked
+    # the same run as the simulator's trip protocol: as many steps
+    run = simulate(teacher, load_cycle("hwfet"), models, config, "trip")
+    assert run.metrics["trip_completed"] and run.trajectory["time_s"].size - 1 == len(demos)
 
 
 @pytest.mark.parametrize("kind", ["discrete", "continuous"])
@@ -142,3 +171,28 @@ def test_a_dp_teacher_keys_the_model_by_its_dp_settings():
     assert model_stem("dqn", ("hwfet",), config_from_mapping(scratch)) == model_stem(
         "dqn", ("hwfet",), config_from_mapping({**scratch, **coarse})
     )
+
+
+def test_only_a_per_cycle_agent_may_take_the_pools_chain():
+    pool = ("hwfet", "us06", "wltc3b")
+
+    def candidates(training: str, chain: str, own: tuple[str, ...]):
+        config = config_from_mapping({"rl": {"training": training, "teacher_chain": chain}})
+        return teacher_chain_candidates(config, own)
+
+    assert candidates("per-cycle", "best", ("us06",)) == [("us06",), pool]
+    assert candidates("per-cycle", "own", ("us06",)) == [("us06",)]
+    # the honest protocol's teacher never sees the held-out cycle
+    assert candidates("leave-one-out", "best", ("hwfet", "us06")) == [("hwfet", "us06")]
+    assert candidates("all", "best", pool) == [pool]
+    # a per-cycle model and a model of the same cycle under 'all' have different teachers
+    per_cycle = config_from_mapping({"rl": {"training": "per-cycle"}})
+    assert model_stem("dqn", ("us06",), per_cycle) != model_stem("dqn", ("us06",), Config())
+
+
+def test_per_cycle_training_is_the_evaluated_cycle_alone():
+    pool = ("hwfet", "us06", "wltc3b")
+    assert select_training_cycles(pool, "per-cycle", "us06") == ("us06",)
+    assert select_training_cycles(pool, "per-cycle", "my.csv") == ("my.csv",)
+    assert select_training_cycles(pool, "leave-one-out", "us06") == ("hwfet", "wltc3b")
+    assert select_training_cycles(pool, "all", "us06") == pool

@@ -7,6 +7,7 @@ import dataclasses
 from pathlib import Path
 
 from ..config import Config, load_config
+from ..cycles import select_training_cycles
 from ..errors import EcoAccError
 from ..model import build_models
 from .common import add_artifacts_argument, split_names
@@ -71,6 +72,12 @@ def add_training_arguments(parser: argparse.ArgumentParser) -> None:
         help="train without the evaluated cycle: DP tables ([dp] training; dp solve: one "
         "table per cycle left out) and RL models ([rl] training)",
     )
+    parser.add_argument(
+        "--per-cycle",
+        action="store_true",
+        help="train on the evaluated cycle alone (the paper's one agent per scenario): DP "
+        "tables and RL models",
+    )
 
 
 def config_with_training(args: argparse.Namespace) -> Config:
@@ -80,10 +87,12 @@ def config_with_training(args: argparse.Namespace) -> Config:
     if args.train_cycles:
         names = tuple(split_names(args.train_cycles))
         dp = dataclasses.replace(dp, train_cycles=names)
-    if args.leave_one_out:
-        dp = dataclasses.replace(dp, training="leave-one-out")
-        rl = dataclasses.replace(config.rl, training="leave-one-out")
-        config = config.replace(rl=rl)
+    if args.leave_one_out and args.per_cycle:
+        raise EcoAccError("--leave-one-out and --per-cycle exclude each other")
+    mode = "leave-one-out" if args.leave_one_out else "per-cycle" if args.per_cycle else None
+    if mode is not None:
+        dp = dataclasses.replace(dp, training=mode)
+        config = config.replace(rl=dataclasses.replace(config.rl, training=mode))
     return config.replace(dp=dp)
 
 
@@ -96,9 +105,10 @@ def _solve(args: argparse.Namespace) -> int:
         load_cycle(name)  # a bad name fails before minutes of work
     models = build_models(config)
     train = list(config.dp.train_cycles)
+    mode = config.dp.training
     sets = (
-        [tuple(c for c in train if c != left) for left in train]
-        if config.dp.training == "leave-one-out"
+        [select_training_cycles(train, mode, name) for name in train]
+        if mode != "all"
         else [tuple(train)]
     )
     for cycles in sets:

@@ -6,7 +6,7 @@ import argparse
 import dataclasses
 from pathlib import Path
 
-from ..config import load_config
+from ..config import TRAINING_MODES, load_config
 from ..cycles import select_training_cycles
 from ..errors import EcoAccError
 from .common import split_names
@@ -42,10 +42,11 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
     )
     train.add_argument(
         "--protocol",
-        choices=["all", "leave-one-out"],
+        choices=TRAINING_MODES,
         default="all",
         help="all: one model on the training cycles; leave-one-out: one model per cycle left "
-        "out (the honest protocol's models)",
+        "out (the honest protocol's models); per-cycle: one model per cycle, trained on it "
+        "alone (the paper's one agent per scenario)",
     )
     train.add_argument(
         "--episodes", type=int, metavar="N", help="training episodes (default: [rl] episodes)"
@@ -78,12 +79,13 @@ def _train(args: argparse.Namespace) -> int:
     if args.episodes is not None and args.episodes <= 0:
         raise EcoAccError(f"--episodes must be > 0, got {args.episodes}")
     cycles = tuple(split_names(args.train_cycles)) if args.train_cycles else config.rl.train_cycles
-    if args.train_cycles:
-        config = config.replace(rl=dataclasses.replace(config.rl, train_cycles=cycles))
+    config = config.replace(
+        rl=dataclasses.replace(config.rl, train_cycles=cycles, training=args.protocol)
+    )
     sets = (
         [cycles]
         if args.protocol == "all"
-        else [select_training_cycles(cycles, "leave-one-out", name) for name in cycles]
+        else [select_training_cycles(cycles, args.protocol, name) for name in cycles]
     )
     for algo in algos:
         for train_set in sets:

@@ -8,6 +8,7 @@ episode's return and outcome, shows a progress bar and writes checkpoints.
 from __future__ import annotations
 
 import copy
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -290,8 +291,12 @@ def train_agent(
     pretraining = None
     monitor = TrainingMonitor(config, episodes, checkpoint_dir, progress, evaluator)
     if teacher is not None:
-        start_from = pretrain(agent, env, teacher, config, progress, _scored(evaluator))
-        pretraining = start_from.report
+        start_from = pretrain(agent, env, teacher.policy, config, progress, _scored(evaluator))
+        pretraining = {
+            **start_from.report,
+            "teacher_chain": list(teacher.chain_cycles),
+            "teacher_chain_candidates": teacher.candidates,
+        }
         # DAgger's clone competes with every evaluation of the RL phase (as episode 0)
         monitor.best_score, monitor.best_state = start_from.clone_score, start_from.clone_state
         if config.rl.teacher_loss_weight > 0.0:
@@ -301,7 +306,9 @@ def train_agent(
         agent.exploration_schedule = monitor.epsilon
     # SB3 counts its budget (and DQN's epsilon schedule) in steps; training ends on the
     # episode count, and the budget is what that many full-length episodes take
-    budget = episodes * max(cycle.speed_mps.size - 1 for cycle in env.cycles)
+    sim = config.simulation
+    trip_steps = math.ceil(sim.trip_timeout_s / sim.time_step_s) if config.rl.trip_share else 0
+    budget = episodes * (max(cycle.speed_mps.size - 1 for cycle in env.cycles) + trip_steps)
     agent.learn(total_timesteps=budget, callback=monitor)
     seconds = time.perf_counter() - start
     return TrainingResult(

@@ -31,7 +31,8 @@ from .onnx_export import (
 )
 
 #: [rl] keys that do not change the trained policy.
-_NON_LEARNING_KEYS = ("checkpoint_episodes", "torch_threads", "training", "train_cycles")
+#: (``training`` changes a per-cycle agent's teacher, ``teacher_chain``)
+_NON_LEARNING_KEYS = ("checkpoint_episodes", "torch_threads", "train_cycles")
 _LEARNING_SECTIONS = ("vehicle", "motor", "constraints", "simulation")
 #: the environment steps at the control period: the HiL plant's sub-steps change nothing learnt;
 #: a DP teacher's table is fitted to the agent's own training cycles, not to [dp]'s

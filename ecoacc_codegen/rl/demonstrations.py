@@ -25,7 +25,11 @@ set, training starts from a DP-Forward controller's demonstrations:
    included: in the measured runs the RL phase never beat it (README).
 
 The teacher is built from the training cycles only (its DP table's Markov chain
-too), so the honest protocol stays honest.
+too), so the honest protocol stays honest. With ``[rl] teacher_chain = "best"`` a
+per-cycle agent's teacher may instead use the chain of the whole training pool
+(``[rl] train_cycles``), if that one drives the agent's cycle better (measured
+here: DP-II on WLTC with WLTC's own chain 107.1 %, with the pool's 116.3 %; on
+US06 125.9 % against 120.6 %).
 """
 
 from __future__ import annotations
@@ -44,6 +48,7 @@ from tqdm import tqdm
 
 from ..config import Config
 from ..model import Models
+from ..model.expressions import static_road_load_N
 from ..simulation.policy import Policy
 from ..simulation.simulator import to_motor_brake
 from .env import ContinuousActions, DiscreteActions, EcoAccEnv
@@ -51,6 +56,11 @@ from .env import ContinuousActions, DiscreteActions, EcoAccEnv
 #: DDPG's brake target where the teacher does not brake: inside the dead band of
 #: ``F_b = max(a1, 0) F_b,max``, so that a small fitting error does not brake.
 BRAKE_OFF_TARGET = -0.25
+#: DDPG's labels where the teacher holds a (nearly) stopped car: the brake at this share of
+#: F_b,max. A regression cannot hit the force that holds the car at 0 m/s exactly: the clone
+#: balanced the rolling resistance at 0.002 m/s and crept for the whole trip's time-out.
+STANDSTILL_BRAKE_TARGET = 0.1
+STANDSTILL_SPEED_MPS = 0.1
 #: Batch of the behaviour-cloning fit.
 BC_BATCH = 256
 #: Critic warm-up: the target networks follow the critic every so many updates.
@@ -59,18 +69,67 @@ WARMUP_TARGET_EVERY = 250
 DQFD_MARGIN = 0.8
 
 
+@dataclass(frozen=True)
+class Teacher:
+    """A DP-Forward teacher and the cycles its table's front-speed chain was fitted to."""
+
+    policy: Policy
+    chain_cycles: tuple[str, ...]
+    candidates: dict[str, float]  # chain cycles -> mean ratio to the front car on the training set
+
+
+def teacher_chain_candidates(
+    config: Config, train_cycles: tuple[str, ...]
+) -> list[tuple[str, ...]]:
+    """The chains a teacher may be built on: the agent's own training cycles and, for a
+    per-cycle agent with ``teacher_chain = "best"``, the whole pool (never a held-out cycle)."""
+    rl = config.rl
+    own = tuple(train_cycles)
+    pool = tuple(rl.train_cycles)
+    if rl.teacher_chain == "own" or rl.training != "per-cycle" or set(pool) == set(own):
+        return [own]
+    return [own, pool]
+
+
 def make_teacher(
     config: Config, models: Models, train_cycles: tuple[str, ...], tables_dir: Path, progress: bool
-) -> Policy | None:
-    """The configured teacher on a DP table of the training cycles (``None``: no teacher)."""
+) -> Teacher | None:
+    """The configured teacher (``None``: none): on a DP table of the training cycles, or the
+    candidate chain whose teacher drives the training cycles best (paper protocol)."""
     name = config.rl.teacher
     if name == "none":
         return None
     from ..dp.policies import FORWARD_POLICIES
     from ..dp.table import ensure_value_table
 
-    table = ensure_value_table(config, models, train_cycles, tables_dir, progress=progress)
-    return FORWARD_POLICIES[name](table, models, config)
+    candidates = teacher_chain_candidates(config, train_cycles)
+    policies, scores = [], {}
+    for chain in candidates:
+        table = ensure_value_table(config, models, chain, tables_dir, progress=progress)
+        policy = FORWARD_POLICIES[name](table, models, config)
+        policies.append(policy)
+        if len(candidates) > 1:
+            scores["+".join(chain)] = _mean_ratio(policy, train_cycles, models, config)
+    best = int(np.argmax(list(scores.values()))) if scores else 0
+    return Teacher(policies[best], candidates[best], scores)
+
+
+def _mean_ratio(policy: Policy, cycles: tuple[str, ...], models: Models, config: Config) -> float:
+    """Mean km/kWh ratio to the front car over ``cycles`` (paper protocol); -inf on a
+    collision."""
+    from ..cycles import load_cycle
+    from ..simulation.simulator import simulate, simulate_front
+
+    ratios = []
+    for name in cycles:
+        cycle = load_cycle(name)
+        metrics = simulate(policy, cycle, models, config).metrics
+        if metrics["collisions"] > 0:
+            return -np.inf
+        ratios.append(
+            metrics["km_per_kWh"] / simulate_front(cycle, models, config).metrics["km_per_kWh"]
+        )
+    return float(np.mean(ratios))
 
 
 def teacher_label(env: EcoAccEnv, teacher: Policy) -> np.ndarray | int:
@@ -86,6 +145,9 @@ def teacher_label(env: EcoAccEnv, teacher: Policy) -> np.ndarray | int:
         return int(np.argmin(np.abs(np.asarray(decoder.levels_N) - (motor - brake))))
     assert isinstance(decoder, ContinuousActions)
     a_brake = brake / decoder.brake_force_max_N if brake > 0.0 else BRAKE_OFF_TARGET
+    holding = motor - brake <= static_road_load_N(env.models.vehicle)  # no speed gained
+    if env.speed_mps < STANDSTILL_SPEED_MPS and holding:
+        a_brake = max(a_brake, STANDSTILL_BRAKE_TARGET)
     a_motor = np.clip(motor / decoder.motor_force_scale_N, -1.0, 1.0)
     return np.array([a_motor, a_brake], dtype=np.float32)
 
@@ -109,9 +171,13 @@ def drive(
     cycle: str,
     exploring_start: bool,
     demos: Demonstrations,
+    trip: bool | None = None,
 ) -> None:
-    """One run: the agent drives (the teacher where ``agent`` is None), the teacher labels."""
-    obs, _ = env.reset(options={"cycle": cycle, "exploring_start": exploring_start})
+    """One run: the agent drives (the teacher where ``agent`` is None), the teacher labels.
+
+    ``trip``: the run goes on after the cycle (None: drawn as the environment's episodes)."""
+    options = {"cycle": cycle, "exploring_start": exploring_start, "trip": trip}
+    obs, _ = env.reset(options=options)
     teacher.reset()
     while True:
         label = teacher_label(env, teacher)
@@ -288,7 +354,8 @@ def pretrain(
     for round_index in range(rl.dagger_rounds + 1):
         driver = None if round_index == 0 else agent  # round 0: the teacher drives
         for cycle in env.cycles:
-            drive(env, teacher, driver, cycle.name, False, demos)
+            # from the start, to the end of the trip: the whole cycle and the stop behind it
+            drive(env, teacher, driver, cycle.name, False, demos, trip=True)
             for _ in range(rl.dagger_exploring_starts):
                 drive(env, teacher, driver, cycle.name, True, demos)
         loss = behaviour_clone(agent, demos, rl.bc_epochs, rl.bc_learning_rate)

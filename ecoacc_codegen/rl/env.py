@@ -2,7 +2,9 @@
 
 The dynamics are the simulator's own (:func:`..simulation.vehicle_step.step_vehicle`,
 the plant's limits and energy), the front vehicle drives a cycle drawn from the
-training set at every reset, and the episode is the paper protocol's run.
+training set at every reset, and the episode is the paper protocol's run or, for a
+share ``rl.trip_share`` of episodes, the trip protocol's (after the cycle the front car
+stays parked until the host has stopped behind it).
 
 - Observation (scaled, see :class:`ObservationScaling`): gap, host speed, front
   speed and the front speed's last change (what DP-II and ADP extrapolate from;
@@ -22,7 +24,9 @@ training set at every reset, and the episode is the paper protocol's run.
   2000) while energy is still learnt; the default scale 1e-3 makes each bonus
   1 per step.
 - A collision (gap at or below the safety margin) or a gap above ``gap_max_m``
-  terminates; the end of the cycle truncates.
+  terminates; the end of the cycle truncates, or in a trip episode the host at rest
+  within ``trip_stop_gap_m`` of the parked car (a state it could hold for ever at no
+  cost, so it is bootstrapped, not terminal) or ``trip_timeout_s`` after the cycle.
 """
 
 from __future__ import annotations
@@ -39,7 +43,7 @@ from ..cycles import DriveCycle, load_cycle
 from ..dp.moves import gap_margin_m
 from ..model import Models, build_models
 from ..simulation.policy import MotorBrake, NetForce, Observation
-from ..simulation.simulator import to_motor_brake
+from ..simulation.simulator import front_speeds, to_motor_brake, trip_done
 from ..simulation.vehicle_step import step_vehicle
 
 ENV_ID = "EcoAcc-v0"
@@ -141,6 +145,7 @@ class EcoAccEnv(gym.Env):
         self._k = 0
         self._gap = self._speed = 0.0
         self._previous_front = 0.0
+        self._trip = False
 
     def _observation_limits(self) -> np.ndarray:
         c, s = self.config.constraints, self.scaling
@@ -165,7 +170,7 @@ class EcoAccEnv(gym.Env):
     def measurement(self) -> Observation:
         """What a controller measures now, in physical units (a teacher's input)."""
         dt = self.config.simulation.time_step_s
-        front = float(self._cycle.speed_mps[self._k])
+        front = front_speeds(self._cycle, self._k)[0]
         return Observation(self._k * dt, self._gap, self._speed, front)
 
     def reset(
@@ -173,7 +178,8 @@ class EcoAccEnv(gym.Env):
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Start a run; ``options={"cycle": NAME}`` picks the cycle, else one is drawn;
         ``options={"exploring_start": bool}`` forces or forbids a mid-cycle start (else a
-        share ``rl.exploring_starts`` of episodes get one)."""
+        share ``rl.exploring_starts`` of episodes get one); ``options={"trip": bool}``
+        likewise for going on after the cycle (``rl.trip_share``)."""
         super().reset(seed=seed)
         wanted = (options or {}).get("cycle")
         if wanted is not None:
@@ -190,6 +196,10 @@ class EcoAccEnv(gym.Env):
             explore = self.np_random.random() < self.config.rl.exploring_starts
         if explore:
             self._exploring_start()
+        trip = (options or {}).get("trip")
+        self._trip = bool(
+            self.np_random.random() < self.config.rl.trip_share if trip is None else trip
+        )
         self._previous_front = float(self._cycle.speed_mps[max(self._k - 1, 0)])
         return self._observation(), {"cycle": self._cycle.name}
 
@@ -207,7 +217,7 @@ class EcoAccEnv(gym.Env):
         self._gap = float(self.np_random.uniform(5.0, 120.0))
 
     def _observation(self) -> np.ndarray:
-        front = float(self._cycle.speed_mps[self._k])
+        front = front_speeds(self._cycle, self._k)[0]
         obs = self.scaling.scale(self._gap, self._speed, front, front - self._previous_front)
         return np.clip(obs, self.observation_space.low, self.observation_space.high)
 
@@ -218,8 +228,7 @@ class EcoAccEnv(gym.Env):
         result = step_vehicle(
             self.models, self._speed, motor, brake, dt, cfg.constraints.speed_max_mps
         )
-        trace = self._cycle.speed_mps
-        front, front_next = float(trace[self._k]), float(trace[self._k + 1])
+        front, front_next = front_speeds(self._cycle, self._k)
         self._gap += 0.5 * (front + front_next) * dt - result.distance_m
         self._speed = result.speed_next_mps
         self._previous_front = front
@@ -227,7 +236,7 @@ class EcoAccEnv(gym.Env):
         collided = self._gap <= float(gap_margin_m(cfg.constraints, self._speed))
         lost = self._gap > cfg.constraints.gap_max_m
         reward = self._reward(result.plant_energy_J / dt, motor * brake <= 0.0, collided or lost)
-        truncated = self._k >= trace.size - 1 and not (collided or lost)
+        truncated = self._run_over() and not (collided or lost)
         info = {
             "cycle": self._cycle.name,
             "plant_energy_J": result.plant_energy_J,
@@ -236,6 +245,23 @@ class EcoAccEnv(gym.Env):
             "gap_lost": bool(lost),
         }
         return self._observation(), reward, bool(collided or lost), truncated, info
+
+    def _run_over(self) -> bool:
+        """The cycle's end; in a trip episode the host parked behind the front car, or the
+        trip's time out."""
+        cycle_end = self._cycle.speed_mps.size - 1
+        if self._k < cycle_end:
+            return False
+        if not self._trip:
+            return True
+        sim = self.config.simulation
+        timeout = self._k >= cycle_end + np.ceil(sim.trip_timeout_s / sim.time_step_s)
+        return timeout or trip_done(self._speed, self._gap, sim.trip_stop_gap_m)
+
+    @property
+    def trip(self) -> bool:
+        """Whether this episode goes on after the cycle (the trip protocol)."""
+        return self._trip
 
     def _reward(self, power_W: float, split_ok: bool, gap_out: bool) -> float:
         energy_term = -power_W / self.config.rl.power_unit_W

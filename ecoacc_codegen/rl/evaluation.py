@@ -41,7 +41,8 @@ def evaluate_greedy(agent: Any, env: EcoAccEnv, front: dict[str, float]) -> list
     """Each training cycle once from its start, deterministic actions (paper protocol)."""
     out = []
     for cycle in env.cycles:
-        obs, _ = env.reset(options={"cycle": cycle.name, "exploring_start": False})
+        options = {"cycle": cycle.name, "exploring_start": False, "trip": False}
+        obs, _ = env.reset(options=options)
         energy = distance = 0.0
         steps, n = 0, cycle.speed_mps.size - 1
         ended = "cycle end"

@@ -103,7 +103,7 @@ def _run(
     completed = False
     policy.reset()
     for k in range(n_cycle + extra):
-        vf, vf_next = _front_speeds(trace, k)
+        vf, vf_next = front_speeds(trace, k)
         gap = gap0 + x_front - x
         _log_state(log, t, gap, v, vf, x, x_front)
         action = policy.act(Observation(t, gap, v, vf))
@@ -117,10 +117,10 @@ def _run(
         t += dt
         if k + 1 >= n_cycle and (protocol is EvalProtocol.PAPER or not follow):
             break
-        if k + 1 >= n_cycle and _trip_done(v, gap0 + x_front - x, sim.trip_stop_gap_m):
+        if k + 1 >= n_cycle and trip_done(v, gap0 + x_front - x, sim.trip_stop_gap_m):
             completed = True
             break
-    _log_state(log, t, gap0 + x_front - x, v, _front_speeds(trace, k + 1)[0], x, x_front)
+    _log_state(log, t, gap0 + x_front - x, v, front_speeds(trace, k + 1)[0], x, x_front)
     trajectory = {key: np.asarray(values) for key, values in log.items()}
     metrics = run_metrics(trajectory, config, follow)
     if protocol is EvalProtocol.TRIP:
@@ -128,7 +128,7 @@ def _run(
     return SimResult(policy.name, cycle.name, protocol.value, trajectory, metrics)
 
 
-def _front_speeds(trace: DriveCycle, k: int) -> tuple[float, float]:
+def front_speeds(trace: DriveCycle, k: int) -> tuple[float, float]:
     """Front speed at sample k and k+1; parked (0) once the trace has ended."""
     n = trace.speed_mps.size
     now = float(trace.speed_mps[k]) if k < n else 0.0
@@ -136,8 +136,15 @@ def _front_speeds(trace: DriveCycle, k: int) -> tuple[float, float]:
     return now, nxt
 
 
-def _trip_done(speed_mps: float, gap_m: float, stop_gap_m: float) -> bool:
-    return speed_mps == 0.0 and 0.0 < gap_m <= stop_gap_m
+#: "At rest" for the trip's end: below 1 cm/s. A continuous controller can balance the rolling
+#: resistance at a creep (a DDPG clone sat at 0.0001 m/s, 5.8 m behind the parked car, for the
+#: whole time-out); a wheel-speed sensor reads 0 far above this.
+AT_REST_MPS = 0.01
+
+
+def trip_done(speed_mps: float, gap_m: float, stop_gap_m: float) -> bool:
+    """The trip protocol's end: the host at rest, at most ``stop_gap_m`` behind."""
+    return speed_mps < AT_REST_MPS and 0.0 < gap_m <= stop_gap_m
 
 
 def to_motor_brake(models: Models, action: Action, v: float, dt: float) -> tuple[float, float]:
