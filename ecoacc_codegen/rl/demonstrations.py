@@ -191,9 +191,14 @@ def drive(
             return
 
 
+def has_actor(agent: BaseAlgorithm) -> bool:
+    """DDPG (an actor beside the critic) rather than DQN (the Q-network is the policy)."""
+    return hasattr(agent, "actor")
+
+
 def policy_network(agent: BaseAlgorithm) -> torch.nn.Module:
     """The network whose output is the agent's action (DDPG's actor, DQN's Q-network)."""
-    return agent.actor if hasattr(agent, "actor") else agent.q_net
+    return agent.actor if has_actor(agent) else agent.q_net
 
 
 def behaviour_clone(agent: BaseAlgorithm, demos: Demonstrations, epochs: int, lr: float) -> float:
@@ -201,7 +206,7 @@ def behaviour_clone(agent: BaseAlgorithm, demos: Demonstrations, epochs: int, lr
     net = policy_network(agent)
     data = TeacherLabels.of(demos, weight=1.0)
     x, y = data.observations, data.labels
-    discrete = not hasattr(agent, "actor")
+    discrete = not has_actor(agent)
     optimizer = torch.optim.Adam(net.parameters(), lr=lr)
     loss_sum = 0.0
     for _ in range(epochs):
@@ -237,7 +242,7 @@ def warm_up_critic(agent: BaseAlgorithm, demos: Demonstrations, steps: int) -> N
     """Fit the critic / Q-network to the buffer with SB3's TD update, the policy held."""
     if steps <= 0:
         return
-    if hasattr(agent, "actor"):
+    if has_actor(agent):
         _warm_up_ddpg(agent, steps)
     else:
         _warm_up_dqn(agent, demos, steps)
@@ -313,7 +318,7 @@ class TeacherLabels:
 
     def step(self, agent: Any, batch_size: int) -> float:
         obs, label = self.sample(batch_size)
-        if hasattr(agent, "actor"):
+        if has_actor(agent):
             net, optimizer = agent.actor, agent.actor.optimizer
             loss = self.weight * F.mse_loss(net(obs), label)
         else:
@@ -369,7 +374,7 @@ def pretrain(
     fill_replay_buffer(agent, demos)
     policy_state = copy.deepcopy(policy_network(agent).state_dict())
     warm_up_critic(agent, demos, rl.critic_warmup_steps)
-    if hasattr(agent, "actor"):  # the warm-up trains the critic only: the actor is as cloned
+    if has_actor(agent):  # the warm-up trains the critic only: the actor is as cloned
         agent.actor.load_state_dict(policy_state)
         agent.actor_target.load_state_dict(policy_state)
     summary = {"teacher": rl.teacher, "rounds": rounds, "transitions": len(demos.transitions)}
