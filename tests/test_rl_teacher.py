@@ -79,6 +79,9 @@ def test_teacher_commands_become_actions_of_the_agent(models):
     assert continuous.decoder.decode(label).brake_force_N > 0.0
     label = teacher_label(continuous, Fixed(MotorBrake(0.25 * scale, 0.0)))  # drives off
     np.testing.assert_allclose(label, [0.25, BRAKE_OFF_TARGET], rtol=1e-6)
+    continuous._speed = 0.19  # creeping; the teacher stops within the step, the label brakes
+    assert teacher_label(continuous, Fixed(NetForce(-166.0)))[1] == STANDSTILL_BRAKE_TARGET
+    assert teacher_label(continuous, Fixed(NetForce(138.0)))[1] == BRAKE_OFF_TARGET  # creeps on
 
 
 def test_a_run_labels_every_state_it_visits(models):

@@ -48,7 +48,7 @@ from tqdm import tqdm
 
 from ..config import Config
 from ..model import Models
-from ..model.expressions import static_road_load_N
+from ..model.expressions import NUMPY, mean_speed_step
 from ..simulation.policy import Policy
 from ..simulation.simulator import to_motor_brake
 from .env import ContinuousActions, DiscreteActions, EcoAccEnv
@@ -56,11 +56,11 @@ from .env import ContinuousActions, DiscreteActions, EcoAccEnv
 #: DDPG's brake target where the teacher does not brake: inside the dead band of
 #: ``F_b = max(a1, 0) F_b,max``, so that a small fitting error does not brake.
 BRAKE_OFF_TARGET = -0.25
-#: DDPG's labels where the teacher holds a (nearly) stopped car: the brake at this share of
-#: F_b,max. A regression cannot hit the force that holds the car at 0 m/s exactly: the clone
-#: balanced the rolling resistance at 0.002 m/s and crept for the whole trip's time-out.
+#: DDPG's brake label where the teacher stops the car within the step (or holds it at rest):
+#: this share of F_b,max (1200 N). Stopping otherwise differs from creeping by ~0.05 in a0
+#: (-166 N against the rolling resistance's +138 N), below the clone's fitting error: a clone
+#: crept at 0.19 m/s into the parked front car at the trip's end.
 STANDSTILL_BRAKE_TARGET = 0.1
-STANDSTILL_SPEED_MPS = 0.1
 #: Batch of the behaviour-cloning fit.
 BC_BATCH = 256
 #: Critic warm-up: the target networks follow the critic every so many updates.
@@ -145,8 +145,8 @@ def teacher_label(env: EcoAccEnv, teacher: Policy) -> np.ndarray | int:
         return int(np.argmin(np.abs(np.asarray(decoder.levels_N) - (motor - brake))))
     assert isinstance(decoder, ContinuousActions)
     a_brake = brake / decoder.brake_force_max_N if brake > 0.0 else BRAKE_OFF_TARGET
-    holding = motor - brake <= static_road_load_N(env.models.vehicle)  # no speed gained
-    if env.speed_mps < STANDSTILL_SPEED_MPS and holding:
+    veh = env.models.vehicle
+    if mean_speed_step(env.speed_mps, motor - brake, veh, dt, NUMPY) <= 0.0:  # at rest next
         a_brake = max(a_brake, STANDSTILL_BRAKE_TARGET)
     a_motor = np.clip(motor / decoder.motor_force_scale_N, -1.0, 1.0)
     return np.array([a_motor, a_brake], dtype=np.float32)
