@@ -22,6 +22,7 @@ from ecoacc_codegen.rl.demonstrations import (
     teacher_label,
 )
 from ecoacc_codegen.rl.env import EcoAccEnv
+from ecoacc_codegen.rl.evaluation import evaluate_greedy, front_km_per_kwh, score
 from ecoacc_codegen.simulation.policy import IdmPolicy, MotorBrake, NetForce
 from ecoacc_codegen.simulation.simulator import simulate
 
@@ -199,3 +200,49 @@ def test_per_cycle_training_is_the_evaluated_cycle_alone():
     assert select_training_cycles(pool, "per-cycle", "my.csv") == ("my.csv",)
     assert select_training_cycles(pool, "leave-one-out", "us06") == ("hwfet", "wltc3b")
     assert select_training_cycles(pool, "all", "us06") == pool
+
+
+def test_dagger_keeps_its_best_evaluated_round(models):
+    torch.manual_seed(0)
+    config = config_from_mapping({"rl": {**SMALL, "critic_warmup_steps": 0}})
+    env = EcoAccEnv(config, ["hwfet"], "continuous", models)
+    env.reset(seed=0)
+    agent = build_agent("ddpg", env, config)
+    teacher = IdmPolicy(config.idm, models, config.simulation.time_step_s)
+    seen = []
+
+    def evaluate(evaluated):  # round 0 scores best, round 1 worse
+        seen.append({k: v.clone() for k, v in evaluated.policy.state_dict().items()})
+        return {"score": [1.1, 0.9][len(seen) - 1]}
+
+    result = pretrain(agent, env, teacher, config, progress=False, evaluate=evaluate)
+    assert result.report["best_round"] == 0 and result.clone_score == 1.1
+    actor = [k for k in seen[0] if k.startswith("actor.")]  # the policy the rounds fitted
+    final = agent.policy.state_dict()
+    assert actor and all(torch.equal(final[k], seen[0][k]) for k in actor)
+    assert not all(torch.equal(seen[1][k], seen[0][k]) for k in actor)
+
+
+class _GreedyTeacher:
+    """An 'agent' whose greedy action is a policy's command mapped to the env's levels."""
+
+    def __init__(self, env: EcoAccEnv, policy) -> None:
+        self.env, self.policy = env, policy
+
+    def predict(self, obs, deterministic=True):
+        return teacher_label(self.env, self.policy), None
+
+
+def test_the_greedy_evaluation_drives_to_the_trips_end(models):
+    config = Config()
+    env = EcoAccEnv(config, ["hwfet"], "discrete", models)
+    front = front_km_per_kwh(models, config, ("hwfet",))
+    idm = IdmPolicy(config.idm, models, config.simulation.time_step_s)
+    (run,) = evaluate_greedy(_GreedyTeacher(env, idm), env, front)
+    assert run.ended_by == "trip done" and run.completed_share == 1.0
+    assert 0.97 < run.ratio_to_front < 1.05 and 0.97 < run.trip_ratio_to_front < 1.05
+    assert score([run]) == pytest.approx(0.5 * (run.ratio_to_front + run.trip_ratio_to_front))
+    flat_out = Fixed(NetForce(max(config.rl.dqn_force_levels_N)))  # drives into the front car
+    (crash,) = evaluate_greedy(_GreedyTeacher(env, flat_out), env, front)
+    assert crash.ended_by == "collision" and crash.ratio_to_front is None
+    assert score([crash]) < 0.0 < score([run])

@@ -356,6 +356,7 @@ def pretrain(
     bar = tqdm(
         total=rl.dagger_rounds + 1, desc="DAgger", unit="round", disable=not progress, leave=False
     )
+    best_score, best_state = -np.inf, None
     for round_index in range(rl.dagger_rounds + 1):
         driver = None if round_index == 0 else agent  # round 0: the teacher drives
         for cycle in env.cycles:
@@ -367,9 +368,14 @@ def pretrain(
         report = {"round": round_index, "labelled_states": len(demos), "bc_loss": loss}
         if evaluate is not None:
             report["greedy"] = evaluate(agent)
+            if report["greedy"]["score"] > best_score:  # DAgger returns its best iterate
+                best_score = report["greedy"]["score"]
+                best_state = copy.deepcopy(agent.policy.state_dict())
         rounds.append(report)
         bar.update(1)
     bar.close()
+    if best_state is not None:
+        agent.policy.load_state_dict(best_state)
     clone = copy.deepcopy(agent.policy.state_dict())
     fill_replay_buffer(agent, demos)
     policy_state = copy.deepcopy(policy_network(agent).state_dict())
@@ -377,6 +383,10 @@ def pretrain(
     if has_actor(agent):  # the warm-up trains the critic only: the actor is as cloned
         agent.actor.load_state_dict(policy_state)
         agent.actor_target.load_state_dict(policy_state)
-    summary = {"teacher": rl.teacher, "rounds": rounds, "transitions": len(demos.transitions)}
-    score = rounds[-1]["greedy"]["score"] if evaluate is not None else -np.inf
-    return Pretraining(summary, clone, float(score), demos)
+    summary = {
+        "teacher": rl.teacher,
+        "rounds": rounds,
+        "transitions": len(demos.transitions),
+        "best_round": int(np.argmax([r["greedy"]["score"] for r in rounds])) if evaluate else None,
+    }
+    return Pretraining(summary, clone, float(best_score), demos)

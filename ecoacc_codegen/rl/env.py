@@ -31,6 +31,7 @@ stays parked until the host has stopped behind it).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -236,27 +237,29 @@ class EcoAccEnv(gym.Env):
         collided = self._gap <= float(gap_margin_m(cfg.constraints, self._speed))
         lost = self._gap > cfg.constraints.gap_max_m
         reward = self._reward(result.plant_energy_J / dt, motor * brake <= 0.0, collided or lost)
-        truncated = self._run_over() and not (collided or lost)
+        parked = self._parked_behind()
+        truncated = bool((parked or self._run_over()) and not (collided or lost))
         info = {
             "cycle": self._cycle.name,
             "plant_energy_J": result.plant_energy_J,
             "distance_m": result.distance_m,
             "collision": bool(collided),
             "gap_lost": bool(lost),
+            "trip_done": bool(parked and not (collided or lost)),
         }
         return self._observation(), reward, bool(collided or lost), truncated, info
 
+    def _parked_behind(self) -> bool:
+        """A trip episode's goal: after the cycle, the host at rest behind the parked car."""
+        sim, cycle_end = self.config.simulation, self._cycle.speed_mps.size - 1
+        at_goal = trip_done(self._speed, self._gap, sim.trip_stop_gap_m)
+        return self._trip and self._k >= cycle_end and at_goal
+
     def _run_over(self) -> bool:
-        """The cycle's end; in a trip episode the host parked behind the front car, or the
-        trip's time out."""
-        cycle_end = self._cycle.speed_mps.size - 1
-        if self._k < cycle_end:
-            return False
-        if not self._trip:
-            return True
-        sim = self.config.simulation
-        timeout = self._k >= cycle_end + np.ceil(sim.trip_timeout_s / sim.time_step_s)
-        return timeout or trip_done(self._speed, self._gap, sim.trip_stop_gap_m)
+        """The cycle's end, or in a trip episode the trip's time-out after it."""
+        sim, cycle_end = self.config.simulation, self._cycle.speed_mps.size - 1
+        extra = math.ceil(sim.trip_timeout_s / sim.time_step_s) if self._trip else 0
+        return self._k >= cycle_end + extra
 
     @property
     def trip(self) -> bool:

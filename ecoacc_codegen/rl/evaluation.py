@@ -1,8 +1,11 @@
-"""Greedy evaluation of an agent during training: whole cycles from their start.
+"""Greedy evaluation of an agent during training: whole cycles from their start, to the trip's end.
 
-The score ranks checkpoints: a run that ends early (collision, gap lost) scores
-below every complete one, by how far it got; complete runs score by their mean
-km/kWh relative to the front vehicle's.
+Each training cycle is driven once, as the trip protocol does (after the cycle the front car
+stays parked until the host has stopped behind it); the paper protocol's figures are read at
+the cycle's end of the same run. The score ranks DAgger rounds and checkpoints: a run that
+ends early (collision, gap lost, the trip not completed) scores below every complete one, by
+how far it got; complete runs score by the mean of both protocols' km/kWh relative to the
+front vehicle's.
 """
 
 from __future__ import annotations
@@ -25,9 +28,10 @@ J_PER_KWH = 3.6e6
 class CycleEvaluation:
     cycle: str
     completed_share: float  # steps driven / cycle steps
-    ended_by: str
-    km_per_kWh: float | None
+    ended_by: str  # trip done, collision, gap lost or trip timed out
+    km_per_kWh: float | None  # paper protocol: at the cycle's end
     ratio_to_front: float | None
+    trip_ratio_to_front: float | None
 
 
 def front_km_per_kwh(models: Models, config: Config, cycles: tuple[str, ...]) -> dict[str, float]:
@@ -37,33 +41,51 @@ def front_km_per_kwh(models: Models, config: Config, cycles: tuple[str, ...]) ->
     }
 
 
+def _km_per_kwh(distance_m: float, energy_J: float) -> float | None:
+    return distance_m / 1000.0 / (energy_J / J_PER_KWH) if energy_J > 0 else None
+
+
 def evaluate_greedy(agent: Any, env: EcoAccEnv, front: dict[str, float]) -> list[CycleEvaluation]:
-    """Each training cycle once from its start, deterministic actions (paper protocol)."""
+    """Each training cycle once from its start to the trip's end, deterministic actions."""
     out = []
     for cycle in env.cycles:
-        options = {"cycle": cycle.name, "exploring_start": False, "trip": False}
+        options = {"cycle": cycle.name, "exploring_start": False, "trip": True}
         obs, _ = env.reset(options=options)
         energy = distance = 0.0
         steps, n = 0, cycle.speed_mps.size - 1
-        ended = "cycle end"
+        paper: float | None = None
+        ended = "trip done"
         while True:
             action, _ = agent.predict(obs, deterministic=True)
             obs, _, terminated, truncated, info = env.step(action)
             energy += info["plant_energy_J"]
             distance += info["distance_m"]
             steps += 1
+            if steps == n and not terminated:
+                paper = _km_per_kwh(distance, energy)
             if terminated:
                 ended = "collision" if info["collision"] else "gap lost"
+            elif truncated and not info["trip_done"]:
+                ended = "trip timed out"
             if terminated or truncated:
                 break
-        kpk = distance / 1000.0 / (energy / J_PER_KWH) if energy > 0 else None
-        ratio = kpk / front[cycle.name] if kpk is not None and ended == "cycle end" else None
-        out.append(CycleEvaluation(cycle.name, steps / n, ended, kpk, ratio))
+        done = ended == "trip done"
+        trip = _km_per_kwh(distance, energy)
+        out.append(
+            CycleEvaluation(
+                cycle.name,
+                min(steps / n, 1.0),
+                ended,
+                paper,
+                paper / front[cycle.name] if paper is not None and done else None,
+                trip / front[cycle.name] if trip is not None and done else None,
+            )
+        )
     return out
 
 
 def score(results: list[CycleEvaluation]) -> float:
     """Higher is better: incomplete runs below 0 (by the share driven), complete ones > 0."""
-    if any(r.ended_by != "cycle end" for r in results):
+    if any(r.ended_by != "trip done" for r in results):
         return float(np.mean([r.completed_share for r in results])) - 1.0
-    return float(np.mean([r.ratio_to_front for r in results]))
+    return float(np.mean([0.5 * (r.ratio_to_front + r.trip_ratio_to_front) for r in results]))
