@@ -85,12 +85,18 @@ def test_teacher_commands_become_actions_of_the_agent(models):
     assert teacher_label(continuous, Fixed(NetForce(138.0)))[1] == BRAKE_OFF_TARGET  # creeps on
 
 
-def test_a_run_labels_every_state_it_visits(models):
+def _idm_drives_hwfet(models, trip: bool):
+    """IDM drives HWFET from its start as the teacher: the env, the teacher and the run."""
     config = Config()
     env = EcoAccEnv(config, ["hwfet"], "discrete", models)
     teacher = IdmPolicy(config.idm, models, config.simulation.time_step_s)
     demos = Demonstrations()
-    drive(env, teacher, None, "hwfet", False, demos, trip=False)
+    drive(env, teacher, None, "hwfet", False, demos, trip=trip)
+    return env, teacher, demos
+
+
+def test_a_run_labels_every_state_it_visits(models):
+    env, _, demos = _idm_drives_hwfet(models, trip=False)
     steps = len(demos.transitions)
     assert len(demos) == steps == env._cycle.speed_mps.size - 1  # IDM follows to the end
     *_, terminated, truncated, _ = demos.transitions[-1]
@@ -100,11 +106,8 @@ def test_a_run_labels_every_state_it_visits(models):
 
 
 def test_a_trip_run_goes_on_until_the_host_parks_behind_the_front_car(models):
-    config = Config()
-    env = EcoAccEnv(config, ["hwfet"], "discrete", models)
-    teacher = IdmPolicy(config.idm, models, config.simulation.time_step_s)
-    demos = Demonstrations()
-    drive(env, teacher, None, "hwfet", False, demos, trip=True)
+    env, teacher, demos = _idm_drives_hwfet(models, trip=True)
+    config = env.config
     cycle_steps = env._cycle.speed_mps.size - 1
     assert env.trip and len(demos) > cycle_steps  # IDM trails the front car at the cycle's end
     *_, terminated, truncated, _ = demos.transitions[-1]
