@@ -22,7 +22,7 @@ set, training starts from a DP-Forward controller's demonstrations:
    and after each of its updates the agent takes one step on the teacher's
    labels (:class:`TeacherLabels`, ``teacher_loss_weight``). The training
    monitor keeps the best greedy evaluation, the DAgger clone (episode 0)
-   included: in the measured runs the RL phase never beat it (README).
+   included: in the measured runs the RL phase beat it by little or not at all (README).
 
 The teacher is built from the training cycles only (its DP table's Markov chain
 too), so the honest protocol stays honest. With ``[rl] teacher_chain = "best"`` a
