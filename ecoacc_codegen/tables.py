@@ -36,6 +36,7 @@ EVALUATION_COLUMNS = (
     Column("max_gap_m", "max gap [m]", ".1f"),
     Column("min_time_gap_s", "min time gap [s]", ".2f"),
     Column("collisions", "collisions", "d"),
+    Column("gap_violations", "gap > max", "d"),  # steps beyond constraints.gap_max_m
     Column("limit_violations", "limited", "d"),
     Column("trip_completed", "trip done"),
 )

@@ -42,5 +42,6 @@ def test_text_and_markdown_tables_format_every_row():
     assert "120.4" in text[3] and "0.57" in text[3]
     md = markdown_table(rows(), EVALUATION_COLUMNS).splitlines()
     assert md[0].startswith("| policy | cycle |") and len(md) == 2 + 3
+    assert "| collisions | gap > max |" in md[0]  # both constraints have a column
     assert "| no |" in md[4]  # trip not completed
     assert "| - |" in md[2]  # missing values
