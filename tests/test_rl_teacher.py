@@ -205,25 +205,25 @@ def test_per_cycle_training_is_the_evaluated_cycle_alone():
     assert select_training_cycles(pool, "all", "us06") == pool
 
 
-def test_dagger_keeps_its_best_evaluated_round(models):
+def test_dagger_keeps_its_best_evaluated_round_after_the_first(models):
     torch.manual_seed(0)
-    config = config_from_mapping({"rl": {**SMALL, "critic_warmup_steps": 0}})
+    config = config_from_mapping({"rl": {**SMALL, "dagger_rounds": 2, "critic_warmup_steps": 0}})
     env = EcoAccEnv(config, ["hwfet"], "continuous", models)
     env.reset(seed=0)
     agent = build_agent("ddpg", env, config)
     teacher = IdmPolicy(config.idm, models, config.simulation.time_step_s)
     seen = []
 
-    def evaluate(evaluated):  # round 0 scores best, round 1 worse
+    def evaluate(evaluated):  # round 0 (the teacher's states only) is no candidate; 2 beats 1
         seen.append({k: v.clone() for k, v in evaluated.policy.state_dict().items()})
-        return {"score": [1.1, 0.9][len(seen) - 1]}
+        return {"score": [1.5, 0.9, 1.1][len(seen) - 1]}
 
     result = pretrain(agent, env, teacher, config, progress=False, evaluate=evaluate)
-    assert result.report["best_round"] == 0 and result.clone_score == 1.1
+    assert result.report["best_round"] == 2 and result.clone_score == 1.1
     actor = [k for k in seen[0] if k.startswith("actor.")]  # the policy the rounds fitted
     final = agent.policy.state_dict()
-    assert actor and all(torch.equal(final[k], seen[0][k]) for k in actor)
-    assert not all(torch.equal(seen[1][k], seen[0][k]) for k in actor)
+    assert actor and all(torch.equal(final[k], seen[2][k]) for k in actor)
+    assert not all(torch.equal(seen[1][k], seen[2][k]) for k in actor)
 
 
 class _GreedyTeacher:

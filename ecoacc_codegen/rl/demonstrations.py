@@ -341,6 +341,12 @@ class Pretraining:
     demonstrations: Demonstrations
 
 
+def _best_round(rounds: list[dict[str, Any]]) -> int:
+    scores = [r["greedy"]["score"] for r in rounds]
+    first = 1 if len(rounds) > 1 else 0
+    return first + int(np.argmax(scores[first:]))
+
+
 def pretrain(
     agent: BaseAlgorithm,
     env: EcoAccEnv,
@@ -368,7 +374,11 @@ def pretrain(
         report = {"round": round_index, "labelled_states": len(demos), "bc_loss": loss}
         if evaluate is not None:
             report["greedy"] = evaluate(agent)
-            if report["greedy"]["score"] > best_score:  # DAgger returns its best iterate
+            # DAgger returns its best iterate; round 0's fit (the teacher's own states only,
+            # when later rounds follow) is not a candidate: scored on the training cycles it
+            # drove, it generalised worst (beyond 2000 m on an unseen cycle)
+            candidate = round_index > 0 or rl.dagger_rounds == 0
+            if candidate and report["greedy"]["score"] > best_score:
                 best_score = report["greedy"]["score"]
                 best_state = copy.deepcopy(agent.policy.state_dict())
         rounds.append(report)
@@ -387,6 +397,6 @@ def pretrain(
         "teacher": rl.teacher,
         "rounds": rounds,
         "transitions": len(demos.transitions),
-        "best_round": int(np.argmax([r["greedy"]["score"] for r in rounds])) if evaluate else None,
+        "best_round": _best_round(rounds) if evaluate else None,
     }
     return Pretraining(summary, clone, float(best_score), demos)
