@@ -118,17 +118,16 @@ def _mean_ratio(policy: Policy, cycles: tuple[str, ...], models: Models, config:
     """Mean km/kWh ratio to the front car over ``cycles`` (paper protocol); -inf on a
     collision."""
     from ..cycles import load_cycle
-    from ..simulation.simulator import simulate, simulate_front
+    from ..simulation.simulator import simulate
+    from .evaluation import front_km_per_kwh
 
+    front = front_km_per_kwh(models, config, cycles)
     ratios = []
     for name in cycles:
-        cycle = load_cycle(name)
-        metrics = simulate(policy, cycle, models, config).metrics
+        metrics = simulate(policy, load_cycle(name), models, config).metrics
         if metrics["collisions"] > 0:
             return -np.inf
-        ratios.append(
-            metrics["km_per_kWh"] / simulate_front(cycle, models, config).metrics["km_per_kWh"]
-        )
+        ratios.append(metrics["km_per_kWh"] / front[name])
     return float(np.mean(ratios))
 
 
@@ -341,12 +340,6 @@ class Pretraining:
     demonstrations: Demonstrations
 
 
-def _best_round(rounds: list[dict[str, Any]]) -> int:
-    scores = [r["greedy"]["score"] for r in rounds]
-    first = 1 if len(rounds) > 1 else 0
-    return first + int(np.argmax(scores[first:]))
-
-
 def pretrain(
     agent: BaseAlgorithm,
     env: EcoAccEnv,
@@ -362,7 +355,7 @@ def pretrain(
     bar = tqdm(
         total=rl.dagger_rounds + 1, desc="DAgger", unit="round", disable=not progress, leave=False
     )
-    best_score, best_state = -np.inf, None
+    best_score, best_state, best_round = -np.inf, None, None
     for round_index in range(rl.dagger_rounds + 1):
         driver = None if round_index == 0 else agent  # round 0: the teacher drives
         for cycle in env.cycles:
@@ -379,7 +372,7 @@ def pretrain(
             # drove, it generalised worst (beyond 2000 m on an unseen cycle)
             candidate = round_index > 0 or rl.dagger_rounds == 0
             if candidate and report["greedy"]["score"] > best_score:
-                best_score = report["greedy"]["score"]
+                best_score, best_round = report["greedy"]["score"], round_index
                 best_state = copy.deepcopy(agent.policy.state_dict())
         rounds.append(report)
         bar.update(1)
@@ -397,6 +390,6 @@ def pretrain(
         "teacher": rl.teacher,
         "rounds": rounds,
         "transitions": len(demos.transitions),
-        "best_round": _best_round(rounds) if evaluate else None,
+        "best_round": best_round,
     }
     return Pretraining(summary, clone, float(best_score), demos)
