@@ -213,7 +213,12 @@ class AdpConfig:
     hidden_layers: int = _key(3, _positive_int, "hidden layers of the value network (paper: 3)")
     hidden_units: int = _key(70, _positive_int, "units per hidden layer (paper: 70)")
     activation: str = _key("sigmoid", _activation, "hidden activation (paper: sigmoid)")
-    epochs: int = _key(300, _positive_int, "training epochs (Adam, one-cycle learning rate)")
+    epochs: int = _key(
+        100,
+        _positive_int,
+        "training epochs (Adam, one-cycle learning rate; 100 on the default 1.2 M-point table: "
+        "29,000 steps)",
+    )
     batch_size: int = _key(4096, _positive_int, "training batch size")
     learning_rate: float = _key(1e-2, _positive, "peak learning rate")
     holdout_fraction: float = _key(0.1, _fraction, "grid points held out for the RRMSE")
@@ -229,6 +234,12 @@ class AdpConfig:
         "states whose DP value exceeds this share of the infeasible cost count as infeasible",
     )
     seed: int = _key(0, None, "seed of the split, the initial weights and the batches")
+    table_speed_refinement: int = _key(
+        2,
+        _positive_int,
+        "the network is fitted to a DP table with the [dp] speed step divided by this "
+        "(1: the DP controllers' own table)",
+    )
     horizon_steps: int = _key(2, _positive_int, "ADP-Forward look-ahead N (paper: 2)")
     search_points: int = _key(
         5, _search_points, "bounded optimiser: level-0 speed changes per step, all reachable"

@@ -19,7 +19,7 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -27,6 +27,9 @@ from . import __version__
 from .config import Config, config_to_toml
 from .errors import EcoAccError
 from .fileio import write_atomic, write_json_atomic, write_text_atomic
+
+if TYPE_CHECKING:
+    from .model import Models
 
 #: Every row of the paper's comparison, in the report's order.
 ALL_POLICIES = ("front", "idm", "dp1", "dp2", "adp", "dqn", "ddpg", "oracle")
@@ -145,7 +148,7 @@ def run_pipeline(config: Config, options: PipelineOptions) -> int:
     print(f"      {table_path} (content {table.content_hash[:12]})")
 
     step("learned artefacts (ADP value network, DQN and DDPG policies)")
-    artefacts, skipped = find_artefacts(config, table, options)
+    artefacts, skipped = find_artefacts(config, models, options)
     for name, why in skipped.items():
         print(f"      {name}: skipped, {why}")
     stages.data.update(
@@ -213,22 +216,24 @@ class _Progress:
 
 
 def find_artefacts(
-    config: Config, table, options: PipelineOptions
+    config: Config, models: Models, options: PipelineOptions
 ) -> tuple[dict[str, list[Path]], dict[str, str]]:
     """The metrics JSON of each learned policy's artefact(s); the reason for each one missing.
 
     With ``options.train`` a missing artefact is trained now (the config's settings)."""
-    from .adp.artifact import find_adp_model, train_adp_model
+    from .adp.artifact import adp_table_key, ensure_adp_model, find_adp_model
     from .cycles import select_training_cycles
+    from .dp.table import training_cycles
     from .rl.artifact import find_rl_model, train_rl_model
 
     found: dict[str, list[Path]] = {}
     skipped: dict[str, str] = {}
-    adp = find_adp_model(table, config, options.artifacts / "adp")
+    train = training_cycles(config)
+    adp = find_adp_model(adp_table_key(config, models, train), config, options.artifacts / "adp")
     if adp is None and options.train:
-        adp, _ = train_adp_model(table, config, options.artifacts / "adp")
+        adp = ensure_adp_model(config, models, train, options.artifacts).path
     if adp is None:
-        skipped["adp"] = "no value network for this table (ecoacc adp train, or --train)"
+        skipped["adp"] = "no value network for this config (ecoacc adp train, or --train)"
     else:
         found["adp"] = [adp.with_suffix(".json")]
     rl = config.rl

@@ -132,7 +132,7 @@ def plot_loss_curve(report: Any, path: str | Path) -> Path:
     ax.semilogy(epochs, report.train_loss, label="training")
     ax.semilogy(epochs, report.holdout_loss, label="held out")
     ax.set_xlabel("epoch")
-    ax.set_ylabel("loss (standardised value MSE + 0.1 feasibility BCE)")
+    ax.set_ylabel("loss (value MSE + slope term + 0.1 feasibility BCE)")
     ax.set_title(f"ADP value network: held-out RRMSE {report.holdout_rrmse:.4f}")
     ax.grid(alpha=0.3, which="both")
     ax.legend()

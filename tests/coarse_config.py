@@ -14,11 +14,18 @@ COARSE = {
     "oracle": {"gap_step_m": 10.0, "speed_step_mps": 1.0},
 }
 
-#: COARSE plus a small value network; a coarse grid blurs the infeasibility barrier wide,
-#: so every DP-feasible state counts as feasible.
+#: COARSE plus a small value network fitted to the DP controllers' own table (no finer
+#: one); a coarse grid blurs the infeasibility barrier wide, so every DP-feasible state
+#: counts as feasible.
 TINY_ADP = {
     **COARSE,
-    "adp": {"epochs": 30, "hidden_units": 24, "batch_size": 1024, "feasible_value_cap": 0.4},
+    "adp": {
+        "epochs": 30,
+        "hidden_units": 24,
+        "batch_size": 1024,
+        "feasible_value_cap": 0.4,
+        "table_speed_refinement": 1,
+    },
 }
 
 #: One short DAgger round (the teacher's runs, then one of the agent's) and a short critic

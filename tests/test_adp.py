@@ -43,7 +43,7 @@ def table(config, models):
 
 @pytest.fixture(scope="module")
 def artefact(tmp_path_factory, table, config):
-    folder = tmp_path_factory.mktemp("adp")
+    folder = tmp_path_factory.mktemp("artifacts") / "adp"  # where ensure_adp_model looks
     path, summary = train_adp_model(table, config, folder, progress=False)
     return path, summary
 
@@ -202,16 +202,50 @@ def test_ipopt_reference_polishes_the_bounded_answer(smooth_artefact, models, co
     assert checked >= 2
 
 
-def test_model_is_found_by_table_hash(tmp_path, artefact, table, config, monkeypatch):
+def test_model_is_found_by_its_table_key(tmp_path, artefact, table, config, models, monkeypatch):
     folder = artefact[0].parent
-    found = ensure_adp_model(table, config, folder, progress=False)
+    assert artefact[0].name.startswith(f"value_net-{table.metadata['inputs_hash'][:12]}-")
+    found = ensure_adp_model(config, models, ["us06"], folder.parent, progress=False)
     assert found.path == artefact[0]
     import ecoacc_codegen.adp.artifact as artifact_module
 
     monkeypatch.setattr(artifact_module, "train_value_network", lambda *a, **k: 1 / 0)
     with pytest.raises(ZeroDivisionError):  # other settings: not found, so it would train
         other = config.replace(adp=dataclasses.replace(config.adp, seed=7))
-        ensure_adp_model(table, other, folder, progress=False)
+        ensure_adp_model(other, models, ["us06"], folder.parent, progress=False)
+
+
+def test_the_network_table_is_the_dp_table_on_a_finer_speed_grid(tmp_path, models, monkeypatch):
+    """Refinement 2 halves the speed step of the table the network is trained on; the model
+    key is that table's inputs hash, found without solving it; a missing model solves it."""
+    import ecoacc_codegen.adp.artifact as artifact_module
+    from ecoacc_codegen.adp.artifact import adp_table_config, adp_table_key
+    from ecoacc_codegen.dp.table import inputs_hash, training_chain
+
+    refined = config_from_mapping(
+        {**TINY_ADP, "adp": {**TINY_ADP["adp"], "table_speed_refinement": 2}}
+    )
+    table_config = adp_table_config(refined)
+    assert table_config.dp.speed_step_mps == refined.dp.speed_step_mps / 2
+    assert table_config.dp.gap_step_m == refined.dp.gap_step_m
+    chain = training_chain(table_config, ["us06"])
+    assert len(chain.matrix) == 2 * (len(training_chain(refined, ["us06"]).matrix) - 1) + 1
+    key = adp_table_key(refined, models, ["us06"])
+    assert key == inputs_hash(table_config, models, chain)
+    assert key != adp_table_key(config_from_mapping(TINY_ADP), models, ["us06"])
+
+    trained_on = []
+
+    def stop_before_training(table, *args, **kwargs):
+        trained_on.append(table)
+        raise InterruptedError
+
+    monkeypatch.setattr(artifact_module, "train_adp_model", stop_before_training)
+    with pytest.raises(InterruptedError):
+        artifact_module.ensure_adp_model(refined, models, ["us06"], tmp_path, progress=False)
+    (table,) = trained_on
+    assert table.speed.step == pytest.approx(refined.dp.speed_step_mps / 2)
+    assert table.metadata["inputs_hash"] == key
 
 
 @pytest.mark.slow
@@ -222,6 +256,7 @@ def test_adp_cli_and_closed_loop(tmp_path, capsys, table, config, models):
         "[dp]\ngap_step_m = 40.0\nspeed_step_mps = 2.0\ntolerance_J = 50.0\n"
         "discount = 0.99\nevaluation_sweeps = 15\n"
         "[adp]\nepochs = 30\nhidden_units = 24\nbatch_size = 1024\nfeasible_value_cap = 0.4\n"
+        "table_speed_refinement = 1\n"
     )
     assert (
         main(

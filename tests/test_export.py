@@ -265,21 +265,17 @@ def test_rl_step_functions_follow_the_python_policies(tmp_path, coarse_config):
 def test_a_network_trained_on_another_table_is_refused(tmp_path, coarse_config):
     import shutil
 
-    from ecoacc_codegen.adp.artifact import model_stem, shipped_model_dir
-    from ecoacc_codegen.dp.table import ensure_value_table, training_cycles
+    from ecoacc_codegen.adp.artifact import adp_table_key, model_stem, shipped_model_dir
+    from ecoacc_codegen.dp.table import training_cycles
     from ecoacc_codegen.model import build_models
 
-    table = ensure_value_table(
-        coarse_config,
-        build_models(coarse_config),
-        training_cycles(coarse_config),
-        tmp_path / "art" / "dp",
-        progress=False,
-    )
+    models = build_models(coarse_config)
+    key = adp_table_key(coarse_config, models, training_cycles(coarse_config))
     (shipped,) = shipped_model_dir().glob("value_net-*.onnx")
-    (tmp_path / "art" / "adp").mkdir()
-    shutil.copy(shipped, tmp_path / "art" / "adp" / f"{model_stem(table, coarse_config)}.onnx")
-    with pytest.raises(EcoAccError, match="trained on table 77477f894d77"):
+    (tmp_path / "art" / "adp").mkdir(parents=True)
+    shutil.copy(shipped, tmp_path / "art" / "adp" / f"{model_stem(key, coarse_config)}.onnx")
+    shipped_key = shipped.name.split("-")[1]
+    with pytest.raises(EcoAccError, match=f"trained on table {shipped_key}"):
         _export(coarse_config, tmp_path / "art", tmp_path / "out", policies=("adp",))
     assert not (tmp_path / "out").exists()
 

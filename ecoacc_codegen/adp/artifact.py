@@ -1,10 +1,14 @@
 """Train, export, validate and find the ADP value-network artefact.
 
-``value_net-<table hash>.onnx`` with ``.json`` (training report, ONNX
-validation, metadata) and ``_loss.png`` beside it. A model is matched to its
-DP table by the table's content hash (in the ONNX metadata): the shipped model
-(package data) is used when it matches, else one in the artefacts folder,
-else it is trained.
+``value_net-<table key>-<settings>.onnx`` with ``.json`` (training report, ONNX
+validation, metadata) and ``_loss.png`` beside it. The network's DP table is
+the controllers' table with a finer speed grid (``[adp] table_speed_refinement``):
+the network's size on the target does not grow with the table's resolution,
+a look-up table's does. A model is matched to its table by the table's inputs
+hash (in the file name and the ONNX metadata), which is known without solving
+the table: the shipped model (package data) is used when it matches, else one
+in the artefacts folder, else the table is solved (or reused) and the network
+trained.
 """
 
 from __future__ import annotations
@@ -12,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+from collections.abc import Sequence
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -19,8 +24,15 @@ from typing import Any
 import numpy as np
 
 from ..config import Config
-from ..dp.table import ValueTable
+from ..dp.table import (
+    ValueTable,
+    ensure_value_table,
+    find_value_table,
+    inputs_hash,
+    training_chain,
+)
 from ..fileio import write_json_atomic
+from ..model import Models
 from .network import TrainingReport, train_value_network
 from .onnx_model import OnnxValueFunction, export_onnx, validate_with_onnxruntime
 
@@ -42,12 +54,46 @@ TRAINING_KEYS = (
 )
 
 
-def model_stem(table: ValueTable, config: Config) -> str:
-    """File stem: the table's content hash and a hash of the training settings."""
+def adp_table_config(config: Config) -> Config:
+    """The config of the network's DP table: ``[dp]`` with its speed step divided by
+    ``[adp] table_speed_refinement``."""
+    refinement = config.adp.table_speed_refinement
+    if refinement == 1:
+        return config
+    step = config.dp.speed_step_mps / refinement
+    return config.replace(dp=dataclasses.replace(config.dp, speed_step_mps=step))
+
+
+def adp_table_key(config: Config, models: Models, train_cycles: Sequence[str]) -> str:
+    """Inputs hash of the network's DP table (known without solving it)."""
+    table_config = adp_table_config(config)
+    return inputs_hash(table_config, models, training_chain(table_config, train_cycles))
+
+
+def adp_value_table(
+    config: Config,
+    models: Models,
+    train_cycles: Sequence[str],
+    folder: str | Path,
+    progress: bool = True,
+) -> ValueTable:
+    """The network's DP table: loaded from ``folder`` if there, else solved and saved."""
+    return ensure_value_table(adp_table_config(config), models, train_cycles, folder, progress)
+
+
+def find_adp_value_table(
+    config: Config, models: Models, train_cycles: Sequence[str], folder: str | Path
+) -> ValueTable | None:
+    """The network's DP table if ``folder`` holds it (nothing is solved)."""
+    table_config = adp_table_config(config)
+    chain = training_chain(table_config, train_cycles)
+    return find_value_table(table_config, models, chain, folder)
+
+
+def model_stem(table_key: str, config: Config) -> str:
+    """File stem: the table's inputs hash and a hash of the training settings."""
     settings = json.dumps({k: getattr(config.adp, k) for k in TRAINING_KEYS}, sort_keys=True)
-    return (
-        f"value_net-{table.content_hash[:12]}-{hashlib.sha256(settings.encode()).hexdigest()[:8]}"
-    )
+    return f"value_net-{table_key[:12]}-{hashlib.sha256(settings.encode()).hexdigest()[:8]}"
 
 
 def shipped_model_dir() -> Path:
@@ -62,7 +108,7 @@ def train_adp_model(
 
     net, report = train_value_network(table, config.adp, progress=progress)
     folder = Path(folder)
-    stem = model_stem(table, config)
+    stem = model_stem(table.metadata["inputs_hash"], config)
     metadata = onnx_metadata(table, config, report)
     onnx_path = export_onnx(net, folder / f"{stem}.onnx", metadata)
     rng = np.random.default_rng(config.adp.seed)
@@ -101,20 +147,29 @@ def onnx_metadata(table: ValueTable, config: Config, report: TrainingReport) -> 
     }
 
 
-def find_adp_model(table: ValueTable, config: Config, folder: str | Path) -> Path | None:
-    """A model trained on this table: shipped first, then in ``folder``."""
+def find_adp_model(table_key: str, config: Config, folder: str | Path) -> Path | None:
+    """A model trained on the table of this key: shipped first, then in ``folder``."""
     for candidate in (shipped_model_dir(), Path(folder)):
-        path = candidate / f"{model_stem(table, config)}.onnx"
+        path = candidate / f"{model_stem(table_key, config)}.onnx"
         if path.is_file():
             return path
     return None
 
 
 def ensure_adp_model(
-    table: ValueTable, config: Config, folder: str | Path, progress: bool = True
+    config: Config,
+    models: Models,
+    train_cycles: Sequence[str],
+    artifacts_dir: str | Path,
+    progress: bool = True,
 ) -> OnnxValueFunction:
-    """The value network for ``table``: found, or trained now and saved in ``folder``."""
-    path = find_adp_model(table, config, folder)
+    """The value network for these training cycles: found in the shipped models or
+    ``artifacts_dir/adp``, or trained now (its table solved into ``artifacts_dir/dp`` if
+    missing)."""
+    artifacts_dir = Path(artifacts_dir)
+    key = adp_table_key(config, models, train_cycles)
+    path = find_adp_model(key, config, artifacts_dir / "adp")
     if path is None:
-        path, _ = train_adp_model(table, config, folder, progress=progress)
+        table = adp_value_table(config, models, train_cycles, artifacts_dir / "dp", progress)
+        path, _ = train_adp_model(table, config, artifacts_dir / "adp", progress=progress)
     return OnnxValueFunction(path)

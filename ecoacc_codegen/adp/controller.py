@@ -5,7 +5,8 @@ controller model, the front speed is extrapolated linearly from its last two
 samples, the network gives the cost-to-go after N steps, and the first speed
 is applied (receding horizon). The optimiser has a bounded, known cost: a
 coarse-to-fine grid search. Level 0 tries ``search_points`` speed changes per
-step spanning every reachable change (``points**N`` sequences); each of the next
+step spanning every reachable change that keeps the speed within [0, max]
+(``points**N`` sequences); each of the next
 ``search_levels - 1`` levels halves the cell and tries the best speed and half a
 cell either side of it, per step (``3**N`` sequences): exactly
 ``points**N + (levels - 1) * 3**N`` network evaluations per control step. (The
@@ -71,7 +72,7 @@ class AdpForwardPolicy:
 
     def optimise(self, gap_m: float, speed_mps: float, front_mps: np.ndarray) -> np.ndarray:
         """The best sequence of N next speeds by coarse-to-fine search."""
-        offsets = np.linspace(-self.max_down_mps, self.max_up_mps, self.points)
+        offsets = self.level0_offsets(speed_mps)
         sequences = np.clip(
             speed_mps + np.cumsum(_product(offsets, self.steps), axis=1), 0.0, self.speed_max
         )
@@ -85,6 +86,14 @@ class AdpForwardPolicy:
             best, cost = self._best(gap_m, speed_mps, front_mps, sequences)
         self.last_step_infeasible = not cost < INFEASIBLE_COST_J
         return best
+
+    def level0_offsets(self, speed_mps: float) -> np.ndarray:
+        """Level 0's speed changes: ``search_points`` spanning the reachable changes that keep
+        the speed within [0, speed_max] (from a standstill, braking is no candidate: spread
+        over the whole force range, three of five points would all mean 0 m/s)."""
+        low = max(-self.max_down_mps, -speed_mps)
+        high = min(self.max_up_mps, self.speed_max - speed_mps)
+        return np.linspace(low, high, self.points)
 
     def sequence_cost(
         self, gap_m: float, speed_mps: float, front_mps: np.ndarray, sequences: np.ndarray

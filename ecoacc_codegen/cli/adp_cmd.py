@@ -23,9 +23,12 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         "train",
         parents=[common],
         help="fit the value network, export and validate ONNX",
-        description="Fit the [adp] MLP to the DP-Backward table (masked value head, "
+        description="Fit the [adp] MLP to a DP-Backward table (masked value head, "
         "feasibility classifier head), export it as ONNX with the normalisation folded in, "
-        "check it with onnx.checker and validate it against torch with onnxruntime.",
+        "check it with onnx.checker and validate it against torch with onnxruntime. The "
+        "table is the [dp] table with the speed step divided by [adp] "
+        "table_speed_refinement (default 0.5 m/s), solved into --artifacts if missing "
+        "(about 17 minutes on 2 cores).",
     )
     train.add_argument(
         "--table",
@@ -49,19 +52,25 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
     )
     check.add_argument("--cycle", default="hwfet,us06,wltc3b", metavar="NAMES")
     check.add_argument("--protocol", default="paper", choices=["paper", "trip"])
+    check.add_argument(
+        "--solve-table",
+        action="store_true",
+        help="solve the network's DP table if missing, for the network's error along the "
+        "trajectories (about 17 minutes; without it that line is left out)",
+    )
     add_artifacts_argument(check)
     check.set_defaults(handler=_check)
 
 
 def _train(args: argparse.Namespace) -> int:
-    from ..adp.artifact import train_adp_model
-    from ..dp.table import ensure_value_table, load_value_table, training_cycles
+    from ..adp.artifact import adp_value_table, train_adp_model
+    from ..dp.table import load_value_table, training_cycles
 
     config = load_config(args.config)
     if args.table:
         table = load_value_table(args.table)
     else:
-        table = ensure_value_table(
+        table = adp_value_table(
             config, build_models(config), training_cycles(config), Path(args.artifacts) / "dp"
         )
     path, summary = train_adp_model(table, config, args.out)
@@ -86,18 +95,22 @@ def _train(args: argparse.Namespace) -> int:
 def _check(args: argparse.Namespace) -> int:
     import time
 
-    from ..adp.artifact import ensure_adp_model
+    from ..adp.artifact import adp_value_table, ensure_adp_model, find_adp_value_table
     from ..adp.controller import AdpForwardPolicy
     from ..adp.nlp import NlpAdpPolicy
     from ..cycles import load_cycle
-    from ..dp.table import ensure_value_table, training_cycles
+    from ..dp.table import training_cycles
     from ..simulation.simulator import simulate
 
     config = load_config(args.config)
     models = build_models(config)
     artifacts = Path(args.artifacts)
-    table = ensure_value_table(config, models, training_cycles(config), artifacts / "dp")
-    value_fn = ensure_adp_model(table, config, artifacts / "adp")
+    train = training_cycles(config)
+    value_fn = ensure_adp_model(config, models, train, artifacts)
+    if args.solve_table:
+        table = adp_value_table(config, models, train, artifacts / "dp")
+    else:
+        table = find_adp_value_table(config, models, train, artifacts / "dp")
     for name in split_names(args.cycle):
         cycle = load_cycle(name)
         runs = {}
@@ -117,7 +130,10 @@ def _check(args: argparse.Namespace) -> int:
             f"{nlp['energy_kWh']:.5f} kWh; bounded - NLP = {diff:+.3f} % (model energy)"
         )
         steps = len(runs["adp"][0].trajectory["motor_force_N"])
-        print("  " + trajectory_error(table, value_fn, runs["adp"][0].trajectory))
+        if table is not None:
+            print("  " + trajectory_error(table, value_fn, runs["adp"][0].trajectory))
+        else:
+            print("  network vs table along the trajectory: table not solved (--solve-table)")
         print(
             f"  IPOPT improved {len(gaps)} of {steps} steps' look-ahead objective, mean "
             f"{np.mean(gaps) if gaps else 0.0:.1f} J, max {max(gaps, default=0.0):.1f} J; "

@@ -256,6 +256,14 @@ def load_value_table(npz_path: str | Path) -> ValueTable:
     return table
 
 
+def find_value_table(
+    config: Config, models: Models, chain: FrontSpeedChain, folder: str | Path
+) -> ValueTable | None:
+    """The table for these inputs if ``folder`` holds it (nothing is solved)."""
+    path = Path(folder) / f"{table_stem(chain.cycles, inputs_hash(config, models, chain))}.npz"
+    return load_value_table(path) if path.is_file() else None
+
+
 def ensure_value_table(
     config: Config,
     models: Models,
@@ -265,9 +273,9 @@ def ensure_value_table(
 ) -> ValueTable:
     """The table for these inputs: loaded from ``folder`` if there, else solved and saved."""
     chain = training_chain(config, train_cycles)
-    path = Path(folder) / f"{table_stem(chain.cycles, inputs_hash(config, models, chain))}.npz"
-    if path.is_file():
-        return load_value_table(path)
+    table = find_value_table(config, models, chain, folder)
+    if table is not None:
+        return table
     table = solve_value_table(config, models, train_cycles, progress=progress, chain=chain)
     save_value_table(table, folder)
     return table

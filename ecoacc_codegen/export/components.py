@@ -455,7 +455,6 @@ def adp_policy_component(
     from ..adp.controller import AdpForwardPolicy
 
     policy = AdpForwardPolicy(value_fn, models, config)
-    offsets = np.linspace(-policy.max_down_mps, policy.max_up_mps, policy.points)
     prefix = "ecoacc_adp"
     net_prefix = f"ecoacc_net_{c_identifier(net.name)}"
     adp = config.adp
@@ -481,7 +480,8 @@ def adp_policy_component(
         "levels": policy.levels,
         "sequences": policy.points**policy.steps,
         "refine_sequences": 3**policy.steps,
-        "offsets": [c_double(o) for o in offsets],
+        "max_down": c_double(policy.max_down_mps),
+        "max_up": c_double(policy.max_up_mps),
         "discount_pow": [c_double(policy.discount**k) for k in range(policy.steps + 1)],
         "gap_weight_dt": c_double(config.dp.gap_weight_W_per_m * policy.dt),
         "safety_front": c_double(adp.safety_front_decel_mps2),

@@ -22,7 +22,7 @@ from ..config import Config
 from ..dp.expected import expected_value_table
 from ..errors import EcoAccError
 from ..hil.can_layout import default_dbc_path
-from ..model import build_models
+from ..model import Models, build_models
 from .components import (
     Component,
     adp_policy_component,
@@ -111,7 +111,7 @@ def export_policies(
         if "dp2" in request.policies:
             components.append(dp_policy_component(env, "dp2", table, export, models, config))
         if "adp" in request.policies:
-            component, net, path = _adp_network(env, table, config, artifacts_dir)
+            component, net, path = _adp_network(env, models, config, artifacts_dir)
             from ..adp.onnx_model import OnnxValueFunction
 
             components.append(component)
@@ -211,26 +211,26 @@ def _table_report(table, export, grid, models, config, request, progress) -> dic
     return info
 
 
-def _adp_network(env, table, config: Config, artifacts_dir: Path):
-    from ..adp.artifact import find_adp_model
+def _adp_network(env, models: Models, config: Config, artifacts_dir: Path):
+    from ..adp.artifact import adp_table_key, find_adp_model
+    from ..dp.table import training_cycles
 
-    path = find_adp_model(table, config, artifacts_dir / "adp")
+    key = adp_table_key(config, models, training_cycles(config))
+    path = find_adp_model(key, config, artifacts_dir / "adp")
     if path is None:
-        raise EcoAccError(
-            f"no ADP value network for table {table.content_hash[:12]} (run 'ecoacc adp train')"
-        )
+        raise EcoAccError(f"no ADP value network for table {key[:12]} (run 'ecoacc adp train')")
     net = load_network(path, "adp_value")
-    _check_table_hash(path, net.metadata, table.content_hash)
+    _check_table_key(path, net.metadata, key)
     description = "ADP value network: cost-to-go J and feasibility logit at (gap, v, v_f)"
     return network_component(env, net, path, description), net, path
 
 
-def _check_table_hash(path: Path, metadata: dict[str, str], content_hash: str) -> None:
-    recorded = metadata.get("table_content_hash")
-    if recorded != content_hash:
+def _check_table_key(path: Path, metadata: dict[str, str], table_key: str) -> None:
+    recorded = metadata.get("table_inputs_hash")
+    if recorded != table_key:
         raise EcoAccError(
             f"{path}: trained on table {str(recorded)[:12]}, but the config's table is "
-            f"{content_hash[:12]} (retrain with 'ecoacc adp train')"
+            f"{table_key[:12]} (retrain with 'ecoacc adp train')"
         )
 
 

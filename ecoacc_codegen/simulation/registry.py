@@ -107,10 +107,10 @@ def _oracle(ctx: PolicyContext) -> Policy:
 def _adp(ctx: PolicyContext) -> Policy:
     from ..adp.artifact import ensure_adp_model
     from ..adp.controller import AdpForwardPolicy
+    from ..dp.table import training_cycles
 
-    value_fn = ensure_adp_model(
-        _value_table(ctx), ctx.config, ctx.artifacts_dir / "adp", progress=ctx.progress
-    )
+    train = training_cycles(ctx.config, ctx.cycle.name)
+    value_fn = ensure_adp_model(ctx.config, ctx.models, train, ctx.artifacts_dir, ctx.progress)
     return AdpForwardPolicy(value_fn, ctx.models, ctx.config)
 
 
