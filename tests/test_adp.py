@@ -202,6 +202,21 @@ def test_ipopt_reference_polishes_the_bounded_answer(smooth_artefact, models, co
     assert checked >= 2
 
 
+def test_level0_spans_the_reachable_speeds_within_limits(artefact, models, config):
+    """From a standstill level 0 tries only speeds >= 0 (five distinct ones), at the top
+    speed only <= max; in between it spans the whole force range."""
+    policy = AdpForwardPolicy(OnnxValueFunction(artefact[0]), models, config)
+    at_rest = policy.level0_offsets(0.0)
+    assert at_rest[0] == 0.0 and at_rest[-1] == pytest.approx(policy.max_up_mps)
+    assert len(set(at_rest)) == policy.points
+    top = policy.level0_offsets(policy.speed_max)
+    assert top[-1] == 0.0 and top[0] == pytest.approx(-policy.max_down_mps)
+    cruising = policy.level0_offsets(20.0)
+    assert cruising[0] == -policy.max_down_mps and cruising[-1] == policy.max_up_mps
+    front = np.full(policy.steps + 1, 5.0)
+    assert policy.optimise(300.0, 0.0, front)[0] > 0.0  # sets off behind a moving car
+
+
 def test_model_is_found_by_its_table_key(tmp_path, artefact, table, config, models, monkeypatch):
     folder = artefact[0].parent
     assert artefact[0].name.startswith(f"value_net-{table.metadata['inputs_hash'][:12]}-")

@@ -39,7 +39,8 @@ from .onnx_model import OnnxValueFunction, export_onnx, validate_with_onnxruntim
 VALIDATION_POINTS = 5000
 
 
-#: ADP settings that change the fitted network (the look-ahead ones do not).
+#: ADP settings that change the fitted network (the look-ahead ones do not;
+#: ``table_speed_refinement`` is in the table's key).
 TRAINING_KEYS = (
     "hidden_layers",
     "hidden_units",
