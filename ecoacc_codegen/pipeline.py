@@ -221,7 +221,7 @@ def find_artefacts(
     """The metrics JSON of each learned policy's artefact(s); the reason for each one missing.
 
     With ``options.train`` a missing artefact is trained now (the config's settings)."""
-    from .adp.artifact import adp_table_key, ensure_adp_model, find_adp_model
+    from .adp.artifact import adp_model_path, adp_table_key, find_adp_model
     from .cycles import select_training_cycles
     from .dp.table import training_cycles
     from .rl.artifact import find_rl_model, train_rl_model
@@ -229,9 +229,11 @@ def find_artefacts(
     found: dict[str, list[Path]] = {}
     skipped: dict[str, str] = {}
     train = training_cycles(config)
-    adp = find_adp_model(adp_table_key(config, models, train), config, options.artifacts / "adp")
-    if adp is None and options.train:
-        adp = ensure_adp_model(config, models, train, options.artifacts).path
+    if options.train:
+        adp = adp_model_path(config, models, train, options.artifacts)
+    else:
+        key = adp_table_key(config, models, train)
+        adp = find_adp_model(key, config, options.artifacts / "adp")
     if adp is None:
         skipped["adp"] = "no value network for this config (ecoacc adp train, or --train)"
     else:

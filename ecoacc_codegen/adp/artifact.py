@@ -58,10 +58,7 @@ TRAINING_KEYS = (
 def adp_table_config(config: Config) -> Config:
     """The config of the network's DP table: ``[dp]`` with its speed step divided by
     ``[adp] table_speed_refinement``."""
-    refinement = config.adp.table_speed_refinement
-    if refinement == 1:
-        return config
-    step = config.dp.speed_step_mps / refinement
+    step = config.dp.speed_step_mps / config.adp.table_speed_refinement
     return config.replace(dp=dataclasses.replace(config.dp, speed_step_mps=step))
 
 
@@ -157,13 +154,13 @@ def find_adp_model(table_key: str, config: Config, folder: str | Path) -> Path |
     return None
 
 
-def ensure_adp_model(
+def adp_model_path(
     config: Config,
     models: Models,
     train_cycles: Sequence[str],
     artifacts_dir: str | Path,
     progress: bool = True,
-) -> OnnxValueFunction:
+) -> Path:
     """The value network for these training cycles: found in the shipped models or
     ``artifacts_dir/adp``, or trained now (its table solved into ``artifacts_dir/dp`` if
     missing)."""
@@ -173,4 +170,15 @@ def ensure_adp_model(
     if path is None:
         table = adp_value_table(config, models, train_cycles, artifacts_dir / "dp", progress)
         path, _ = train_adp_model(table, config, artifacts_dir / "adp", progress=progress)
-    return OnnxValueFunction(path)
+    return path
+
+
+def ensure_adp_model(
+    config: Config,
+    models: Models,
+    train_cycles: Sequence[str],
+    artifacts_dir: str | Path,
+    progress: bool = True,
+) -> OnnxValueFunction:
+    """The value network of :func:`adp_model_path`, loaded."""
+    return OnnxValueFunction(adp_model_path(config, models, train_cycles, artifacts_dir, progress))
