@@ -10,7 +10,7 @@ reference for ``ratio_vs_front_pct``; the oracle's run, likewise, for
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -49,10 +49,12 @@ HEADLINE_KEYS = (
 
 @dataclass
 class Evaluation:
-    """The runs of one evaluation and their result rows (same order)."""
+    """The runs of one evaluation and their result rows (same order), and notes on the
+    front vehicle's runs (one line per cycle whose trace it could not follow)."""
 
     runs: list[SimResult]
     rows: list[dict[str, Any]]
+    notes: list[str] = field(default_factory=list)
 
 
 @dataclass
@@ -76,7 +78,7 @@ def evaluate(
     models = models or build_models(config)
     loaded = [c if isinstance(c, DriveCycle) else load_cycle(c) for c in cycles]
     jobs = [(c, EvalProtocol(p), name) for c in loaded for p in protocols for name in policies]
-    runs, rows = [], []
+    runs, rows, notes = [], [], []
     refs: dict[tuple[str, str], _References] = {}
 
     def run_named(name: str, cycle: DriveCycle, protocol: EvalProtocol) -> SimResult:
@@ -94,6 +96,9 @@ def evaluate(
             wants_oracle = with_oracle or ORACLE in policies
             oracle = run_named(ORACLE, cycle, protocol) if wants_oracle else None
             refs[key] = _References(front, oracle)
+            note = trace_note(front)
+            if note and note not in notes:
+                notes.append(note)
         ref = refs[key]
         if name == FRONT:
             run = ref.front
@@ -103,7 +108,20 @@ def evaluate(
             run = run_named(name, cycle, protocol)
         runs.append(run)
         rows.append(result_row(run, ref.front, ref.oracle))
-    return Evaluation(runs, rows)
+    return Evaluation(runs, rows, notes)
+
+
+def trace_note(front: SimResult) -> str | None:
+    """One line on a front run that fell short of its trace, ``None`` if it followed it."""
+    m = front.metrics
+    steps = m.get("trace_deficit_steps")
+    if not steps:
+        return None
+    return (
+        f"the front vehicle cannot follow the trace of {front.cycle} (torque or speed limits): "
+        f"{steps} steps below it, at most {m['trace_max_speed_deficit_mps']:.2f} m/s, "
+        f"{m['trace_distance_short_m']:.2f} m short at the end"
+    )
 
 
 def result_row(run: SimResult, front: SimResult, oracle: SimResult | None = None) -> dict[str, Any]:

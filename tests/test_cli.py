@@ -128,6 +128,15 @@ def test_evaluate_two_policies_print_a_list(capsys) -> None:
     assert rows[1]["collisions"] == 0
 
 
+def test_evaluate_reports_a_trace_the_front_vehicle_cannot_follow(capsys) -> None:
+    row = run_json(capsys, "evaluate", "--policy", "front", "--cycle", "us06", "--json")
+    assert row["trace_deficit_steps"] == 2 and row["trace_max_speed_deficit_mps"] > 0.1
+    code, out, _ = run_cli(capsys, "evaluate", "--policy", "front,idm", "--cycle", "us06,hwfet")
+    assert code == 0
+    notes = [line for line in out.splitlines() if line.startswith("note:")]
+    assert len(notes) == 1 and "trace of us06" in notes[0] and "2 steps below it" in notes[0]
+
+
 def test_evaluate_trip_protocol(capsys) -> None:
     rows = run_json(
         capsys, "evaluate", "--policy", "front,idm", "--cycle", "us06", "--protocol", "trip"

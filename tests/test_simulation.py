@@ -62,6 +62,30 @@ def test_us06_front_run_is_limited_where_the_motor_cannot_follow(models, config)
     assert np.max(power) < 76e3  # 75 kW motor
 
 
+def test_the_front_run_says_how_far_it_fell_short_of_its_trace(models, config):
+    us06 = simulate_front(load_cycle("us06"), models, config).metrics
+    assert us06["trace_deficit_steps"] == 2
+    assert 0.1 < us06["trace_max_speed_deficit_mps"] < 0.5
+    assert 0.0 < us06["trace_distance_short_m"] < 1.0
+    hwfet = simulate_front(load_cycle("hwfet"), models, config).metrics
+    assert hwfet["trace_deficit_steps"] == 0
+    assert abs(hwfet["trace_distance_short_m"]) < 1e-6
+
+
+def test_a_trace_beyond_the_top_speed_is_a_warning(models, config, caplog):
+    cycle = DriveCycle(
+        "too_fast",
+        np.arange(0.0, 21.0),
+        np.interp(np.arange(21.0), [0, 10, 20], [0, 300, 0]),
+        "test",
+    )
+    with caplog.at_level("WARNING", logger="ecoacc_codegen"):
+        run = simulate_front(cycle, models, config)
+    assert "beyond the vehicle's top speed of 40.0 m/s" in caplog.text
+    assert run.metrics["trace_max_speed_deficit_mps"] > 200.0
+    assert np.max(run.trajectory["speed_mps"]) <= config.constraints.speed_max_mps
+
+
 @pytest.mark.parametrize("protocol", ["paper", "trip"])
 @pytest.mark.parametrize("name", CYCLES)
 def test_idm_follows_without_collision(name, protocol, models, config):

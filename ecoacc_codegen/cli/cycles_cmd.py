@@ -6,6 +6,8 @@ import argparse
 
 from ..config import load_config
 from ..cycles import list_cycles, load_cycle
+from ..model import build_models
+from ..simulation.simulator import vehicle_top_speed_mps
 from ..tables import Column, text_table
 
 
@@ -22,8 +24,9 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
 
 
 def _run(args: argparse.Namespace) -> int:
-    load_config(args.config)  # validated like everywhere, though cycles need none of it
-    rows = []
+    config = load_config(args.config)
+    top_speed = vehicle_top_speed_mps(build_models(config), config)
+    rows, notes = [], []
     for spec in args.files or list_cycles():
         cycle = load_cycle(spec)
         rows.append(
@@ -35,6 +38,11 @@ def _run(args: argparse.Namespace) -> int:
                 "source": cycle.source,
             }
         )
+        if cycle.speed_mps.max() > top_speed:
+            notes.append(
+                f"note: {cycle.name} asks for up to {cycle.speed_mps.max():.1f} m/s, beyond the "
+                f"vehicle's top speed of {top_speed:.1f} m/s"
+            )
     columns = (
         Column("cycle", "cycle"),
         Column("duration_s", "duration [s]", ".0f"),
@@ -43,4 +51,6 @@ def _run(args: argparse.Namespace) -> int:
         Column("source", "source"),
     )
     print(text_table(rows, columns))
+    for note in notes:
+        print(note)
     return 0

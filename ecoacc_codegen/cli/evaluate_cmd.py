@@ -77,6 +77,8 @@ def _run(args: argparse.Namespace) -> int:
         print(json.dumps(payload, indent=2))
     else:
         print(text_table(result.rows, EVALUATION_COLUMNS))
+        for note in result.notes:
+            print(f"note: {note}")
     if args.plot:
         path = plot_runs(result.runs, args.plot)
         if not args.json:

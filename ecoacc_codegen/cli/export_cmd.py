@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -18,7 +19,7 @@ from ..export.exporter import (
     export_policies,
 )
 from ..export.lut import STORAGE_TYPES
-from .common import DEFAULT_ARTIFACTS, split_names
+from .common import DEFAULT_ARTIFACTS, setup_logging, split_names
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -112,6 +113,7 @@ def parse_policies(text: str) -> tuple[tuple[str, ...], bool]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    setup_logging("ecoacc-export", logging.WARNING)
     try:
         policies, explicit = parse_policies(args.policy)
         request = ExportRequest(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 from collections.abc import Sequence
 
@@ -20,6 +21,7 @@ from . import (
     report_cmd,
     rl_cmd,
 )
+from .common import setup_logging
 
 SUBCOMMANDS = (
     config_cmd,
@@ -61,6 +63,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``ecoacc`` console script."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    setup_logging("ecoacc", logging.WARNING)
     try:
         return int(args.handler(args) or 0)
     except EcoAccError as exc:

@@ -32,6 +32,7 @@ from ..dp.grid import UniformAxis, interp_trilinear
 from ..dp.moves import INFEASIBLE_COST_J, INFEASIBLE_THRESHOLD_J
 from ..dp.table import ValueTable
 from ..errors import EcoAccError
+from ..numerics import lstsq_deterministic
 
 STORAGE_TYPES = {"float64": ("double", 8), "float32": ("float", 4), "uint16": ("uint16_t", 2)}
 UINT16_INFEASIBLE = 0xFFFF
@@ -162,7 +163,7 @@ def quadratic_trend(table: ValueTable) -> tuple[float, float, float]:
     ok = table.value_J < UINT16_CAP_SHARE * INFEASIBLE_COST_J
     cols = [g * g, s * s, f * f, g, s, f, s * f, np.ones_like(g)]
     design = np.stack([c[ok] for c in cols], axis=1)
-    coeffs, *_ = np.linalg.lstsq(design, table.value_J[ok], rcond=None)
+    coeffs = lstsq_deterministic(design, table.value_J[ok])
     return float(coeffs[0]), float(coeffs[1]), float(coeffs[2])
 
 

@@ -125,13 +125,18 @@ class EcuProcess:
         self.start()
 
 
+def hil_plant_config(config: Config) -> Config:
+    """The config the HiL plant simulates with: ``[hil] plant_substeps`` per period."""
+    return replace(
+        config, simulation=replace(config.simulation, plant_substeps=config.hil.plant_substeps)
+    )
+
+
 def run_hil(config: Config, request: HilRequest) -> dict[str, Any]:
     """The HiL run of one policy on one cycle; the ``ecoacc hil --json`` object."""
     models = build_models(config)
     cycle = load_cycle(request.cycle)
-    sim_config = replace(
-        config, simulation=replace(config.simulation, plant_substeps=config.hil.plant_substeps)
-    )
+    sim_config = hil_plant_config(config)
     layout = CanLayout()
     manifest = json.loads((request.generated / "manifest.json").read_text())
     if request.policy not in manifest["components"]:

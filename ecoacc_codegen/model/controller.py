@@ -17,10 +17,10 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
-from scipy.optimize import least_squares, minimize
 
 from ..config import VehicleConfig
 from ..errors import InputDataError
+from ..numerics import constrained_lstsq_deterministic, lstsq_deterministic
 from . import expressions as ex
 from .plant import PlantModel
 
@@ -109,15 +109,20 @@ class ControllerModel:
 
 
 def fit_controller_model(plant: PlantModel, speed_max_mps: float) -> ControllerModelFit:
-    """Least-squares fits of P_mot and of the force limits to the plant map."""
+    """Least-squares fits of P_mot and of the force limits to the plant map.
+
+    Both fits are deterministic to the last bit on every machine
+    (:mod:`ecoacc_codegen.numerics`): the coefficients key the DP tables and the
+    models trained on them, and the exported C carries them.
+    """
     force_bar, c0, c1, limit_err = _fit_force_limits(plant, speed_max_mps)
     v, fm, power = _power_fit_data(plant, speed_max_mps)
     design = _power_design_matrix(v, fm)
-    coeffs = np.linalg.lstsq(design, power, rcond=None)[0]
+    coeffs = lstsq_deterministic(design, power)
     check_v, check_f = _operating_grid(speed_max_mps, force_bar, c0, c1)
     constrained = _min_loss(coeffs, check_v, check_f) < 0.0
     if constrained:
-        coeffs = _fit_with_non_negative_loss(design, power, check_v, check_f, coeffs)
+        coeffs = _fit_with_non_negative_loss(plant, design, power, check_v, check_f)
     if coeffs[4] <= 0.0:
         raise InputDataError(f"{plant.motor.source}: fitted P_mot is not convex in F_m (c5 <= 0)")
     return ControllerModelFit(
@@ -125,7 +130,7 @@ def fit_controller_model(plant: PlantModel, speed_max_mps: float) -> ControllerM
         force_bar_N=force_bar,
         limit_c0_N=c0,
         limit_c1_W=c1,
-        power_rrmse=rrmse(design @ coeffs, power),
+        power_rrmse=rrmse(ex.motor_power_W(v, fm, coeffs), power),
         limit_rrmse=limit_err,
         loss_constrained=bool(constrained),
         min_loss_W=_min_loss(coeffs, check_v, check_f),
@@ -144,7 +149,9 @@ def _power_fit_data(plant: PlantModel, speed_max_mps: float) -> tuple[np.ndarray
 
 
 def _power_design_matrix(v: np.ndarray, fm: np.ndarray) -> np.ndarray:
-    return np.column_stack([v, v**3, v**5, v * fm, v * fm**2, v**3 * fm])
+    """The regressors of P_mot, as products (``**`` may take a vector library's pow)."""
+    v3 = v * v * v
+    return np.column_stack([v, v3, v3 * v * v, v * fm, v * fm * fm, v3 * fm])
 
 
 def _operating_grid(
@@ -165,46 +172,52 @@ def _min_loss(coeffs: np.ndarray, v: np.ndarray, fm: np.ndarray) -> float:
     return float(np.min(ex.motor_power_W(v, fm, coeffs) - fm * v))
 
 
+#: A fitted loss this far below zero (W) at a check point counts as non-negative.
+LOSS_TOLERANCE_W = 1e-9
+
+
 def _fit_with_non_negative_loss(
+    plant: PlantModel,
     design: np.ndarray,
     power: np.ndarray,
     check_v: np.ndarray,
     check_f: np.ndarray,
-    start: np.ndarray,
 ) -> np.ndarray:
-    """Least squares subject to ``P_mot - F_m v >= 0`` at every check point (an SLSQP QP)."""
-    scale = np.linalg.norm(design, axis=0)
-    a = design / scale
-    g = _power_design_matrix(check_v, check_f) / scale
-    h = check_f * check_v
-
-    def objective(x: np.ndarray) -> tuple[float, np.ndarray]:
-        r = a @ x - power
-        return float(r @ r), 2.0 * (a.T @ r)
-
-    result = minimize(
-        objective,
-        start * scale,
-        jac=True,
-        method="SLSQP",
-        constraints=[{"type": "ineq", "fun": lambda x: g @ x - h, "jac": lambda x: g}],
-        options={"maxiter": 500, "ftol": 1e-12},
+    """Least squares subject to ``P_mot - F_m v >= 0`` at every check point (an exact QP)."""
+    constraints = _power_design_matrix(check_v, check_f)
+    coeffs, converged = constrained_lstsq_deterministic(
+        design, power, constraints, check_f * check_v, LOSS_TOLERANCE_W
     )
-    return result.x / scale
+    if not converged:
+        raise InputDataError(
+            f"{plant.motor.source}: no P_mot fit with non-negative losses over the operating range"
+        )
+    return coeffs
 
 
 def _fit_force_limits(plant: PlantModel, speed_max_mps: float) -> tuple[float, float, float, float]:
-    """(F_bar, c0, c1, RRMSE) of ``min(F_bar, c0 + c1/v)`` fitted to the plant's limit curve."""
+    """(F_bar, c0, c1, RRMSE) of ``min(F_bar, c0 + c1/v)`` fitted to the plant's limit curve.
+
+    ``F_bar`` is the largest motoring force. The hyperbola is the model above some
+    corner speed, ``F_bar`` below it; for every candidate corner (a fit speed), (c0, c1)
+    are the least squares of ``c0 + c1/v`` above it against the motoring limit and the
+    negated generating limit, and the corner whose model fits all speeds best is kept.
+    """
     v = np.linspace(0.0, speed_max_mps, 401)[1:]
-    data = np.concatenate([plant.force_max_N(v), plant.force_min_N(v)])
-    force_bar = float(np.max(plant.force_max_N(v)))
-
-    def model(params: np.ndarray) -> np.ndarray:
-        upper = ex.motor_force_max_N(v, force_bar, params[0], params[1], ex.NUMPY)
-        return np.concatenate([upper, -upper])
-
-    corner = v[np.argmax(plant.force_max_N(v) < force_bar)]
-    start = np.array([0.0, force_bar * corner])
-    result = least_squares(lambda p: model(p) - data, start, x_scale=np.abs(start) + 1.0)
-    c0, c1 = (float(x) for x in result.x)
-    return force_bar, c0, c1, rrmse(model(result.x), data)
+    upper, lower = plant.force_max_N(v), plant.force_min_N(v)
+    data = np.concatenate([upper, lower])
+    force_bar = float(np.max(upper))
+    best: tuple[float, float, float] | None = None
+    for corner in range(int(np.argmax(upper < force_bar)), v.size - 1):
+        speeds = np.concatenate([v[corner:], v[corner:]])
+        design = np.column_stack([np.ones_like(speeds), 1.0 / speeds])
+        target = np.concatenate([upper[corner:], -lower[corner:]])
+        c0, c1 = (float(x) for x in lstsq_deterministic(design, target))
+        model = ex.motor_force_max_N(v, force_bar, c0, c1, ex.NUMPY)
+        error = rrmse(np.concatenate([model, -model]), data)
+        if best is None or error < best[0]:
+            best = (error, c0, c1)
+    if best is None:
+        raise InputDataError(f"{plant.motor.source}: the motoring limit never falls below its peak")
+    error, c0, c1 = best
+    return force_bar, c0, c1, error

@@ -74,7 +74,10 @@ def motor_power_W(v: Any, motor_force_N: Any, c: Any) -> Any:
     ``c1 v + c2 v^3 + c3 v^5 + c4 v F_m + c5 v F_m^2 + c6 v^3 F_m``
     """
     f = motor_force_N
-    return c[0] * v + c[1] * v**3 + c[2] * v**5 + c[3] * v * f + c[4] * v * f**2 + c[5] * v**3 * f
+    v3 = v * v * v  # products, not **: a vector library's pow differs from machine to machine
+    return (
+        c[0] * v + c[1] * v3 + c[2] * v3 * v * v + c[3] * v * f + c[4] * v * f * f + c[5] * v3 * f
+    )
 
 
 def motor_force_max_N(v: Any, f_bar_N: float, c0: float, c1: float, xp: Backend) -> Any:
@@ -95,10 +98,12 @@ def optimal_split(
     F >= 0: all motor. F < 0: F_m minimises P_mot(v, .) over
     [max(F, F_m,min(v)), 0], which is a quadratic in F_m with its vertex at
     ``-(c4 + c6 v^2) / (2 c5)`` (c5 > 0 is required of the fit); the friction
-    brake takes the rest, F_b = F_m - F >= 0.
+    brake takes the rest, F_b = F_m - F >= 0. At rest (``v <= 0``) the friction
+    brake takes all of it: P_mot is 0 there for any F_m, but a motor torque at
+    standstill recovers nothing and the plant charges its stall losses.
     """
     vertex = -(c[3] + c[5] * v**2) / (2.0 * c[4])
     lower = xp.fmax(net_force_N, force_min_N)
-    regen = xp.fmin(xp.fmax(vertex, lower), 0.0)
+    regen = xp.where(v > 0, xp.fmin(xp.fmax(vertex, lower), 0.0), 0.0)
     motor = xp.where(net_force_N >= 0, net_force_N, regen)
     return motor, motor - net_force_N

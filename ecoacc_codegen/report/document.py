@@ -102,6 +102,25 @@ class Report:
     def skipped(self) -> dict[str, str]:
         return self.state.get("skipped", {})
 
+    def front_trace(self) -> str:
+        """How closely the front vehicle (the reference row) drove each cycle's trace."""
+        rows = [
+            [
+                CYCLE_TITLES.get(cycle, cycle),
+                self.result("front", cycle, "paper", "trace_deficit_steps", "d"),
+                self.result("front", cycle, "paper", "trace_max_speed_deficit_mps", ".3f"),
+                self.result("front", cycle, "paper", "trace_distance_short_m", ".3f"),
+            ]
+            for cycle in self.cycles
+        ]
+        headers = ["cycle", "steps below the trace", "largest speed deficit [m/s]"]
+        headers += ["distance short of the trace [m]"]
+        return (
+            "Where the trace asks for more than the car's torque or speed limits give, the "
+            "front vehicle drives it as closely as they allow:\n\n"
+            + self.ledger.table(headers, rows)
+        )
+
     def motor_fit(self) -> str:
         fit = "motor_fit.json"
         rows = [
@@ -392,6 +411,8 @@ class Report:
                 + "; ".join(f"{p}: {why}" for p, why in self.skipped.items())
                 + "."
             )
+        if "front" in self.policies:
+            parts += ["## The front vehicle on its trace", self.front_trace()]
         parts += ["## Motor model fit", self.motor_fit()]
         for cycle in self.cycles:
             parts += [

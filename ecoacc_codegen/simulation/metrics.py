@@ -70,6 +70,28 @@ def _gap_metrics(traj: dict[str, np.ndarray], config: Config) -> dict[str, Any]:
     }
 
 
+#: A front car this far below its trace at a sample (m/s) did not follow it there.
+TRACE_SPEED_TOLERANCE_MPS = 1e-6
+
+
+def trace_following_metrics(traj: dict[str, np.ndarray], trace_speed_mps: np.ndarray) -> dict:
+    """How closely a run drove a speed trace (the front car's own run).
+
+    ``trace_deficit_steps``: samples more than :data:`TRACE_SPEED_TOLERANCE_MPS`
+    below the trace; ``trace_max_speed_deficit_mps``: the largest shortfall;
+    ``trace_distance_short_m``: the trace's distance minus the distance driven.
+    """
+    n = min(traj["speed_mps"].size, trace_speed_mps.size)
+    deficit = trace_speed_mps[:n] - traj["speed_mps"][:n]
+    trace_distance = float(np.sum(0.5 * (trace_speed_mps[1:n] + trace_speed_mps[: n - 1])))
+    dt = float(traj["time_s"][1] - traj["time_s"][0]) if n > 1 else 0.0
+    return {
+        "trace_deficit_steps": int(np.sum(deficit > TRACE_SPEED_TOLERANCE_MPS)),
+        "trace_max_speed_deficit_mps": float(max(np.max(deficit), 0.0)),
+        "trace_distance_short_m": trace_distance * dt - float(traj["distance_m"][n - 1]),
+    }
+
+
 def km_per_kwh(distance_m: float, energy_kWh: float) -> float | None:
     """Distance per net energy; ``None`` where the net energy is not positive."""
     return distance_m / 1000.0 / energy_kWh if energy_kWh > 0.0 else None

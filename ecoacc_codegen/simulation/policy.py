@@ -68,10 +68,13 @@ def net_force_bounds_N(models: Models, speed_mps: float) -> tuple[float, float]:
 def command_for_speed(
     models: Models, speed_mps: float, next_speed_mps: float, dt_s: float
 ) -> Action:
-    """The net force that reaches ``next_speed_mps`` in one mean-speed step.
+    """The command that reaches ``next_speed_mps`` in one mean-speed step.
 
-    Staying at rest asks for no force at all (a held motor torque would draw its
-    stall losses and move nothing).
+    The one place that decides what force holds or reaches a speed: the front
+    tracker, IDM and the DP, ADP and oracle controllers all ask here. Staying at
+    rest asks for no force at all (a held motor torque would draw its stall
+    losses and move nothing); the exported C does the same
+    (``ecoacc_command_for_speed``).
     """
     if speed_mps <= 0.0 and next_speed_mps <= 0.0:
         return MotorBrake(0.0, 0.0)
@@ -139,5 +142,4 @@ class FrontTrackingPolicy:
 
     def act(self, obs: Observation) -> Action:
         target = float(self.cycle.speed_at(obs.time_s + self.dt_s))
-        force = ex.net_force_for_speed_N(obs.speed_mps, target, self.models.vehicle, self.dt_s)
-        return NetForce(float(force))
+        return command_for_speed(self.models, obs.speed_mps, target, self.dt_s)

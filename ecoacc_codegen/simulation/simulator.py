@@ -14,6 +14,7 @@ Protocols (DESIGN.md, section Model):
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -25,9 +26,11 @@ from ..config import Config
 from ..cycles import DriveCycle
 from ..model import Models
 from ..model import expressions as ex
-from .metrics import run_metrics
+from .metrics import run_metrics, trace_following_metrics
 from .policy import Action, FrontTrackingPolicy, MotorBrake, NetForce, Observation, Policy
 from .vehicle_step import StepResult, step_vehicle_substeps
+
+_log = logging.getLogger(__name__)
 
 
 class EvalProtocol(StrEnum):
@@ -77,10 +80,41 @@ def simulate_front(
     config: Config,
     protocol: EvalProtocol | str = EvalProtocol.PAPER,
 ) -> SimResult:
-    """The front vehicle's own run (the reference row): the same car on the trace, no gap."""
+    """The front vehicle's own run (the reference row): the same car on the trace, no gap.
+
+    Its metrics also say how closely the car drove the trace
+    (:func:`.metrics.trace_following_metrics`): a trace beyond the car's torque or
+    speed limits is driven as closely as the limits allow, and a trace beyond the
+    top speed is logged as a warning.
+    """
     dt = config.simulation.time_step_s
-    tracker = FrontTrackingPolicy(cycle.resample(dt), models, dt)
-    return _run(tracker, cycle, models, config, EvalProtocol(protocol), follow=False)
+    trace = cycle.resample(dt)
+    warn_beyond_top_speed(trace, models, config)
+    tracker = FrontTrackingPolicy(trace, models, dt)
+    run = _run(tracker, cycle, models, config, EvalProtocol(protocol), follow=False)
+    run.metrics.update(trace_following_metrics(run.trajectory, trace.speed_mps))
+    return run
+
+
+def vehicle_top_speed_mps(models: Models, config: Config) -> float:
+    """The highest speed the car may drive: the speed limit, or the motor map's end."""
+    return min(config.constraints.speed_max_mps, models.plant.speed_max_mps)
+
+
+def warn_beyond_top_speed(trace: DriveCycle, models: Models, config: Config) -> None:
+    """Log a warning when a trace asks for more than the car's top speed."""
+    top = vehicle_top_speed_mps(models, config)
+    peak = float(np.max(trace.speed_mps))
+    if peak > top:
+        steps = int(np.sum(trace.speed_mps > top))
+        _log.warning(
+            "cycle '%s' asks for up to %.1f m/s, beyond the vehicle's top speed of %.1f m/s "
+            "(%d samples): the front vehicle drives it at the top speed",
+            trace.name,
+            peak,
+            top,
+            steps,
+        )
 
 
 def _run(
