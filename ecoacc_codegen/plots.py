@@ -97,7 +97,7 @@ def plot_value_table(
         2, len(front_speeds_mps), figsize=(4.5 * len(front_speeds_mps), 8), squeeze=False
     )
     gap, speed = table.gap.points, table.speed.points
-    accel = table.policy_offsets * table.speed.step / table.metadata["time_step_s"]
+    accel = table.policy_accel_mps2
     for col, vf in enumerate(front_speeds_mps):
         f = int(np.argmin(np.abs(table.front_speed.points - vf)))
         value = np.where(table.feasible[:, :, f], table.value_J[:, :, f] / 3.6e6, np.nan)

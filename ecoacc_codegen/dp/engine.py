@@ -50,7 +50,8 @@ class CarFollowingGrid:
         speeds = self.speed.points
         return {
             "cost": self.moves.cost_J,
-            "offsets": self.moves.offsets.astype(np.int64),
+            "next_index": self.moves.next_index,
+            "next_weight": self.moves.next_weight,
             "host_dx": self.moves.host_dx_m,
             "move_ok": self.moves.feasible,
             "gap_points": self.gap.points,
@@ -79,7 +80,7 @@ class StationarySolution:
     """Value table V(d, v, v_f) and optimal-input map of the stationary problem."""
 
     value_J: np.ndarray  # (nd, nv, nvf)
-    policy: np.ndarray  # (nd, nv, nvf) move index into grid.moves.offsets
+    policy: np.ndarray  # (nd, nv, nvf) move index (a column of grid.moves)
     feasible: np.ndarray  # (nd, nv, nvf) bool
     residual_J: float
     iterations: int
@@ -104,7 +105,7 @@ def value_iteration(
     shape = (grid.gap.n, grid.speed.n, chain.axis.n)
     value, policy = np.zeros(shape), np.zeros(shape, dtype=np.int64)
     new_value, new_policy = np.empty(shape), np.empty(shape, dtype=np.int64)
-    n_moves = grid.moves.offsets.size
+    n_moves = grid.moves.cost_J.shape[1]
     history: list[float] = []
     evaluations = 0
     converged = False
@@ -197,5 +198,5 @@ def backward_induction(
         )
         value = out_value.copy()
         values[k], policy[k] = value, out_policy
-    evaluations = n_steps * nd * nv * grid.moves.offsets.size
+    evaluations = n_steps * nd * nv * grid.moves.cost_J.shape[1]
     return TimeIndexedSolution(values, policy, time.perf_counter() - start, evaluations)

@@ -39,13 +39,34 @@ def _gap_value(
     return min(out, INF)
 
 
+@numba.njit(cache=True, inline="always")
+def _next_value(
+    value: np.ndarray,
+    d_next: float,
+    jp: int,
+    wv: float,
+    lp: int,
+    gap_min: float,
+    gap_step: float,
+    margin: np.ndarray,
+    gap_max: float,
+) -> float:
+    """V(d_next, v+, v_f,lp) with v+ between speed nodes jp and jp + 1 (weight wv)."""
+    out = _gap_value(value, d_next, jp, lp, gap_min, gap_step, margin[jp], gap_max)
+    if wv > 0.0:
+        upper = _gap_value(value, d_next, jp + 1, lp, gap_min, gap_step, margin[jp + 1], gap_max)
+        out = (1.0 - wv) * out + wv * upper
+    return out
+
+
 @numba.njit(cache=True, parallel=True)
 def stationary_sweep(
     value: np.ndarray,
     policy: np.ndarray,
     greedy: bool,
     cost: np.ndarray,
-    offsets: np.ndarray,
+    next_index: np.ndarray,
+    next_weight: np.ndarray,
     host_dx: np.ndarray,
     move_ok: np.ndarray,
     chain_p: np.ndarray,
@@ -61,11 +82,12 @@ def stationary_sweep(
 ) -> None:
     """One Bellman sweep of the stationary problem (greedy: min over moves; else ``policy``).
 
-    Shapes: value/policy/out (nd, nv, nvf); cost, host_dx, move_ok (nv, m); chain_p,
-    chain_next, front_dx (nvf, t); gap_points, gap_cost (nd,); margin (nv,) per speed.
+    Shapes: value/policy/out (nd, nv, nvf); cost, next_index, next_weight, host_dx,
+    move_ok (nv, m); chain_p, chain_next, front_dx (nvf, t); gap_points, gap_cost (nd,);
+    margin (nv,) per speed.
     """
     nd, nv, nvf = value.shape
-    n_moves = offsets.size
+    n_moves = cost.shape[1]
     gap_min = gap_points[0]
     gap_step = gap_points[1] - gap_points[0]
     for j in numba.prange(nv):
@@ -82,21 +104,23 @@ def stationary_sweep(
                 for m in range(first, last):
                     if not move_ok[j, m]:
                         continue
-                    jp = j + offsets[m]
+                    jp = next_index[j, m]
+                    wv = next_weight[j, m]
                     expected = 0.0
                     for t in range(chain_p.shape[1]):
                         p = chain_p[f, t]
                         if p == 0.0:
                             continue
                         d_next = gap_points[i] + front_dx[f, t] - host_dx[j, m]
-                        expected += p * _gap_value(
+                        expected += p * _next_value(
                             value,
                             d_next,
                             jp,
+                            wv,
                             chain_next[f, t],
                             gap_min,
                             gap_step,
-                            margin[jp],
+                            margin,
                             gap_max,
                         )
                     q = cost[j, m] + gap_cost[i] + discount * expected
@@ -111,7 +135,8 @@ def stationary_sweep(
 def time_step_sweep(
     value_next: np.ndarray,
     cost: np.ndarray,
-    offsets: np.ndarray,
+    next_index: np.ndarray,
+    next_weight: np.ndarray,
     host_dx: np.ndarray,
     move_ok: np.ndarray,
     front_dx: float,
@@ -134,15 +159,24 @@ def time_step_sweep(
                 continue
             best = np.inf
             best_move = 0
-            for m in range(offsets.size):
+            for m in range(cost.shape[1]):
                 if not move_ok[j, m]:
                     continue
-                jp = j + offsets[m]
                 d_next = gap_points[i] + front_dx - host_dx[j, m]
                 q = (
                     cost[j, m]
                     + gap_cost[i]
-                    + _gap_value(value_next, d_next, jp, 0, gap_min, gap_step, margin[jp], gap_max)
+                    + _next_value(
+                        value_next,
+                        d_next,
+                        next_index[j, m],
+                        next_weight[j, m],
+                        0,
+                        gap_min,
+                        gap_step,
+                        margin,
+                        gap_max,
+                    )
                 )
                 if q < best:
                     best = q

@@ -67,31 +67,82 @@ def step_cost(
 
 @dataclass(frozen=True)
 class GridMoves:
-    """Every feasible move on a speed grid: from index j to j + offsets[m]."""
+    """Every move of the DP from grid speed ``j``: to ``next_speed_mps[j, m]``.
 
-    offsets: np.ndarray  # (m,) index changes, ascending
+    The first columns go to grid speeds (``j + offsets[m]``); the last two go to the
+    fastest and to the slowest next speed the controller model's limits allow from
+    ``j`` (full throttle, full brake), which lie between grid speeds: their value is
+    interpolated along the speed axis. Without them a car whose acceleration at
+    speed is below one speed step per control step could never speed up there.
+    """
+
+    offsets: np.ndarray  # (m_grid,) index changes of the grid moves, ascending
+    next_index: np.ndarray  # (n, m) grid index at or below the next speed
+    next_weight: np.ndarray  # (n, m) weight of next_index + 1 (0 for a grid speed)
+    next_speed_mps: np.ndarray  # (n, m)
     cost_J: np.ndarray  # (n, m)
     feasible: np.ndarray  # (n, m)
     host_dx_m: np.ndarray  # (n, m)
 
 
+#: Bisection steps for the extreme next speeds (far below the grid's resolution).
+EXTREME_SPEED_BISECTIONS = 60
+
+
 def grid_moves(models: Models, axis: UniformAxis, dt_s: float, speed_max_mps: float) -> GridMoves:
-    """Tabulate the moves between grid speeds that are feasible from at least one speed."""
+    """The grid moves feasible from at least one speed, then full throttle and full brake."""
     j = np.arange(axis.n)
     all_offsets = np.arange(-(axis.n - 1), axis.n)
     target = j[:, None] + all_offsets[None, :]
     inside = (target >= 0) & (target < axis.n)
-    cost = step_cost(
-        models, axis.points[:, None], axis.min + axis.step * target, dt_s, speed_max_mps
+    target_speed = axis.min + axis.step * np.clip(target, 0, axis.n - 1)
+    grid_cost = step_cost(models, axis.points[:, None], target_speed, dt_s, speed_max_mps)
+    used = (grid_cost.feasible & inside).any(axis=0)
+    fastest, slowest = extreme_next_speeds(models, axis.points, dt_s, speed_max_mps)
+    next_speed = np.concatenate([target_speed[:, used], fastest[:, None], slowest[:, None]], axis=1)
+    index, weight = axis.locate(next_speed)
+    on_next_node = weight >= 1.0 - 1e-12  # a grid speed, or the top of the axis
+    index = np.where(on_next_node, index + 1, index)
+    weight = np.where(on_next_node, 0.0, weight)
+    cost = step_cost(models, axis.points[:, None], next_speed, dt_s, speed_max_mps)
+    feasible = cost.feasible & np.concatenate(
+        [inside[:, used], np.ones((axis.n, 2), dtype=bool)], axis=1
     )
-    feasible = cost.feasible & inside
-    used = feasible.any(axis=0)
     return GridMoves(
         offsets=all_offsets[used],
-        cost_J=np.where(feasible, cost.cost_J, INFEASIBLE_COST_J)[:, used],
-        feasible=feasible[:, used],
-        host_dx_m=cost.host_dx_m[:, used],
+        next_index=index.astype(np.int64),
+        next_weight=weight,
+        next_speed_mps=next_speed,
+        cost_J=np.where(feasible, cost.cost_J, INFEASIBLE_COST_J),
+        feasible=feasible,
+        host_dx_m=cost.host_dx_m,
     )
+
+
+def extreme_next_speeds(
+    models: Models, speed_mps: np.ndarray, dt_s: float, speed_max_mps: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(fastest, slowest) next speed the model's force limits allow from each speed."""
+    v = np.asarray(speed_mps, float)
+
+    def feasible(v_next: np.ndarray) -> np.ndarray:
+        return step_cost(models, v, v_next, dt_s, speed_max_mps).feasible
+
+    fastest = _bisect(feasible, v, np.full_like(v, speed_max_mps))
+    slowest = _bisect(feasible, v, np.zeros_like(v))
+    return fastest, slowest
+
+
+def _bisect(feasible, inside: np.ndarray, outside: np.ndarray) -> np.ndarray:
+    """Per element, the feasible point nearest ``outside`` on the way from ``inside``
+    (feasible) to ``outside`` (``outside`` itself where it is feasible)."""
+    good = np.where(feasible(outside), outside, inside)
+    bad = outside.copy()
+    for _ in range(EXTREME_SPEED_BISECTIONS):
+        mid = 0.5 * (good + bad)
+        ok = feasible(mid)
+        good, bad = np.where(ok, mid, good), np.where(ok, bad, mid)
+    return good
 
 
 def gap_margin_m(constraints: ConstraintsConfig, speed_mps: np.ndarray) -> np.ndarray:

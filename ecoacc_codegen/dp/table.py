@@ -30,7 +30,7 @@ from .grid import UniformAxis
 from .markov import FrontSpeedChain, fit_front_speed_chain
 from .moves import INFEASIBLE_COST_J, grid_moves
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 
 
 @dataclass
@@ -41,7 +41,7 @@ class ValueTable:
     speed: UniformAxis
     front_speed: UniformAxis
     value_J: np.ndarray  # (nd, nv, nvf)
-    policy_offsets: np.ndarray  # (nd, nv, nvf) optimal next-speed index change (int16)
+    policy_accel_mps2: np.ndarray  # (nd, nv, nvf) optimal (v+ - v) / dt, float32; 0 if infeasible
     feasible: np.ndarray  # (nd, nv, nvf)
     chain: FrontSpeedChain
     discount: float
@@ -53,7 +53,7 @@ class ValueTable:
 
     @property
     def content_hash(self) -> str:
-        return _content_hash(self.value_J, self.policy_offsets, self.chain.matrix)
+        return _content_hash(self.value_J, self.policy_accel_mps2, self.chain.matrix)
 
 
 def table_grids(config: Config) -> tuple[UniformAxis, UniformAxis]:
@@ -98,15 +98,16 @@ def solve_value_table(
         dp.evaluation_sweeps,
         progress=progress,
     )
-    offsets = moves.offsets[solution.policy].astype(np.int16)
-    offsets[~solution.feasible] = 0
+    rows = np.arange(speed.n)[None, :, None]
+    accel = (moves.next_speed_mps[rows, solution.policy] - speed.points[None, :, None]) / dt
+    accel = np.where(solution.feasible, accel, 0.0).astype(np.float32)
     metadata = _metadata(config, models, chain, solution, inputs_hash(config, models, chain))
     table = ValueTable(
         gap,
         speed,
         speed,
         solution.value_J,
-        offsets,
+        accel,
         solution.feasible,
         chain,
         dp.discount,
@@ -163,7 +164,7 @@ def _metadata(
             "front_speed_mps": speed.to_dict(),
         },
         "value_units": "J (controller-model battery energy, discounted cost-to-go)",
-        "policy_units": "next host speed as an index change on the speed axis",
+        "policy_units": "m/s^2 (optimal next host speed minus the speed, over the time step)",
         "formulation": "discounted value iteration (modified policy iteration)",
         "discount": config.dp.discount,
         "infeasible_cost_J": INFEASIBLE_COST_J,
@@ -210,7 +211,7 @@ def save_value_table(table: ValueTable, folder: str | Path) -> Path:
             np.savez_compressed(
                 handle,
                 value_J=table.value_J,
-                policy_offsets=table.policy_offsets,
+                policy_accel_mps2=table.policy_accel_mps2,
                 feasible=table.feasible,
                 chain_matrix=table.chain.matrix,
                 chain_counts=table.chain.counts,
@@ -245,7 +246,7 @@ def load_value_table(npz_path: str | Path) -> ValueTable:
         speed,
         front,
         arrays["value_J"],
-        arrays["policy_offsets"],
+        arrays["policy_accel_mps2"],
         arrays["feasible"],
         chain,
         discount,
