@@ -4,6 +4,7 @@ and a zero command at rest in the simulator, the RL environment and the HiL plan
 from __future__ import annotations
 
 import csv
+import itertools
 from importlib import resources
 
 import numpy as np
@@ -64,7 +65,7 @@ def independent_plant_energy_J(cycle: DriveCycle, models, config) -> float:
     c = models.controller.coeffs
     total = 0.0
     v = cycle.resample(dt).speed_mps
-    for v0, v1 in zip(v[:-1], v[1:], strict=True):
+    for v0, v1 in itertools.pairwise(v):
         if v0 == 0.0 and v1 == 0.0:
             continue
         mean = 0.5 * (v0 + v1)
