@@ -14,6 +14,7 @@ import math
 import tomllib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -474,10 +475,37 @@ _TYPES: dict[str, type] = {
 _PATH_KEYS = {("motor", "efficiency_map"), ("motor", "torque_limits")}
 
 
+#: ``--config builtin:NAME`` names a vehicle file shipped in ``data/vehicles/``.
+BUILTIN_PREFIX = "builtin:"
+
+
+def example_configs() -> dict[str, str]:
+    """The shipped example vehicle files: name -> the first line of their comment."""
+    folder = resources.files("ecoacc_codegen") / "data" / "vehicles"
+    out = {}
+    for entry in sorted(folder.iterdir(), key=lambda e: e.name):
+        if entry.name.endswith(".toml"):
+            first = entry.read_text(encoding="utf-8").splitlines()[0]
+            out[entry.name.removesuffix(".toml")] = first.lstrip("# ").strip()
+    return out
+
+
+def _builtin_config_path(spec: str) -> Path:
+    name = spec.removeprefix(BUILTIN_PREFIX).removesuffix(".toml")
+    path = Path(str(resources.files("ecoacc_codegen") / "data" / "vehicles" / f"{name}.toml"))
+    if not path.is_file():
+        known = ", ".join(example_configs()) or "none"
+        raise ConfigError(f"{spec}: no such built-in config (known: {known})")
+    return path
+
+
 def load_config(path: str | Path | None = None) -> Config:
-    """Load a TOML config file over the defaults (``None``: the defaults alone)."""
+    """Load a TOML config file over the defaults (``None``: the defaults alone);
+    ``builtin:NAME`` loads a shipped example vehicle (:func:`example_configs`)."""
     if path is None:
         return Config()
+    if str(path).startswith(BUILTIN_PREFIX):
+        path = _builtin_config_path(str(path))
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8-sig")  # a byte-order mark is fine

@@ -63,4 +63,9 @@ def describe_fit(fit: ControllerModelFit) -> str:
         f"  F_bar {fit.force_bar_N:.1f} N, c0 {fit.limit_c0_N:.2f} N, c1 {fit.limit_c1_W:.1f} W"
     )
     lines.append(f"  RRMSE {fit.limit_rrmse:.4f} (paper {PAPER_LIMIT_RRMSE})")
+    if fit.motor_top_speed_mps is not None:
+        lines.append(
+            f"top speed: the motoring limit reaches 0 at {fit.motor_top_speed_mps:.2f} m/s, "
+            "which bounds the vehicle (with [constraints] speed_max_mps)"
+        )
     return "\n".join(lines)

@@ -34,6 +34,6 @@ class Models:
 
 def build_models(config: Config) -> Models:
     """Load the motor map named by the config and fit the controller model to it."""
-    plant = PlantModel(config.vehicle, load_motor_map(config.motor))
+    plant = PlantModel(config.vehicle, load_motor_map(config.motor, config.vehicle))
     fit = fit_controller_model(plant, config.motor.fit_speed_max_mps)
     return Models(config.vehicle, plant, ControllerModel(config.vehicle, fit))

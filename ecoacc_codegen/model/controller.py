@@ -51,6 +51,8 @@ class ControllerModelFit:
     loss_constrained: bool  # the non-negative-loss constraint was active in the fit
     min_loss_W: float  # smallest fitted loss P_mot - F_m v over the operating range
     speed_max_mps: float
+    #: where the map's motoring limit reaches 0 (the motor's speed limit), if it does
+    motor_top_speed_mps: float | None = None
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=2, sort_keys=True) + "\n"
@@ -135,6 +137,7 @@ def fit_controller_model(plant: PlantModel, speed_max_mps: float) -> ControllerM
         loss_constrained=bool(constrained),
         min_loss_W=_min_loss(coeffs, check_v, check_f),
         speed_max_mps=speed_max_mps,
+        motor_top_speed_mps=plant.limit_top_speed_mps,
     )
 
 

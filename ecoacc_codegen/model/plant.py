@@ -159,6 +159,15 @@ class PlantModel:
         return self.motor.torque_min_Nm(w) * self.vehicle.gear_ratio / self.vehicle.wheel_radius_m
 
     @property
+    def limit_top_speed_mps(self) -> float | None:
+        """The speed where the motoring limit reaches 0 (the motor's speed limit), if any."""
+        zero = self.motor.limit_motor_Nm <= 0.0
+        if not zero.any():
+            return None
+        w = float(self.motor.limit_speed_radps[int(np.argmax(zero))])
+        return w * self.vehicle.wheel_radius_m / self.vehicle.gear_ratio
+
+    @property
     def speed_max_mps(self) -> float:
         """The highest speed the map covers."""
         return float(
@@ -166,18 +175,25 @@ class PlantModel:
         )
 
 
-def load_motor_map(config: MotorConfig) -> MotorMap:
-    """Read the efficiency map and the torque limits named by the config."""
+def load_motor_map(config: MotorConfig, vehicle: VehicleConfig | None = None) -> MotorMap:
+    """Read the efficiency map and the torque limits named by the config.
+
+    With the vehicle given, data in an obviously wrong unit (rad/s given as rpm,
+    kN m as N m, percent as a fraction) is refused in one line.
+    """
     eff_path = _data_path(config.efficiency_map)
     lim_path = _data_path(config.torque_limits)
     rows = _read_numeric_csv(eff_path, ("speed_rpm", "torque_Nm", "efficiency"))
+    _check_efficiency_unit(eff_path, rows[:, 2])
     speed_rpm, torque, eff = _grid_from_rows(eff_path, rows)
     limits = _read_numeric_csv(
         lim_path, ("speed_rpm", "max_motor_torque_Nm", "max_generator_torque_Nm")
     )
     _check_limits(lim_path, limits)
+    if vehicle is not None:
+        _check_units(eff_path, lim_path, speed_rpm, limits, vehicle)
     speed = speed_rpm * RPM_TO_RADPS
-    loss = _loss_table(speed, torque, eff)
+    loss = _loss_table(speed, torque, eff, _placeholder_top_row(speed_rpm, limits))
     return MotorMap(
         speed_radps=speed,
         torque_Nm=torque,
@@ -208,14 +224,26 @@ def _interp(x: float, xs: list[float], ys: list[float]) -> float:
     return slope * (x - xs[j]) + ys[j]
 
 
-def _loss_table(speed: np.ndarray, torque: np.ndarray, eff: np.ndarray) -> np.ndarray:
-    """ADVISOR's loss table on the (w, |T|) grid, placeholders copied from neighbours."""
+def _loss_table(
+    speed: np.ndarray, torque: np.ndarray, eff: np.ndarray, top_row_placeholder: bool
+) -> np.ndarray:
+    """ADVISOR's loss table on the (w, |T|) grid, placeholders copied from neighbours:
+    the zero-torque column, the zero-speed row and, where the torque limit reaches 0
+    at the map's top speed, the top-speed row."""
     w, t = np.meshgrid(speed, torque, indexing="ij")
     with np.errstate(divide="ignore", invalid="ignore"):
         loss = (1.0 / eff - 1.0) * np.abs(t * w)
     loss[:, 0] = loss[:, 1]  # zero-torque column
     loss[0, :] = loss[1, :]  # zero-speed row
+    if top_row_placeholder:
+        loss[-1, :] = loss[-2, :]
     return loss
+
+
+def _placeholder_top_row(speed_rpm: np.ndarray, limits: np.ndarray) -> bool:
+    """The map's top-speed row is a placeholder where no torque is possible there."""
+    at_top = np.interp(speed_rpm[-1], limits[:, 0], limits[:, 1])
+    return bool(at_top <= 0.0 and speed_rpm.size > 2)
 
 
 def _data_path(spec: str) -> Path:
@@ -278,7 +306,54 @@ def _grid_from_rows(path: Path, rows: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 
 def _check_limits(path: Path, limits: np.ndarray) -> None:
+    """Speeds increase; motoring limits > 0 and generating < 0, except that both may
+    reach 0 at the top speed (the last row: the motor's speed limit)."""
     if np.any(np.diff(limits[:, 0]) <= 0):
         raise InputDataError(f"{path}: speed_rpm must increase")
-    if np.any(limits[:, 1] <= 0) or np.any(limits[:, 2] >= 0):
-        raise InputDataError(f"{path}: motoring limits must be > 0 and generating limits < 0")
+    inner = limits[:-1]
+    last_ok = limits[-1, 1] >= 0.0 and limits[-1, 2] <= 0.0
+    if np.any(inner[:, 1] <= 0) or np.any(inner[:, 2] >= 0) or not last_ok:
+        raise InputDataError(
+            f"{path}: motoring limits must be > 0 and generating limits < 0 "
+            "(both may be 0 at the top speed, the last row)"
+        )
+
+
+#: Plausibility bounds that tell a wrong unit from an unusual motor.
+TOP_SPEED_MIN_MPS = 10.0  # a map that covers less vehicle speed has speeds in rad/s
+PEAK_ACCEL_MIN_MPS2 = 0.3  # less peak motor force per mass: torque in kN m
+PEAK_ACCEL_MAX_MPS2 = 30.0  # more: torque in N cm or a wrong gear ratio
+
+
+def _check_efficiency_unit(path: Path, efficiency: np.ndarray) -> None:
+    if np.max(efficiency) > 1.0 and np.max(efficiency) <= 100.0:
+        raise InputDataError(
+            f"{path}: efficiency goes up to {np.max(efficiency):g}: give it as a fraction "
+            "(0..1), not in percent"
+        )
+
+
+def _check_units(
+    eff_path: Path,
+    lim_path: Path,
+    speed_rpm: np.ndarray,
+    limits: np.ndarray,
+    vehicle: VehicleConfig,
+) -> None:
+    """One line for data that is clearly in another unit than its column says."""
+    to_mps = RPM_TO_RADPS * vehicle.wheel_radius_m / vehicle.gear_ratio
+    top_mps = speed_rpm[-1] * to_mps
+    if top_mps < TOP_SPEED_MIN_MPS:
+        raise InputDataError(
+            f"{eff_path}: speed_rpm reaches only {speed_rpm[-1]:g}, {top_mps:.1f} m/s of vehicle "
+            f"speed with gear_ratio {vehicle.gear_ratio:g}: is it in rad/s? "
+            f"({speed_rpm[-1]:g} rad/s = {speed_rpm[-1] / RPM_TO_RADPS:.0f} rpm)"
+        )
+    peak = float(np.max(limits[:, 1])) * vehicle.gear_ratio / vehicle.wheel_radius_m
+    accel = peak / vehicle.mass_kg
+    if not PEAK_ACCEL_MIN_MPS2 <= accel <= PEAK_ACCEL_MAX_MPS2:
+        raise InputDataError(
+            f"{lim_path}: peak motor torque {np.max(limits[:, 1]):g} gives {accel:.3g} m/s^2 "
+            f"for a {vehicle.mass_kg:g} kg car: is max_motor_torque_Nm in another unit "
+            "(kN m, N cm)?"
+        )

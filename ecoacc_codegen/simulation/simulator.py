@@ -97,8 +97,11 @@ def simulate_front(
 
 
 def vehicle_top_speed_mps(models: Models, config: Config) -> float:
-    """The highest speed the car may drive: the speed limit, or the motor map's end."""
-    return min(config.constraints.speed_max_mps, models.plant.speed_max_mps)
+    """The highest speed the car may drive: the speed limit, the motor map's end, or
+    where the motor's torque limit reaches 0."""
+    top = min(config.constraints.speed_max_mps, models.plant.speed_max_mps)
+    motor_top = models.plant.limit_top_speed_mps
+    return top if motor_top is None else min(top, motor_top)
 
 
 def warn_beyond_top_speed(trace: DriveCycle, models: Models, config: Config) -> None:
