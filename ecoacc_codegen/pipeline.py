@@ -173,9 +173,9 @@ def run_pipeline(config: Config, options: PipelineOptions) -> int:
     )
 
     step(f"C export (ecoacc-export) into {options.generated}/")
-    export_key = digest(base, table.content_hash, artefact_key)
+    export_key = digest(base, table.content_hash, artefact_key, policies)
     manifest = options.generated / "manifest.json"
-    stages.run("export", export_key, [manifest], lambda: _export(options))
+    stages.run("export", export_key, [manifest], lambda: _export(config, options, policies))
 
     step("build: make (library, harness, ECU program)")
     _build(options)
@@ -288,14 +288,14 @@ def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
         np.savez_compressed(f, **arrays)
 
 
-def _export(options: PipelineOptions) -> None:
-    from .cli.export_cmd import main as export_main
+def _export(config: Config, options: PipelineOptions, policies: Sequence[str]) -> None:
+    """The C of every evaluated policy that has a step function (the rest was skipped)."""
+    from .export.exporter import POLICIES, ExportRequest, export_policies
 
-    argv = ["--out", str(options.generated), "--artifacts", str(options.artifacts)]
-    if options.config_path:
-        argv += ["--config", options.config_path]
-    if export_main(argv) != 0:
-        raise EcoAccError("the C export failed (see above)")
+    request = ExportRequest(policies=tuple(p for p in POLICIES if p in policies))
+    result = export_policies(config, options.artifacts, options.generated, request)
+    for name, why in sorted(result.manifest["skipped"].items()):
+        print(f"      {name}: not exported, {why}")
 
 
 def _build(options: PipelineOptions) -> None:

@@ -12,8 +12,8 @@ from .. import __version__
 from ..config import load_config
 from ..errors import EcoAccError
 from ..export.exporter import (
+    AUTO_GRID,
     DEFAULT_TABLE_DTYPE,
-    DEFAULT_TABLE_GRID,
     POLICIES,
     ExportRequest,
     export_policies,
@@ -60,8 +60,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--table-grid",
         metavar="GAP_M,SPEED_MPS[,FRONT_MPS]",
         help="resample the value table to this coarser grid (split layout: the "
-        "infeasibility barrier kept at the solved resolution), e.g. 70,1,2 (default: "
-        f"{','.join(f'{s:g}' for s in DEFAULT_TABLE_GRID)}; 'solved' for the grid as solved)",
+        "infeasibility barrier kept at the solved resolution), e.g. 70,1,2; 'solved' for "
+        "the grid as solved; default 'auto': the smallest candidate coding within the ROM "
+        "budget that keeps DP-I and DP-II within 0.2 %% of the float64 tables in closed loop "
+        "for this vehicle (measured at export, in the manifest)",
     )
     parser.add_argument(
         "--no-closed-loop",
@@ -82,8 +84,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def parse_grid(text: str | None) -> tuple[float, ...] | str | None:
-    if text is None:
-        return "default"
+    if text is None or text.strip() == AUTO_GRID:
+        return AUTO_GRID
     if text.strip() == "solved":
         return None
     try:

@@ -20,6 +20,7 @@ from . import (
     pipeline_cmd,
     report_cmd,
     rl_cmd,
+    study_cmd,
 )
 from .common import setup_logging
 
@@ -34,6 +35,7 @@ SUBCOMMANDS = (
     hil_cmd,
     pipeline_cmd,
     report_cmd,
+    study_cmd,
 )
 
 

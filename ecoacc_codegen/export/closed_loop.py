@@ -21,20 +21,29 @@ def table_closed_loop_change(
 ) -> dict[str, dict[str, Any]]:
     """Per cycle (paper protocol): km/kWh of ``kind`` (dp1: ``export`` is its expected
     cost-to-go table; dp2: the value table) with the float64 table and with the exported one."""
+    base = closed_loop_km_per_kwh(kind, table, None, models, config)
+    got = closed_loop_km_per_kwh(kind, table, export, models, config)
+    return {
+        name: {
+            "float64_km_per_kWh": base[name],
+            "exported_km_per_kWh": got[name],
+            "change_pct": 100.0 * (got[name] / base[name] - 1.0),
+        }
+        for name in CYCLES
+    }
+
+
+def closed_loop_km_per_kwh(
+    kind: str, table: ValueTable, export: TableExport | None, models: Models, config: Config
+) -> dict[str, float]:
+    """km/kWh of the DP-Forward policy ``kind`` per cycle (paper protocol), reading
+    ``export`` instead of its float64 table when one is given."""
     cls = FORWARD_POLICIES[kind]
     out = {}
     for name in CYCLES:
-        cycle = load_cycle(name)
-        base = _km_per_kwh(cls(table, models, config), cycle, models, config)
-        exported = export.attach(cls(table, models, config))
-        got = _km_per_kwh(exported, cycle, models, config)
-        out[name] = {
-            "float64_km_per_kWh": base,
-            "exported_km_per_kWh": got,
-            "change_pct": 100.0 * (got / base - 1.0),
-        }
+        policy = cls(table, models, config)
+        if export is not None:
+            policy = export.attach(policy)
+        run = simulate(policy, load_cycle(name), models, config, "paper")
+        out[name] = float(run.metrics["km_per_kWh"])
     return out
-
-
-def _km_per_kwh(policy, cycle, models: Models, config: Config) -> float:
-    return float(simulate(policy, cycle, models, config, "paper").metrics["km_per_kWh"])

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import shutil
 import tempfile
 from collections.abc import Callable
@@ -20,9 +21,11 @@ from typing import Any
 from .. import __version__
 from ..config import Config
 from ..dp.expected import expected_value_table
+from ..dp.table import ValueTable
 from ..errors import EcoAccError
 from ..hil.can_layout import default_dbc_path
 from ..model import Models, build_models
+from .coding import choose_coding
 from .components import (
     Component,
     adp_policy_component,
@@ -37,6 +40,8 @@ from .lut import TableExport, build_table_export, check_grid_request, table_erro
 from .onnx_c import load_network
 from .render import banner, environment, render
 
+_log = logging.getLogger(__name__)
+
 POLICIES = ("dp1", "dp2", "adp", "dqn", "ddpg")
 #: DP-I's own table (its expected cost-to-go), exported on the value table's grid and storage
 EXPECTED_TABLE = "dp1_expected"
@@ -46,12 +51,8 @@ EXPECTED_DESCRIPTION = (
 )
 TABLE_POLICIES = ("dp1", "dp2", "adp")
 DEFAULT_TABLE_DTYPE = "uint16"
-#: The default table grid (gap m, speed m/s, front speed m/s), split layout: 76 KiB of ROM
-#: for the default 10 m x 1 m/s value table (and as much for DP-I's expected cost-to-go),
-#: DP-I's and DP-II's km/kWh within 0.3 % of the float64 tables on the three cycles
-#: (measured; see the manifest). 55-70 m cost DP-II 0.7-1.3 % on WLTC. Tables solved
-#: coarser stay as solved.
-DEFAULT_TABLE_GRID = (50.0, 1.0, 2.0)
+#: The default table grid: chosen per export by the closed loop (see :mod:`.coding`).
+AUTO_GRID = "auto"
 
 
 @dataclass(frozen=True)
@@ -60,8 +61,9 @@ class ExportRequest:
 
     policies: tuple[str, ...] = POLICIES
     table_dtype: str = DEFAULT_TABLE_DTYPE
-    #: (gap step m, speed step m/s[, front step m/s]); None: as solved; "default": see above
-    table_grid: tuple[float, ...] | str | None = "default"
+    #: (gap step m, speed step m/s[, front step m/s]); None: as solved; AUTO_GRID: the
+    #: smallest candidate coding that keeps the closed loop within tolerance (.coding)
+    table_grid: tuple[float, ...] | str | None = AUTO_GRID
     closed_loop: bool = True  # measure the table's closed-loop cost (DP-I, three cycles)
     explicit: bool = False  # policies were named: a missing artefact is an error, not a skip
     #: the HiL CAN layout: CAN pack/unpack, E2E and the ECU program (None: not exported)
@@ -91,12 +93,25 @@ def export_policies(
     networks = []
     if any(p in TABLE_POLICIES for p in request.policies):
         grid = resolve_grid(request.table_grid, config)  # checked before minutes of solving
-        table, export = _table(config, models, artifacts_dir, request, grid, progress)
+        table = _table(config, models, artifacts_dir)
+        expected = expected_value_table(table, config)
+        coding = None
+        if grid == AUTO_GRID and not request.closed_loop:
+            _log.warning("no closed-loop measurement (--no-closed-loop): table exported as solved")
+            grid = None
+        if grid == AUTO_GRID:
+            coding = choose_coding(table, expected, models, config, request.table_dtype, progress)
+            grid, export = coding.grid, coding.value_export
+            expected_export = coding.expected_export
+        else:
+            export = build_table_export(table, request.table_dtype, grid)
+            expected_export = build_table_export(expected, request.table_dtype, grid)
+        progress(f"value table {table.content_hash[:12]}: {_describe(export)}")
         table_info = _table_report(table, export, grid, models, config, request, progress)
+        if coding is not None:
+            table_info["coding"] = coding.report()
         components.append(table_component(env, export))
         if "dp1" in request.policies:
-            expected = expected_value_table(table, config)
-            expected_export = build_table_export(expected, request.table_dtype, grid)
             expected_info = _expected_table_report(
                 table, expected, expected_export, grid, models, config, request, progress
             )
@@ -111,14 +126,18 @@ def export_policies(
         if "dp2" in request.policies:
             components.append(dp_policy_component(env, "dp2", table, export, models, config))
         if "adp" in request.policies:
-            component, net, path = _adp_network(env, models, config, artifacts_dir)
-            from ..adp.onnx_model import OnnxValueFunction
+            found = _adp_network(env, models, config, artifacts_dir, request.explicit)
+            if isinstance(found, str):
+                skipped["adp"] = found
+            else:
+                from ..adp.onnx_model import OnnxValueFunction
 
-            components.append(component)
-            components.append(
-                adp_policy_component(env, net, OnnxValueFunction(path), models, config)
-            )
-            networks.append(net)
+                component, net, path = found
+                components.append(component)
+                components.append(
+                    adp_policy_component(env, net, OnnxValueFunction(path), models, config)
+                )
+                networks.append(net)
     for algo in ("dqn", "ddpg"):
         if algo not in request.policies:
             continue
@@ -184,23 +203,18 @@ def _closed_loop(kind, table, export, models, config, progress) -> dict[str, Any
     return change
 
 
-def _table(config, models, artifacts_dir, request, grid, progress) -> tuple[Any, TableExport]:
+def _table(config, models, artifacts_dir) -> ValueTable:
     from ..dp.table import ensure_value_table, training_cycles
 
-    table = ensure_value_table(config, models, training_cycles(config), artifacts_dir / "dp")
-    export = build_table_export(table, request.table_dtype, grid)
-    progress(f"value table {table.content_hash[:12]}: {_describe(export)}")
-    return table, export
+    return ensure_value_table(config, models, training_cycles(config), artifacts_dir / "dp")
 
 
-def resolve_grid(grid, config: Config) -> tuple[float, ...] | None:
-    """The grid to export the table on (None: as solved)."""
-    solved = (config.dp.gap_step_m, config.dp.speed_step_mps)
-    if grid == "default":
-        coarser = DEFAULT_TABLE_GRID[0] >= solved[0] and min(DEFAULT_TABLE_GRID[1:]) >= solved[1]
-        return DEFAULT_TABLE_GRID if coarser else None
+def resolve_grid(grid, config: Config) -> tuple[float, ...] | str | None:
+    """The grid to export the table on (None: as solved; AUTO_GRID: chosen by measurement)."""
+    if grid == AUTO_GRID:
+        return grid
     if grid is not None:
-        check_grid_request(grid, solved)
+        check_grid_request(grid, (config.dp.gap_step_m, config.dp.speed_step_mps))
     return grid
 
 
@@ -211,14 +225,18 @@ def _table_report(table, export, grid, models, config, request, progress) -> dic
     return info
 
 
-def _adp_network(env, models: Models, config: Config, artifacts_dir: Path):
+def _adp_network(env, models: Models, config: Config, artifacts_dir: Path, explicit: bool):
+    """(component, network, path), or why there is none (an error if ADP was named)."""
     from ..adp.artifact import adp_table_key, find_adp_model
     from ..dp.table import training_cycles
 
     key = adp_table_key(config, models, training_cycles(config))
     path = find_adp_model(key, config, artifacts_dir / "adp")
     if path is None:
-        raise EcoAccError(f"no ADP value network for table {key[:12]} (run 'ecoacc adp train')")
+        why = f"no ADP value network for table {key[:12]} (run 'ecoacc adp train')"
+        if explicit:
+            raise EcoAccError(why)
+        return why
     net = load_network(path, "adp_value")
     _check_table_key(path, net.metadata, key)
     description = "ADP value network: cost-to-go J and feasibility logit at (gap, v, v_f)"

@@ -1,0 +1,73 @@
+"""``ecoacc study vehicles``: the controllers on a family of cars."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from ..config import load_config
+from ..cycles import list_cycles
+from ..studies.vehicles import DEFAULT_VEHICLES, run_study, vehicle_from_file, write_study
+from .common import add_artifacts_argument, split_names
+
+
+def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    parser = sub.add_parser(
+        "study",
+        help="studies across configurations (vehicles)",
+        description="Studies that run the controllers across configurations.",
+    )
+    actions = parser.add_subparsers(dest="study", required=True, metavar="STUDY")
+    vehicles = actions.add_parser(
+        "vehicles",
+        parents=[common],
+        help="DP-I / DP-II / IDM / oracle on a family of cars",
+        description="For each vehicle (the --config with its own keys on top): find or solve "
+        "its DP table, drive front, idm, dp1, dp2 and the oracle on the cycles under both "
+        "protocols, and check the rule: DP-I and DP-II above the front vehicle and IDM with "
+        "an oracle share of at least 0.45, no collision, no step beyond the gap limit (trip "
+        "protocol). Writes vehicles.md, vehicles.json, vehicles.png and one JSON per vehicle "
+        "(reused while its inputs are unchanged). Default vehicles: MC_AC75 cars of 1200, "
+        "1400, 1600, 1850, 2100 and 2400 kg and the MC_AC59 car (1300 kg, gear ratio 6.8).",
+    )
+    vehicles.add_argument(
+        "--vehicles",
+        metavar="FILES",
+        help="comma-separated vehicle files (TOML, any config keys; builtin:NAME too) "
+        "instead of the default family",
+    )
+    vehicles.add_argument(
+        "--cycle",
+        default=",".join(list_cycles()),
+        metavar="NAMES",
+        help="comma-separated cycles (default: %(default)s)",
+    )
+    vehicles.add_argument(
+        "--out",
+        default="results/vehicles",
+        metavar="DIR",
+        help="output folder (default: %(default)s)",
+    )
+    add_artifacts_argument(vehicles)
+    vehicles.set_defaults(handler=_vehicles)
+
+
+def _vehicles(args: argparse.Namespace) -> int:
+    base = load_config(args.config)
+    family = (
+        [vehicle_from_file(f) for f in split_names(args.vehicles)]
+        if args.vehicles
+        else list(DEFAULT_VEHICLES)
+    )
+    out = Path(args.out)
+
+    def report(result) -> None:
+        print(f"{result.vehicle}: done", flush=True)
+
+    results = run_study(
+        family, base, split_names(args.cycle), out, Path(args.artifacts), on_vehicle=report
+    )
+    paths = write_study(results, out)
+    print(paths["markdown"].read_text(encoding="utf-8"))
+    print(f"wrote {paths['markdown']}, {paths['json']} and {paths['figure']}")
+    return 0

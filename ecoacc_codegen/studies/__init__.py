@@ -1,0 +1,1 @@
+"""Studies across configurations (vehicles), each a documented command with a figure."""
