@@ -225,3 +225,33 @@ def test_report_fills_the_readme_block(tiny_run, capsys, tmp_path: Path) -> None
     readme.write_text("no markers\n")
     assert main(["report", "--out", out, "--readme", str(readme)]) == 2
     assert "results:start" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_the_main_job_completes_for_a_car_without_shipped_models(tmp_path: Path) -> None:
+    """A 2000 kg car: nothing learned matches it, so ADP, DQN and DDPG are left out (one
+    line each in the log and the report); DP-I and DP-II are exported, built and run."""
+    car = tmp_path / "car.toml"
+    dp_and_oracle = TINY_TOML.split("[adp]")[0]
+    car.write_text(dp_and_oracle + "[vehicle]\nmass_kg = 2000.0\n", encoding="utf-8")
+    out, generated = tmp_path / "results", tmp_path / "generated"
+    argv = ["pipeline", "--config", str(car), "--cycle", "us06", "--out", str(out)]
+    argv += ["--artifacts", str(tmp_path / "artifacts"), "--generated", str(generated)]
+    argv += ["--no-footprint"]
+    buffer = io.StringIO()
+    with contextlib.redirect_stdout(buffer):
+        status = main(argv)
+    log = buffer.getvalue()
+    assert status == 0, log[-3000:]
+    for learned in ("adp", "dqn", "ddpg"):
+        assert sum(line.strip().startswith(f"{learned}: skipped") for line in log.splitlines()) == 1
+    report = (out / "report.md").read_text(encoding="utf-8")
+    assert "Not evaluated: adp:" in report and "dqn:" in report and "ddpg:" in report
+    manifest = json.loads((generated / "manifest.json").read_text(encoding="utf-8"))
+    steps = {
+        n for n, c in manifest["components"].items() if c["role"] == "controller step function"
+    }
+    assert steps == {"dp1", "dp2"}
+    assert (out / "c-build" / "ecu").is_file()
+    if hil_unavailable("vcan0") is None:
+        assert len(sorted((out / "hil").glob("hil-*.json"))) == 2

@@ -75,8 +75,13 @@ def adp_value_table(
     folder: str | Path,
     progress: bool = True,
 ) -> ValueTable:
-    """The network's DP table: loaded from ``folder`` if there, else solved and saved."""
-    return ensure_value_table(adp_table_config(config), models, train_cycles, folder, progress)
+    """The network's DP table: loaded from ``folder`` if there, else solved and saved,
+    starting from the controllers' coarser table (itself found or solved first)."""
+    fine = adp_table_config(config)
+    if fine.dp == config.dp:
+        return ensure_value_table(config, models, train_cycles, folder, progress)
+    start = ensure_value_table(config, models, train_cycles, folder, progress)
+    return ensure_value_table(fine, models, train_cycles, folder, progress, start=start)
 
 
 def find_adp_value_table(

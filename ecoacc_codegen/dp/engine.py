@@ -99,11 +99,15 @@ def value_iteration(
     max_iterations: int,
     evaluation_sweeps: int,
     progress: bool = True,
+    initial_value_J: np.ndarray | None = None,
 ) -> StationarySolution:
-    """Stationary discounted DP by modified policy iteration."""
+    """Stationary discounted DP by modified policy iteration, from ``initial_value_J``
+    (a coarser table's values, interpolated) or from zero."""
     args = {**grid.kernel_arguments(), **chain_arguments(chain, grid.dt_s), "discount": discount}
     shape = (grid.gap.n, grid.speed.n, chain.axis.n)
     value, policy = np.zeros(shape), np.zeros(shape, dtype=np.int64)
+    if initial_value_J is not None:
+        value = np.minimum(np.asarray(initial_value_J, dtype=float), INFEASIBLE_COST_J).copy()
     new_value, new_policy = np.empty(shape), np.empty(shape, dtype=np.int64)
     n_moves = grid.moves.cost_J.shape[1]
     history: list[float] = []

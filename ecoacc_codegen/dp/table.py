@@ -26,7 +26,7 @@ from ..errors import EcoAccError
 from ..fileio import write_atomic, write_json_atomic
 from ..model import Models
 from .engine import CarFollowingGrid, StationarySolution, value_iteration
-from .grid import UniformAxis
+from .grid import UniformAxis, interp_trilinear
 from .markov import FrontSpeedChain, fit_front_speed_chain
 from .moves import INFEASIBLE_COST_J, grid_moves
 
@@ -81,8 +81,10 @@ def solve_value_table(
     train_cycles: Sequence[str],
     progress: bool = True,
     chain: FrontSpeedChain | None = None,
+    start: ValueTable | None = None,
 ) -> ValueTable:
-    """Fit the chain (unless given) and solve the stationary DP."""
+    """Fit the chain (unless given) and solve the stationary DP, from ``start``'s values
+    interpolated onto this grid (a coarser table of the same problem) or from zero."""
     gap, speed = table_grids(config)
     dt = config.simulation.time_step_s
     chain = chain or training_chain(config, train_cycles)
@@ -97,11 +99,15 @@ def solve_value_table(
         dp.max_iterations,
         dp.evaluation_sweeps,
         progress=progress,
+        initial_value_J=None if start is None else _interpolated(start, gap, speed),
     )
     rows = np.arange(speed.n)[None, :, None]
     accel = (moves.next_speed_mps[rows, solution.policy] - speed.points[None, :, None]) / dt
     accel = np.where(solution.feasible, accel, 0.0).astype(np.float32)
     metadata = _metadata(config, models, chain, solution, inputs_hash(config, models, chain))
+    metadata["initial_values"] = (
+        "zero" if start is None else f"interpolated from table {start.content_hash[:12]}"
+    )
     table = ValueTable(
         gap,
         speed,
@@ -141,6 +147,12 @@ def inputs_hash(config: Config, models: Models, chain: FrontSpeedChain) -> str:
     digest = hashlib.sha256(json.dumps(keys, sort_keys=True).encode())
     digest.update(np.ascontiguousarray(chain.matrix).tobytes())
     return digest.hexdigest()
+
+
+def _interpolated(table: ValueTable, gap: UniformAxis, speed: UniformAxis) -> np.ndarray:
+    """``table``'s values at the nodes of a (finer) grid, front speed on the speed axis."""
+    g, v, f = np.meshgrid(gap.points, speed.points, speed.points, indexing="ij")
+    return interp_trilinear(table.value_J, table.axes, g, v, f)
 
 
 def _content_hash(*arrays: np.ndarray) -> str:
@@ -271,12 +283,16 @@ def ensure_value_table(
     train_cycles: Sequence[str],
     folder: str | Path,
     progress: bool = True,
+    start: ValueTable | None = None,
 ) -> ValueTable:
-    """The table for these inputs: loaded from ``folder`` if there, else solved and saved."""
+    """The table for these inputs: loaded from ``folder`` if there, else solved (from
+    ``start``, see :func:`solve_value_table`) and saved."""
     chain = training_chain(config, train_cycles)
     table = find_value_table(config, models, chain, folder)
     if table is not None:
         return table
-    table = solve_value_table(config, models, train_cycles, progress=progress, chain=chain)
+    table = solve_value_table(
+        config, models, train_cycles, progress=progress, chain=chain, start=start
+    )
     save_value_table(table, folder)
     return table

@@ -26,15 +26,19 @@ def vehicle_study_figure(results: Sequence[VehicleResult], path: Path) -> Path:
     cycles = sorted({r["cycle"] for r in results[0].rows})
     labels = [f"{r.vehicle}\n{r.peak_accel_mps2:.2f} m/s²" for r in results]
     x = range(len(results))
+    groups = _motor_groups(results)  # a line joins the cars of one motor only
     fig, axes = plt.subplots(2, len(cycles), figsize=(5.2 * len(cycles), 7.5), squeeze=False)
     for col, cycle in enumerate(cycles):
         top, bottom = axes[0, col], axes[1, col]
         for policy in ("idm", *CONTROLLERS, "oracle"):
-            ratio = [r.row(policy, cycle, "trip")["ratio_vs_front_pct"] for r in results]
-            top.plot(x, ratio, "o-", color=_STYLE[policy], label=policy)
-            if policy in CONTROLLERS:
-                share = [r.row(policy, cycle, "trip")["oracle_gain_share"] for r in results]
-                bottom.plot(x, share, "o-", color=_STYLE[policy], label=policy)
+            for k, group in enumerate(groups):
+                label = policy if k == 0 else None
+                rows = [results[i].row(policy, cycle, "trip") for i in group]
+                ratio = [row["ratio_vs_front_pct"] for row in rows]
+                top.plot(group, ratio, "o-", color=_STYLE[policy], label=label)
+                if policy in CONTROLLERS:
+                    share = [row["oracle_gain_share"] for row in rows]
+                    bottom.plot(group, share, "o-", color=_STYLE[policy], label=label)
         top.axhline(100.0, color="0.5", lw=0.8)
         bottom.axhline(MIN_ORACLE_SHARE, color="r", lw=0.8, ls="--", label="rule")
         top.set_title(f"{cycle} (trip protocol)")
@@ -46,9 +50,20 @@ def vehicle_study_figure(results: Sequence[VehicleResult], path: Path) -> Path:
             ax.grid(alpha=0.3)
         top.legend(fontsize=8)
         bottom.legend(fontsize=8)
-    fig.suptitle("Vehicle study: the car's peak motor force over its mass under each name")
+    fig.suptitle("Vehicle study (trip protocol); under each car its peak motor force over its mass")
     fig.tight_layout()
     try:
         return save_figure_atomic(fig, path)
     finally:
         plt.close(fig)
+
+
+def _motor_groups(results: Sequence[VehicleResult]) -> list[list[int]]:
+    """Runs of consecutive vehicles with the same motor (indices)."""
+    groups: list[list[int]] = []
+    for i, result in enumerate(results):
+        if groups and results[groups[-1][-1]].motor == result.motor:
+            groups[-1].append(i)
+        else:
+            groups.append([i])
+    return groups
