@@ -10,7 +10,6 @@ run with nothing changed redoes only the report.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import subprocess
 import threading
@@ -27,16 +26,14 @@ from . import __version__
 from .config import Config, config_to_toml
 from .errors import EcoAccError
 from .fileio import write_atomic, write_json_atomic, write_text_atomic
+from .policies import REGISTRY, exported_names, learned_names, policy_names
+from .provenance import digest, file_sha256, toolkit_hash
+from .report import STATE_FILE
 
 if TYPE_CHECKING:
     from .model import Models
 
-#: Every row of the paper's comparison, in the report's order.
-ALL_POLICIES = ("front", "idm", "dp1", "dp2", "adp", "dqn", "ddpg", "oracle")
-LEARNED = ("adp", "dqn", "ddpg")
-STATE_FILE = "pipeline.json"
 TRAJECTORY_KEYS = ("time_s", "speed_mps", "distance_m", "gap_m", "front_speed_mps")
-_PACKAGE = Path(__file__).resolve().parent
 
 
 @dataclass
@@ -49,7 +46,6 @@ class PipelineOptions:
     hil: bool = True
     footprint: bool = True
     force: bool = False  # ignore the stage keys: redo everything
-    config_path: str | None = None  # the --config file, passed on to ecoacc-export and hil
 
 
 @dataclass
@@ -94,36 +90,6 @@ class Stages:
             write_json_atomic(self.path, self.data)
 
 
-def digest(*parts: Any) -> str:
-    """SHA-256 over JSON-encoded parts (paths as their file contents' hashes)."""
-    h = hashlib.sha256()
-    for part in parts:
-        h.update(json.dumps(part, sort_keys=True, default=str).encode())
-    return h.hexdigest()
-
-
-def file_sha256(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
-def toolkit_hash() -> str:
-    """The toolkit's own inputs to every result: its code, templates, DBC and package data.
-
-    The report's code is left out: the report stage runs every time anyway."""
-    from .export.render import templates_dir
-    from .hil.can_layout import default_dbc_path
-
-    skip = {"__pycache__", "report"}
-    files = sorted(
-        p
-        for p in _PACKAGE.rglob("*")
-        if p.is_file() and not skip & set(p.relative_to(_PACKAGE).parts)
-    )
-    files += sorted(p for p in templates_dir().rglob("*") if p.is_file())
-    files.append(default_dbc_path())
-    return digest(__version__, [(p.name, file_sha256(p)) for p in files])
-
-
 def run_pipeline(config: Config, options: PipelineOptions) -> int:
     """The main job; the report is ``options.out / report.md``."""
     from .dp.table import ensure_value_table, training_cycles, value_table_path
@@ -160,7 +126,7 @@ def run_pipeline(config: Config, options: PipelineOptions) -> int:
         skipped=skipped,
     )
     stages.save()
-    policies = [p for p in ALL_POLICIES if p not in skipped]
+    policies = [p for p in policy_names() if p not in skipped]
     artefact_key = {k: [file_sha256(p) for p in v] for k, v in artefacts.items()}
 
     step(f"closed-loop evaluation: {', '.join(policies)} x {len(options.cycles)} cycles x 2")
@@ -221,47 +187,30 @@ def find_artefacts(
     """The metrics JSON of each learned policy's artefact(s); the reason for each one missing.
 
     With ``options.train`` a missing artefact is trained now (the config's settings)."""
-    from .adp.artifact import adp_model_path, adp_table_key, find_adp_model
-    from .cycles import select_training_cycles
-    from .dp.table import training_cycles
-    from .rl.artifact import find_rl_model, train_rl_model
-
     found: dict[str, list[Path]] = {}
     skipped: dict[str, str] = {}
-    train = training_cycles(config)
-    if options.train:
-        adp = adp_model_path(config, models, train, options.artifacts)
-    else:
-        key = adp_table_key(config, models, train)
-        adp = find_adp_model(key, config, options.artifacts / "adp")
-    if adp is None:
-        skipped["adp"] = "no value network for this config (ecoacc adp train, or --train)"
-    else:
-        found["adp"] = [adp.with_suffix(".json")]
-    rl = config.rl
-    for algo in ("dqn", "ddpg"):
-        trainings = {
-            select_training_cycles(rl.train_cycles, rl.training, c) for c in options.cycles
-        }
+    for name in learned_names():
+        artefact = REGISTRY[name].artefact
+        assert artefact is not None
         paths = []
-        for cycles in sorted(trainings):
-            path = find_rl_model(algo, cycles, config, options.artifacts / "rl")
+        for cycles in artefact.training_sets(config, options.cycles):
+            path = artefact.find(config, models, cycles, options.artifacts)
             if path is None and options.train:
-                path, _ = train_rl_model(algo, config, cycles, options.artifacts / "rl")
+                path = artefact.train(config, models, cycles, options.artifacts)
             if path is None:
-                skipped[algo] = (
-                    f"no trained {algo} model for these settings "
-                    f"(ecoacc rl train --algo {algo}, or --train)"
+                skipped[name] = (
+                    f"no trained {name} model for this config (run '{artefact.train_command}', "
+                    "or the pipeline with --train)"
                 )
                 break
             paths.append(path.with_suffix(".json"))
         else:
-            found[algo] = paths
+            found[name] = paths
     return found, skipped
 
 
 def _evaluate(config: Config, models, policies: list[str], options: PipelineOptions) -> None:
-    from .evaluation import evaluate
+    from .policies import evaluate
     from .simulation.simulator import EvalProtocol
     from .tables import EVALUATION_COLUMNS, text_table
 
@@ -290,9 +239,9 @@ def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
 
 def _export(config: Config, options: PipelineOptions, policies: Sequence[str]) -> None:
     """The C of every evaluated policy that has a step function (the rest was skipped)."""
-    from .export.exporter import POLICIES, ExportRequest, export_policies
+    from .export.exporter import ExportRequest, export_policies
 
-    request = ExportRequest(policies=tuple(p for p in POLICIES if p in policies))
+    request = ExportRequest(policies=tuple(p for p in exported_names() if p in policies))
     result = export_policies(config, options.artifacts, options.generated, request)
     for name, why in sorted(result.manifest["skipped"].items()):
         print(f"      {name}: not exported, {why}")
@@ -326,20 +275,33 @@ def _hil_stage(config: Config, options: PipelineOptions, stages: Stages, key: st
 
     why_not = "--no-hil" if not options.hil else hil_unavailable(config.hil.channel)
     if why_not is None:
-        stages.run("hil", key, [options.out / "hil"], lambda: _hil(options))
+        stages.run("hil", key, [options.out / "hil"], lambda: _hil(config, options))
     else:
         print(f"      HiL skipped: {why_not}")
         stages.record("hil", {"skipped": why_not})
 
 
-def _hil(options: PipelineOptions) -> dict[str, Any]:
+def _hil(config: Config, options: PipelineOptions) -> dict[str, Any]:
     """Every exported policy on every cycle over vcan0 (in user-mode Linux where needed)."""
-    from .hil.batch import run_hil_batch
+    from .export.components import step_policies
+    from .hil.batch import HilBatch, result_name, run_hil_batch
 
     manifest = json.loads((options.generated / "manifest.json").read_text(encoding="utf-8"))
-    policies = [
-        n for n, c in manifest["components"].items() if c["role"] == "controller step function"
-    ]
-    return run_hil_batch(
-        policies, list(options.cycles), options.generated, options.out / "hil", options.config_path
+    out_dir = options.out / "hil"
+    for stale in out_dir.glob("hil-*.json"):
+        stale.unlink()
+    batch = HilBatch(
+        tuple(step_policies(manifest)), tuple(options.cycles), options.generated, out_dir=out_dir
+    )
+    rows = run_hil_batch(config, batch, on_row=_print_hil_line)
+    return {"runs": [result_name(r["policy"], r["cycle"]) for r in rows]}
+
+
+def _print_hil_line(row: dict[str, Any]) -> None:
+    agreement = row["sil_agreement"]
+    print(
+        f"      hil {row['policy']} {row['cycle']}: {row['km_per_kWh']:.4f} km/kWh, "
+        f"{row['collisions']} collisions, SIL {agreement['identical_steps']}/"
+        f"{agreement['steps_compared']} identical",
+        flush=True,
     )

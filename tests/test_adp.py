@@ -22,8 +22,8 @@ from ecoacc_codegen.config import config_from_mapping
 from ecoacc_codegen.dp.moves import INFEASIBLE_COST_J
 from ecoacc_codegen.dp.table import save_value_table, solve_value_table
 from ecoacc_codegen.errors import EcoAccError
-from ecoacc_codegen.evaluation import evaluate
 from ecoacc_codegen.model import build_models
+from ecoacc_codegen.policies import evaluate
 
 
 @pytest.fixture(scope="module")

@@ -18,6 +18,7 @@ import subprocess
 import pytest
 from c_harness import GENERATED, GOLDEN, have
 
+from ecoacc_codegen.export.components import step_policies
 from ecoacc_codegen.export.footprint import measure_footprint
 
 FUZZ_SECONDS = int(os.environ.get("ECOACC_FUZZ_SECONDS", "30"))
@@ -129,8 +130,7 @@ def test_footprint_of_every_entry_point(tmp_path):
     rows = json.loads((GOLDEN / "dp1.json").read_text())["inputs"][::20]
     rows = [[float(v) for v in r] for r in rows]  # "nan"/"inf" strings as floats
     footprints = {fp.name: fp for fp in measure_footprint(GENERATED, rows)}
-    components = MANIFEST["components"]
-    policies = [n for n, c in components.items() if c["role"] == "controller step function"]
+    policies = step_policies(MANIFEST)
     assert set(policies) <= set(footprints)
     for name in policies:
         fp = footprints[name]

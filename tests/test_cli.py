@@ -13,7 +13,7 @@ from typing import Any
 import pytest
 
 from ecoacc_codegen.cli.main import main
-from ecoacc_codegen.evaluation import HEADLINE_KEYS
+from ecoacc_codegen.policies import HEADLINE_KEYS
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 

@@ -20,8 +20,8 @@ from ecoacc_codegen.dp.kernels import stationary_sweep
 from ecoacc_codegen.dp.markov import fit_front_speed_chain
 from ecoacc_codegen.dp.moves import INFEASIBLE_COST_J, gap_infeasible, grid_moves, step_cost
 from ecoacc_codegen.errors import EcoAccError
-from ecoacc_codegen.evaluation import evaluate
 from ecoacc_codegen.model import build_models
+from ecoacc_codegen.policies import evaluate
 
 
 @pytest.fixture(scope="module")

@@ -33,6 +33,7 @@ from ecoacc_codegen.config import Config, config_from_mapping
 from ecoacc_codegen.errors import EcoAccError
 from ecoacc_codegen.export import exporter
 from ecoacc_codegen.export.cformat import c_double, c_float
+from ecoacc_codegen.export.components import step_policies
 from ecoacc_codegen.export.lut import UINT16_INFEASIBLE, build_table_export
 from ecoacc_codegen.export.onnx_c import load_network, reference_forward
 
@@ -60,7 +61,7 @@ def harness(request, tmp_path_factory):
 
 def _golden_policies() -> list[str]:
     manifest = json.loads((GENERATED / "manifest.json").read_text())
-    return [n for n, c in manifest["components"].items() if c["role"] == "controller step function"]
+    return step_policies(manifest)
 
 
 def _golden_networks() -> list[str]:

@@ -8,15 +8,7 @@ import math
 import pytest
 from c_harness import GENERATED, have
 
-from ecoacc_codegen.errors import EcoAccError
-from ecoacc_codegen.hil.can_layout import (
-    CanLayout,
-    CommandValues,
-    PlanValues,
-    StateValues,
-    c_round,
-)
-from ecoacc_codegen.hil.e2e import (
+from ecoacc_codegen.can.e2e import (
     CRC8_TEST_VECTORS,
     E2EReceiver,
     Verdict,
@@ -24,6 +16,14 @@ from ecoacc_codegen.hil.e2e import (
     frame_crc,
     protect,
 )
+from ecoacc_codegen.can.layout import (
+    CanLayout,
+    CommandValues,
+    PlanValues,
+    StateValues,
+    c_round,
+)
+from ecoacc_codegen.errors import EcoAccError
 from ecoacc_codegen.hil.link import FaultPlan
 
 LAYOUT = CanLayout()

@@ -15,6 +15,7 @@ from coarse_config import TINY_ADP, TINY_DAGGER
 
 from ecoacc_codegen.cli.main import main
 from ecoacc_codegen.errors import EcoAccError
+from ecoacc_codegen.export.components import step_policies
 from ecoacc_codegen.hil.batch import hil_unavailable
 from ecoacc_codegen.report.ledger import Ledger, check_sources, pointer, resolve_pointer
 
@@ -248,10 +249,7 @@ def test_the_main_job_completes_for_a_car_without_shipped_models(tmp_path: Path)
     report = (out / "report.md").read_text(encoding="utf-8")
     assert "Not evaluated: adp:" in report and "dqn:" in report and "ddpg:" in report
     manifest = json.loads((generated / "manifest.json").read_text(encoding="utf-8"))
-    steps = {
-        n for n, c in manifest["components"].items() if c["role"] == "controller step function"
-    }
-    assert steps == {"dp1", "dp2"}
+    assert set(step_policies(manifest)) == {"dp1", "dp2"}
     assert (out / "c-build" / "ecu").is_file()
     if hil_unavailable("vcan0") is None:
         assert len(sorted((out / "hil").glob("hil-*.json"))) == 2

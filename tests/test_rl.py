@@ -168,7 +168,7 @@ def test_tiny_training_exports_a_validated_onnx_policy(tmp_path, capsys, write_f
     assert meta["algorithm"] == algo and json.loads(meta["train_cycles"])
     # the trained model is found by its settings and drives a cycle as a simulator policy
     config = config_from_mapping(TINY_RL)
-    from ecoacc_codegen.simulation.registry import PolicyContext, make_policy
+    from ecoacc_codegen.policies import PolicyContext, make_policy
 
     context = PolicyContext(
         build_models(config), config, load_cycle("hwfet"), artifacts_dir=tmp_path, progress=False

@@ -9,8 +9,8 @@ import pytest
 
 from ecoacc_codegen.config import Config, SimulationConfig
 from ecoacc_codegen.cycles import DriveCycle, load_cycle
-from ecoacc_codegen.evaluation import HEADLINE_KEYS, evaluate
 from ecoacc_codegen.model import build_models
+from ecoacc_codegen.policies import HEADLINE_KEYS, evaluate
 from ecoacc_codegen.simulation.policy import IdmPolicy, MotorBrake, NetForce, Observation
 from ecoacc_codegen.simulation.simulator import simulate, simulate_front
 

@@ -9,8 +9,8 @@ import pytest
 
 from ecoacc_codegen.config import Config, config_from_mapping, example_configs, load_config
 from ecoacc_codegen.errors import InputDataError
-from ecoacc_codegen.evaluation import evaluate
 from ecoacc_codegen.model import build_models
+from ecoacc_codegen.policies import evaluate
 from ecoacc_codegen.studies.vehicles import (
     DEFAULT_VEHICLES,
     Vehicle,

@@ -152,8 +152,8 @@ def _parse_grids(text: str) -> list[tuple[float, float]]:
 
 
 def _refine(args: argparse.Namespace) -> int:
-    from ..evaluation import evaluate
     from ..fileio import write_json_atomic, write_text_atomic
+    from ..policies import evaluate
     from ..tables import Column, markdown_table, text_table
 
     base = load_config(args.config)

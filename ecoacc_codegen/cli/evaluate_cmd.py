@@ -6,9 +6,8 @@ import argparse
 import json
 
 from ..cycles import list_cycles
-from ..evaluation import evaluate
 from ..plots import plot_runs
-from ..simulation.registry import policy_descriptions
+from ..policies import evaluate, policy_descriptions
 from ..simulation.simulator import EvalProtocol
 from ..tables import EVALUATION_COLUMNS, text_table
 from .common import add_artifacts_argument, split_names

@@ -10,7 +10,6 @@ from pathlib import Path
 
 from ..config import config_from_mapping, load_config
 from ..errors import EcoAccError
-from ..fileio import write_json_atomic
 from ..tables import EVALUATION_COLUMNS, Column, text_table
 from .common import split_names
 
@@ -76,59 +75,43 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
 
 
 def _run(args: argparse.Namespace) -> int:
-    from ..hil.link import FaultPlan
-    from ..hil.runner import HilRequest, build_ecu, run_hil
-    from ..hil.uml import want_uml
+    from ..hil.batch import HilBatch, run_hil_batch  # deferred: python-can, cantools
 
     config = load_config(args.config)
     if args.channel:  # checked like the config key
         config_from_mapping({"hil": {"channel": args.channel}}, source="--channel")
         config = replace(config, hil=replace(config.hil, channel=args.channel))
-    faults = FaultPlan.parse(args.inject)
-    generated = Path(args.generated)
-    if not (generated / "manifest.json").is_file():
-        raise EcoAccError(f"{generated}: no export here (run ecoacc-export)")
-    policies, cycles = _checked_names(args, generated)
-    if want_uml(args.uml):
-        build_ecu(generated)  # faster on the host; the guest reuses it
-        return _run_in_uml(args, config.hil.channel)
-    rows = []
-    for policy in policies:
-        for cycle in cycles:
-            request = HilRequest(
-                policy=policy,
-                cycle=cycle,
-                generated=generated,
-                protocol=args.protocol,
-                realtime=args.realtime,
-                faults=faults,
-                out_dir=Path(args.out) if args.out else None,
-            )
-            row = run_hil(config, request)
-            if args.out:
-                write_json_atomic(Path(args.out) / f"hil-{policy}-{cycle}.json", row)
-            rows.append(row)
-            if not args.json:
-                _print_line(row) if len(policies) * len(cycles) > 1 else _print_row(row)
+    batch = HilBatch(
+        policies=tuple(split_names(args.policy)),
+        cycles=tuple(split_names(args.cycle)),
+        generated=Path(args.generated),
+        protocol=args.protocol,
+        realtime=args.realtime,
+        faults=args.inject,
+        out_dir=Path(args.out) if args.out else None,
+        uml=args.uml,
+    )
+    several = len(batch.policies) * len(batch.cycles) > 1
+    if not args.json and _runs_in_uml(args.uml):
+        print(
+            f"ecoacc hil: no SocketCAN in this kernel; running in user-mode Linux "
+            f"({config.hil.channel})",
+            file=sys.stderr,
+        )
+    show = None if args.json else (_print_line if several else _print_row)
+    rows = run_hil_batch(config, batch, on_row=show)
     if args.json:
         print(json.dumps(rows[0] if len(rows) == 1 else rows, indent=2))
     return 0
 
 
-def _checked_names(args: argparse.Namespace, generated: Path) -> tuple[list[str], list[str]]:
-    """The policies and cycles asked for, checked before any ECU or user-mode Linux starts."""
-    from ..cycles import load_cycle
+def _runs_in_uml(mode: str) -> bool:
+    from ..hil.uml import want_uml
 
-    components = json.loads((generated / "manifest.json").read_text())["components"]
-    policies, cycles = split_names(args.policy), split_names(args.cycle)
-    for policy in policies:
-        if components.get(policy, {}).get("role") != "controller step function":
-            raise EcoAccError(f"{generated}: no exported policy '{policy}'")
-    for cycle in cycles:
-        load_cycle(cycle)
-    if not policies or not cycles:
-        raise EcoAccError("--policy and --cycle need at least one name each")
-    return policies, cycles
+    try:
+        return want_uml(mode)
+    except EcoAccError:
+        return False  # run_hil_batch reports it
 
 
 def _print_line(row: dict) -> None:
@@ -156,38 +139,3 @@ def _print_row(row: dict) -> None:
         f"km/kWh {agreement['km_per_kWh_difference_pct']:+.4f} %"
     )
     print(f"dropped: {row['dropped']}; injected: {row['injected']}")
-
-
-def _run_in_uml(args: argparse.Namespace, channel: str) -> int:
-    """The same command inside user-mode Linux, with a real vcan0."""
-    from ..hil.runner import in_uml_environment
-    from ..hil.uml import run_in_uml
-
-    inner = [sys.executable, "-m", "ecoacc_codegen.cli.main", "hil", *_forwarded(args)]
-    if not args.json:
-        print(
-            f"ecoacc hil: no SocketCAN in this kernel; running in user-mode Linux ({channel})",
-            file=sys.stderr,
-        )
-    result = run_in_uml(inner, cwd=Path.cwd(), env=in_uml_environment(), channel=channel)
-    sys.stdout.write(result.output)
-    return result.returncode
-
-
-def _forwarded(args: argparse.Namespace) -> list[str]:
-    out = ["--policy", args.policy, "--cycle", args.cycle, "--protocol", args.protocol]
-    out += ["--generated", str(Path(args.generated).resolve()), "--uml", "never"]
-    for flag, value in (
-        ("--config", args.config),
-        ("--channel", args.channel),
-        ("--inject", args.inject),
-    ):
-        if value:
-            out += [flag, str(Path(value).resolve()) if flag == "--config" else value]
-    if args.out:
-        out += ["--out", str(Path(args.out).resolve())]
-    if args.realtime:
-        out.append("--realtime")
-    if args.json:
-        out.append("--json")
-    return out

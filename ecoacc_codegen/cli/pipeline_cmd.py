@@ -69,6 +69,5 @@ def _run(args: argparse.Namespace) -> int:
         hil=not args.no_hil,
         footprint=not args.no_footprint,
         force=args.force,
-        config_path=str(Path(args.config).resolve()) if args.config else None,
     )
     return run_pipeline(load_config(args.config), options)

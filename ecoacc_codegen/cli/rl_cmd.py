@@ -9,9 +9,10 @@ from pathlib import Path
 from ..config import TRAINING_MODES, load_config
 from ..cycles import select_training_cycles
 from ..errors import EcoAccError
+from ..policies import PolicyKind, names_of
 from .common import split_names
 
-ALGOS = ("dqn", "ddpg")
+ALGOS = names_of(PolicyKind.POLICY_NETWORK)
 
 
 def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:

@@ -15,6 +15,7 @@ import subprocess
 from pathlib import Path
 
 from ..errors import EcoAccError
+from .components import step_policies
 from .footprint import CFLAGS
 
 #: bytes reserved for a policy's state struct: the exported ones are 4 to 16 bytes (see
@@ -75,8 +76,7 @@ class ExportedC:
 
     @property
     def policies(self) -> list[str]:
-        components = self.manifest["components"]
-        return sorted(n for n, c in components.items() if c["role"] == "controller step function")
+        return sorted(step_policies(self.manifest))
 
     @property
     def networks(self) -> list[str]:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
@@ -33,12 +34,29 @@ from .render import banner, render
 FALLBACK_DECEL_MPS2 = 2.0
 
 
+class Role(StrEnum):
+    """What a component is (``manifest.json``'s ``role``)."""
+
+    CORE = "step API types, controller model, input/output checks"
+    TABLE = "lookup table"
+    STEP_FUNCTION = "controller step function"
+    NETWORK = "neural network inference"
+    HIL = "CAN frames, E2E and the Linux ECU program"
+    BUILD = "Makefile, host test harness, fuzz targets, static-analysis suppressions"
+    DOCS = "documentation"
+
+
+def step_policies(manifest: dict[str, Any]) -> list[str]:
+    """The policies an export has a step function for, in the manifest's order."""
+    return [n for n, c in manifest["components"].items() if c["role"] == Role.STEP_FUNCTION]
+
+
 @dataclass
 class Component:
     """Rendered files of one exported part, with its manifest entry."""
 
     name: str
-    role: str
+    role: Role
     files: dict[str, str]
     source: str
     source_hash: str
@@ -86,9 +104,7 @@ def core_component(env: jinja2.Environment, models: Models, config: Config) -> C
             "ecoacc_common.c",
         )
     }
-    return Component(
-        "core", "step API types, controller model, input/output checks", files, source, fit_hash
-    )
+    return Component("core", Role.CORE, files, source, fit_hash)
 
 
 def model_c_functions(models: Models, config: Config) -> list[CFunction]:
@@ -210,7 +226,7 @@ def table_component(
         "rom_bytes": export.rom_bytes,
         "axes": [a.to_dict() for a in export.axes],
     }
-    return Component(name, "lookup table", files, source, export.source_hash, details)
+    return Component(name, Role.TABLE, files, source, export.source_hash, details)
 
 
 def _candidate_deltas(policy: DpForward1Policy | DpForward2Policy) -> tuple[float, float, int]:
@@ -288,7 +304,7 @@ def dp_policy_component(
     details = {"candidates": n, "fine_candidates": int(fine.size), "table": table_name}
     return Component(
         kind,
-        "controller step function",
+        Role.STEP_FUNCTION,
         files,
         f"DP value table {table.content_hash[:12]}",
         table.content_hash,
@@ -352,7 +368,7 @@ def network_component(
     }
     return Component(
         f"net_{net.name}",
-        "neural network inference",
+        Role.NETWORK,
         files,
         onnx_path.name,
         net.model_hash,
@@ -440,7 +456,7 @@ def rl_policy_component(env: jinja2.Environment, algo: str, net: CNetwork) -> Co
     }
     return Component(
         algo,
-        "controller step function",
+        Role.STEP_FUNCTION,
         files,
         f"net_{net.name}",
         net.model_hash,
@@ -493,16 +509,14 @@ def adp_policy_component(
         f"{prefix}.c": render(env, "ecoacc_adp.c.j2", **context),
     }
     details = {"network": f"net_{net.name}", "sequences_per_step": policy.sequences_per_step}
-    return Component(
-        "adp", "controller step function", files, f"net_{net.name}", net.model_hash, details
-    )
+    return Component("adp", Role.STEP_FUNCTION, files, f"net_{net.name}", net.model_hash, details)
 
 
 def hil_component(env: jinja2.Environment, dbc_path: Path, policies: list[str]) -> Component:
     """CAN pack/unpack (cantools, from the DBC), E2E protection and the Linux ECU program."""
     from cantools.database.can.c_source import generate
 
-    from ..hil.can_layout import CanLayout
+    from ..can.layout import CanLayout
 
     layout = CanLayout(dbc_path)
     header, source, _, _ = generate(
@@ -539,7 +553,7 @@ def hil_component(env: jinja2.Environment, dbc_path: Path, policies: list[str]) 
     }
     return Component(
         "hil",
-        "CAN frames, E2E and the Linux ECU program",
+        Role.HIL,
         files,
         "hil/ecoacc.dbc",
         layout.sha256,

@@ -23,11 +23,13 @@ from ..config import Config
 from ..dp.expected import expected_value_table
 from ..dp.table import ValueTable
 from ..errors import EcoAccError
-from ..hil.can_layout import default_dbc_path
 from ..model import Models, build_models
+from ..policies import PolicyKind, exported_names, names_of
+from ..resources import dbc_path
 from .coding import choose_coding
 from .components import (
     Component,
+    Role,
     adp_policy_component,
     core_component,
     dp_policy_component,
@@ -42,14 +44,14 @@ from .render import banner, environment, render
 
 _log = logging.getLogger(__name__)
 
-POLICIES = ("dp1", "dp2", "adp", "dqn", "ddpg")
+POLICIES = exported_names()
 #: DP-I's own table (its expected cost-to-go), exported on the value table's grid and storage
 EXPECTED_TABLE = "dp1_expected"
 EXPECTED_DESCRIPTION = (
     "DP-I's expected cost-to-go E(g, v+, v_f) = sum_l P(v_f,l | v_f) V(g + v_f,l dt/2, v+, "
     "v_f,l), g = gap + v_f dt/2 - host travel, J"
 )
-TABLE_POLICIES = ("dp1", "dp2", "adp")
+TABLE_POLICIES = names_of(PolicyKind.TABLE_LOOKAHEAD)
 DEFAULT_TABLE_DTYPE = "uint16"
 #: The default table grid: chosen per export by the closed loop (see :mod:`.coding`).
 AUTO_GRID = "auto"
@@ -67,7 +69,7 @@ class ExportRequest:
     closed_loop: bool = True  # measure the table's closed-loop cost (DP-I, three cycles)
     explicit: bool = False  # policies were named: a missing artefact is an error, not a skip
     #: the HiL CAN layout: CAN pack/unpack, E2E and the ECU program (None: not exported)
-    dbc: Path | None = field(default_factory=default_dbc_path)
+    dbc: Path | None = field(default_factory=dbc_path)
 
 
 @dataclass
@@ -125,20 +127,20 @@ def export_policies(
             )
         if "dp2" in request.policies:
             components.append(dp_policy_component(env, "dp2", table, export, models, config))
-        if "adp" in request.policies:
-            found = _adp_network(env, models, config, artifacts_dir, request.explicit)
-            if isinstance(found, str):
-                skipped["adp"] = found
-            else:
-                from ..adp.onnx_model import OnnxValueFunction
+    for name in names_of(PolicyKind.VALUE_NETWORK):
+        if name not in request.policies:
+            continue
+        found = _adp_network(env, models, config, artifacts_dir, request.explicit)
+        if isinstance(found, str):
+            skipped[name] = found
+            continue
+        from ..adp.onnx_model import OnnxValueFunction  # deferred: onnxruntime
 
-                component, net, path = found
-                components.append(component)
-                components.append(
-                    adp_policy_component(env, net, OnnxValueFunction(path), models, config)
-                )
-                networks.append(net)
-    for algo in ("dqn", "ddpg"):
+        component, net, path = found
+        components.append(component)
+        components.append(adp_policy_component(env, net, OnnxValueFunction(path), models, config))
+        networks.append(net)
+    for algo in names_of(PolicyKind.POLICY_NETWORK):
         if algo not in request.policies:
             continue
         found = _rl_network(env, algo, config, artifacts_dir)
@@ -152,10 +154,10 @@ def export_policies(
         components.append(net_component)
         components.append(rl_policy_component(env, algo, net))
         networks.append(net)
-    step_policies = [c.name for c in components if c.role == "controller step function"]
-    if request.dbc is not None and step_policies:
-        components.append(hil_component(env, Path(request.dbc), step_policies))
-    components.append(_build_component(env, components, step_policies, networks, table_info))
+    step_functions = [c.name for c in components if c.role == Role.STEP_FUNCTION]
+    if request.dbc is not None and step_functions:
+        components.append(hil_component(env, Path(request.dbc), step_functions))
+    components.append(_build_component(env, components, step_functions, networks, table_info))
     components.append(_readme_component(env, components, config))
     manifest = _manifest(components, config, request, table_info, expected_info, skipped)
     _write_folder(out_dir, components, manifest)
@@ -309,7 +311,7 @@ def _build_component(env, components, step_policies, networks, table_info) -> Co
     }
     return Component(
         "build",
-        "Makefile, host test harness, fuzz targets, static-analysis suppressions",
+        Role.BUILD,
         files,
         "templates",
         "",
@@ -327,7 +329,7 @@ def _readme_component(env, components, config: Config) -> Component:
         files=files,
         time_step_s=config.simulation.time_step_s,
     )
-    return Component("readme", "documentation", {"README.md": text}, "templates", "")
+    return Component("readme", Role.DOCS, {"README.md": text}, "templates", "")
 
 
 def _manifest(components, config, request, table_info, expected_info, skipped) -> dict[str, Any]:

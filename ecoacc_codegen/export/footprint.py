@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..errors import EcoAccError
+from .components import step_policies
 
 CFLAGS = ("-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Werror", "-ffp-contract=off")
 #: PowerPC 750GL of a MicroAutoBox II; the time estimate assumes this many instructions per
@@ -90,11 +91,7 @@ def measure_footprint(
     """Footprints of every step function and network of an exported folder."""
     generated = Path(generated)
     manifest = json.loads((generated / "manifest.json").read_text())
-    policies = [
-        name
-        for name, c in manifest["components"].items()
-        if c["role"] == "controller step function"
-    ]
+    policies = [*step_policies(manifest)]
     networks = [name for name in manifest["components"] if name.startswith("net_")]
     for tool in [cc, "nm", "size"] + (["valgrind"] if callgrind else []):
         if shutil.which(tool) is None:

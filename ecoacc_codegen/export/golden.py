@@ -20,6 +20,7 @@ from ..config import Config, load_config
 from ..cycles import load_cycle
 from ..fileio import write_json_atomic
 from ..model import Models, build_models
+from ..policies import PolicyKind, names_of
 from .lut import TableExport
 
 SEED = 20261212
@@ -177,7 +178,7 @@ def _rl_policy_golden(manifest, config, models, artifacts, rows, out_dir) -> lis
     from .reference import ReferenceStep
 
     written = []
-    for algo in ("dqn", "ddpg"):
+    for algo in names_of(PolicyKind.POLICY_NETWORK):
         if algo not in manifest["components"]:
             continue
         source = manifest["components"][f"net_{algo}"]["source"]

@@ -5,23 +5,12 @@ Rendering is deterministic: no timestamps, no absolute paths, sorted data.
 
 from __future__ import annotations
 
-from importlib import resources
-from pathlib import Path
 from typing import Any
 
 import jinja2
 
 from .. import __version__
-
-#: Where the templates live: the repository's ``templates/`` (mapped into the wheel as
-#: the ``ecoacc_codegen.templates`` package data).
-_SOURCE_TREE_TEMPLATES = Path(__file__).resolve().parents[2] / "templates"
-
-
-def templates_dir() -> Path:
-    if _SOURCE_TREE_TEMPLATES.is_dir():
-        return _SOURCE_TREE_TEMPLATES
-    return Path(str(resources.files("ecoacc_codegen") / "templates"))
+from ..resources import templates_dir
 
 
 def environment() -> jinja2.Environment:

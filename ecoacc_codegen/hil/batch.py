@@ -1,12 +1,47 @@
-"""HiL runs of several policies and cycles in one go (one user-mode Linux boot where needed)."""
+"""HiL runs of several policies and cycles in one go (one user-mode Linux boot where needed).
+
+Where the kernel has no SocketCAN, the batch runs inside user-mode Linux: the request
+(the config as TOML and the batch) is written to a file on the shared file system, the
+guest (:mod:`.guest`) runs it there with a real ``vcan0`` and writes one result file per
+run, which the host reads back.
+"""
 
 from __future__ import annotations
 
+import json
+import sys
+import tempfile
+import tomllib
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from ..config import Config, config_from_mapping, config_to_toml
+from ..cycles import load_cycle
 from ..errors import EcoAccError
-from .uml import interface_exists, kernel_has_can, want_uml
+from ..export.components import step_policies
+from ..fileio import write_json_atomic
+from .link import FaultPlan
+from .runner import HilRequest, build_ecu, in_uml_environment, run_hil
+from .uml import interface_exists, kernel_has_can, run_in_uml, want_uml
+
+#: The environment variable that hands the guest its request file.
+REQUEST_ENV = "ECOACC_HIL_REQUEST"
+
+
+@dataclass(frozen=True)
+class HilBatch:
+    """Every policy on every cycle, with the same options."""
+
+    policies: tuple[str, ...]
+    cycles: tuple[str, ...]
+    generated: Path = Path("generated")
+    protocol: str = "paper"
+    realtime: bool = False
+    faults: str | None = None  # the --inject text (FaultPlan.parse)
+    out_dir: Path | None = None  # hil-<policy>-<cycle>.json, frame logs and trajectory CSVs
+    uml: str = "auto"  # auto: only where the kernel has no SocketCAN; always; never
 
 
 def hil_unavailable(channel: str) -> str | None:
@@ -20,30 +55,100 @@ def hil_unavailable(channel: str) -> str | None:
     return None
 
 
-def run_hil_batch(
-    policies: list[str],
-    cycles: list[str],
-    generated: Path,
-    out_dir: Path,
-    config_path: str | None = None,
-) -> dict[str, Any]:
-    """``ecoacc hil`` for every policy x cycle; one ``hil-<policy>-<cycle>.json`` each."""
-    from ..cli.main import main
+def check_batch(batch: HilBatch) -> None:
+    """The policies, cycles and faults asked for, checked before any ECU or UML starts."""
+    manifest_path = Path(batch.generated) / "manifest.json"
+    if not manifest_path.is_file():
+        raise EcoAccError(f"{batch.generated}: no export here (run ecoacc-export)")
+    exported = step_policies(json.loads(manifest_path.read_text(encoding="utf-8")))
+    if not batch.policies or not batch.cycles:
+        raise EcoAccError("a HiL batch needs at least one policy and one cycle")
+    for policy in batch.policies:
+        if policy not in exported:
+            raise EcoAccError(f"{batch.generated}: no exported policy '{policy}'")
+    for cycle in batch.cycles:
+        load_cycle(cycle)
+    FaultPlan.parse(batch.faults)
 
-    argv = ["hil", "--policy", ",".join(policies), "--cycle", ",".join(cycles)]
-    argv += ["--generated", str(generated), "--out", str(out_dir)]
-    if config_path:
-        argv += ["--config", config_path]
-    for stale in Path(out_dir).glob("hil-*.json"):
-        stale.unlink()
-    if main(argv) != 0:
-        raise EcoAccError("the HiL runs failed (see above)")
-    missing = [
-        f"{p}/{c}"
-        for p in policies
-        for c in cycles
-        if not (out_dir / f"hil-{p}-{c}.json").is_file()
-    ]
-    if missing:
-        raise EcoAccError(f"HiL: no result for {', '.join(missing)}")
-    return {"runs": [f"hil-{p}-{c}.json" for p in policies for c in cycles]}
+
+def run_hil_batch(
+    config: Config, batch: HilBatch, on_row: Callable[[dict[str, Any]], None] | None = None
+) -> list[dict[str, Any]]:
+    """Every policy x cycle of ``batch``: the ``ecoacc hil --json`` objects, in order."""
+    check_batch(batch)
+    if want_uml(batch.uml):
+        build_ecu(Path(batch.generated))  # faster on the host; the guest reuses it
+        rows = _run_in_uml(config, batch)
+        for row in rows:
+            if on_row is not None:
+                on_row(row)
+        return rows
+    faults = FaultPlan.parse(batch.faults)
+    rows = []
+    for policy in batch.policies:
+        for cycle in batch.cycles:
+            request = HilRequest(
+                policy=policy,
+                cycle=cycle,
+                generated=Path(batch.generated),
+                protocol=batch.protocol,
+                realtime=batch.realtime,
+                faults=faults,
+                out_dir=batch.out_dir,
+            )
+            row = run_hil(config, request)
+            if batch.out_dir is not None:
+                write_json_atomic(Path(batch.out_dir) / result_name(policy, cycle), row)
+            rows.append(row)
+            if on_row is not None:
+                on_row(row)
+    return rows
+
+
+def result_name(policy: str, cycle: str) -> str:
+    return f"hil-{policy}-{cycle}.json"
+
+
+def _run_in_uml(config: Config, batch: HilBatch) -> list[dict[str, Any]]:
+    """The same batch inside user-mode Linux, with a real vcan0."""
+    with tempfile.TemporaryDirectory(prefix="ecoacc-hil-") as tmp:
+        rows_dir = Path(tmp) / "rows"
+        guest_batch = {
+            **asdict(batch),
+            "generated": str(Path(batch.generated).resolve()),
+            "out_dir": str(Path(batch.out_dir).resolve()) if batch.out_dir else None,
+            "uml": "never",
+        }
+        request = Path(tmp) / "request.json"
+        request.write_text(
+            json.dumps(
+                {"config_toml": config_to_toml(config), "batch": guest_batch, "rows": str(rows_dir)}
+            ),
+            encoding="utf-8",
+        )
+        env = {**in_uml_environment(), REQUEST_ENV: str(request)}
+        command = [sys.executable, "-m", "ecoacc_codegen.hil.guest"]
+        result = run_in_uml(command, cwd=Path.cwd(), env=env, channel=config.hil.channel)
+        if result.returncode != 0:
+            raise EcoAccError(
+                f"the HiL batch in user-mode Linux failed (status {result.returncode}):\n"
+                + "\n".join(result.output.splitlines()[-20:])
+            )
+        return [
+            json.loads((rows_dir / result_name(p, c)).read_text(encoding="utf-8"))
+            for p in batch.policies
+            for c in batch.cycles
+        ]
+
+
+def run_guest_request(path: Path) -> None:
+    """The guest's side of :func:`_run_in_uml`: run the batch, write each row to a file."""
+    request = json.loads(Path(path).read_text(encoding="utf-8"))
+    config = config_from_mapping(tomllib.loads(request["config_toml"]), source="HiL request")
+    fields = dict(request["batch"])
+    fields["policies"], fields["cycles"] = tuple(fields["policies"]), tuple(fields["cycles"])
+    fields["generated"] = Path(fields["generated"])
+    fields["out_dir"] = Path(fields["out_dir"]) if fields["out_dir"] else None
+    rows_dir = Path(request["rows"])
+    for row in run_hil_batch(config, HilBatch(**fields)):
+        write_json_atomic(rows_dir / result_name(row["policy"], row["cycle"]), row)

@@ -30,10 +30,10 @@ from typing import Any
 import can
 import numpy as np
 
+from ..can.e2e import E2EReceiver, Verdict
+from ..can.layout import ECU_STATUS_FALLBACK, CanLayout, CommandValues, StateValues
 from ..errors import EcoAccError
 from ..simulation.policy import Action, MotorBrake, Observation
-from .can_layout import ECU_STATUS_FALLBACK, CanLayout, CommandValues, StateValues
-from .e2e import E2EReceiver, Verdict
 
 FAULT_KINDS = ("drop", "crc", "repeat", "skip", "unknown", "length", "delay", "kill")
 

@@ -22,13 +22,13 @@ from typing import Any
 
 import can
 
+from ..can.layout import CanLayout
 from ..config import Config
 from ..cycles import load_cycle
 from ..errors import EcoAccError
-from ..evaluation import result_row
 from ..model import build_models
+from ..policies import result_row
 from ..simulation.simulator import SimResult, simulate, simulate_front
-from .can_layout import CanLayout
 from .link import BusPolicy, FaultPlan, LinkStats, SilPolicy
 
 ECU_READY_TIMEOUT_S = 10.0

@@ -1,5 +1,5 @@
 """The results report: ``report.md`` with traceable numbers, its figures and sources."""
 
-from .document import write_report
+from .document import STATE_FILE, write_report
 
-__all__ = ["write_report"]
+__all__ = ["STATE_FILE", "write_report"]

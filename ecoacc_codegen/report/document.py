@@ -12,22 +12,17 @@ from typing import Any
 from ..errors import EcoAccError
 from ..fileio import write_json_atomic, write_text_atomic
 from ..paper import paper_results_path
-from ..pipeline import ALL_POLICIES, STATE_FILE, file_sha256
+from ..policies import REGISTRY, PolicyKind, names_of, policy_names
+from ..provenance import file_sha256
 from . import figures
 from .ledger import Cell, Ledger, pointer
 
 PROTOCOLS = ("paper", "trip")
 CYCLE_TITLES = {"hwfet": "HWFET", "us06": "US06", "wltc3b": "WLTC class 3b"}
-POLICY_TITLES = {
-    "front": "front vehicle",
-    "idm": "IDM (conventional ACC)",
-    "dp1": "DP-I",
-    "dp2": "DP-II",
-    "adp": "ADP",
-    "dqn": "DQN",
-    "ddpg": "DDPG",
-    "oracle": "oracle (whole cycle known)",
-}
+#: ``pipeline.json``: the pipeline's stage keys and what the report needs to know of the run.
+STATE_FILE = "pipeline.json"
+#: Every row of the paper's comparison, in the report's order.
+ALL_POLICIES = tuple(policy_names())
 HEADLINE_FIGURE = "cycle_us06.png"
 
 
@@ -172,7 +167,7 @@ class Report:
         headers += ["Kim & Kim: distance [m]", "Kim & Kim: km/kWh", "Kim & Kim: ratio [%]"]
         rows = []
         for policy in self.rows_in_order():
-            row: list[Any] = [POLICY_TITLES.get(policy, policy)]
+            row: list[Any] = [REGISTRY[policy].title if policy in REGISTRY else policy]
             for protocol in PROTOCOLS:
                 row += [
                     self.result(policy, cycle, protocol, "distance_m", ".1f"),
@@ -262,7 +257,7 @@ class Report:
 
     def rl(self) -> str:
         parts = []
-        for algo in ("dqn", "ddpg"):
+        for algo in names_of(PolicyKind.POLICY_NETWORK):
             paths = self.state.get("artefacts", {}).get(algo)
             if not paths:
                 parts.append(f"**{algo.upper()}**: not evaluated: {self.skipped.get(algo)}.")

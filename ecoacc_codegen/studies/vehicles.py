@@ -18,16 +18,16 @@ from pathlib import Path
 from typing import Any
 
 from ..config import Config, config_from_mapping, config_to_toml, load_config
-from ..evaluation import evaluate
 from ..fileio import write_json_atomic, write_text_atomic
 from ..model import build_models
-from ..pipeline import digest
+from ..policies import PolicyKind, evaluate, names_of
+from ..provenance import digest, toolkit_hash
 
 _log = logging.getLogger(__name__)
 
 #: Policies of the study: the references, the baseline and the controllers under test.
 STUDY_POLICIES = ("front", "idm", "dp1", "dp2", "oracle")
-CONTROLLERS = ("dp1", "dp2")
+CONTROLLERS = names_of(PolicyKind.TABLE_LOOKAHEAD)
 MIN_ORACLE_SHARE = 0.45
 PROTOCOLS = ("trip", "paper")
 MC_AC59 = {
@@ -126,8 +126,6 @@ def run_vehicle(
 
 def study_key(vehicle: Vehicle, base: Config, cycles: Sequence[str]) -> str:
     """What a vehicle's result depends on: its config, the cycles, the toolkit."""
-    from ..pipeline import toolkit_hash
-
     return digest(config_to_toml(vehicle.config(base)), list(cycles), toolkit_hash())
 
 

@@ -16,13 +16,12 @@ import pytest
 from c_harness import GENERATED
 
 from ecoacc_codegen.config import Config, config_from_mapping
+from ecoacc_codegen.export.components import step_policies
 from ecoacc_codegen.hil.link import FaultPlan
 from ecoacc_codegen.hil.runner import HilRequest, run_hil
 
 MANIFEST = json.loads((GENERATED / "manifest.json").read_text())
-POLICIES = sorted(
-    n for n, c in MANIFEST["components"].items() if c["role"] == "controller step function"
-)
+POLICIES = sorted(step_policies(MANIFEST))
 CYCLE = "us06"
 
 
@@ -130,7 +129,7 @@ def test_ecu_timeout_gives_the_fallback_command_with_a_degraded_status():
     """No state frames: after [hil] ecu_timeout_s the ECU sends its fallback, flagged."""
     import can
 
-    from ecoacc_codegen.hil.can_layout import ECU_STATUS_FALLBACK, CanLayout
+    from ecoacc_codegen.can.layout import ECU_STATUS_FALLBACK, CanLayout
     from ecoacc_codegen.hil.runner import EcuProcess, build_ecu
 
     config = config_from_mapping({"hil": {"ecu_timeout_s": 0.2, "realtime_period_s": 0.05}})
@@ -163,8 +162,8 @@ def test_realtime_mode_keeps_a_fixed_period():
 def test_frames_captured_by_candump_decode_with_the_dbc(tmp_path):
     import cantools
 
-    from ecoacc_codegen.hil.can_layout import default_dbc_path
-    from ecoacc_codegen.hil.e2e import frame_crc
+    from ecoacc_codegen.can.e2e import frame_crc
+    from ecoacc_codegen.resources import dbc_path
 
     log = tmp_path / "candump.log"
     with log.open("w") as out:
@@ -175,7 +174,7 @@ def test_frames_captured_by_candump_decode_with_the_dbc(tmp_path):
         finally:
             dump.terminate()
             dump.wait()
-    db = cantools.database.load_file(str(default_dbc_path()))
+    db = cantools.database.load_file(str(dbc_path()))
     decoded = 0
     for line in log.read_text().splitlines():  # (timestamp) vcan0 120#0011223344556677
         frame_id, data = line.split()[2].split("#")

@@ -16,18 +16,12 @@ from typing import Any
 
 from tqdm import tqdm
 
-from .config import Config
-from .cycles import DriveCycle, load_cycle
-from .model import Models, build_models
-from .simulation.metrics import oracle_gain_share, ratio_vs_front_pct
-from .simulation.registry import (
-    FRONT,
-    ORACLE,
-    PolicyContext,
-    check_policy_names,
-    make_policy,
-)
-from .simulation.simulator import EvalProtocol, SimResult, simulate, simulate_front
+from ..config import Config
+from ..cycles import DriveCycle, load_cycle
+from ..model import Models, build_models
+from ..simulation.metrics import oracle_gain_share, ratio_vs_front_pct
+from ..simulation.simulator import EvalProtocol, SimResult, simulate, simulate_front
+from .registry import FRONT, ORACLE, PolicyContext, check_policy_names, make_policy
 
 #: The keys every result row starts with (the JSON contract of ``ecoacc evaluate``).
 HEADLINE_KEYS = (

@@ -16,6 +16,7 @@ from pathlib import Path
 import cantools
 
 from ..errors import EcoAccError
+from ..resources import dbc_path
 from .e2e import protect
 
 STATE_MESSAGE = "EcoAccState"
@@ -23,10 +24,6 @@ COMMAND_MESSAGE = "EcoAccCommand"
 PLAN_MESSAGE = "EcoAccCommandPlan"
 #: ECU status bit (beside the step function's ECOACC_STATUS_* bits): in fallback
 ECU_STATUS_FALLBACK = 0x80
-
-
-def default_dbc_path() -> Path:
-    return Path(__file__).resolve().parents[2] / "hil" / "ecoacc.dbc"
 
 
 @dataclass(frozen=True)
@@ -60,7 +57,7 @@ class CanLayout:
     """Encode and decode the HiL messages (raw-value rounding, E2E protection)."""
 
     def __init__(self, dbc: str | Path | None = None) -> None:
-        path = Path(dbc) if dbc else default_dbc_path()
+        path = Path(dbc) if dbc else dbc_path()
         if not path.is_file():
             raise EcoAccError(f"{path}: DBC file not found")
         try:

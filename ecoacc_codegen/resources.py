@@ -1,0 +1,37 @@
+"""Where the toolkit's own files are: templates, the CAN database, package data.
+
+In a source checkout ``templates/`` and ``hil/`` at the top level are the single sources;
+an installed wheel carries them inside the package (see ``pyproject.toml``).
+"""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+
+_PACKAGE = Path(__file__).resolve().parent
+_CHECKOUT = _PACKAGE.parent
+
+
+def package_dir() -> Path:
+    """The installed (or checked-out) ``ecoacc_codegen`` package folder."""
+    return _PACKAGE
+
+
+def templates_dir() -> Path:
+    """The jinja2 templates of the C export."""
+    if (_CHECKOUT / "templates").is_dir():
+        return _CHECKOUT / "templates"
+    return Path(str(resources.files("ecoacc_codegen") / "templates"))
+
+
+def dbc_path() -> Path:
+    """``ecoacc.dbc``: the CAN layout of the HiL link."""
+    if (_CHECKOUT / "hil" / "ecoacc.dbc").is_file():
+        return _CHECKOUT / "hil" / "ecoacc.dbc"
+    return Path(str(resources.files("ecoacc_codegen") / "hil" / "ecoacc.dbc"))
+
+
+def data_dir() -> Path:
+    """Package data: cycles, motor maps, example vehicles, shipped models."""
+    return _PACKAGE / "data"
