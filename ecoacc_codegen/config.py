@@ -21,6 +21,7 @@ from typing import Any
 import tomli_w
 
 from .errors import ConfigError
+from .step_api import PLAN_STEPS
 
 Check = Callable[[Any], str | None]
 
@@ -406,7 +407,7 @@ def _log_format(value: str) -> str | None:
 
 
 def _plan_steps(value: int) -> str | None:
-    return None if value in (0, 2) else "must be 0 (no plan) or 2"
+    return None if value in (0, PLAN_STEPS) else f"must be 0 (no plan) or {PLAN_STEPS}"
 
 
 def _interface_name(value: str) -> str | None:
@@ -432,9 +433,10 @@ class HilConfig:
     )
     log_format: str = _key("asc", _log_format, "frame log format (python-can): asc or blf")
     plan_steps: int = _key(
-        2,
+        PLAN_STEPS,
         _plan_steps,
-        "command plan: the ECU also sends its commands for the next 2 periods (predicted "
+        f"command plan: the ECU also sends its commands for the next {PLAN_STEPS} periods "
+        "(predicted "
         "states), applied by the plant when a command is missing; 0: hold the last command",
     )
 

@@ -19,8 +19,8 @@ from hypothesis import strategies as st
 
 from ecoacc_codegen.config import Config
 from ecoacc_codegen.export.cbinding import ExportedC
-from ecoacc_codegen.export.reference import STATUS_INPUT_CLAMPED, STATUS_INPUT_INVALID
 from ecoacc_codegen.model import build_models
+from ecoacc_codegen.step_api import Status
 
 CONFIG = Config()
 MODELS = build_models(CONFIG)
@@ -69,7 +69,7 @@ def check_command(x: tuple[float, float, float, int], out: tuple[float, float, i
     assert motor * brake <= 0.0, (x, out)
     values = (gap_m, speed_mps, front_mps)
     rejected = valid_flag != 1 or not all(math.isfinite(u) for u in values)
-    assert bool(status & STATUS_INPUT_INVALID) == rejected, (x, out)
+    assert bool(status & Status.INPUT_INVALID) == rejected, (x, out)
     if not rejected:
         c = CONFIG.constraints
         clamped = not (
@@ -77,7 +77,7 @@ def check_command(x: tuple[float, float, float, int], out: tuple[float, float, i
             and 0.0 <= speed_mps <= c.speed_max_mps
             and 0.0 <= front_mps <= c.speed_max_mps
         )
-        assert bool(status & STATUS_INPUT_CLAMPED) == clamped, (x, out)
+        assert bool(status & Status.INPUT_CLAMPED) == clamped, (x, out)
 
 
 def _settings(policy: str):

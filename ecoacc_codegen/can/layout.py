@@ -17,13 +17,14 @@ import cantools
 
 from ..errors import EcoAccError
 from ..resources import dbc_path
+from ..step_api import Status
 from .e2e import protect
 
 STATE_MESSAGE = "EcoAccState"
 COMMAND_MESSAGE = "EcoAccCommand"
 PLAN_MESSAGE = "EcoAccCommandPlan"
 #: ECU status bit (beside the step function's ECOACC_STATUS_* bits): in fallback
-ECU_STATUS_FALLBACK = 0x80
+ECU_STATUS_FALLBACK = int(Status.FALLBACK)
 
 
 @dataclass(frozen=True)

@@ -24,14 +24,21 @@ from ..dp.table import ValueTable
 from ..errors import EcoAccError
 from ..model import Models
 from ..model import expressions as ex
+from ..step_api import FALLBACK_DECEL_MPS2, PLAN_STEPS, STEP_STATUS_DOCS, Status
 from .casadi_c import CFunction, emit
 from .cformat import c_array_body, c_double, c_float, c_identifier
 from .lut import TableExport
 from .onnx_c import CNetwork
-from .render import banner, render
-
-#: Fallback deceleration when the inputs cannot be trusted (a gentle, always-safe stop).
-FALLBACK_DECEL_MPS2 = 2.0
+from .plan import (
+    AdpContext,
+    DpForwardContext,
+    RenderedFile,
+    RlPolicyContext,
+    StepHeaderContext,
+    pick,
+    render_planned,
+)
+from .render import banner
 
 
 class Role(StrEnum):
@@ -57,10 +64,14 @@ class Component:
 
     name: str
     role: Role
-    files: dict[str, str]
+    files: dict[str, RenderedFile]  # output path -> text and template
     source: str
     source_hash: str
     details: dict[str, Any] = field(default_factory=dict)
+
+
+#: The state of the policies that extrapolate the front speed's trend.
+TREND_STATE_FIELD = "ecoacc_trend_t trend; /* the front speed at the last valid step */"
 
 
 def model_fit_hash(models: Models) -> str:
@@ -93,9 +104,13 @@ def core_component(env: jinja2.Environment, models: Models, config: Config) -> C
         "time_gap_s": c_double(config.constraints.time_gap_s),
         "fallback_decel_mps2": c_double(FALLBACK_DECEL_MPS2),
         "infeasible_J": c_double(INFEASIBLE_COST_J),
+        "status_bits": [
+            {"macro": f"ECOACC_STATUS_{bit.name}", "value": f"0x{int(bit):02x}u", "doc": doc}
+            for bit, doc in STEP_STATUS_DOCS.items()
+        ],
     }
     files = {
-        name: render(env, f"{name}.j2", **context)
+        name: render_planned(env, f"{name}.j2", context)
         for name in (
             "ecoacc_types.h",
             "ecoacc_model.h",
@@ -218,8 +233,8 @@ def table_component(
             "feasible_last": c_array_body(export.feasible.last.ravel(), "int16_t"),
         }
     files = {
-        header: render(env, "ecoacc_lut.h.j2", **context),
-        source_name: render(env, "ecoacc_lut.c.j2", **context),
+        header: render_planned(env, "ecoacc_lut.h.j2", context),
+        source_name: render_planned(env, "ecoacc_lut.c.j2", context),
     }
     details = {
         "storage": export.storage,
@@ -278,10 +293,7 @@ def dp_policy_component(
         "state_fields": (
             ["uint32_t steps; /* steps since init (DP-I keeps no other state) */"]
             if kind == "dp1"
-            else [
-                "double previous_front_mps; /* front speed at the last valid step, m/s */",
-                "uint8_t has_previous;      /* 0 until the first valid step */",
-            ]
+            else [TREND_STATE_FIELD]
         ),
         "table_header": f"ecoacc_{table_name}.h",
         "table_prefix": f"ecoacc_{table_name}",
@@ -298,8 +310,8 @@ def dp_policy_component(
         "infeasible_threshold_J": c_double(INFEASIBLE_THRESHOLD_J),
     }
     files = {
-        f"{prefix}.h": render(env, "ecoacc_policy.h.j2", **context),
-        f"{prefix}.c": render(env, "ecoacc_dp_forward.c.j2", **context),
+        f"{prefix}.h": render_planned(env, "ecoacc_policy.h.j2", pick(context, StepHeaderContext)),
+        f"{prefix}.c": render_planned(env, f"ecoacc_{kind}.c.j2", pick(context, DpForwardContext)),
     }
     details = {"candidates": n, "fine_candidates": int(fine.size), "table": table_name}
     return Component(
@@ -357,8 +369,8 @@ def network_component(
         "buffers": [b for b in net.buffers.values() if b.name != net.input_name],
     }
     files = {
-        header: render(env, "ecoacc_net.h.j2", **context),
-        source_name: render(env, "ecoacc_net.c.j2", **context),
+        header: render_planned(env, "ecoacc_net.h.j2", context),
+        source_name: render_planned(env, "ecoacc_net.c.j2", context),
     }
     details = {
         "macs": net.macs,
@@ -441,8 +453,7 @@ def rl_policy_component(env: jinja2.Environment, algo: str, net: CNetwork) -> Co
         "kind": algo,
         "work_per_step": f"one network inference ({net.macs} multiply-accumulates)",
         "state_fields": [
-            "double previous_front_mps; /* front speed at the last valid step, m/s */",
-            "uint8_t has_previous;      /* 0 until the first valid step */",
+            TREND_STATE_FIELD,
         ],
         "net_header": f"{net_prefix}.h",
         "net_prefix": net_prefix,
@@ -451,8 +462,8 @@ def rl_policy_component(env: jinja2.Environment, algo: str, net: CNetwork) -> Co
         "obs_high": [c_float(ranges[n][1]) for n in names],
     }
     files = {
-        f"{prefix}.h": render(env, "ecoacc_policy.h.j2", **context),
-        f"{prefix}.c": render(env, "ecoacc_rl_policy.c.j2", **context),
+        f"{prefix}.h": render_planned(env, "ecoacc_policy.h.j2", pick(context, StepHeaderContext)),
+        f"{prefix}.c": render_planned(env, "ecoacc_rl_policy.c.j2", pick(context, RlPolicyContext)),
     }
     return Component(
         algo,
@@ -486,8 +497,7 @@ def adp_policy_component(
             f"({net.macs} multiply-accumulates) each"
         ),
         "state_fields": [
-            "double previous_front_mps; /* front speed at the last valid step, m/s */",
-            "uint8_t has_previous;      /* 0 until the first valid step */",
+            TREND_STATE_FIELD,
         ],
         "net_header": f"{net_prefix}.h",
         "net_prefix": net_prefix,
@@ -505,8 +515,8 @@ def adp_policy_component(
         "standstill_gap": c_double(config.constraints.standstill_gap_m),
     }
     files = {
-        f"{prefix}.h": render(env, "ecoacc_policy.h.j2", **context),
-        f"{prefix}.c": render(env, "ecoacc_adp.c.j2", **context),
+        f"{prefix}.h": render_planned(env, "ecoacc_policy.h.j2", pick(context, StepHeaderContext)),
+        f"{prefix}.c": render_planned(env, "ecoacc_adp.c.j2", pick(context, AdpContext)),
     }
     details = {"network": f"net_{net.name}", "sequences_per_step": policy.sequences_per_step}
     return Component("adp", Role.STEP_FUNCTION, files, f"net_{net.name}", net.model_hash, details)
@@ -524,6 +534,9 @@ def hil_component(env: jinja2.Environment, dbc_path: Path, policies: list[str]) 
     )
     ranges = {s.name: (s.minimum, s.maximum) for s in layout.command.signals}
     plan_ranges = {s.name: (s.minimum, s.maximum) for s in layout.plan.signals}
+    slots = sum(name.startswith("MotorForce") for name in plan_ranges)
+    if slots != PLAN_STEPS:
+        raise EcoAccError(f"{dbc_path}: the plan frame has {slots} commands, not {PLAN_STEPS}")
     banner_text = banner(f"hil/ecoacc.dbc ({layout.sha256[:12]})")
     context = {
         "banner": banner_text,
@@ -537,13 +550,16 @@ def hil_component(env: jinja2.Environment, dbc_path: Path, policies: list[str]) 
         "plan_motor_min": c_double(plan_ranges["MotorForce1"][0]),
         "plan_motor_max": c_double(plan_ranges["MotorForce1"][1]),
         "plan_brake_max": c_double(plan_ranges["BrakeForce1"][1]),
+        "plan_steps": PLAN_STEPS,
+        "status_fallback": f"0x{int(Status.FALLBACK):02X}u",
     }
     files = {
-        "ecoacc_can.h": _without_timestamp(header, banner_text),
-        "ecoacc_can.c": _without_timestamp(source, banner_text),
-        "ecoacc_e2e.h": render(env, "ecoacc_e2e.h.j2", **context),
-        "ecoacc_e2e.c": render(env, "ecoacc_e2e.c.j2", **context),
-        "ecu/ecu_main.c": render(env, "ecu_main.c.j2", **context),
+        "ecoacc_can.h": RenderedFile(_without_timestamp(header, banner_text)),
+        "ecoacc_can.c": RenderedFile(_without_timestamp(source, banner_text)),
+        "ecoacc_e2e.h": render_planned(env, "ecoacc_e2e.h.j2", context),
+        "ecoacc_e2e.c": render_planned(env, "ecoacc_e2e.c.j2", context),
+        "ecu/ecu_config.h": render_planned(env, "ecu_config.h.j2", context),
+        "ecu/ecu_main.c": render_planned(env, "ecu_main.c.j2", {"banner": banner_text}),
     }
     details = {
         "state_id": layout.state.frame_id,

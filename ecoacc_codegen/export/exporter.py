@@ -40,7 +40,8 @@ from .components import (
 )
 from .lut import TableExport, build_table_export, check_grid_request, table_errors
 from .onnx_c import load_network
-from .render import banner, environment, render
+from .plan import check_output_name, render_planned
+from .render import banner, environment
 
 _log = logging.getLogger(__name__)
 
@@ -282,14 +283,14 @@ def _build_component(env, components, step_policies, networks, table_info) -> Co
         if name.endswith(".c") and name != "harness.c" and "/" not in name
     )
     fuzz = {
-        f"fuzz/fuzz_{p}.c": render(
-            env, "fuzz_step.c.j2", banner=banner(f"ecoacc_{p}_step"), policy=p
+        f"fuzz/fuzz_{p}.c": render_planned(
+            env, "fuzz_step.c.j2", {"banner": banner(f"ecoacc_{p}_step"), "policy": p}
         )
         for p in step_policies
     }
     for net in networks:
-        fuzz[f"fuzz/fuzz_net_{net.name}.c"] = render(
-            env, "fuzz_net.c.j2", banner=banner(f"ecoacc_net_{net.name}"), net=net
+        fuzz[f"fuzz/fuzz_net_{net.name}.c"] = render_planned(
+            env, "fuzz_net.c.j2", {"banner": banner(f"ecoacc_net_{net.name}"), "net": net}
         )
     context = {
         "banner": banner("the export's component list"),
@@ -305,9 +306,9 @@ def _build_component(env, components, step_policies, networks, table_info) -> Co
     }
     files = {
         **fuzz,
-        "cppcheck-suppressions.txt": render(env, "cppcheck-suppressions.txt"),
-        "harness.c": render(env, "harness.c.j2", **context),
-        "Makefile": render(env, "Makefile.j2", **context),
+        "cppcheck-suppressions.txt": render_planned(env, "cppcheck-suppressions.txt", {}),
+        "harness.c": render_planned(env, "harness.c.j2", context),
+        "Makefile": render_planned(env, "Makefile.j2", context),
     }
     return Component(
         "build",
@@ -322,25 +323,26 @@ def _readme_component(env, components, config: Config) -> Component:
     files = sorted(
         (name, {"component": c.name, "role": c.role}) for c in components for name in c.files
     )
-    text = render(
+    readme = render_planned(
         env,
         "README.md.j2",
-        version=__version__,
-        files=files,
-        time_step_s=config.simulation.time_step_s,
+        {"version": __version__, "files": files, "time_step_s": config.simulation.time_step_s},
     )
-    return Component("readme", Role.DOCS, {"README.md": text}, "templates", "")
+    return Component("readme", Role.DOCS, {"README.md": readme}, "templates", "")
 
 
 def _manifest(components, config, request, table_info, expected_info, skipped) -> dict[str, Any]:
     files = {}
     for component in components:
-        for name, text in sorted(component.files.items()):
+        for name, rendered in sorted(component.files.items()):
+            if rendered.template is not None:
+                check_output_name(rendered.template, name)
             files[name] = {
                 "component": component.name,
                 "role": component.role,
-                "bytes": len(text.encode()),
-                "sha256": hashlib.sha256(text.encode()).hexdigest(),
+                "template": rendered.template,
+                "bytes": len(rendered.text.encode()),
+                "sha256": hashlib.sha256(rendered.text.encode()).hexdigest(),
             }
     return {
         "toolkit_version": __version__,
@@ -366,9 +368,9 @@ def _write_folder(out_dir: Path, components: list[Component], manifest: dict[str
     tmp.chmod(0o755)  # mkdtemp's 0700 would make the output private
     try:
         for component in components:
-            for name, text in component.files.items():
+            for name, rendered in component.files.items():
                 (tmp / name).parent.mkdir(parents=True, exist_ok=True)
-                (tmp / name).write_text(text, encoding="utf-8")
+                (tmp / name).write_text(rendered.text, encoding="utf-8")
         text = json.dumps(manifest, indent=2, sort_keys=True) + "\n"
         (tmp / "manifest.json").write_text(text, encoding="utf-8")
         old = out_dir.with_name(f".{out_dir.name}.old")

@@ -17,14 +17,7 @@ from ..config import Config
 from ..model import Models
 from ..simulation.policy import Observation, Policy
 from ..simulation.simulator import to_motor_brake
-from .components import FALLBACK_DECEL_MPS2
-
-# status bits, as in ecoacc_types.h
-STATUS_INPUT_INVALID = 0x01
-STATUS_INPUT_CLAMPED = 0x02
-STATUS_NO_FEASIBLE = 0x04
-STATUS_OUTPUT_LIMITED = 0x08
-STATUS_MODEL_ERROR = 0x10
+from ..step_api import FALLBACK_DECEL_MPS2, Status
 
 
 @dataclass(frozen=True)
@@ -46,11 +39,11 @@ def sanitise(x: StepInput, config: Config) -> tuple[tuple[float, float, float] |
     """(gap, speed, front speed) clamped, or None when the input is unusable; the status."""
     values = (x.gap_m, x.speed_mps, x.front_speed_mps)
     if x.valid != 1 or not all(math.isfinite(v) for v in values):
-        return None, STATUS_INPUT_INVALID
+        return None, int(Status.INPUT_INVALID)
     c = config.constraints
     highs = (c.gap_max_m, c.speed_max_mps, c.speed_max_mps)
     clamped = tuple(min(max(v, 0.0), h) for v, h in zip(values, highs, strict=True))
-    return clamped, (STATUS_INPUT_CLAMPED if clamped != values else 0)
+    return clamped, (int(Status.INPUT_CLAMPED) if clamped != values else 0)
 
 
 def limit_output(
@@ -65,7 +58,7 @@ def limit_output(
     if motor > 0.0 and brake > 0.0:
         motor = 0.0
     changed = motor != fm or brake != fb
-    return motor, brake, STATUS_OUTPUT_LIMITED if changed else 0
+    return motor, brake, int(Status.OUTPUT_LIMITED) if changed else 0
 
 
 def fallback(models: Models, config: Config, x: StepInput) -> tuple[float, float, int]:
@@ -111,7 +104,7 @@ class ReferenceStep:
         return StepOutput(fm, fb, status)
 
     def _no_feasible_flag(self) -> int:
-        return STATUS_NO_FEASIBLE if getattr(self.policy, "last_step_infeasible", False) else 0
+        return int(Status.NO_FEASIBLE) if getattr(self.policy, "last_step_infeasible", False) else 0
 
 
 def as_inputs(rows: np.ndarray) -> list[StepInput]:
