@@ -6,6 +6,8 @@ an installed wheel carries them inside the package (see ``pyproject.toml``).
 
 from __future__ import annotations
 
+import os
+import tempfile
 from importlib import resources
 from pathlib import Path
 
@@ -30,6 +32,15 @@ def dbc_path() -> Path:
     if (_CHECKOUT / "hil" / "ecoacc.dbc").is_file():
         return _CHECKOUT / "hil" / "ecoacc.dbc"
     return Path(str(resources.files("ecoacc_codegen") / "hil" / "ecoacc.dbc"))
+
+
+def build_cache_dir(kind: str) -> Path:
+    """Where builds of an export are cached (never inside the export folder):
+    ``$ECOACC_CACHE`` or the system's temporary folder, one subfolder per kind."""
+    root = Path(os.environ.get("ECOACC_CACHE", tempfile.gettempdir()))
+    folder = root / f"ecoacc-{kind}-{os.getuid()}"
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder
 
 
 def data_dir() -> Path:

@@ -3,7 +3,7 @@
 Used by the property tests (any input, sequences of inputs) and by software-in-the-loop
 runs of the exact code the target runs. The shared library is built once per content of
 the export folder (gcc, ``-O2 -ffp-contract=off``, the export's own warning flags) and
-cached beside it in ``<folder>/build-ctypes/``.
+cached by that content outside the folder (:func:`ecoacc_codegen.resources.build_cache_dir`).
 """
 
 from __future__ import annotations
@@ -11,10 +11,12 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import json
+import os
 import subprocess
 from pathlib import Path
 
 from ..errors import EcoAccError
+from ..resources import build_cache_dir
 from .components import step_policies
 from .footprint import CFLAGS
 
@@ -49,11 +51,10 @@ def build_shared_library(generated: Path, cc: str = "gcc") -> Path:
     digest = hashlib.sha256()
     for path in [*sources, *sorted(generated.glob("*.h"))]:
         digest.update(path.name.encode() + path.read_bytes())
-    out_dir = generated / "build-ctypes"
-    lib = out_dir / f"libecoacc-{digest.hexdigest()[:12]}.so"
+    out_dir = build_cache_dir("ctypes")
+    lib = out_dir / f"libecoacc-{digest.hexdigest()[:16]}.so"
     if not lib.is_file():
-        out_dir.mkdir(exist_ok=True)
-        tmp = lib.with_suffix(".tmp")
+        tmp = lib.with_name(f"{lib.stem}.{os.getpid()}.tmp")  # builds may run side by side
         cmd = [cc, *CFLAGS, "-O2", "-fPIC", "-shared", "-o", str(tmp), *map(str, sources), "-lm"]
         done = subprocess.run(cmd, capture_output=True, text=True)
         if done.returncode != 0:

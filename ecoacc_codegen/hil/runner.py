@@ -10,6 +10,7 @@ the same plant, and the two runs are compared step by step.
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import os
 import select
@@ -28,6 +29,7 @@ from ..cycles import load_cycle
 from ..errors import EcoAccError
 from ..model import build_models
 from ..policies import result_row
+from ..resources import build_cache_dir
 from ..simulation.simulator import SimResult, simulate, simulate_front
 from .link import BusPolicy, FaultPlan, LinkStats, SilPolicy
 
@@ -46,8 +48,10 @@ class HilRequest:
 
 
 def build_ecu(generated: Path) -> Path:
-    """``make ecu`` of the export, into ``<generated>/build-hil`` (rebuilt when sources change)."""
-    build = Path(generated).resolve() / "build-hil"
+    """``make ecu`` of the export into a build cache of its own (rebuilt when sources change;
+    never inside the export folder)."""
+    folder = str(Path(generated).resolve())
+    build = build_cache_dir("hil") / hashlib.sha256(folder.encode()).hexdigest()[:16]
     done = subprocess.run(
         ["make", "-s", "-C", str(generated), "ecu", f"BUILD={build}"],
         capture_output=True,
