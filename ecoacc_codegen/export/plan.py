@@ -199,6 +199,27 @@ class NoContext(TypedDict):
     pass
 
 
+class FmuContext(TypedDict):
+    banner: str
+    prefix: str
+    PREFIX: str
+    policy: str
+    model_identifier: str
+    wrapper_name: str
+    token: str
+    description: str
+    generation_tool: str
+    step_size_s: str
+    step_refused_bit: str
+    status_texts: list[Any]
+    start: dict[str, str]
+    variables: list[Any]
+    units: list[dict[str, str]]
+    log_categories: list[Any]
+    sources: list[str]
+    compiler_options: str
+
+
 @dataclass(frozen=True)
 class PlanEntry:
     """One template: the files it renders (a pattern) and the context it renders from."""
@@ -245,6 +266,26 @@ EXPORT_PLAN: tuple[PlanEntry, ...] = (
         "the MISRA deviations",
     ),
     PlanEntry("README.md.j2", ("README.md",), ReadmeContext, "the export's README"),
+    PlanEntry("fmu_fmi3.c.j2", ("*_fmi3.c",), FmuContext, "an FMU's FMI 3.0 wrapper"),
+    PlanEntry("fmu_fmi2.c.j2", ("*_fmi2.c",), FmuContext, "an FMU's FMI 2.0 wrapper"),
+    PlanEntry(
+        "fmu_model_description_fmi3.xml.j2",
+        ("modelDescription.xml",),
+        FmuContext,
+        "an FMI 3.0 FMU's model description",
+    ),
+    PlanEntry(
+        "fmu_model_description_fmi2.xml.j2",
+        ("modelDescription.xml",),
+        FmuContext,
+        "an FMI 2.0 FMU's model description",
+    ),
+    PlanEntry(
+        "fmu_build_description.xml.j2",
+        ("sources/buildDescription.xml",),
+        FmuContext,
+        "an FMI 3.0 source FMU's build description",
+    ),
 )
 PLAN_BY_TEMPLATE = {entry.template: entry for entry in EXPORT_PLAN}
 
