@@ -100,7 +100,7 @@ def run_pipeline(config: Config, options: PipelineOptions) -> int:
     stages = Stages.load(out, options.force)
     toolkit = toolkit_hash()
     base = digest(toolkit, config_to_toml(config))
-    total = 8
+    total = 9
     step = _Progress(total)
 
     step("fitting the controller model to the motor map")
@@ -146,6 +146,14 @@ def run_pipeline(config: Config, options: PipelineOptions) -> int:
     step("build: make (library, harness, ECU program)")
     _build(options)
     manifest_sha = file_sha256(manifest)
+
+    step(f"FMUs (FMI 3.0 and 2.0) into {out / 'fmu'}/, closed loop through FMPy")
+    stages.run(
+        "fmu",
+        digest(manifest_sha, toolkit, list(options.cycles)),
+        [out / "fmu" / FMU_CHECKS],
+        lambda: _fmus(config, models, options),
+    )
 
     step("footprint (callgrind) beside the HiL runs over vcan0 (one core each)")
     with ThreadPoolExecutor(max_workers=1) as pool:
@@ -245,6 +253,34 @@ def _export(config: Config, options: PipelineOptions, policies: Sequence[str]) -
     result = export_policies(config, options.artifacts, options.generated, request)
     for name, why in sorted(result.manifest["skipped"].items()):
         print(f"      {name}: not exported, {why}")
+
+
+#: The FMU stage's result: each FMU's size and its closed-loop check per cycle.
+FMU_CHECKS = "fmu_checks.json"
+
+
+def _fmus(config: Config, models: Models, options: PipelineOptions) -> None:
+    """Every exported policy as an FMU of both versions, each driven through FMPy on every
+    cycle against the exported C in the software loop."""
+    from .export.fmu import build_fmus  # deferred: fmpy
+    from .export.fmu_check import fmu_closed_loop
+
+    folder = options.out / "fmu"
+    for stale in folder.glob("*.fmu"):
+        stale.unlink()
+    checks = []
+    for path in build_fmus(options.generated, folder, progress=lambda _: None):
+        policy = path.stem.removeprefix("ecoacc_").removesuffix("_fmi2")
+        runs = [
+            fmu_closed_loop(path, options.generated, policy, cycle, models, config)
+            for cycle in options.cycles
+        ]
+        same = all(r["identical_steps"] == r["steps"] and r["identical_trajectory"] for r in runs)
+        print(f"      {path.name}: {path.stat().st_size} bytes, closed loop identical: {same}")
+        checks.append(
+            {"fmu": path.name, "policy": policy, "bytes": path.stat().st_size, "runs": runs}
+        )
+    write_json_atomic(folder / FMU_CHECKS, checks)
 
 
 def _build(options: PipelineOptions) -> None:

@@ -10,7 +10,6 @@ byte-identical rebuilds and a PowerPC 750 cross-build of the FMU sources.
 
 from __future__ import annotations
 
-import ctypes
 import itertools
 import math
 import shutil
@@ -24,20 +23,11 @@ from coarse_config import COARSE
 
 fmpy = pytest.importorskip("fmpy")
 
-from fmpy import calloc, free, read_model_description  # noqa: E402
+from fmpy import read_model_description  # noqa: E402
 from fmpy.fmi1 import FMICallException  # noqa: E402
-from fmpy.fmi2 import (  # noqa: E402
-    FMU2Slave,
-    fmi2CallbackAllocateMemoryTYPE,
-    fmi2CallbackFreeMemoryTYPE,
-    fmi2CallbackFunctions,
-    fmi2CallbackLoggerTYPE,
-)
-from fmpy.fmi3 import FMU3Slave  # noqa: E402
 from fmpy.validation import validate_fmu  # noqa: E402
 
 from ecoacc_codegen.config import Config, config_from_mapping  # noqa: E402
-from ecoacc_codegen.cycles import load_cycle  # noqa: E402
 from ecoacc_codegen.errors import EcoAccError  # noqa: E402
 from ecoacc_codegen.export import exporter  # noqa: E402
 from ecoacc_codegen.export.cbinding import ExportedC  # noqa: E402
@@ -48,9 +38,12 @@ from ecoacc_codegen.export.fmu import (  # noqa: E402
     build_fmus,
     fmi_headers_dir,
 )
+from ecoacc_codegen.export.fmu_check import (  # noqa: E402
+    FmuInstance,
+    bits,
+    fmu_closed_loop,
+)
 from ecoacc_codegen.model import build_models  # noqa: E402
-from ecoacc_codegen.simulation.policy import MotorBrake  # noqa: E402
-from ecoacc_codegen.simulation.simulator import simulate  # noqa: E402
 from ecoacc_codegen.step_api import Status  # noqa: E402
 
 CYCLES = ("hwfet", "us06", "wltc3b")
@@ -107,124 +100,6 @@ def _fmus(generated: Path, out: Path) -> dict[tuple[str, str], Path]:
 # --- FMPy's low-level API, the same for both FMI versions -------------------------------
 
 
-class FmuInstance:
-    """One instance of an FMU through FMPy's low-level calls; log messages are kept."""
-
-    def __init__(self, fmu: Path, unzip_dir: Path, name: str = "instance", guid=None) -> None:
-        md = read_model_description(str(fmu))
-        self.fmi3 = md.fmiVersion.startswith("3")
-        self.vr = {v.name: v.valueReference for v in md.modelVariables}
-        self.messages: list[tuple[int, str, str]] = []
-        kind = FMU3Slave if self.fmi3 else FMU2Slave
-        self.slave = kind(
-            guid=guid or md.guid,
-            unzipDirectory=str(unzip_dir),
-            modelIdentifier=md.coSimulation.modelIdentifier,
-            instanceName=name,
-        )
-
-    def instantiate(self) -> FmuInstance:
-        if self.fmi3:
-            self.slave.instantiate(logMessage=self._log3)
-        else:
-            self._callbacks = self._fmi2_callbacks()
-            self.slave.instantiate(callbacks=self._callbacks)
-        self.initialize()
-        return self
-
-    def _log3(self, env, status, category, message) -> None:
-        self.messages.append((status, category.decode(), message.decode()))
-
-    def _log2(self, env, name, status, category, message) -> None:
-        self.messages.append((status, category.decode(), message.decode()))
-
-    def _fmi2_callbacks(self) -> fmi2CallbackFunctions:
-        from fmpy.logging import addLoggerProxy  # formats the logger's printf-style message
-
-        callbacks = fmi2CallbackFunctions()
-        callbacks.logger = fmi2CallbackLoggerTYPE(self._log2)
-        callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
-        callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
-        addLoggerProxy(ctypes.byref(callbacks))
-        return callbacks
-
-    def initialize(self, start_s: float = 0.0) -> None:
-        if self.fmi3:
-            self.slave.enterInitializationMode(startTime=start_s)
-        else:
-            self.slave.setupExperiment(startTime=start_s)
-            self.slave.enterInitializationMode()
-        self.slave.exitInitializationMode()
-
-    def reset(self) -> None:
-        self.slave.reset()
-        self.initialize()
-
-    def set_inputs(self, gap_m: float, speed_mps: float, front_mps: float, valid: bool) -> None:
-        vrs = [self.vr["gap_m"], self.vr["speed_mps"], self.vr["front_speed_mps"]]
-        values = [float(gap_m), float(speed_mps), float(front_mps)]
-        if self.fmi3:
-            self.slave.setFloat64(vrs, values)
-        else:
-            self.slave.setReal(vrs, values)
-        self.slave.setBoolean([self.vr["valid"]], [bool(valid)])
-
-    def do_step(self, time_s: float, step_s: float) -> int:
-        """The doStep's FMI status (0: OK, 3: error)."""
-        try:
-            self.slave.doStep(currentCommunicationPoint=time_s, communicationStepSize=step_s)
-        except FMICallException as error:
-            return error.status
-        return 0
-
-    def outputs(self) -> tuple[float, float, int]:
-        vrs = [self.vr["motor_force_N"], self.vr["brake_force_N"]]
-        if self.fmi3:
-            motor, brake = self.slave.getFloat64(vrs)
-            (status,) = self.slave.getUInt32([self.vr["status"]])
-        else:
-            motor, brake = self.slave.getReal(vrs)
-            (status,) = self.slave.getInteger([self.vr["status"]])
-        return motor, brake, int(status)
-
-    def step(self, inputs: tuple[float, float, float, bool], time_s: float, step_s: float):
-        self.set_inputs(*inputs)
-        return self.do_step(time_s, step_s), self.outputs()
-
-    def free(self) -> None:
-        self.slave.freeInstance()
-
-
-class FmuPolicy:
-    """An FMU as a simulator policy: set the inputs, doStep, read the command."""
-
-    def __init__(self, name: str, instance: FmuInstance, step_s: float) -> None:
-        self.name, self.instance, self.step_s = name, instance, step_s
-
-    def reset(self) -> None:
-        self.instance.reset()
-
-    def act(self, obs) -> MotorBrake:
-        inputs = (obs.gap_m, obs.speed_mps, obs.front_speed_mps, True)
-        status, (motor, brake, _) = self.instance.step(inputs, obs.time_s, self.step_s)
-        assert status == 0
-        return MotorBrake(motor, brake)
-
-
-class CPolicy:
-    """The software loop: the exported C step function through ctypes."""
-
-    def __init__(self, name: str, step_function) -> None:
-        self.name, self.step_function = name, step_function
-
-    def reset(self) -> None:
-        self.step_function.reset()
-
-    def act(self, obs) -> MotorBrake:
-        motor, brake, _ = self.step_function.step(obs.gap_m, obs.speed_mps, obs.front_speed_mps, 1)
-        return MotorBrake(motor, brake)
-
-
 def _unzipped(fmu: Path, tmp_path: Path) -> Path:
     unzip_dir = tmp_path / f"unzip-{fmu.stem}"
     if not unzip_dir.is_dir():
@@ -236,8 +111,7 @@ def _instance(fmu: Path, tmp_path: Path, name: str = "instance") -> FmuInstance:
     return FmuInstance(fmu, _unzipped(fmu, tmp_path), name).instantiate()
 
 
-def _bits(values) -> np.ndarray:
-    return np.asarray(values, dtype=np.float64).view(np.uint64)
+_bits = bits
 
 
 # --- the FMU files ----------------------------------------------------------------------
@@ -360,19 +234,12 @@ def test_simulate_fmu_holds_each_steps_command_until_the_next(coarse, policy, ve
 
 def _closed_loop(setup, policy: str, version: str, cycle: str, tmp_path: Path) -> None:
     config, generated, fmus = setup
-    models = build_models(config)
-    step_s = config.simulation.time_step_s
-    software = CPolicy(policy, ExportedC(generated).step_function(policy))
-    instance = _instance(fmus[policy, version], tmp_path)
-    try:
-        want = simulate(software, load_cycle(cycle), models, config)
-        got = simulate(FmuPolicy(policy, instance, step_s), load_cycle(cycle), models, config)
-    finally:
-        instance.free()
-    for key in ("motor_force_N", "brake_force_N", "speed_mps", "gap_m"):
-        np.testing.assert_array_equal(_bits(got.trajectory[key]), _bits(want.trajectory[key]))
-    assert got.metrics["km_per_kWh"] - want.metrics["km_per_kWh"] == 0.0
-    assert not [m for m in instance.messages if m[0] >= 3]  # no error was logged
+    check = fmu_closed_loop(
+        fmus[policy, version], generated, policy, cycle, build_models(config), config
+    )
+    assert check["identical_steps"] == check["steps"] > 0 and check["identical_trajectory"]
+    assert check["km_per_kWh_difference"] == 0.0
+    assert check["failed_steps"] == 0 and check["errors_logged"] == 0
 
 
 @pytest.mark.slow

@@ -80,6 +80,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--report-json", metavar="FILE", help="also write the footprint report as JSON"
     )
+    parser.add_argument(
+        "--fmu",
+        metavar="DIR",
+        help="then build every exported policy as a co-simulation FMU into DIR: "
+        "<prefix>_<policy>.fmu (FMI 3.0) and <prefix>_<policy>_fmi2.fmu (FMI 2.0), sources "
+        "and an x86-64 Linux binary (see docs/fmu.md)",
+    )
     return parser
 
 
@@ -135,6 +142,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("ecoacc-export: interrupted", file=sys.stderr)
         return 130
     _print_summary(result.manifest, result.out_dir)
+    if args.fmu:
+        try:
+            from ..export.fmu import build_fmus  # deferred: fmpy, only for FMUs
+
+            fmus = build_fmus(result.out_dir, Path(args.fmu), progress=print)
+        except EcoAccError as exc:
+            print(f"ecoacc-export: error: {exc}", file=sys.stderr)
+            return 2
+        print(f"wrote {len(fmus)} FMUs to {args.fmu}/")
     if args.report or args.report_json:
         try:
             _report(result.out_dir, load_config(args.config), Path(args.artifacts), args)

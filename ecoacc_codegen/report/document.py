@@ -327,6 +327,37 @@ class Report:
             "the PPC750 time is the x86 count at one instruction per cycle, an estimate."
         )
 
+    def fmu(self) -> str:
+        """The FMUs of the export: size and the closed-loop check through FMPy."""
+        path = self.folder / "fmu" / "fmu_checks.json"
+        if not path.is_file():
+            return "Not built in this run."
+        f = "fmu/fmu_checks.json"
+        rows = []
+        for i, entry in enumerate(self.ledger.load(f)):
+            for j, run in enumerate(entry["runs"]):
+                rows.append(
+                    [
+                        f"`{entry['fmu']}`",
+                        self.ledger.num(f, pointer(i, "bytes"), ",d"),
+                        run["cycle"],
+                        self.ledger.cells(
+                            "{}/{}",
+                            [
+                                (f, pointer(i, "runs", j, "identical_steps"), "d"),
+                                (f, pointer(i, "runs", j, "steps"), "d"),
+                            ],
+                        ),
+                        self.ledger.num(f, pointer(i, "runs", j, "km_per_kWh_difference"), "g"),
+                    ]
+                )
+        headers = ["FMU", "bytes", "cycle", "identical commands (FMU / C)", "km/kWh FMU - C"]
+        return (
+            self.ledger.table(headers, rows)
+            + "\n\nEach FMU (FMI 3.0, and FMI 2.0 with the suffix `_fmi2`) drives the plant "
+            "through FMPy, beside the exported C in the software loop (ctypes), paper protocol."
+        )
+
     def hil(self) -> str:
         info = self.state.get("stages", {}).get("hil", {})
         if "skipped" in info or not info:
@@ -419,6 +450,7 @@ class Report:
         parts += ["## ADP value network", self.adp()]
         parts += ["## Reinforcement learning: episodic rewards", self.rl()]
         parts += ["## Footprint of the exported C", self.footprint()]
+        parts += ["## FMUs (co-simulation, FMI 3.0 and 2.0)", self.fmu()]
         parts += ["## HiL over virtual SocketCAN", self.hil()]
         parts += ["## Result files", self.sources()]
         return "\n\n".join(parts) + "\n"
