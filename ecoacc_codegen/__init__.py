@@ -1,8 +1,4 @@
 """ecoacc-codegen: Eco-ACC controllers from optimal control and learning to embedded C."""
 
-from importlib.metadata import PackageNotFoundError, version
-
-try:
-    __version__ = version("ecoacc-codegen")
-except PackageNotFoundError:  # running from a source tree without installation
-    __version__ = "0.0.0+source"
+#: The one source of the version (pyproject.toml reads it; CHANGELOG.md describes it).
+__version__ = "0.2.0"

@@ -11,6 +11,7 @@ run with nothing changed redoes only the report.
 from __future__ import annotations
 
 import json
+import logging
 import subprocess
 import threading
 import time
@@ -29,6 +30,8 @@ from .fileio import write_atomic, write_json_atomic, write_text_atomic
 from .policies import REGISTRY, exported_names, learned_names, policy_names
 from .provenance import digest, file_sha256, toolkit_hash
 from .report import STATE_FILE
+
+_log = logging.getLogger(__name__)
 
 if TYPE_CHECKING:
     from .model import Models
@@ -67,7 +70,7 @@ class Stages:
         """Run ``work`` unless the stage's key and outputs are as left by the last run."""
         previous = self.data.get("stages", {}).get(name, {})
         if not self.force and previous.get("key") == key and all(p.exists() for p in outputs):
-            print(f"      unchanged since the last run (key {key[:12]}): reused")
+            _log.info(f"      unchanged since the last run (key {key[:12]}): reused")
             return False
         started = time.monotonic()
         result = work()
@@ -111,12 +114,12 @@ def run_pipeline(config: Config, options: PipelineOptions) -> int:
     step("DP-Backward value table (reused when its inputs hash matches)")
     table = ensure_value_table(config, models, training_cycles(config), options.artifacts / "dp")
     table_path = value_table_path(table, options.artifacts / "dp")
-    print(f"      {table_path} (content {table.content_hash[:12]})")
+    _log.info(f"      {table_path} (content {table.content_hash[:12]})")
 
     step("learned artefacts (ADP value network, DQN and DDPG policies)")
     artefacts, skipped = find_artefacts(config, models, options)
     for name, why in skipped.items():
-        print(f"      {name}: skipped, {why}")
+        _log.info(f"      {name}: skipped, {why}")
     stages.data.update(
         toolkit_version=__version__,
         config_source=config.source,
@@ -167,7 +170,7 @@ def run_pipeline(config: Config, options: PipelineOptions) -> int:
                 lambda: _footprint(config, options),
             )
         else:
-            print("      footprint skipped (--no-footprint)")
+            _log.info("      footprint skipped (--no-footprint)")
         _hil_stage(config, options, stages, digest(manifest_sha, base, list(options.cycles)))
         if footprint is not None:
             footprint.result()
@@ -176,7 +179,7 @@ def run_pipeline(config: Config, options: PipelineOptions) -> int:
     from .report import write_report
 
     path = write_report(out)
-    print(f"      {path}")
+    _log.info(f"      {path}")
     return 0
 
 
@@ -186,7 +189,7 @@ class _Progress:
 
     def __call__(self, text: str) -> None:
         self.k += 1
-        print(f"[{self.k}/{self.total}] {text}  ({time.monotonic() - self.started:.0f} s)")
+        _log.info(f"[{self.k}/{self.total}] {text}  ({time.monotonic() - self.started:.0f} s)")
 
 
 def find_artefacts(
@@ -237,7 +240,7 @@ def _evaluate(config: Config, models, policies: list[str], options: PipelineOpti
         for key in TRAJECTORY_KEYS
     }
     write_atomic(options.out / "trajectories.npz", lambda tmp: _save_npz(tmp, arrays))
-    print(text_table(result.rows, EVALUATION_COLUMNS))
+    _log.info("%s", text_table(result.rows, EVALUATION_COLUMNS))
 
 
 def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
@@ -252,7 +255,7 @@ def _export(config: Config, options: PipelineOptions, policies: Sequence[str]) -
     request = ExportRequest(policies=tuple(p for p in exported_names() if p in policies))
     result = export_policies(config, options.artifacts, options.generated, request)
     for name, why in sorted(result.manifest["skipped"].items()):
-        print(f"      {name}: not exported, {why}")
+        _log.info(f"      {name}: not exported, {why}")
 
 
 #: The FMU stage's result: each FMU's size and its closed-loop check per cycle.
@@ -276,7 +279,7 @@ def _fmus(config: Config, models: Models, options: PipelineOptions) -> None:
             for cycle in options.cycles
         ]
         same = all(r["identical_steps"] == r["steps"] and r["identical_trajectory"] for r in runs)
-        print(f"      {path.name}: {path.stat().st_size} bytes, closed loop identical: {same}")
+        _log.info(f"      {path.name}: {path.stat().st_size} bytes, closed loop identical: {same}")
         checks.append(
             {"fmu": path.name, "policy": policy, "bytes": path.stat().st_size, "runs": runs}
         )
@@ -293,7 +296,7 @@ def _build(options: PipelineOptions) -> None:
     )
     if done.returncode != 0:
         raise EcoAccError(f"make failed in {options.generated}:\n{done.stdout}{done.stderr}")
-    print(f"      built into {build}/")
+    _log.info(f"      built into {build}/")
 
 
 def _footprint(config: Config, options: PipelineOptions) -> None:
@@ -301,7 +304,7 @@ def _footprint(config: Config, options: PipelineOptions) -> None:
 
     rows, networks = footprint_inputs(options.generated, config, options.artifacts)
     footprints = measure_footprint(options.generated, rows, networks)
-    print(format_footprint(footprints))
+    _log.info("%s", format_footprint(footprints))
     write_json_atomic(options.out / "footprint.json", {fp.name: fp.as_dict() for fp in footprints})
 
 
@@ -313,7 +316,7 @@ def _hil_stage(config: Config, options: PipelineOptions, stages: Stages, key: st
     if why_not is None:
         stages.run("hil", key, [options.out / "hil"], lambda: _hil(config, options))
     else:
-        print(f"      HiL skipped: {why_not}")
+        _log.info(f"      HiL skipped: {why_not}")
         stages.record("hil", {"skipped": why_not})
 
 
@@ -335,7 +338,7 @@ def _hil(config: Config, options: PipelineOptions) -> dict[str, Any]:
 
 def _print_hil_line(row: dict[str, Any]) -> None:
     agreement = row["sil_agreement"]
-    print(
+    _log.info(
         f"      hil {row['policy']} {row['cycle']}: {row['km_per_kWh']:.4f} km/kWh, "
         f"{row['collisions']} collisions, SIL {agreement['identical_steps']}/"
         f"{agreement['steps_compared']} identical",

@@ -11,8 +11,15 @@ import tempfile
 from importlib import resources
 from pathlib import Path
 
+from .errors import EcoAccError
+
 _PACKAGE = Path(__file__).resolve().parent
 _CHECKOUT = _PACKAGE.parent
+
+
+def in_checkout() -> bool:
+    """Whether this package runs from a source checkout (not an installed wheel)."""
+    return (_CHECKOUT / "pyproject.toml").is_file() and (_CHECKOUT / "templates").is_dir()
 
 
 def package_dir() -> Path:
@@ -22,16 +29,17 @@ def package_dir() -> Path:
 
 def templates_dir() -> Path:
     """The jinja2 templates of the C export."""
-    if (_CHECKOUT / "templates").is_dir():
+    if in_checkout():
         return _CHECKOUT / "templates"
-    return Path(str(resources.files("ecoacc_codegen") / "templates"))
+    return _required(Path(str(resources.files("ecoacc_codegen") / "templates")), "templates")
 
 
 def dbc_path() -> Path:
     """``ecoacc.dbc``: the CAN layout of the HiL link."""
-    if (_CHECKOUT / "hil" / "ecoacc.dbc").is_file():
+    if in_checkout():
         return _CHECKOUT / "hil" / "ecoacc.dbc"
-    return Path(str(resources.files("ecoacc_codegen") / "hil" / "ecoacc.dbc"))
+    dbc = Path(str(resources.files("ecoacc_codegen") / "dbc" / "ecoacc.dbc"))
+    return _required(dbc, "the CAN database")
 
 
 def build_cache_dir(kind: str) -> Path:
@@ -41,6 +49,14 @@ def build_cache_dir(kind: str) -> Path:
     folder = root / f"ecoacc-{kind}-{os.getuid()}"
     folder.mkdir(parents=True, exist_ok=True)
     return folder
+
+
+def _required(path: Path, what: str) -> Path:
+    if not path.exists():
+        raise EcoAccError(
+            f"{path}: {what} missing from this installation (reinstall ecoacc-codegen)"
+        )
+    return path
 
 
 def data_dir() -> Path:

@@ -5,5 +5,4 @@ set -euo pipefail
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$ROOT"
 bash scripts/setup.sh
-.venv/bin/ecoacc-export --out generated "$@"
-.venv/bin/python -m ecoacc_codegen.export.golden --generated generated --out tests/golden
+.venv/bin/ecoacc-export --out generated --golden tests/golden "$@"

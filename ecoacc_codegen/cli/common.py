@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
 
 DEFAULT_ARTIFACTS = "artifacts"
 
@@ -23,13 +24,32 @@ def add_artifacts_argument(parser: argparse.ArgumentParser) -> None:
 
 
 def setup_logging(prog: str, level: int = logging.INFO) -> None:
-    """Library log records to stderr as ``prog: level: message`` (the CLI's only set-up)."""
-    handler = logging.StreamHandler()
-    handler.setFormatter(_LowerCaseLevel(f"{prog}: %(levelname)s: %(message)s"))
+    """Library log records: progress (INFO, DEBUG) on stdout as plain lines, warnings and
+    errors on stderr as ``prog: warning: message`` (the CLI's only logging set-up)."""
+    progress = logging.StreamHandler(sys.stdout)
+    progress.setFormatter(logging.Formatter("%(message)s"))
+    progress.addFilter(lambda record: record.levelno < logging.WARNING)
+    problems = logging.StreamHandler(sys.stderr)
+    problems.setFormatter(_LowerCaseLevel(f"{prog}: %(levelname)s: %(message)s"))
+    problems.setLevel(logging.WARNING)
     root = logging.getLogger("ecoacc_codegen")
-    root.handlers[:] = [handler]
+    root.handlers[:] = [progress, problems]
     root.setLevel(level)
     root.propagate = False
+
+
+def add_verbosity_arguments(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument(
+        "-q", "--quiet", action="store_true", help="warnings and errors only (no progress)"
+    )
+    group.add_argument("-v", "--verbose", action="store_true", help="also debug messages")
+
+
+def log_level(args: argparse.Namespace) -> int:
+    if getattr(args, "quiet", False):
+        return logging.WARNING
+    return logging.DEBUG if getattr(args, "verbose", False) else logging.INFO
 
 
 class _LowerCaseLevel(logging.Formatter):

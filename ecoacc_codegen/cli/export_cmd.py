@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -19,7 +18,13 @@ from ..export.exporter import (
     export_policies,
 )
 from ..export.lut import STORAGE_TYPES
-from .common import DEFAULT_ARTIFACTS, setup_logging, split_names
+from .common import (
+    DEFAULT_ARTIFACTS,
+    add_verbosity_arguments,
+    log_level,
+    setup_logging,
+    split_names,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -32,6 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
         "make -C generated CC=powerpc-linux-gnu-gcc TARGET_FLAGS=-mcpu=750 LDFLAGS=-static.",
     )
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    add_verbosity_arguments(parser)
     parser.add_argument("--config", metavar="FILE", help="TOML config (default: built-in)")
     parser.add_argument(
         "--artifacts",
@@ -81,6 +87,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--report-json", metavar="FILE", help="also write the footprint report as JSON"
     )
     parser.add_argument(
+        "--golden",
+        metavar="DIR",
+        help="then write the export's golden data (input vectors and the Python reference "
+        "outputs) into DIR, as tests/golden/ holds them (scripts/export.sh)",
+    )
+    parser.add_argument(
         "--fmu",
         metavar="DIR",
         help="then build every exported policy as a co-simulation FMU into DIR: "
@@ -122,41 +134,42 @@ def parse_policies(text: str) -> tuple[tuple[str, ...], bool]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    setup_logging("ecoacc-export", logging.WARNING)
+    setup_logging("ecoacc-export", log_level(args))
     try:
-        policies, explicit = parse_policies(args.policy)
-        request = ExportRequest(
-            policies=policies,
-            table_dtype=args.table_dtype,
-            table_grid=parse_grid(args.table_grid),
-            closed_loop=not args.no_closed_loop,
-            explicit=explicit,
-        )
-        result = export_policies(
-            load_config(args.config), Path(args.artifacts), Path(args.out), request
-        )
+        return _run(args)
     except EcoAccError as exc:
         print(f"ecoacc-export: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("ecoacc-export: interrupted", file=sys.stderr)
         return 130
-    _print_summary(result.manifest, result.out_dir)
-    if args.fmu:
-        try:
-            from ..export.fmu import build_fmus  # deferred: fmpy, only for FMUs
 
-            fmus = build_fmus(result.out_dir, Path(args.fmu), progress=print)
-        except EcoAccError as exc:
-            print(f"ecoacc-export: error: {exc}", file=sys.stderr)
-            return 2
+
+def _run(args: argparse.Namespace) -> int:
+    """The export, then what the flags ask for: golden data, FMUs, the footprint report."""
+    config = load_config(args.config)
+    policies, explicit = parse_policies(args.policy)
+    request = ExportRequest(
+        policies=policies,
+        table_dtype=args.table_dtype,
+        table_grid=parse_grid(args.table_grid),
+        closed_loop=not args.no_closed_loop,
+        explicit=explicit,
+    )
+    result = export_policies(config, Path(args.artifacts), Path(args.out), request)
+    _print_summary(result.manifest, result.out_dir)
+    if args.golden:
+        from ..export.golden import write_golden  # deferred: torch, onnxruntime
+
+        for path in write_golden(result.out_dir, Path(args.golden), config, Path(args.artifacts)):
+            print(f"wrote {path}")
+    if args.fmu:
+        from ..export.fmu import build_fmus  # deferred: fmpy, only for FMUs
+
+        fmus = build_fmus(result.out_dir, Path(args.fmu))
         print(f"wrote {len(fmus)} FMUs to {args.fmu}/")
     if args.report or args.report_json:
-        try:
-            _report(result.out_dir, load_config(args.config), Path(args.artifacts), args)
-        except EcoAccError as exc:
-            print(f"ecoacc-export: error: {exc}", file=sys.stderr)
-            return 2
+        _report(result.out_dir, config, Path(args.artifacts), args)
     return 0
 
 

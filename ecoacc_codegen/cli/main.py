@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 from collections.abc import Sequence
 
@@ -22,7 +21,7 @@ from . import (
     rl_cmd,
     study_cmd,
 )
-from .common import setup_logging
+from .common import add_verbosity_arguments, log_level, setup_logging
 
 SUBCOMMANDS = (
     config_cmd,
@@ -50,6 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     common = argparse.ArgumentParser(add_help=False)
+    add_verbosity_arguments(common)
     common.add_argument(
         "--config",
         metavar="FILE",
@@ -65,7 +65,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``ecoacc`` console script."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    setup_logging("ecoacc", logging.WARNING)
+    setup_logging("ecoacc", log_level(args))
     try:
         return int(args.handler(args) or 0)
     except EcoAccError as exc:

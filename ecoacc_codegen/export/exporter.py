@@ -84,9 +84,11 @@ def export_policies(
     artifacts_dir: Path,
     out_dir: Path,
     request: ExportRequest,
-    progress: Callable[[str], None] = print,
+    progress: Callable[[str], None] | None = None,
 ) -> ExportResult:
-    """Render every requested component and replace ``out_dir`` with the result."""
+    """Render every requested component and replace ``out_dir`` with the result
+    (``progress``: a line per step; default: this module's log at INFO)."""
+    progress = progress or _log.info
     models = build_models(config)
     env = environment()
     components: list[Component] = [core_component(env, models, config)]

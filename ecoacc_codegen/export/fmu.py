@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import math
 import re
 import shutil
@@ -46,6 +47,8 @@ from .components import step_policies
 from .footprint import CFLAGS
 from .plan import render_planned
 from .render import banner, environment
+
+_log = logging.getLogger(__name__)
 
 FMI_VERSIONS = ("3.0", "2.0")
 #: gcc flags of the FMU binary, before the sources (the export's warning rules and -O2)
@@ -171,10 +174,11 @@ def build_fmus(
     fmi_versions: Sequence[str] = FMI_VERSIONS,
     prefix: str = "ecoacc",
     policies: Iterable[str] | None = None,
-    progress: Callable[[str], None] = print,
+    progress: Callable[[str], None] | None = None,
     cc: str = "gcc",
 ) -> list[Path]:
     """Writes one co-simulation FMU per policy and FMI version into ``out_dir``; their paths."""
+    progress = progress or _log.info
     export = read_export(Path(generated), prefix)
     chosen = _chosen_policies(export, policies)
     targets = [_target(v) for v in fmi_versions]

@@ -9,14 +9,13 @@ the policies). Regenerating them is a deliberate change: commit it with a reason
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ..config import Config, load_config
+from ..config import Config
 from ..cycles import load_cycle
 from ..fileio import write_json_atomic
 from ..model import Models, build_models
@@ -200,29 +199,3 @@ def find_onnx(file_name: str, config: Config, artifacts: Path) -> Path:
 
 def _write(path: Path, data: dict[str, Any]) -> Path:
     return write_json_atomic(path, data)
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m ecoacc_codegen.export.golden",
-        description="Write the golden data of an export (inputs and Python reference outputs).",
-    )
-    parser.add_argument(
-        "--generated", default="generated", help="the export (default: %(default)s)"
-    )
-    parser.add_argument(
-        "--out", default=str(DEFAULT_OUT), help="golden folder (default: %(default)s)"
-    )
-    parser.add_argument("--config", help="TOML config the export was made with")
-    parser.add_argument("--artifacts", default="artifacts", help="artefacts folder")
-    args = parser.parse_args(argv)
-    paths = write_golden(
-        Path(args.generated), Path(args.out), load_config(args.config), Path(args.artifacts)
-    )
-    for path in paths:
-        print(f"wrote {path}")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

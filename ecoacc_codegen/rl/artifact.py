@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import logging
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -29,6 +30,8 @@ from .onnx_export import (
     export_policy_onnx,
     validate_policy_onnx,
 )
+
+_log = logging.getLogger(__name__)
 
 #: [rl] keys that do not change the trained policy.
 #: (``training`` changes a per-cycle agent's teacher, ``teacher_chain``)
@@ -197,10 +200,12 @@ def ensure_rl_model(
     """The policy for these settings: found, or trained now (can take long) and saved."""
     path = find_rl_model(algo, train_cycles, config, folder)
     if path is None:
-        if progress:
-            print(
-                f"no {algo} model for {'+'.join(train_cycles)} with these settings: training "
-                f"{config.rl.episodes} episodes (see 'ecoacc rl train --help')"
-            )
+        _log.info(
+            "no %s model for %s with these settings: training %d episodes "
+            "(see 'ecoacc rl train --help')",
+            algo,
+            "+".join(train_cycles),
+            config.rl.episodes,
+        )
         path, _ = train_rl_model(algo, config, train_cycles, folder, progress=progress)
     return OnnxForcePolicyModel(path)
