@@ -31,6 +31,9 @@ system_packages() {
     command -v powerpc-linux-gnu-gcc >/dev/null || missing+=(gcc-powerpc-linux-gnu libc6-dev-powerpc-cross)
     command -v qemu-ppc >/dev/null || missing+=(qemu-user)
     command -v make >/dev/null || missing+=(make)
+    # C integration: the export's CMake package and a C++ caller of its headers
+    command -v cmake >/dev/null || missing+=(cmake)
+    command -v g++ >/dev/null || missing+=(g++)
     # proving the exported C: libFuzzer + sanitizers (clang's runtime), cppcheck with its MISRA
     # addon, valgrind's callgrind for instruction counts
     if ! command -v clang >/dev/null \

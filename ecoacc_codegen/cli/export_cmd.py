@@ -18,6 +18,7 @@ from ..export.exporter import (
     export_policies,
 )
 from ..export.lut import STORAGE_TYPES
+from ..export.prefix import check_prefix
 from .common import (
     DEFAULT_ARTIFACTS,
     add_verbosity_arguments,
@@ -85,6 +86,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--report-json", metavar="FILE", help="also write the footprint report as JSON"
+    )
+    parser.add_argument(
+        "--prefix",
+        default="ecoacc",
+        metavar="NAME",
+        help="prefix of every external symbol, macro, type and file of the export (a "
+        "lower-case C identifier; default: %(default)s): two exports with different "
+        "prefixes link into one program; also the CMake package and target NAME::NAME",
     )
     parser.add_argument(
         "--golden",
@@ -155,6 +164,7 @@ def _run(args: argparse.Namespace) -> int:
         table_grid=parse_grid(args.table_grid),
         closed_loop=not args.no_closed_loop,
         explicit=explicit,
+        prefix=check_prefix(args.prefix),
     )
     result = export_policies(config, Path(args.artifacts), Path(args.out), request)
     _print_summary(result.manifest, result.out_dir)

@@ -17,7 +17,7 @@ from pathlib import Path
 
 from ..errors import EcoAccError
 from ..resources import build_cache_dir
-from .components import step_policies
+from .components import export_prefix, step_policies
 from .footprint import CFLAGS
 
 #: bytes reserved for a policy's state struct: the exported ones are 4 to 16 bytes (see
@@ -69,11 +69,15 @@ class ExportedC:
     def __init__(self, generated: Path, cc: str = "gcc") -> None:
         self.folder = Path(generated)
         self.manifest = json.loads((self.folder / "manifest.json").read_text())
+        self.prefix = export_prefix(self.manifest)
         self.lib = ctypes.CDLL(str(build_shared_library(self.folder, cc)))
-        self.lib.ecoacc_motor_force_min_N.restype = ctypes.c_double
-        self.lib.ecoacc_motor_force_min_N.argtypes = [ctypes.c_double]
-        self.lib.ecoacc_motor_force_max_N.restype = ctypes.c_double
-        self.lib.ecoacc_motor_force_max_N.argtypes = [ctypes.c_double]
+        for bound in ("min", "max"):
+            function = self.function(f"motor_force_{bound}_N")
+            function.restype, function.argtypes = ctypes.c_double, [ctypes.c_double]
+
+    def function(self, name: str):
+        """The exported C function ``<prefix>_<name>``."""
+        return getattr(self.lib, f"{self.prefix}_{name}")
 
     @property
     def policies(self) -> list[str]:
@@ -86,13 +90,13 @@ class ExportedC:
     def step_function(self, policy: str) -> CStepFunction:
         if policy not in self.policies:
             raise EcoAccError(f"{self.folder}: no step function for '{policy}'")
-        return CStepFunction(self.lib, policy)
+        return CStepFunction(self.lib, policy, self.prefix)
 
     def network(self, name: str):
         """``f(x) -> (status, y)`` for ``ecoacc_net_<name>_infer``."""
         comp = self.manifest["components"][f"net_{name}"]
         n_in, n_out = int(comp["inputs"]), int(comp["outputs"])
-        infer = getattr(self.lib, f"ecoacc_net_{name}_infer")
+        infer = self.function(f"net_{name}_infer")
         infer.restype = ctypes.c_int32
 
         def call(x) -> tuple[int, list[float]]:
@@ -106,10 +110,10 @@ class ExportedC:
 class CStepFunction:
     """One policy's ``init``/``step`` with a state buffer of its own (one instance)."""
 
-    def __init__(self, lib: ctypes.CDLL, policy: str) -> None:
+    def __init__(self, lib: ctypes.CDLL, policy: str, prefix: str = "ecoacc") -> None:
         self.policy = policy
-        self._init = getattr(lib, f"ecoacc_{policy}_init")
-        self._step = getattr(lib, f"ecoacc_{policy}_step")
+        self._init = getattr(lib, f"{prefix}_{policy}_init")
+        self._step = getattr(lib, f"{prefix}_{policy}_step")
         self._state = ctypes.create_string_buffer(STATE_BYTES)
         self.reset()
 

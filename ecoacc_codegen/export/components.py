@@ -53,6 +53,11 @@ class Role(StrEnum):
     DOCS = "documentation"
 
 
+def export_prefix(manifest: dict[str, Any]) -> str:
+    """The symbol prefix an export was made with (``ecoacc`` for exports before it)."""
+    return str(manifest.get("prefix", "ecoacc"))
+
+
 def step_policies(manifest: dict[str, Any]) -> list[str]:
     """The policies an export has a step function for, in the manifest's order."""
     return [n for n, c in manifest["components"].items() if c["role"] == Role.STEP_FUNCTION]

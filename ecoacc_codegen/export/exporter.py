@@ -14,7 +14,7 @@ import logging
 import shutil
 import tempfile
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -38,9 +38,11 @@ from .components import (
     rl_policy_component,
     table_component,
 )
+from .footprint import target_footprints
 from .lut import TableExport, build_table_export, check_grid_request, table_errors
 from .onnx_c import load_network
 from .plan import check_output_name, render_planned
+from .prefix import DEFAULT_PREFIX, check_prefix, prefixed_path, prefixed_text
 from .render import banner, environment
 
 _log = logging.getLogger(__name__)
@@ -71,6 +73,8 @@ class ExportRequest:
     explicit: bool = False  # policies were named: a missing artefact is an error, not a skip
     #: the HiL CAN layout: CAN pack/unpack, E2E and the ECU program (None: not exported)
     dbc: Path | None = field(default_factory=dbc_path)
+    #: the export's symbol prefix (every external symbol, macro, type and file name)
+    prefix: str = DEFAULT_PREFIX
 
 
 @dataclass
@@ -162,6 +166,9 @@ def export_policies(
         components.append(hil_component(env, Path(request.dbc), step_functions))
     components.append(_build_component(env, components, step_functions, networks, table_info))
     components.append(_readme_component(env, components, config))
+    _check_plan(components)
+    components = [_with_prefix(c, check_prefix(request.prefix)) for c in components]
+    components.append(_cmake_component(env, components, request.prefix))
     manifest = _manifest(components, config, request, table_info, expected_info, skipped)
     _write_folder(out_dir, components, manifest)
     return ExportResult(out_dir, manifest)
@@ -321,6 +328,26 @@ def _build_component(env, components, step_policies, networks, table_info) -> Co
     )
 
 
+def _cmake_component(env, components: list[Component], prefix: str) -> Component:
+    """``CMakeLists.txt``: the library target, its install step and package config."""
+    library = [
+        name
+        for c in components
+        for name in sorted(c.files)
+        if "/" not in name and name.endswith((".c", ".h")) and name != "harness.c"
+    ]
+    context = {
+        "banner": banner("the export's component list")[3:-3].strip(),
+        "prefix": prefix,
+        "macro": prefix.upper(),
+        "version": __version__,
+        "sources": [n for n in library if n.endswith(".c")],
+        "headers": [n for n in library if n.endswith(".h")],
+    }
+    files = {"CMakeLists.txt": render_planned(env, "CMakeLists.txt.j2", context)}
+    return Component("cmake", Role.BUILD, files, "templates", "")
+
+
 def _readme_component(env, components, config: Config) -> Component:
     files = sorted(
         (name, {"component": c.name, "role": c.role}) for c in components for name in c.files
@@ -337,8 +364,6 @@ def _manifest(components, config, request, table_info, expected_info, skipped) -
     files = {}
     for component in components:
         for name, rendered in sorted(component.files.items()):
-            if rendered.template is not None:
-                check_output_name(rendered.template, name)
             files[name] = {
                 "component": component.name,
                 "role": component.role,
@@ -348,6 +373,7 @@ def _manifest(components, config, request, table_info, expected_info, skipped) -
             }
     return {
         "toolkit_version": __version__,
+        "prefix": request.prefix,
         "policies_requested": list(request.policies),
         "table_dtype": request.table_dtype,
         "table_grid": table_info["grid"] if table_info else None,
@@ -362,6 +388,27 @@ def _manifest(components, config, request, table_info, expected_info, skipped) -
     }
 
 
+def _check_plan(components: list[Component]) -> None:
+    """Every templated file is named as the export plan says."""
+    for component in components:
+        for name, rendered in component.files.items():
+            if rendered.template is not None:
+                check_output_name(rendered.template, name)
+
+
+def _with_prefix(component: Component, prefix: str) -> Component:
+    """The component with its files and symbols renamed to ``prefix``."""
+    files = {
+        prefixed_path(name, prefix): replace(rendered, text=prefixed_text(rendered.text, prefix))
+        for name, rendered in component.files.items()
+    }
+    return replace(component, files=files)
+
+
+def _json(data: dict[str, Any]) -> str:
+    return json.dumps(data, indent=2, sort_keys=True) + "\n"
+
+
 def _write_folder(out_dir: Path, components: list[Component], manifest: dict[str, Any]) -> None:
     """Write everything into a temporary sibling, then swap it in (old output kept on failure)."""
     out_dir = Path(out_dir)
@@ -373,8 +420,9 @@ def _write_folder(out_dir: Path, components: list[Component], manifest: dict[str
             for name, rendered in component.files.items():
                 (tmp / name).parent.mkdir(parents=True, exist_ok=True)
                 (tmp / name).write_text(rendered.text, encoding="utf-8")
-        text = json.dumps(manifest, indent=2, sort_keys=True) + "\n"
-        (tmp / "manifest.json").write_text(text, encoding="utf-8")
+        (tmp / "manifest.json").write_text(_json(manifest), encoding="utf-8")
+        manifest["footprint"] = target_footprints(tmp)
+        (tmp / "manifest.json").write_text(_json(manifest), encoding="utf-8")
         old = out_dir.with_name(f".{out_dir.name}.old")
         if old.exists():
             shutil.rmtree(old)

@@ -12,7 +12,10 @@ For every step function and network in ``manifest.json``:
   inside the entry point (``--toggle-collect``), one dump per call (``--dump-after``),
   so the maximum over the inputs is a measured per-call figure, not an average.
 
-Everything is built with the export's own flags at ``-O2`` on the host (x86-64).
+Everything is built with the export's own flags at ``-O2``, for the host (x86-64) and,
+with ``target=PPC750``, for the PowerPC 750 of the MicroAutoBox II class (cross gcc, its
+binutils): ROM and worst-case stack are measured on the PowerPC objects; instructions per
+call only on the host (callgrind), so the PowerPC time stays an estimate from those.
 """
 
 from __future__ import annotations
@@ -25,15 +28,33 @@ import tempfile
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from ..errors import EcoAccError
-from .components import step_policies
+from .components import export_prefix, step_policies
 
 CFLAGS = ("-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Werror", "-ffp-contract=off")
 #: PowerPC 750GL of a MicroAutoBox II; the time estimate assumes this many instructions per
 #: cycle (a 2-issue in-order core: about 1 on such branchy floating-point code)
 PPC750_CLOCK_HZ = 900e6
 PPC750_INSTRUCTIONS_PER_CYCLE = 1.0
+
+
+@dataclass(frozen=True)
+class Target:
+    """A compiler and its binutils: the host, or a cross toolchain with its CPU flags."""
+
+    name: str
+    cc: str
+    flags: tuple[str, ...] = ()
+    tool_prefix: str = ""  # nm and size of this target: <prefix>nm, <prefix>size
+
+    def tool(self, name: str) -> str:
+        return f"{self.tool_prefix}{name}"
+
+
+HOST = Target("x86-64", "gcc")
+PPC750 = Target("ppc750", "powerpc-linux-gnu-gcc", ("-mcpu=750",), "powerpc-linux-gnu-")
 
 
 @dataclass
@@ -86,33 +107,37 @@ def measure_footprint(
     step_inputs: Sequence[Sequence[float]],
     network_inputs: dict[str, Sequence[Sequence[float]]] | None = None,
     callgrind: bool = True,
-    cc: str = "gcc",
+    target: Target = HOST,
 ) -> list[Footprint]:
-    """Footprints of every step function and network of an exported folder."""
+    """Footprints of every step function and network of an exported folder (instructions
+    per call only for the host target)."""
     generated = Path(generated)
     manifest = json.loads((generated / "manifest.json").read_text())
+    prefix = export_prefix(manifest)
     policies = [*step_policies(manifest)]
     networks = [name for name in manifest["components"] if name.startswith("net_")]
-    for tool in [cc, "nm", "size"] + (["valgrind"] if callgrind else []):
+    callgrind = callgrind and target == HOST
+    tools = [target.cc, target.tool("nm"), target.tool("size")]
+    for tool in tools + (["valgrind"] if callgrind else []):
         if shutil.which(tool) is None:
             raise EcoAccError(f"footprint: {tool} not found (scripts/setup.sh installs it)")
     with tempfile.TemporaryDirectory(prefix="ecoacc-footprint-") as tmp:
         build = Path(tmp)
-        objects = _compile(generated, build, cc)
-        symbols = {obj: _symbols(obj) for obj in objects}
+        objects = _compile(generated, build, target)
+        symbols = {obj: _symbols(obj, target) for obj in objects}
         graph, frames = _call_graph(build.glob("*.ci"))
-        harness = _link_harness(generated, build, objects, cc)
-        states = _state_sizes(generated, build, policies, cc)
+        harness = _link_harness(generated, build, objects, target.cc) if callgrind else None
+        states = _state_sizes(generated, build, policies, prefix) if target == HOST else {}
         results = []
         for name in policies + networks:
-            entry = f"ecoacc_{name}_step" if name in policies else f"ecoacc_{name}_infer"
+            entry = f"{prefix}_{name}_step" if name in policies else f"{prefix}_{name}_infer"
             closure = _object_closure(entry, symbols)
-            rom, ram = _section_bytes(closure)
+            rom, ram = _section_bytes(closure, target)
             stack, path, external = _worst_stack(entry, graph, frames)
             fp = Footprint(name, entry, rom, ram, states.get(name, 0), stack, path, external)
             if name.startswith("net_"):
                 fp.macs = int(manifest["components"][name].get("macs", 0)) or None
-            if callgrind:
+            if harness is not None:
                 if name in policies:
                     lines = [f"reset {name}"] + [f"{name} " + _row(r) for r in step_inputs]
                 else:
@@ -123,6 +148,35 @@ def measure_footprint(
     return results
 
 
+#: The targets whose ROM and worst-case stack the export records (manifest.json).
+TARGETS = (HOST, PPC750)
+
+
+def target_footprints(generated: Path) -> dict[str, Any]:
+    """ROM, static RAM and worst-case stack of every entry point on every target whose
+    compiler is installed (with that compiler's version); no instruction counts."""
+    out: dict[str, Any] = {}
+    for target in TARGETS:
+        if shutil.which(target.cc) is None:
+            out[target.name] = {"not_measured": f"{target.cc} not found"}
+            continue
+        entries = {
+            fp.name: {
+                "rom_bytes": fp.rom_bytes,
+                "ram_bytes": fp.ram_bytes,
+                "stack_bytes": fp.stack_bytes,
+            }
+            for fp in measure_footprint(generated, [], callgrind=False, target=target)
+        }
+        out[target.name] = {"compiler": _compiler_version(target), "entries": entries}
+    return out
+
+
+def _compiler_version(target: Target) -> str:
+    first = _run([target.cc, "--version"]).splitlines()[0]
+    return f"{first} {' '.join(target.flags)}".strip()
+
+
 def _row(values: Iterable[float]) -> str:
     return " ".join(repr(float(v)) for v in values)
 
@@ -131,11 +185,12 @@ def _sources(generated: Path) -> list[Path]:
     return sorted(p for p in generated.glob("*.c") if p.name != "harness.c")
 
 
-def _compile(generated: Path, build: Path, cc: str) -> list[Path]:
+def _compile(generated: Path, build: Path, target: Target) -> list[Path]:
     objects = []
     for source in _sources(generated):
         obj = build / f"{source.stem}.o"
-        _run([cc, *CFLAGS, "-O2", "-fcallgraph-info=su", "-c", str(source), "-o", str(obj)])
+        flags = [*CFLAGS, *target.flags, "-O2", "-fcallgraph-info=su"]
+        _run([target.cc, *flags, "-c", str(source), "-o", str(obj)])
         objects.append(obj)
     return objects
 
@@ -148,14 +203,15 @@ def _link_harness(generated: Path, build: Path, objects: list[Path], cc: str) ->
     return exe
 
 
-def _state_sizes(generated: Path, build: Path, policies: list[str], cc: str) -> dict[str, int]:
+def _state_sizes(generated: Path, build: Path, policies: list[str], prefix: str) -> dict[str, int]:
     if not policies:
         return {}
+    cc = HOST.cc
     lines = ["#include <stdio.h>"]
-    lines += [f'#include "ecoacc_{p}.h"' for p in policies]
+    lines += [f'#include "{prefix}_{p}.h"' for p in policies]
     lines.append("int main(void)\n{")
     for p in policies:
-        lines.append(f'    printf("{p} %lu\\n", (unsigned long)sizeof(ecoacc_{p}_state_t));')
+        lines.append(f'    printf("{p} %lu\\n", (unsigned long)sizeof({prefix}_{p}_state_t));')
     lines += ["    return 0;", "}"]
     source = build / "state_sizes.c"
     source.write_text("\n".join(lines) + "\n")
@@ -165,10 +221,10 @@ def _state_sizes(generated: Path, build: Path, policies: list[str], cc: str) -> 
     return {name: int(size) for name, size in (line.split() for line in out.splitlines())}
 
 
-def _symbols(obj: Path) -> tuple[set[str], set[str]]:
+def _symbols(obj: Path, target: Target) -> tuple[set[str], set[str]]:
     """(defined, undefined) global symbols of an object file."""
     defined, undefined = set(), set()
-    for line in _run(["nm", "-P", str(obj)]).splitlines():
+    for line in _run([target.tool("nm"), "-P", str(obj)]).splitlines():
         parts = line.split()
         if len(parts) < 2:
             continue
@@ -194,10 +250,10 @@ def _object_closure(entry: str, symbols: dict[Path, tuple[set[str], set[str]]]) 
     return sorted(seen)
 
 
-def _section_bytes(objects: list[Path]) -> tuple[int, int]:
+def _section_bytes(objects: list[Path], target: Target) -> tuple[int, int]:
     rom = ram = 0
     for obj in objects:
-        for line in _run(["size", "-A", str(obj)]).splitlines():
+        for line in _run([target.tool("size"), "-A", str(obj)]).splitlines():
             parts = line.split()
             if len(parts) < 2 or not parts[1].isdigit():
                 continue

@@ -199,6 +199,15 @@ class NoContext(TypedDict):
     pass
 
 
+class CMakeContext(TypedDict):
+    banner: str
+    prefix: str  # the library, its package and its namespace
+    macro: str
+    version: str
+    sources: list[str]
+    headers: list[str]
+
+
 class FmuContext(TypedDict):
     banner: str
     prefix: str
@@ -266,6 +275,7 @@ EXPORT_PLAN: tuple[PlanEntry, ...] = (
         "the MISRA deviations",
     ),
     PlanEntry("README.md.j2", ("README.md",), ReadmeContext, "the export's README"),
+    PlanEntry("CMakeLists.txt.j2", ("CMakeLists.txt",), CMakeContext, "a CMake package"),
     PlanEntry("fmu_fmi3.c.j2", ("*_fmi3.c",), FmuContext, "an FMU's FMI 3.0 wrapper"),
     PlanEntry("fmu_fmi2.c.j2", ("*_fmi2.c",), FmuContext, "an FMU's FMI 2.0 wrapper"),
     PlanEntry(
