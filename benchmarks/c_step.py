@@ -27,7 +27,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from c_inference import CALLS, build, inclusive_instructions, synthetic_actor  # noqa: E402
 
 from ecoacc_codegen.config import Config  # noqa: E402
-from ecoacc_codegen.export.footprint import format_footprint, measure_footprint  # noqa: E402
+from ecoacc_codegen.export.footprint import footprint_report, format_footprint  # noqa: E402
 from ecoacc_codegen.export.golden import find_onnx  # noqa: E402
 from ecoacc_codegen.export.onnx_c import load_network  # noqa: E402
 
@@ -81,9 +81,16 @@ def main() -> int:
         for name in manifest["components"]
         if name.startswith("net_") and (GOLDEN / f"{name}.json").is_file()
     }
-    footprints = measure_footprint(generated, golden_rows("dp1"), networks)
+    footprints, data = footprint_report(generated, golden_rows("dp1"), networks)
     print("gcc -O2 -ffp-contract=off, x86-64; callgrind, one count per call")
     print(format_footprint(footprints))
+    print()
+    print("| entry | ROM x86-64 / PPC750 [B] | worst stack x86-64 / PPC750 [B] |")
+    print("| --- | ---: | ---: |")
+    for fp in footprints:
+        ppc = data[fp.name].get("ppc750", {})
+        rom, stack = (f"{ppc[k]:,}" if k in ppc else "-" for k in ("rom_bytes", "stack_bytes"))
+        print(f"| `{fp.entry}` | {fp.rom_bytes:,} / {rom} | {fp.stack_bytes:,} / {stack} |")
     print()
     print("| network | MACs | generated instr./MAC | plain loop instr./MAC | ratio |")
     print("| --- | ---: | ---: | ---: | ---: |")
@@ -103,7 +110,6 @@ def main() -> int:
                 f"stack {fp.stack_bytes} B ({'ok' if fp.stack_bytes <= 4096 else 'over'})"
             )
     if args.json:
-        data = {fp.name: fp.as_dict() for fp in footprints}
         for name, macs, g, r in ratios:
             entry = data.setdefault(name, {"macs": macs})
             entry.update(instructions_per_mac=g, reference_instructions_per_mac=r)

@@ -300,12 +300,12 @@ def _build(options: PipelineOptions) -> None:
 
 
 def _footprint(config: Config, options: PipelineOptions) -> None:
-    from .export.footprint import footprint_inputs, format_footprint, measure_footprint
+    from .export.footprint import footprint_inputs, footprint_report, format_footprint
 
     rows, networks = footprint_inputs(options.generated, config, options.artifacts)
-    footprints = measure_footprint(options.generated, rows, networks)
+    footprints, data = footprint_report(options.generated, rows, networks)
     _log.info("%s", format_footprint(footprints))
-    write_json_atomic(options.out / "footprint.json", {fp.name: fp.as_dict() for fp in footprints})
+    write_json_atomic(options.out / "footprint.json", data)
 
 
 def _hil_stage(config: Config, options: PipelineOptions, stages: Stages, key: str) -> None:

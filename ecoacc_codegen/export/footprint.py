@@ -172,6 +172,26 @@ def target_footprints(generated: Path) -> dict[str, Any]:
     return out
 
 
+def footprint_report(
+    generated: Path,
+    step_inputs: Sequence[Sequence[float]],
+    network_inputs: dict[str, Sequence[Sequence[float]]] | None = None,
+) -> tuple[list[Footprint], dict[str, dict[str, Any]]]:
+    """The host footprints (instructions per call included) and, per entry point, their
+    JSON with the PowerPC 750's ROM, static RAM and worst-case stack beside them."""
+    host = measure_footprint(generated, step_inputs, network_inputs)
+    data = {fp.name: fp.as_dict() for fp in host}
+    if shutil.which(PPC750.cc) is not None:
+        for fp in measure_footprint(generated, [], callgrind=False, target=PPC750):
+            data[fp.name]["ppc750"] = {
+                "rom_bytes": fp.rom_bytes,
+                "ram_bytes": fp.ram_bytes,
+                "stack_bytes": fp.stack_bytes,
+                "compiler": _compiler_version(PPC750),
+            }
+    return host, data
+
+
 def _compiler_version(target: Target) -> str:
     first = _run([target.cc, "--version"]).splitlines()[0]
     return f"{first} {' '.join(target.flags)}".strip()

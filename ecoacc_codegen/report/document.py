@@ -299,11 +299,17 @@ class Report:
             [
                 f"`{entry['entry']}`",
                 self.ledger.num(f, pointer(name, "rom_bytes"), ",d"),
+                self.ledger.num(f, pointer(name, "ppc750", "rom_bytes"), ",d")
+                if "ppc750" in entry
+                else Cell("-"),
                 self.ledger.cells(
                     "{} + {}",
                     [(f, pointer(name, "ram_bytes"), "d"), (f, pointer(name, "state_bytes"), "d")],
                 ),
                 self.ledger.num(f, pointer(name, "stack_bytes"), ",d"),
+                self.ledger.num(f, pointer(name, "ppc750", "stack_bytes"), ",d")
+                if "ppc750" in entry
+                else Cell("-"),
                 self.ledger.cells(
                     "{} / {}",
                     [
@@ -319,12 +325,15 @@ class Report:
             ]
             for name, entry in sorted(data.items(), key=lambda item: _entry_order(item[0]))
         ]
-        headers = ["entry", "ROM [B]", "RAM static + state [B]", "worst stack [B]"]
+        headers = ["entry", "ROM x86-64 [B]", "ROM PPC750 [B]", "RAM static + state [B]"]
+        headers += ["worst stack x86-64 [B]", "worst stack PPC750 [B]"]
         headers += ["instructions per call, max / mean", "PPC750 @ 900 MHz [ms] (estimate)"]
         return (
             self.ledger.table(headers, rows)
-            + "\n\ngcc `-O2`, x86-64; instructions from callgrind over the golden input vectors; "
-            "the PPC750 time is the x86 count at one instruction per cycle, an estimate."
+            + "\n\ngcc `-O2`, x86-64, and `powerpc-linux-gnu-gcc -mcpu=750 -O2` (ROM and stack "
+            "measured on its objects); instructions from callgrind over the golden input vectors "
+            "on x86-64; the PPC750 time is the x86 count at one instruction per cycle, an "
+            "estimate (no PowerPC instruction count here)."
         )
 
     def fmu(self) -> str:
