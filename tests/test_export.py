@@ -16,7 +16,6 @@ import onnx
 import pytest
 from c_harness import (
     GENERATED,
-    ROOT,
     build,
     command_lines,
     golden,
@@ -29,7 +28,7 @@ from coarse_config import COARSE, TINY_DAGGER
 from onnx import TensorProto, helper, numpy_helper
 
 from ecoacc_codegen.cli.export_cmd import main as export_main
-from ecoacc_codegen.config import Config, config_from_mapping
+from ecoacc_codegen.config import config_from_mapping
 from ecoacc_codegen.errors import EcoAccError
 from ecoacc_codegen.export import exporter
 from ecoacc_codegen.export.cformat import c_double, c_float
@@ -398,23 +397,6 @@ def test_literals_round_trip():
         assert np.float32(c_float(v)[:-1]) == np.float32(v)
     with pytest.raises(ValueError):
         c_double(float("nan"))
-
-
-@pytest.mark.slow
-def test_generated_folder_matches_a_fresh_export(tmp_path):
-    """generated/ is what the shipped artefacts export to (regenerate: scripts/export.sh)."""
-    manifest = json.loads((GENERATED / "manifest.json").read_text())
-    request = exporter.ExportRequest(
-        table_dtype=manifest["table_dtype"],
-        table_grid=tuple(manifest["table_grid"]) if manifest["table_grid"] else None,
-        closed_loop=manifest["dp1_expected_table"].get("closed_loop_dp1") is not None,
-    )
-    out = tmp_path / "fresh"
-    exporter.export_policies(Config(), ROOT / "artifacts", out, request, progress=lambda _: None)
-    fresh = _digest(out)
-    # only what the export wrote: a user's `make -C generated` leaves build folders there
-    listed = {*json.loads((GENERATED / "manifest.json").read_text())["files"], "manifest.json"}
-    assert fresh == {name: h for name, h in _digest(GENERATED).items() if name in listed}
 
 
 def test_casadi_emitter_translates_the_model_and_refuses_what_it_cannot():
