@@ -158,8 +158,8 @@ int main(int argc, char **argv)
 
 def build(folder: Path, net: CNetwork, onnx_path: Path, opt: str) -> tuple[Path, str, str]:
     comp = network_component(environment(), net, onnx_path, "benchmark")
-    for name, text in comp.files.items():
-        (folder / name).write_text(text)
+    for name, rendered in comp.files.items():
+        (folder / name).write_text(rendered.text)
     gen = f"ecoacc_net_{net.name}_infer"
     ref = f"reference_{net.name}_infer"
     (folder / "reference.c").write_text(reference_c(net, ref))

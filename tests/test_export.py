@@ -353,8 +353,8 @@ def test_generated_network_is_bit_identical_to_the_sequential_reference(tmp_path
     comp = network_component(environment(), net, tmp_path / "m.onnx", "test network")
     folder = tmp_path / "src"
     folder.mkdir()
-    for name, text in comp.files.items():
-        (folder / name).write_text(text)
+    for name, rendered in comp.files.items():
+        (folder / name).write_text(rendered.text)
     (folder / "main.c").write_text(
         '#include <stdio.h>\n#include <stdlib.h>\n#include "ecoacc_net_tiny.h"\n'
         "int main(int argc, char **argv) {\n  float x[3], y[2]; int i;\n  (void)argc;\n"
