@@ -416,7 +416,7 @@ def _interface_name(value: str) -> str | None:
 
 @dataclass(frozen=True)
 class HilConfig:
-    """HiL over SocketCAN (DESIGN.md, HiL shim): the plant shim and the ECU process."""
+    """HiL over SocketCAN (docs/hil.md): the plant shim and the ECU process."""
 
     channel: str = _key("vcan0", _interface_name, "SocketCAN interface")
     plant_substeps: int = _key(

@@ -30,16 +30,24 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         "'<!-- results:start -->' and '<!-- results:end -->' markers (the figure goes to "
         "docs/ beside FILE)",
     )
+    parser.add_argument(
+        "--page",
+        metavar="FILE.md",
+        help="also write the report as a documentation page FILE.md, its figures in "
+        "FILE_files/ beside it (docs/results.md in this repository)",
+    )
     parser.set_defaults(handler=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
     from ..report import write_report
-    from ..report.readme import update_readme
+    from ..report.readme import update_readme, write_results_page
 
     path = write_report(Path(args.out))
     print(f"wrote {path} (+ report_sources.json and the figures)")
     if args.readme:
         update_readme(Path(args.out), Path(args.readme))
         print(f"updated the results block of {args.readme}")
+    if args.page:
+        print(f"wrote {write_results_page(Path(args.out), Path(args.page))}")
     return 0

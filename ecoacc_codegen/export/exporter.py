@@ -165,10 +165,11 @@ def export_policies(
     if request.dbc is not None and step_functions:
         components.append(hil_component(env, Path(request.dbc), step_functions))
     components.append(_build_component(env, components, step_functions, networks, table_info))
-    components.append(_readme_component(env, components, config))
     _check_plan(components)
     components = [_with_prefix(c, check_prefix(request.prefix)) for c in components]
     components.append(_cmake_component(env, components, request.prefix))
+    components.append(_readme_component(env, components, config))  # lists the final names
+    _check_plan(components[-2:])
     manifest = _manifest(components, config, request, table_info, expected_info, skipped)
     _write_folder(out_dir, components, manifest)
     return ExportResult(out_dir, manifest)

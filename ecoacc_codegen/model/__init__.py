@@ -1,4 +1,4 @@
-"""Vehicle, plant and controller models (DESIGN.md, section Model).
+"""Vehicle, plant and controller models (docs/design.md, "Models").
 
 :func:`build_models` is the one place that turns a config into the models
 every later stage uses: the plant (what the simulation charges) and the

@@ -35,3 +35,15 @@ def update_readme(folder: Path, readme: Path) -> None:
     )
     head, rest = text.split(START, 1)
     write_text_atomic(readme, head + block + rest.split(END, 1)[1])
+
+
+def write_results_page(folder: Path, page: Path) -> Path:
+    """``report.md`` as a documentation page: its figures copied beside it (``<page>_files``)
+    and the links pointed there."""
+    report = (folder / "report.md").read_text(encoding="utf-8")
+    figures = page.parent / f"{page.stem}_files"
+    figures.mkdir(parents=True, exist_ok=True)
+    for png in sorted(folder.glob("*.png")):
+        shutil.copyfile(png, figures / png.name)
+        report = report.replace(f"]({png.name})", f"]({figures.name}/{png.name})")
+    return write_text_atomic(page, report)

@@ -3,7 +3,7 @@
 The front vehicle drives the cycle's trace; the host starts ``d(0)`` behind
 it at ``v(0)`` and is driven by a policy through :func:`.vehicle_step.step_vehicle`.
 
-Protocols (DESIGN.md, section Model):
+Protocols (docs/design.md, "Protocols"):
 
 - ``paper``: the run ends with the cycle, wherever the host is (the paper's).
 - ``trip``: after the cycle the front vehicle stays parked and the run goes on
