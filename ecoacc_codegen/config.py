@@ -184,6 +184,13 @@ class DpConfig:
     forward2_refine_step_mps: float = _key(
         0.1, _positive, "DP-Forward II: fine grid, one coarse step either side of the best pair"
     )
+    full_throttle_moves: bool = _key(
+        True,
+        None,
+        "DP moves to the fastest and slowest next speed the force limits allow, beside the grid "
+        "speeds (false: grid speeds only, as before 0.2.0; a car slower than one speed step per "
+        "step cannot speed up on the grid then)",
+    )
 
 
 @dataclass(frozen=True)
@@ -499,6 +506,20 @@ def _builtin_config_path(spec: str) -> Path:
         known = ", ".join(example_configs()) or "none"
         raise ConfigError(f"{spec}: no such built-in config (known: {known})")
     return path
+
+
+#: Keys added after artefacts were keyed: at these values they are left out of every
+#: artefact hash (DP tables, ADP networks, RL models), so the existing keys stay valid.
+HASH_NEUTRAL_DEFAULTS = {("dp", "full_throttle_moves"): True}
+
+
+def hashed_fields(section: str, values: Any) -> dict[str, Any]:
+    """A config section as a dict for an artefact hash (hash-neutral defaults left out)."""
+    return {
+        k: v
+        for k, v in dataclasses.asdict(values).items()
+        if HASH_NEUTRAL_DEFAULTS.get((section, k), object()) != v
+    }
 
 
 def load_config(path: str | Path | None = None) -> Config:

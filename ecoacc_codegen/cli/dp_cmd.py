@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 from pathlib import Path
 
 from ..config import Config, load_config
@@ -57,6 +58,19 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
     refine.add_argument("--out", default="results", metavar="DIR")
     add_artifacts_argument(refine)
     refine.set_defaults(handler=_refine)
+    risk = actions.add_parser(
+        "risk",
+        parents=[common],
+        help="how much of the table is the infeasible cost",
+        description="The discounted probability, under the table's own greedy policy, of "
+        "ever leaving the feasible set (collision, gap beyond the limit), from every state, "
+        "and the share of the value it makes up (1e9 J times that probability): a table "
+        "whose values are mostly that share steers its controllers by risk, not energy. "
+        "Finds (or solves) the config's table.",
+    )
+    add_artifacts_argument(risk)
+    risk.add_argument("--json", action="store_true", help="print the summary as JSON")
+    risk.set_defaults(handler=_risk)
 
 
 def add_training_arguments(parser: argparse.ArgumentParser) -> None:
@@ -194,4 +208,25 @@ def _refine(args: argparse.Namespace) -> int:
     )
     print(text_table(rows, columns))
     print(f"wrote {out / 'refinement.md'} and refinement.json")
+    return 0
+
+
+def _risk(args: argparse.Namespace) -> int:
+    from ..dp.diagnostics import infeasible_risk
+    from ..dp.table import ensure_value_table, training_cycles
+
+    config = load_config(args.config)
+    models = build_models(config)
+    table = ensure_value_table(config, models, training_cycles(config), Path(args.artifacts) / "dp")
+    summary = infeasible_risk(table, models, config).summary()
+    if args.json:
+        print(json.dumps(summary, indent=2))
+        return 0
+    print(
+        f"{summary['feasible_states']} feasible states, discounted probability of leaving the "
+        f"feasible set: median {summary['probability_median']:.3g}, 90th percentile "
+        f"{summary['probability_p90']:.3g}, largest {summary['probability_max']:.3g}; "
+        f"median share of the value {summary['share_of_value_median']:.3g} "
+        f"({summary['sweeps']} evaluation sweeps)"
+    )
     return 0

@@ -89,8 +89,15 @@ class GridMoves:
 EXTREME_SPEED_BISECTIONS = 60
 
 
-def grid_moves(models: Models, axis: UniformAxis, dt_s: float, speed_max_mps: float) -> GridMoves:
-    """The grid moves feasible from at least one speed, then full throttle and full brake."""
+def grid_moves(
+    models: Models,
+    axis: UniformAxis,
+    dt_s: float,
+    speed_max_mps: float,
+    full_throttle: bool = True,
+) -> GridMoves:
+    """The grid moves feasible from at least one speed, then (``full_throttle``) full
+    throttle and full brake between grid speeds."""
     j = np.arange(axis.n)
     all_offsets = np.arange(-(axis.n - 1), axis.n)
     target = j[:, None] + all_offsets[None, :]
@@ -98,15 +105,17 @@ def grid_moves(models: Models, axis: UniformAxis, dt_s: float, speed_max_mps: fl
     target_speed = axis.min + axis.step * np.clip(target, 0, axis.n - 1)
     grid_cost = step_cost(models, axis.points[:, None], target_speed, dt_s, speed_max_mps)
     used = (grid_cost.feasible & inside).any(axis=0)
-    fastest, slowest = extreme_next_speeds(models, axis.points, dt_s, speed_max_mps)
-    next_speed = np.concatenate([target_speed[:, used], fastest[:, None], slowest[:, None]], axis=1)
+    extremes = (
+        extreme_next_speeds(models, axis.points, dt_s, speed_max_mps) if full_throttle else ()
+    )
+    next_speed = np.concatenate([target_speed[:, used], *(x[:, None] for x in extremes)], axis=1)
     index, weight = axis.locate(next_speed)
     on_next_node = weight >= 1.0 - 1e-12  # a grid speed, or the top of the axis
     index = np.where(on_next_node, index + 1, index)
     weight = np.where(on_next_node, 0.0, weight)
     cost = step_cost(models, axis.points[:, None], next_speed, dt_s, speed_max_mps)
     feasible = cost.feasible & np.concatenate(
-        [inside[:, used], np.ones((axis.n, 2), dtype=bool)], axis=1
+        [inside[:, used], np.ones((axis.n, len(extremes)), dtype=bool)], axis=1
     )
     return GridMoves(
         offsets=all_offsets[used],

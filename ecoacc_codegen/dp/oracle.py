@@ -53,7 +53,9 @@ def solve_oracle(
     speed = UniformAxis.spanning(
         0.0, config.constraints.speed_max_mps, config.oracle.speed_step_mps
     )
-    moves = grid_moves(models, speed, dt, config.constraints.speed_max_mps)
+    moves = grid_moves(
+        models, speed, dt, config.constraints.speed_max_mps, config.dp.full_throttle_moves
+    )
     grid = CarFollowingGrid(gap, speed, moves, config.constraints, dt)
     terminal = np.zeros((gap.n, speed.n))
     if protocol == "trip":

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from .. import __version__
-from ..config import Config
+from ..config import Config, hashed_fields
 from ..cycles import load_cycle, select_training_cycles
 from ..errors import EcoAccError
 from ..fileio import write_atomic, write_json_atomic
@@ -88,7 +88,9 @@ def solve_value_table(
     gap, speed = table_grids(config)
     dt = config.simulation.time_step_s
     chain = chain or training_chain(config, train_cycles)
-    moves = grid_moves(models, speed, dt, config.constraints.speed_max_mps)
+    moves = grid_moves(
+        models, speed, dt, config.constraints.speed_max_mps, config.dp.full_throttle_moves
+    )
     grid = CarFollowingGrid(gap, speed, moves, config.constraints, dt, config.dp.gap_weight_W_per_m)
     dp = config.dp
     solution = value_iteration(
@@ -138,7 +140,9 @@ def inputs_hash(config: Config, models: Models, chain: FrontSpeedChain) -> str:
     """Hash of everything the table depends on (reuse key)."""
     keys = {
         "format": FORMAT_VERSION,
-        "dp": {k: v for k, v in asdict(config.dp).items() if k not in FORWARD_ONLY_KEYS},
+        "dp": {
+            k: v for k, v in hashed_fields("dp", config.dp).items() if k not in FORWARD_ONLY_KEYS
+        },
         "constraints": asdict(config.constraints),
         "vehicle": asdict(config.vehicle),
         "time_step_s": config.simulation.time_step_s,

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from .. import __version__
-from ..config import Config, config_to_toml
+from ..config import Config, config_to_toml, hashed_fields
 from ..fileio import write_json_atomic, write_text_atomic
 from .agents import TrainingResult, action_kind, train_agent
 from .env import OBSERVATION_NAMES, EcoAccEnv
@@ -52,7 +52,7 @@ def settings_hash(config: Config) -> str:
     sections = {
         name: {
             k: v
-            for k, v in dataclasses.asdict(getattr(config, name)).items()
+            for k, v in hashed_fields(name, getattr(config, name)).items()
             if k not in _NON_LEARNING_SECTION_KEYS.get(name, ())
         }
         for name in learning
