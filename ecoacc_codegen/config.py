@@ -475,6 +475,7 @@ SECTIONS: dict[str, type] = {
     if f.name != "source"
 }
 _TYPES: dict[str, type] = {
+    "bool": bool,
     "float": float,
     "str": str,
     "int": int,
@@ -578,9 +579,9 @@ def _coerce(qualified: str, fld: dataclasses.Field, value: Any, source: str) -> 
         value = float(value)
     if expected is tuple and isinstance(value, list):
         value = _coerce_list(qualified, fld.type == "tuple[float, ...]", value, source)
-    if not isinstance(value, expected) or isinstance(value, bool):
+    if not isinstance(value, expected) or (isinstance(value, bool) and expected is not bool):
         got = type(value).__name__
-        want = "a list of strings" if expected is tuple else expected.__name__
+        want = {tuple: "a list of strings", bool: "true or false"}.get(expected, expected.__name__)
         raise ConfigError(f"{source}: '{qualified}' must be {want}, got {got}")
     if isinstance(value, float) and not math.isfinite(value):
         raise ConfigError(f"{source}: '{qualified}' must be finite, got {value}")
