@@ -341,6 +341,5 @@ def _print_hil_line(row: dict[str, Any]) -> None:
     _log.info(
         f"      hil {row['policy']} {row['cycle']}: {row['km_per_kWh']:.4f} km/kWh, "
         f"{row['collisions']} collisions, SIL {agreement['identical_steps']}/"
-        f"{agreement['steps_compared']} identical",
-        flush=True,
+        f"{agreement['steps_compared']} identical"
     )

@@ -178,9 +178,33 @@ def smooth_artefact(tmp_path_factory, table, config):
     return path
 
 
+_EXACT_ACTIVATIONS = {
+    "Sigmoid": lambda x: 1.0 / (1.0 + np.exp(-x)),
+    "Tanh": np.tanh,
+    "Relu": lambda x: np.maximum(x, 0.0),
+}
+
+
+class _Float64Network:
+    """The network in float64 with exact activations: the arithmetic of the CasADi NLP."""
+
+    def __init__(self, value_fn: OnnxValueFunction) -> None:
+        self.metadata, self.layers = value_fn.metadata, value_fn.layers
+
+    def __call__(self, gap_m, speed_mps, front_mps):
+        x = np.stack(np.broadcast_arrays(gap_m, speed_mps, front_mps), axis=-1).astype(float)
+        for op, params in self.layers:
+            if op == "Gemm":
+                x = x @ params[0].astype(float) + params[1].astype(float)
+            else:
+                x = _EXACT_ACTIVATIONS[op](x)
+        return x[..., 0], x[..., 1]
+
+
 def test_ipopt_reference_polishes_the_bounded_answer(smooth_artefact, models, config):
     policy = AdpForwardPolicy(OnnxValueFunction(smooth_artefact), models, config)
     reference = NlpReference(policy)
+    exact = AdpForwardPolicy(_Float64Network(policy.value_fn), models, config)
     checked = 0
     for gap, speed, front_speed in [
         (300.0, 18.0, 20.0),
@@ -195,8 +219,10 @@ def test_ipopt_reference_polishes_the_bounded_answer(smooth_artefact, models, co
             continue  # the tiny test network calls this state infeasible
         speeds, objective, solved = reference.solve(gap, speed, front, bounded)
         assert solved
+        assert objective == pytest.approx(
+            exact.sequence_cost(gap, speed, front, speeds[None])[0], rel=1e-9, abs=1e-3
+        )
         polished = policy.sequence_cost(gap, speed, front, speeds[None])[0]
-        assert objective == pytest.approx(polished, rel=1e-6, abs=1.0)
         assert polished <= bounded_cost + 1.0  # (how close: `ecoacc adp check-optimizer`)
         checked += 1
     assert checked >= 2

@@ -42,6 +42,7 @@ class NlpReference:
             "ipopt.tol": 1e-10,
             "ipopt.acceptable_tol": 1e-8,
             "ipopt.max_iter": 200,
+            "ipopt.bound_relax_factor": 0.0,  # speeds exactly within [0, speed_max]
         }
         self.solver = ca.nlpsol("adp_reference", "ipopt", nlp, options)
         self.lower, self.upper = np.array(lower), np.array(upper)
@@ -108,7 +109,8 @@ class NlpReference:
             x0=start, p=params, lbx=0.0, ubx=self.policy.speed_max, lbg=self.lower, ubg=self.upper
         )
         solved = self.solver.stats()["success"]
-        return np.array(result["x"]).ravel(), float(result["f"]), bool(solved)
+        speeds = np.clip(np.array(result["x"]).ravel(), 0.0, self.policy.speed_max)
+        return speeds, float(result["f"]), bool(solved)
 
 
 class NlpAdpPolicy(AdpForwardPolicy):

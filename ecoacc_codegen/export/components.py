@@ -49,7 +49,7 @@ class Role(StrEnum):
     STEP_FUNCTION = "controller step function"
     NETWORK = "neural network inference"
     HIL = "CAN frames, E2E and the Linux ECU program"
-    BUILD = "Makefile, host test harness, fuzz targets, static-analysis suppressions"
+    BUILD = "build: Makefile, CMake package, host test harness, fuzz targets, cppcheck suppressions"
     DOCS = "documentation"
 
 
