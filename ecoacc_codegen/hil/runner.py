@@ -10,6 +10,7 @@ the same plant, and the two runs are compared step by step.
 from __future__ import annotations
 
 import csv
+import fcntl
 import hashlib
 import json
 import os
@@ -52,11 +53,14 @@ def build_ecu(generated: Path) -> Path:
     never inside the export folder)."""
     folder = str(Path(generated).resolve())
     build = build_cache_dir("hil") / hashlib.sha256(folder.encode()).hexdigest()[:16]
-    done = subprocess.run(
-        ["make", "-s", "-C", str(generated), "ecu", f"BUILD={build}"],
-        capture_output=True,
-        text=True,
-    )
+    build.mkdir(exist_ok=True)
+    with open(build / ".lock", "w") as lock:  # one make at a time per build folder
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        done = subprocess.run(
+            ["make", "-s", "-C", str(generated), "ecu", f"BUILD={build}"],
+            capture_output=True,
+            text=True,
+        )
     if done.returncode != 0:
         raise EcoAccError(f"building the ECU program failed:\n{done.stderr.strip()[-1500:]}")
     return build / "ecu"
