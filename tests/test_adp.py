@@ -24,6 +24,7 @@ from ecoacc_codegen.dp.table import save_value_table, solve_value_table
 from ecoacc_codegen.errors import EcoAccError
 from ecoacc_codegen.model import build_models
 from ecoacc_codegen.policies import evaluate
+from ecoacc_codegen.studies.adp_values import TableValueFunction
 
 
 @pytest.fixture(scope="module")
@@ -328,3 +329,18 @@ def test_adp_cli_and_closed_loop(tmp_path, capsys, table, config, models):
     )
     row = result.rows[0]
     assert row["policy"] == "adp" and row["collisions"] == 0 and row["gap_violations"] == 0
+
+
+def test_a_dp_table_stands_in_for_the_network(table, models, config):
+    """``ecoacc study adp-values``: the table's own values at its nodes, its feasible set as
+    the logit's sign, and ADP-Forward runs on it."""
+    fn = TableValueFunction(table, {"discount": str(table.discount)})
+    idx = [np.array([0, axis.n // 2, axis.n - 1]) for axis in table.axes]
+    g, v, f = (axis.points[i] for axis, i in zip(table.axes, idx, strict=True))
+    value, logit = fn(g[:, None, None], v[None, :, None], f[None, None, :])
+    expected = table.value_J[np.ix_(*idx)]
+    np.testing.assert_allclose(value, expected, rtol=1e-12)
+    assert np.array_equal(logit > 0.0, expected < 0.5 * INFEASIBLE_COST_J)
+    policy = AdpForwardPolicy(fn, models, config)
+    best = policy.optimise(300.0, 18.0, np.array([20.0, 20.5, 21.0]))
+    assert best.shape == (policy.steps,) and np.all(best >= 0.0)

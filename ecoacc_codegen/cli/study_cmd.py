@@ -1,4 +1,5 @@
-"""``ecoacc study vehicles``: the controllers on a family of cars."""
+"""``ecoacc study vehicles`` (the controllers on a family of cars) and ``ecoacc study
+adp-values`` (ADP-Forward with the network and with the DP tables as cost-to-go)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ from pathlib import Path
 
 from ..config import load_config
 from ..cycles import list_cycles
+from ..fileio import write_text_atomic
 from ..studies.vehicles import DEFAULT_VEHICLES, run_study, vehicle_from_file, write_study
 from .common import add_artifacts_argument, split_names
 
@@ -14,7 +16,7 @@ from .common import add_artifacts_argument, split_names
 def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     parser = sub.add_parser(
         "study",
-        help="studies across configurations (vehicles)",
+        help="studies across configurations (vehicles, adp-values)",
         description="Studies that run the controllers across configurations.",
     )
     actions = parser.add_subparsers(dest="study", required=True, metavar="STUDY")
@@ -50,6 +52,27 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
     )
     add_artifacts_argument(vehicles)
     vehicles.set_defaults(handler=_vehicles)
+    adp_values = actions.add_parser(
+        "adp-values",
+        parents=[common],
+        help="ADP-Forward with the network, its DP table and the controllers' table",
+        description="Drive ADP-Forward's look-ahead with three cost-to-go functions: the "
+        "value network, the DP table it was fitted to, and the DP controllers' table "
+        "(trilinear interpolation), with DP-II beside: what the network's fit costs and "
+        "what its table costs. Prints a Markdown table; --out writes it.",
+    )
+    adp_values.add_argument(
+        "--cycle",
+        default=",".join(list_cycles()),
+        metavar="NAMES",
+        help="comma-separated cycles (default: %(default)s)",
+    )
+    adp_values.add_argument(
+        "--protocol", choices=("trip", "paper"), default="trip", help="(default: %(default)s)"
+    )
+    adp_values.add_argument("--out", metavar="FILE.md", help="also write the table here")
+    add_artifacts_argument(adp_values)
+    adp_values.set_defaults(handler=_adp_values)
 
 
 def _vehicles(args: argparse.Namespace) -> int:
@@ -70,4 +93,20 @@ def _vehicles(args: argparse.Namespace) -> int:
     paths = write_study(results, out)
     print(paths["markdown"].read_text(encoding="utf-8"))
     print(f"wrote {paths['markdown']}, {paths['json']} and {paths['figure']}")
+    return 0
+
+
+def _adp_values(args: argparse.Namespace) -> int:
+    from ..studies.adp_values import (  # deferred: torch and onnxruntime
+        markdown_table,
+        run_adp_value_study,
+    )
+
+    config = load_config(args.config)
+    rows = run_adp_value_study(config, split_names(args.cycle), args.protocol, Path(args.artifacts))
+    text = markdown_table(rows, args.protocol)
+    print(text)
+    if args.out:
+        write_text_atomic(Path(args.out), text + "\n")
+        print(f"wrote {args.out}")
     return 0
