@@ -244,10 +244,10 @@ class AdpConfig:
     )
     seed: int = _key(0, None, "seed of the split, the initial weights and the batches")
     table_speed_refinement: int = _key(
-        2,
+        1,
         _positive_int,
         "the network is fitted to a DP table with the [dp] speed step divided by this "
-        "(1: the DP controllers' own table)",
+        "(1, the default: the DP controllers' own table)",
     )
     horizon_steps: int = _key(2, _positive_int, "ADP-Forward look-ahead N (paper: 2)")
     search_points: int = _key(

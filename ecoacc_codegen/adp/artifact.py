@@ -2,9 +2,8 @@
 
 ``value_net-<table key>-<settings>.onnx`` with ``.json`` (training report, ONNX
 validation, metadata) and ``_loss.png`` beside it. The network's DP table is
-the controllers' table with a finer speed grid (``[adp] table_speed_refinement``):
-the network's size on the target does not grow with the table's resolution,
-a look-up table's does. A model is matched to its table by the table's inputs
+the controllers' table, or one with a finer speed grid (``[adp]
+table_speed_refinement``). A model is matched to its table by the table's inputs
 hash (in the file name and the ONNX metadata), which is known without solving
 the table: the shipped model (package data) is used when it matches, else one
 in the artefacts folder, else the table is solved (or reused) and the network

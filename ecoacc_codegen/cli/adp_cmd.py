@@ -27,8 +27,8 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         "feasibility classifier head), export it as ONNX with the normalisation folded in, "
         "check it with onnx.checker and validate it against torch with onnxruntime. The "
         "table is the [dp] table with the speed step divided by [adp] "
-        "table_speed_refinement (default 0.5 m/s), solved into --artifacts if missing "
-        "(about 17 minutes on 2 cores).",
+        "table_speed_refinement (default 1: the DP controllers' table), solved into "
+        "--artifacts if missing.",
     )
     train.add_argument(
         "--table",
