@@ -6,6 +6,8 @@ import argparse
 import logging
 import sys
 
+from ..cycles import list_cycles
+
 DEFAULT_ARTIFACTS = "artifacts"
 
 
@@ -20,6 +22,16 @@ def add_artifacts_argument(parser: argparse.ArgumentParser) -> None:
         default=DEFAULT_ARTIFACTS,
         metavar="DIR",
         help="where DP tables and ADP models are found or cached (default: %(default)s)",
+    )
+
+
+def add_cycles_argument(parser: argparse.ArgumentParser) -> None:
+    """``--cycle NAMES``: comma-separated cycles, by default every built-in one."""
+    parser.add_argument(
+        "--cycle",
+        default=",".join(list_cycles()),
+        metavar="NAMES",
+        help="comma-separated cycles (default: %(default)s)",
     )
 
 

@@ -6,8 +6,8 @@ import argparse
 from pathlib import Path
 
 from ..config import load_config
-from ..cycles import list_cycles, load_cycle
-from .common import add_artifacts_argument, split_names
+from ..cycles import load_cycle
+from .common import add_artifacts_argument, add_cycles_argument, split_names
 
 
 def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -25,12 +25,7 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
     parser.add_argument(
         "--out", default="results", metavar="DIR", help="output folder (default: %(default)s)"
     )
-    parser.add_argument(
-        "--cycle",
-        default=",".join(list_cycles()),
-        metavar="NAMES",
-        help="comma-separated cycles (default: %(default)s)",
-    )
+    add_cycles_argument(parser)
     parser.add_argument(
         "--generated",
         default="generated",

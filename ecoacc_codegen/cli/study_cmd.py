@@ -7,10 +7,9 @@ import argparse
 from pathlib import Path
 
 from ..config import load_config
-from ..cycles import list_cycles
 from ..fileio import write_text_atomic
 from ..studies.vehicles import DEFAULT_VEHICLES, run_study, vehicle_from_file, write_study
-from .common import add_artifacts_argument, split_names
+from .common import add_artifacts_argument, add_cycles_argument, split_names
 
 
 def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -38,12 +37,7 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         help="comma-separated vehicle files (TOML, any config keys; builtin:NAME too) "
         "instead of the default family",
     )
-    vehicles.add_argument(
-        "--cycle",
-        default=",".join(list_cycles()),
-        metavar="NAMES",
-        help="comma-separated cycles (default: %(default)s)",
-    )
+    add_cycles_argument(vehicles)
     vehicles.add_argument(
         "--out",
         default="results/vehicles",
@@ -61,12 +55,7 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         "(trilinear interpolation), with DP-II beside: what the network's fit costs and "
         "what its table costs. Prints a Markdown table; --out writes it.",
     )
-    adp_values.add_argument(
-        "--cycle",
-        default=",".join(list_cycles()),
-        metavar="NAMES",
-        help="comma-separated cycles (default: %(default)s)",
-    )
+    add_cycles_argument(adp_values)
     adp_values.add_argument(
         "--protocol", choices=("trip", "paper"), default="trip", help="(default: %(default)s)"
     )
