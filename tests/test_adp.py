@@ -332,15 +332,16 @@ def test_adp_cli_and_closed_loop(tmp_path, capsys, table, config, models):
 
 
 def test_a_dp_table_stands_in_for_the_network(table, models, config):
-    """``ecoacc study adp-values``: the table's own values at its nodes, its feasible set as
-    the logit's sign, and ADP-Forward runs on it."""
-    fn = TableValueFunction(table, {"discount": str(table.discount)})
+    """``ecoacc study adp-values``: the table's own values at its nodes, the network's
+    feasibility cap as the logit's sign, and ADP-Forward runs on it."""
+    cap_J = config.adp.feasible_value_cap * INFEASIBLE_COST_J
+    fn = TableValueFunction(table, {"discount": str(table.discount)}, cap_J)
     idx = [np.array([0, axis.n // 2, axis.n - 1]) for axis in table.axes]
     g, v, f = (axis.points[i] for axis, i in zip(table.axes, idx, strict=True))
     value, logit = fn(g[:, None, None], v[None, :, None], f[None, None, :])
     expected = table.value_J[np.ix_(*idx)]
     np.testing.assert_allclose(value, expected, rtol=1e-12)
-    assert np.array_equal(logit > 0.0, expected < 0.5 * INFEASIBLE_COST_J)
+    assert np.array_equal(logit > 0.0, expected < cap_J)
     policy = AdpForwardPolicy(fn, models, config)
     best = policy.optimise(300.0, 18.0, np.array([20.0, 20.5, 21.0]))
     assert best.shape == (policy.steps,) and np.all(best >= 0.0)

@@ -232,7 +232,7 @@ def test_simulate_fmu_holds_each_steps_command_until_the_next(coarse, policy, ve
 # --- the closed loop: the simulator as the plant ----------------------------------------
 
 
-def _closed_loop(setup, policy: str, version: str, cycle: str, tmp_path: Path) -> None:
+def _closed_loop(setup, policy: str, version: str, cycle: str) -> None:
     config, generated, fmus = setup
     check = fmu_closed_loop(
         fmus[policy, version], generated, policy, cycle, build_models(config), config
@@ -246,20 +246,16 @@ def _closed_loop(setup, policy: str, version: str, cycle: str, tmp_path: Path) -
 @pytest.mark.parametrize("cycle", CYCLES)
 @pytest.mark.parametrize("version", VERSIONS)
 @pytest.mark.parametrize("policy", ["dp1", "dp2"])
-def test_closed_loop_gives_the_software_loops_commands_bit_for_bit(
-    coarse, policy, version, cycle, tmp_path
-):
-    _closed_loop(coarse, policy, version, cycle, tmp_path)
+def test_closed_loop_gives_the_software_loops_commands_bit_for_bit(coarse, policy, version, cycle):
+    _closed_loop(coarse, policy, version, cycle)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("cycle", CYCLES)
 @pytest.mark.parametrize("version", VERSIONS)
 @pytest.mark.parametrize("policy", ["dqn", "ddpg"])
-def test_rl_closed_loop_gives_the_software_loops_commands_bit_for_bit(
-    rl, policy, version, cycle, tmp_path
-):
-    _closed_loop(rl, policy, version, cycle, tmp_path)
+def test_rl_closed_loop_gives_the_software_loops_commands_bit_for_bit(rl, policy, version, cycle):
+    _closed_loop(rl, policy, version, cycle)
 
 
 def test_rl_fmus_pass_fmpy_validation(rl):

@@ -9,7 +9,7 @@ import numpy as np
 
 from ..config import load_config
 from ..model import build_models
-from .common import add_artifacts_argument, split_names
+from .common import add_artifacts_argument, add_cycles_argument, split_names
 
 
 def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -50,7 +50,7 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         description="Run ADP-Forward on each cycle with the bounded coarse-to-fine search and "
         "with IPOPT polishing every step (the reference NLP), and compare the energies.",
     )
-    check.add_argument("--cycle", default="hwfet,us06,wltc3b", metavar="NAMES")
+    add_cycles_argument(check)
     check.add_argument("--protocol", default="paper", choices=["paper", "trip"])
     check.add_argument(
         "--solve-table",

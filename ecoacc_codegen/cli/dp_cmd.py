@@ -11,7 +11,7 @@ from ..config import Config, load_config
 from ..cycles import select_training_cycles
 from ..errors import EcoAccError
 from ..model import build_models
-from .common import add_artifacts_argument, split_names
+from .common import add_artifacts_argument, add_cycles_argument, split_names
 
 DEFAULT_DP_DIR = Path("artifacts") / "dp"
 
@@ -54,7 +54,7 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         metavar="LIST",
         help="comma-separated gap_step_m x speed_step_mps (default: %(default)s)",
     )
-    refine.add_argument("--cycle", default="hwfet,us06,wltc3b", metavar="NAMES")
+    add_cycles_argument(refine)
     refine.add_argument("--out", default="results", metavar="DIR")
     add_artifacts_argument(refine)
     refine.set_defaults(handler=_refine)

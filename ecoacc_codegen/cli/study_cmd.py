@@ -93,7 +93,7 @@ def _adp_values(args: argparse.Namespace) -> int:
 
     config = load_config(args.config)
     rows = run_adp_value_study(config, split_names(args.cycle), args.protocol, Path(args.artifacts))
-    text = markdown_table(rows, args.protocol)
+    text = markdown_table(rows, args.protocol, args.config)
     print(text)
     if args.out:
         write_text_atomic(Path(args.out), text + "\n")

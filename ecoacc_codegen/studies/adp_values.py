@@ -31,17 +31,19 @@ _log = logging.getLogger(__name__)
 
 
 class TableValueFunction:
-    """A DP table in the place of the value network: (value J, feasibility logit +-1)."""
+    """A DP table in the place of the value network: (value J, feasibility logit +-1), a
+    state feasible where its value is below the cap the network's feasibility head is
+    trained on (``[adp] feasible_value_cap`` of the infeasible cost)."""
 
-    def __init__(self, table: ValueTable, metadata: dict[str, str]) -> None:
-        self.table, self.metadata = table, metadata
+    def __init__(self, table: ValueTable, metadata: dict[str, str], cap_J: float) -> None:
+        self.table, self.metadata, self.cap_J = table, metadata, cap_J
 
     def __call__(
         self, gap_m: np.ndarray, speed_mps: np.ndarray, front_mps: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         gap_m, speed_mps, front_mps = np.broadcast_arrays(gap_m, speed_mps, front_mps)
         value = interp_trilinear(self.table.value_J, self.table.axes, gap_m, speed_mps, front_mps)
-        return value, np.where(value < 0.5 * INFEASIBLE_COST_J, 1.0, -1.0)
+        return value, np.where(value < self.cap_J, 1.0, -1.0)
 
 
 @dataclass(frozen=True)
@@ -64,13 +66,14 @@ def run_adp_value_study(
     train = training_cycles(config)
     tables = artifacts / "dp"
     network = ensure_adp_model(config, models, train, artifacts, progress=True)
+    cap_J = config.adp.feasible_value_cap * INFEASIBLE_COST_J
     sources: dict[str, Any] = {
         "network": network,
         "network's table": TableValueFunction(
-            adp_value_table(config, models, train, tables), network.metadata
+            adp_value_table(config, models, train, tables), network.metadata, cap_J
         ),
         "controllers' table": TableValueFunction(
-            ensure_value_table(config, models, train, tables), network.metadata
+            ensure_value_table(config, models, train, tables), network.metadata, cap_J
         ),
     }
     rows = []
@@ -98,7 +101,9 @@ def _row(label: str, cycle: str, metrics: dict[str, Any], front_km_per_kWh: floa
     )
 
 
-def markdown_table(rows: Sequence[AdpValueRow], protocol: str) -> str:
+def markdown_table(
+    rows: Sequence[AdpValueRow], protocol: str, config_file: str | None = None
+) -> str:
     cycles = list(dict.fromkeys(r.cycle for r in rows))
     labels = list(dict.fromkeys(r.value_function for r in rows))
     by = {(r.value_function, r.cycle): r for r in rows}
@@ -106,7 +111,8 @@ def markdown_table(rows: Sequence[AdpValueRow], protocol: str) -> str:
     lines = [
         f"# ADP-Forward's cost-to-go, {protocol} protocol: ratio to the front vehicle [%]",
         "",
-        f"`ecoacc study adp-values --protocol {protocol}`",
+        f"`ecoacc study adp-values --protocol {protocol}"
+        + (f" --config {config_file}`" if config_file else "` (the defaults)"),
         "",
         "| " + " | ".join(head) + " |",
         "| " + " | ".join(["---"] + ["---:"] * (len(head) - 1)) + " |",
