@@ -25,11 +25,21 @@ import numpy as np
 
 from . import __version__
 from .config import Config, config_to_toml
+from .dp.table import ensure_value_table, training_cycles, value_table_path
 from .errors import EcoAccError
+from .export.components import step_policies
+from .export.exporter import ExportRequest, export_policies
+from .export.fmu import build_fmus
+from .export.fmu_check import fmu_closed_loop
+from .export.footprint import footprint_inputs, footprint_report, format_footprint
 from .fileio import write_atomic, write_json_atomic, write_text_atomic
-from .policies import REGISTRY, exported_names, learned_names, policy_names
+from .hil.batch import HilBatch, hil_unavailable, result_name, run_hil_batch
+from .model import build_models
+from .policies import REGISTRY, evaluate, exported_names, learned_names, policy_names
 from .provenance import digest, file_sha256, toolkit_hash
-from .report import STATE_FILE
+from .report import STATE_FILE, write_report
+from .simulation.simulator import EvalProtocol
+from .tables import EVALUATION_COLUMNS, text_table
 
 _log = logging.getLogger(__name__)
 
@@ -95,9 +105,6 @@ class Stages:
 
 def run_pipeline(config: Config, options: PipelineOptions) -> int:
     """The main job; the report is ``options.out / report.md``."""
-    from .dp.table import ensure_value_table, training_cycles, value_table_path
-    from .model import build_models
-
     out = options.out
     out.mkdir(parents=True, exist_ok=True)
     stages = Stages.load(out, options.force)
@@ -176,8 +183,6 @@ def run_pipeline(config: Config, options: PipelineOptions) -> int:
             footprint.result()
 
     step("report")
-    from .report import write_report
-
     path = write_report(out)
     _log.info(f"      {path}")
     return 0
@@ -221,10 +226,6 @@ def find_artefacts(
 
 
 def _evaluate(config: Config, models, policies: list[str], options: PipelineOptions) -> None:
-    from .policies import evaluate
-    from .simulation.simulator import EvalProtocol
-    from .tables import EVALUATION_COLUMNS, text_table
-
     result = evaluate(
         policies,
         list(options.cycles),
@@ -250,8 +251,6 @@ def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
 
 def _export(config: Config, options: PipelineOptions, policies: Sequence[str]) -> None:
     """The C of every evaluated policy that has a step function (the rest was skipped)."""
-    from .export.exporter import ExportRequest, export_policies
-
     request = ExportRequest(policies=tuple(p for p in exported_names() if p in policies))
     result = export_policies(config, options.artifacts, options.generated, request)
     for name, why in sorted(result.manifest["skipped"].items()):
@@ -265,9 +264,6 @@ FMU_CHECKS = "fmu_checks.json"
 def _fmus(config: Config, models: Models, options: PipelineOptions) -> None:
     """Every exported policy as an FMU of both versions, each driven through FMPy on every
     cycle against the exported C in the software loop."""
-    from .export.fmu import build_fmus  # deferred: fmpy
-    from .export.fmu_check import fmu_closed_loop
-
     folder = options.out / "fmu"
     for stale in folder.glob("*.fmu"):
         stale.unlink()
@@ -300,8 +296,6 @@ def _build(options: PipelineOptions) -> None:
 
 
 def _footprint(config: Config, options: PipelineOptions) -> None:
-    from .export.footprint import footprint_inputs, footprint_report, format_footprint
-
     rows, networks = footprint_inputs(options.generated, config, options.artifacts)
     footprints, data = footprint_report(options.generated, rows, networks)
     _log.info("%s", format_footprint(footprints))
@@ -310,8 +304,6 @@ def _footprint(config: Config, options: PipelineOptions) -> None:
 
 def _hil_stage(config: Config, options: PipelineOptions, stages: Stages, key: str) -> None:
     """The HiL runs, or the reason they cannot run here (recorded for the report)."""
-    from .hil.batch import hil_unavailable
-
     why_not = "--no-hil" if not options.hil else hil_unavailable(config.hil.channel)
     if why_not is None:
         stages.run("hil", key, [options.out / "hil"], lambda: _hil(config, options))
@@ -322,9 +314,6 @@ def _hil_stage(config: Config, options: PipelineOptions, stages: Stages, key: st
 
 def _hil(config: Config, options: PipelineOptions) -> dict[str, Any]:
     """Every exported policy on every cycle over vcan0 (in user-mode Linux where needed)."""
-    from .export.components import step_policies
-    from .hil.batch import HilBatch, result_name, run_hil_batch
-
     manifest = json.loads((options.generated / "manifest.json").read_text(encoding="utf-8"))
     out_dir = options.out / "hil"
     for stale in out_dir.glob("hil-*.json"):

@@ -34,6 +34,16 @@ def templates_dir() -> Path:
     return _required(Path(str(resources.files("ecoacc_codegen") / "templates")), "templates")
 
 
+def shipped_adp_models_dir() -> Path:
+    """The ADP value networks shipped in the package (``data/models``)."""
+    return Path(str(resources.files("ecoacc_codegen") / "data" / "models"))
+
+
+def shipped_rl_models_dir() -> Path:
+    """The DQN and DDPG policies shipped in the package (``data/models/rl``)."""
+    return shipped_adp_models_dir() / "rl"
+
+
 def dbc_path() -> Path:
     """``ecoacc.dbc``: the CAN layout of the HiL link."""
     if in_checkout():

@@ -265,13 +265,14 @@ def test_rl_step_functions_follow_the_python_policies(tmp_path, coarse_config):
 def test_a_network_trained_on_another_table_is_refused(tmp_path, coarse_config):
     import shutil
 
-    from ecoacc_codegen.adp.artifact import adp_table_key, model_stem, shipped_model_dir
+    from ecoacc_codegen.adp.artifact import adp_table_key, model_stem
     from ecoacc_codegen.dp.table import training_cycles
     from ecoacc_codegen.model import build_models
+    from ecoacc_codegen.resources import shipped_adp_models_dir
 
     models = build_models(coarse_config)
     key = adp_table_key(coarse_config, models, training_cycles(coarse_config))
-    (shipped,) = shipped_model_dir().glob("value_net-*.onnx")
+    (shipped,) = shipped_adp_models_dir().glob("value_net-*.onnx")
     (tmp_path / "art" / "adp").mkdir(parents=True)
     shutil.copy(shipped, tmp_path / "art" / "adp" / f"{model_stem(key, coarse_config)}.onnx")
     shipped_key = shipped.name.split("-")[1]

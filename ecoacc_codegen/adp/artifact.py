@@ -16,7 +16,6 @@ import dataclasses
 import hashlib
 import json
 from collections.abc import Sequence
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +31,7 @@ from ..dp.table import (
 )
 from ..fileio import write_json_atomic
 from ..model import Models
+from ..resources import shipped_adp_models_dir
 from .network import TrainingReport, train_value_network
 from .onnx_model import OnnxValueFunction, export_onnx, validate_with_onnxruntime
 
@@ -98,14 +98,11 @@ def model_stem(table_key: str, config: Config) -> str:
     return f"value_net-{table_key[:12]}-{hashlib.sha256(settings.encode()).hexdigest()[:8]}"
 
 
-def shipped_model_dir() -> Path:
-    return Path(str(resources.files("ecoacc_codegen") / "data" / "models"))
-
-
 def train_adp_model(
     table: ValueTable, config: Config, folder: str | Path, progress: bool = True
 ) -> tuple[Path, dict[str, Any]]:
     """Fit, export (ONNX), validate with onnxruntime; returns the ONNX path and the report."""
+    # deferred: matplotlib (plots), loaded only to draw
     from ..plots import plot_loss_curve
 
     net, report = train_value_network(table, config.adp, progress=progress)
@@ -151,7 +148,7 @@ def onnx_metadata(table: ValueTable, config: Config, report: TrainingReport) -> 
 
 def find_adp_model(table_key: str, config: Config, folder: str | Path) -> Path | None:
     """A model trained on the table of this key: shipped first, then in ``folder``."""
-    for candidate in (shipped_model_dir(), Path(folder)):
+    for candidate in (shipped_adp_models_dir(), Path(folder)):
         path = candidate / f"{model_stem(table_key, config)}.onnx"
         if path.is_file():
             return path

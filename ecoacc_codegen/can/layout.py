@@ -8,6 +8,7 @@ values into the frame and the E2E CRC and alive counter (e2e.py) are filled in l
 
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass
 from functools import cached_property
@@ -78,8 +79,6 @@ class CanLayout:
 
     @cached_property
     def sha256(self) -> str:
-        import hashlib
-
         return hashlib.sha256(self.path.read_bytes()).hexdigest()
 
     # -- state: plant -> ECU ------------------------------------------------------------

@@ -3,12 +3,17 @@
 from __future__ import annotations
 
 import argparse
+import time
 from pathlib import Path
 
 import numpy as np
 
 from ..config import load_config
+from ..cycles import load_cycle
+from ..dp.grid import interp_trilinear
+from ..dp.moves import INFEASIBLE_THRESHOLD_J
 from ..model import build_models
+from ..simulation.simulator import simulate
 from .common import add_artifacts_argument, add_cycles_argument, split_names
 
 
@@ -63,6 +68,7 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
 
 
 def _train(args: argparse.Namespace) -> int:
+    # deferred: torch, onnxruntime (adp) and numba (dp) load only for the command that runs
     from ..adp.artifact import adp_value_table, train_adp_model
     from ..dp.table import load_value_table, training_cycles
 
@@ -93,14 +99,11 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _check(args: argparse.Namespace) -> int:
-    import time
-
+    # deferred: torch, onnxruntime (adp) and numba (dp) load only for the command that runs
     from ..adp.artifact import adp_value_table, ensure_adp_model, find_adp_value_table
     from ..adp.controller import AdpForwardPolicy
     from ..adp.nlp import NlpAdpPolicy
-    from ..cycles import load_cycle
     from ..dp.table import training_cycles
-    from ..simulation.simulator import simulate
 
     config = load_config(args.config)
     models = build_models(config)
@@ -145,9 +148,6 @@ def _check(args: argparse.Namespace) -> int:
 
 def trajectory_error(table, value_fn, trajectory: dict) -> str:
     """The network against the table (trilinear) at the states a closed-loop run visited."""
-    from ..dp.grid import interp_trilinear
-    from ..dp.moves import INFEASIBLE_THRESHOLD_J
-
     gap, speed, front = (trajectory[k] for k in ("gap_m", "speed_mps", "front_speed_mps"))
     inside = (gap > 0) & (gap <= table.gap.max)
     truth = interp_trilinear(table.value_J, table.axes, gap[inside], speed[inside], front[inside])

@@ -8,9 +8,12 @@ import json
 from pathlib import Path
 
 from ..config import Config, load_config
-from ..cycles import select_training_cycles
+from ..cycles import load_cycle, select_training_cycles
 from ..errors import EcoAccError
+from ..fileio import write_json_atomic, write_text_atomic
 from ..model import build_models
+from ..policies import evaluate
+from ..tables import Column, markdown_table, text_table
 from .common import add_artifacts_argument, add_cycles_argument, split_names
 
 DEFAULT_DP_DIR = Path("artifacts") / "dp"
@@ -111,7 +114,7 @@ def config_with_training(args: argparse.Namespace) -> Config:
 
 
 def _solve(args: argparse.Namespace) -> int:
-    from ..cycles import load_cycle
+    # deferred: numba (dp), loaded only for the command that runs
     from ..dp.table import save_value_table, solve_value_table
 
     config = config_with_training(args)
@@ -166,10 +169,6 @@ def _parse_grids(text: str) -> list[tuple[float, float]]:
 
 
 def _refine(args: argparse.Namespace) -> int:
-    from ..fileio import write_json_atomic, write_text_atomic
-    from ..policies import evaluate
-    from ..tables import Column, markdown_table, text_table
-
     base = load_config(args.config)
     grids = _parse_grids(args.grids)
     cycles = split_names(args.cycle)
@@ -212,6 +211,7 @@ def _refine(args: argparse.Namespace) -> int:
 
 
 def _risk(args: argparse.Namespace) -> int:
+    # deferred: numba (dp), loaded only for the command that runs
     from ..dp.diagnostics import infeasible_risk
     from ..dp.table import ensure_value_table, training_cycles
 

@@ -17,8 +17,10 @@ from ..export.exporter import (
     ExportRequest,
     export_policies,
 )
+from ..export.footprint import footprint_inputs, format_footprint, measure_footprint
 from ..export.lut import STORAGE_TYPES
 from ..export.prefix import check_prefix
+from ..fileio import write_json_atomic
 from .common import (
     DEFAULT_ARTIFACTS,
     add_verbosity_arguments,
@@ -184,9 +186,6 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _report(out_dir: Path, config, artifacts: Path, args) -> None:
-    from ..export.footprint import footprint_inputs, format_footprint, measure_footprint
-    from ..fileio import write_json_atomic
-
     print("footprint (gcc -O2, x86-64; callgrind over the golden input vectors) ...", flush=True)
     rows, networks = footprint_inputs(out_dir, config, artifacts)
     footprints = measure_footprint(out_dir, rows, networks)

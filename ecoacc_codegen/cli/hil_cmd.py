@@ -10,6 +10,7 @@ from pathlib import Path
 
 from ..config import config_from_mapping, load_config
 from ..errors import EcoAccError
+from ..hil.uml import want_uml
 from ..tables import EVALUATION_COLUMNS, Column, text_table
 from .common import split_names
 
@@ -106,8 +107,6 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _runs_in_uml(mode: str) -> bool:
-    from ..hil.uml import want_uml
-
     try:
         return want_uml(mode)
     except EcoAccError:

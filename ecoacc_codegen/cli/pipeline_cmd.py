@@ -50,6 +50,7 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
 
 
 def _run(args: argparse.Namespace) -> int:
+    # deferred: the pipeline loads every stage (numba, onnx, python-can), only when it runs
     from ..pipeline import PipelineOptions, run_pipeline
 
     cycles = split_names(args.cycle)

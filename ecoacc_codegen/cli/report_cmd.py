@@ -5,6 +5,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ..report import write_report
+from ..report.readme import update_readme, write_results_page
+
 
 def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     parser = sub.add_parser(
@@ -40,9 +43,6 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
 
 
 def _run(args: argparse.Namespace) -> int:
-    from ..report import write_report
-    from ..report.readme import update_readme, write_results_page
-
     path = write_report(Path(args.out))
     print(f"wrote {path} (+ report_sources.json and the figures)")
     if args.readme:

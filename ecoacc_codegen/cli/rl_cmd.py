@@ -70,6 +70,7 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
 
 
 def _train(args: argparse.Namespace) -> int:
+    # deferred: torch, SB3 (rl), loaded only for the command that runs
     from ..rl.artifact import train_rl_model
 
     config = load_config(args.config)

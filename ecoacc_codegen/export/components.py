@@ -13,10 +13,13 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
+import casadi as ca
 import jinja2
 import numpy as np
+from cantools.database.can.c_source import generate
 
 from .. import activations
+from ..can.layout import CanLayout
 from ..config import Config
 from ..dp.moves import INFEASIBLE_COST_J, INFEASIBLE_THRESHOLD_J
 from ..dp.policies import FORWARD_POLICIES, DpForward1Policy, DpForward2Policy
@@ -129,8 +132,6 @@ def core_component(env: jinja2.Environment, models: Models, config: Config) -> C
 
 def model_c_functions(models: Models, config: Config) -> list[CFunction]:
     """The controller model's C functions, from the CasADi form of expressions.py."""
-    import casadi as ca
-
     veh, dt = models.vehicle, config.simulation.time_step_s
     fns = models.controller.casadi_functions
     v, v_next, force = ca.SX.sym("v"), ca.SX.sym("v_next"), ca.SX.sym("force")
@@ -484,6 +485,7 @@ def adp_policy_component(
     env: jinja2.Environment, net: CNetwork, value_fn: Any, models: Models, config: Config
 ) -> Component:
     """ADP-Forward as a step function around the exported value network."""
+    # deferred: torch, onnxruntime (adp)
     from ..adp.controller import AdpForwardPolicy
 
     policy = AdpForwardPolicy(value_fn, models, config)
@@ -529,10 +531,6 @@ def adp_policy_component(
 
 def hil_component(env: jinja2.Environment, dbc_path: Path, policies: list[str]) -> Component:
     """CAN pack/unpack (cantools, from the DBC), E2E protection and the Linux ECU program."""
-    from cantools.database.can.c_source import generate
-
-    from ..can.layout import CanLayout
-
     layout = CanLayout(dbc_path)
     header, source, _, _ = generate(
         layout.db, "ecoacc_can", "ecoacc_can.h", "ecoacc_can.c", "fuzz.c", use_round=True

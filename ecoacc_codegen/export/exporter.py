@@ -21,11 +21,12 @@ from typing import Any
 from .. import __version__
 from ..config import Config
 from ..dp.expected import expected_value_table
-from ..dp.table import ValueTable
+from ..dp.table import ValueTable, ensure_value_table, training_cycles
 from ..errors import EcoAccError
 from ..model import Models, build_models
 from ..policies import PolicyKind, exported_names, names_of
 from ..resources import dbc_path
+from .closed_loop import table_closed_loop_change
 from .coding import choose_coding
 from .components import (
     Component,
@@ -205,8 +206,6 @@ def _describe(export: TableExport) -> str:
 
 
 def _closed_loop(kind, table, export, models, config, progress) -> dict[str, Any]:
-    from .closed_loop import table_closed_loop_change
-
     change = table_closed_loop_change(kind, table, export, models, config)
     for cycle, row in change.items():
         progress(
@@ -217,8 +216,6 @@ def _closed_loop(kind, table, export, models, config, progress) -> dict[str, Any
 
 
 def _table(config, models, artifacts_dir) -> ValueTable:
-    from ..dp.table import ensure_value_table, training_cycles
-
     return ensure_value_table(config, models, training_cycles(config), artifacts_dir / "dp")
 
 
@@ -240,8 +237,8 @@ def _table_report(table, export, grid, models, config, request, progress) -> dic
 
 def _adp_network(env, models: Models, config: Config, artifacts_dir: Path, explicit: bool):
     """(component, network, path), or why there is none (an error if ADP was named)."""
+    # deferred: torch, onnxruntime (adp)
     from ..adp.artifact import adp_table_key, find_adp_model
-    from ..dp.table import training_cycles
 
     key = adp_table_key(config, models, training_cycles(config))
     path = find_adp_model(key, config, artifacts_dir / "adp")
@@ -266,6 +263,7 @@ def _check_table_key(path: Path, metadata: dict[str, str], table_key: str) -> No
 
 
 def _rl_network(env, algo: str, config: Config, artifacts_dir: Path):
+    # deferred: torch, SB3 (rl)
     from ..rl.artifact import find_rl_model
 
     path = find_rl_model(algo, tuple(config.rl.train_cycles), config, artifacts_dir / "rl")

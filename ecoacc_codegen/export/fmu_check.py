@@ -57,6 +57,7 @@ class FmuInstance:
         self.messages.append((status, category.decode(), message.decode()))
 
     def _fmi2_callbacks(self) -> Any:  # fmpy.fmi2.fmi2CallbackFunctions
+        # deferred: fmpy is needed for FMUs only
         from fmpy import calloc, free
         from fmpy.fmi2 import (
             fmi2CallbackAllocateMemoryTYPE,
@@ -96,6 +97,7 @@ class FmuInstance:
 
     def do_step(self, time_s: float, step_s: float) -> int:
         """The doStep's FMI status (0: OK, 3: error)."""
+        # deferred: fmpy is needed for FMUs only
         from fmpy.fmi1 import FMICallException
 
         try:

@@ -30,8 +30,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from ..errors import EcoAccError
+from ..model import build_models
 from .components import export_prefix, step_policies
+from .golden import SEED, find_onnx, policy_inputs
+from .onnx_c import load_network
 
 CFLAGS = ("-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Werror", "-ffp-contract=off")
 #: PowerPC 750GL of a MicroAutoBox II; the time estimate assumes this many instructions per
@@ -394,12 +399,6 @@ def footprint_inputs(
     generated: Path, config, artifacts: Path
 ) -> tuple[list[list[float]], dict[str, list[list[float]]]]:
     """The golden data's input vectors (closed loop, random states, bad inputs) for an export."""
-    import numpy as np
-
-    from ..model import build_models
-    from .golden import SEED, find_onnx, policy_inputs
-    from .onnx_c import load_network
-
     manifest = json.loads((Path(generated) / "manifest.json").read_text())
     rng = np.random.default_rng(SEED)
     rows = policy_inputs(build_models(config), config, rng).tolist()

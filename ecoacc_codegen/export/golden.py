@@ -17,10 +17,18 @@ import numpy as np
 
 from ..config import Config
 from ..cycles import load_cycle
+from ..dp.expected import expected_value_table
+from ..dp.policies import FORWARD_POLICIES
+from ..dp.table import ensure_value_table, training_cycles
 from ..fileio import write_json_atomic
 from ..model import Models, build_models
 from ..policies import PolicyKind, names_of
-from .lut import TableExport
+from ..resources import shipped_adp_models_dir, shipped_rl_models_dir
+from ..simulation.policy import IdmPolicy
+from ..simulation.simulator import simulate
+from .lut import TableExport, build_table_export
+from .onnx_c import load_network
+from .reference import ReferenceStep, as_inputs
 
 SEED = 20261212
 DEFAULT_OUT = Path("tests") / "golden"
@@ -54,9 +62,6 @@ def table_vectors(export: TableExport, rng: np.random.Generator, n: int = 300) -
 
 def policy_inputs(models: Models, config: Config, rng: np.random.Generator) -> np.ndarray:
     """A closed-loop stretch (IDM behind the front car), random states, then bad inputs."""
-    from ..simulation.policy import IdmPolicy
-    from ..simulation.simulator import simulate
-
     run = simulate(
         IdmPolicy(config.idm, models, config.simulation.time_step_s),
         load_cycle("us06"),
@@ -81,8 +86,6 @@ def policy_inputs(models: Models, config: Config, rng: np.random.Generator) -> n
 
 
 def policy_vectors(reference, rows: np.ndarray) -> dict[str, Any]:
-    from .reference import as_inputs
-
     outputs = [reference.step(x) for x in as_inputs(rows)]
     return {
         "inputs": [[_json_float(v) for v in r] for r in rows.tolist()],
@@ -91,6 +94,7 @@ def policy_vectors(reference, rows: np.ndarray) -> dict[str, Any]:
 
 
 def network_vectors(onnx_path: Path, n_inputs: int, lows, highs, rng, n: int = 400):
+    # deferred: onnxruntime, loaded only to write network golden data
     import onnxruntime as ort
 
     x = rng.uniform(lows, highs, size=(n, n_inputs)).astype(np.float32)
@@ -112,12 +116,6 @@ def _json_float(v: float) -> float | str:
 
 def write_golden(manifest_dir: Path, out_dir: Path, config: Config, artifacts: Path) -> list[Path]:
     """Golden files for what ``manifest_dir`` (an export) contains."""
-    from ..dp.expected import expected_value_table
-    from ..dp.policies import FORWARD_POLICIES
-    from ..dp.table import ensure_value_table, training_cycles
-    from .lut import build_table_export
-    from .reference import ReferenceStep
-
     manifest = json.loads((manifest_dir / "manifest.json").read_text())
     models = build_models(config)
     rng = np.random.default_rng(SEED)
@@ -144,9 +142,9 @@ def write_golden(manifest_dir: Path, out_dir: Path, config: Config, artifacts: P
 
 
 def _adp_golden(manifest, config, models, artifacts, rows, out_dir) -> Path:
+    # deferred: the ADP modules pull torch and onnxruntime
     from ..adp.controller import AdpForwardPolicy
     from ..adp.onnx_model import OnnxValueFunction
-    from .reference import ReferenceStep
 
     source = manifest["components"]["net_adp_value"]["source"]
     value_fn = OnnxValueFunction(find_onnx(source, config, artifacts))
@@ -155,8 +153,6 @@ def _adp_golden(manifest, config, models, artifacts, rows, out_dir) -> Path:
 
 
 def _network_golden(manifest, config, artifacts, rng, out_dir) -> list[Path]:
-    from .onnx_c import load_network
-
     written = []
     for name, comp in sorted(manifest["components"].items()):
         if not name.startswith("net_"):
@@ -172,9 +168,9 @@ def _network_golden(manifest, config, artifacts, rng, out_dir) -> list[Path]:
 
 
 def _rl_policy_golden(manifest, config, models, artifacts, rows, out_dir) -> list[Path]:
+    # deferred: the RL modules pull torch and Stable-Baselines3
     from ..rl.onnx_export import OnnxForcePolicyModel
     from ..rl.policy import RlPolicy
-    from .reference import ReferenceStep
 
     written = []
     for algo in names_of(PolicyKind.POLICY_NETWORK):
@@ -188,10 +184,8 @@ def _rl_policy_golden(manifest, config, models, artifacts, rows, out_dir) -> lis
 
 
 def find_onnx(file_name: str, config: Config, artifacts: Path) -> Path:
-    from ..adp.artifact import shipped_model_dir as adp_dir
-    from ..rl.artifact import shipped_model_dir as rl_dir
-
-    for folder in (adp_dir(), rl_dir(), artifacts / "adp", artifacts / "rl"):
+    shipped = (shipped_adp_models_dir(), shipped_rl_models_dir())
+    for folder in (*shipped, artifacts / "adp", artifacts / "rl"):
         if (folder / file_name).is_file():
             return folder / file_name
     raise FileNotFoundError(file_name)

@@ -15,7 +15,7 @@ import numpy as np
 
 from ..config import Config
 from ..model import Models
-from ..simulation.policy import Observation, Policy
+from ..simulation.policy import NetForce, Observation, Policy
 from ..simulation.simulator import to_motor_brake
 from ..step_api import FALLBACK_DECEL_MPS2, Status
 
@@ -73,8 +73,6 @@ def fallback(models: Models, config: Config, x: StepInput) -> tuple[float, float
 
 
 def _split_force(models: Models, config: Config, v: float, force: float) -> tuple[float, float]:
-    from ..simulation.policy import NetForce
-
     return to_motor_brake(models, NetForce(force), v, config.simulation.time_step_s)
 
 

@@ -28,6 +28,7 @@ from ..can.layout import CanLayout
 from ..config import Config
 from ..cycles import load_cycle
 from ..errors import EcoAccError
+from ..export.cbinding import ExportedC
 from ..model import build_models
 from ..policies import result_row
 from ..resources import build_cache_dir
@@ -196,8 +197,6 @@ def run_hil(config: Config, request: HilRequest) -> dict[str, Any]:
 
 
 def _sil_step(request: HilRequest):
-    from ..export.cbinding import ExportedC
-
     return ExportedC(request.generated).step_function(request.policy)
 
 

@@ -12,6 +12,7 @@ command's exit status to a file on the shared file system (the exit status of
 
 from __future__ import annotations
 
+import hashlib
 import os
 import shlex
 import shutil
@@ -79,8 +80,6 @@ SHIM_SOURCE = Path(__file__).with_name("uml_xstate_shim.c")
 
 def xstate_shim() -> Path:
     """The shim as a shared library, built once per source version into the user's cache."""
-    import hashlib
-
     text = SHIM_SOURCE.read_bytes()
     cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "ecoacc"
     lib = cache / f"uml_xstate_shim-{hashlib.sha256(text).hexdigest()[:12]}.so"

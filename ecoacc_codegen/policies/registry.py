@@ -128,18 +128,21 @@ def _rl(algo: str) -> PolicyFactory:
 
 
 def _adp_training_sets(config: Config, cycles: Sequence[str]) -> list[tuple[str, ...]]:
+    # deferred: numba (dp)
     from ..dp.table import training_cycles
 
     return [tuple(training_cycles(config))]
 
 
 def _adp_find(config: Config, models: Models, train: tuple[str, ...], artifacts: Path):
+    # deferred: torch, onnxruntime (adp)
     from ..adp.artifact import adp_table_key, find_adp_model
 
     return find_adp_model(adp_table_key(config, models, train), config, artifacts / "adp")
 
 
 def _adp_train(config: Config, models: Models, train: tuple[str, ...], artifacts: Path) -> Path:
+    # deferred: torch, onnxruntime (adp)
     from ..adp.artifact import adp_model_path
 
     return adp_model_path(config, models, train, artifacts)
@@ -152,11 +155,13 @@ def _rl_training_sets(config: Config, cycles: Sequence[str]) -> list[tuple[str, 
 
 def _rl_artefact(algo: str) -> Artefact:
     def find(config: Config, models: Models, train: tuple[str, ...], artifacts: Path):
+        # deferred: torch, SB3 (rl)
         from ..rl.artifact import find_rl_model
 
         return find_rl_model(algo, train, config, artifacts / "rl")
 
     def train(config: Config, models: Models, cycles: tuple[str, ...], artifacts: Path) -> Path:
+        # deferred: torch, SB3 (rl)
         from ..rl.artifact import train_rl_model
 
         return train_rl_model(algo, config, cycles, artifacts / "rl")[0]

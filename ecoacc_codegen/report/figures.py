@@ -8,6 +8,8 @@ from typing import Any
 
 import numpy as np
 
+from ..config import load_config
+from ..model import build_models
 from ..simulation.simulator import SimResult
 
 
@@ -23,20 +25,21 @@ def load_runs(npz_path: Path) -> list[SimResult]:
 
 def cycle_figure(runs: list[SimResult], cycle: str, path: Path) -> Path:
     """Speed, distance and gap over time on one cycle, both protocols side by side."""
+    # deferred: matplotlib (plots), loaded only to draw
     from ..plots import plot_runs
 
     return plot_runs([r for r in runs if r.cycle == cycle], path)
 
 
 def motor_fit_figure(config_toml: Path, path: Path) -> Path:
-    from ..config import load_config
-    from ..model import build_models
+    # deferred: matplotlib (plots), loaded only to draw
     from ..plots import plot_motor_fit
 
     return plot_motor_fit(build_models(load_config(config_toml)), path)
 
 
 def value_table_figure(npz_path: Path, path: Path) -> Path:
+    # deferred: numba (dp) and matplotlib (plots), loaded only to draw
     from ..dp.table import load_value_table
     from ..plots import plot_value_table
 
@@ -44,12 +47,14 @@ def value_table_figure(npz_path: Path, path: Path) -> Path:
 
 
 def loss_figure(adp_metrics: dict[str, Any], path: Path) -> Path:
+    # deferred: matplotlib (plots), loaded only to draw
     from ..plots import plot_loss_curve
 
     return plot_loss_curve(SimpleNamespace(**adp_metrics["training"]), path)
 
 
 def reward_figure(rl_metrics: dict[str, Any], title: str, path: Path) -> Path:
+    # deferred: matplotlib (plots), loaded only to draw
     from ..plots import plot_episode_rewards
 
     return plot_episode_rewards(SimpleNamespace(**rl_metrics["episodes"]), title, path)

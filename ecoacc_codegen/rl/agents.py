@@ -20,10 +20,12 @@ from stable_baselines3 import DDPG, DQN
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.noise import NormalActionNoise
+from tqdm import tqdm
 
 from ..config import Config
 from .demonstrations import TeacherLabels, make_teacher, pretrain
 from .env import EcoAccEnv
+from .evaluation import evaluate_greedy, front_km_per_kwh, score
 
 ALGORITHMS = ("dqn", "ddpg")
 
@@ -173,8 +175,6 @@ class TrainingMonitor(BaseCallback):
 
     def _on_training_start(self) -> None:
         if self.progress:
-            from tqdm import tqdm
-
             self._bar = tqdm(total=self.episodes, unit="episode", desc="training", leave=True)
         if self.evaluator is not None:
             self._evaluate(0)  # the starting policy (a teacher's clone) is a candidate too
@@ -222,8 +222,6 @@ class TrainingMonitor(BaseCallback):
             self._evaluate(n)
 
     def _evaluate(self, n: int) -> None:
-        from .evaluation import score
-
         results = self.evaluator(self.model)
         value = score(results)
         self.evaluations.append(
@@ -325,8 +323,6 @@ def train_agent(
 
 def _scored(evaluator: Any):
     """A DAgger round's greedy figures: the score and each cycle's ratio to the front car."""
-    from .evaluation import score
-
     def evaluate(agent: BaseAlgorithm) -> dict[str, Any]:
         results = evaluator(agent)
         return {"score": score(results), "cycles": [r.__dict__ for r in results]}
@@ -336,8 +332,6 @@ def _scored(evaluator: Any):
 
 def _evaluator(env: EcoAccEnv, config: Config):
     """Greedy runs on a separate copy of the environment (the training one keeps its state)."""
-    from .evaluation import evaluate_greedy, front_km_per_kwh
-
     eval_env = EcoAccEnv(config, [c.name for c in env.cycles], env.action_kind, env.models)
     front = front_km_per_kwh(env.models, config, tuple(c.name for c in env.cycles))
     return lambda agent: evaluate_greedy(agent, eval_env, front)

@@ -13,15 +13,16 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import importlib.util
 import json
 import logging
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
 from .. import __version__
 from ..config import Config, config_to_toml, hashed_fields
 from ..fileio import write_json_atomic, write_text_atomic
+from ..resources import shipped_rl_models_dir
 from .agents import TrainingResult, action_kind, train_agent
 from .env import OBSERVATION_NAMES, EcoAccEnv
 from .onnx_export import (
@@ -65,10 +66,6 @@ def model_stem(algo: str, train_cycles: tuple[str, ...], config: Config) -> str:
     return f"{algo}-{'+'.join(sorted(train_cycles))}-{settings_hash(config)}"
 
 
-def shipped_model_dir() -> Path:
-    return Path(str(resources.files("ecoacc_codegen") / "data" / "models" / "rl"))
-
-
 def train_rl_model(
     algo: str,
     config: Config,
@@ -82,6 +79,7 @@ def train_rl_model(
 
     A DP teacher's table is found or solved in ``tables_dir`` (default: ``dp`` beside
     ``folder``, where the other stages keep theirs)."""
+    # deferred: matplotlib (plots), loaded only to draw
     from ..plots import plot_episode_rewards
 
     folder = Path(folder)
@@ -130,8 +128,6 @@ def train_rl_model(
 
 def _tensorboard_installed() -> bool:
     """TensorBoard logs are written when the optional ``tensorboard`` package is there."""
-    import importlib.util
-
     return importlib.util.find_spec("tensorboard") is not None
 
 
@@ -184,7 +180,7 @@ def find_rl_model(
 ) -> Path | None:
     """A model trained with these settings on these cycles: shipped first, then ``folder``."""
     name = f"{model_stem(algo, train_cycles, config)}.onnx"
-    for candidate in (shipped_model_dir(), Path(folder)):
+    for candidate in (shipped_rl_models_dir(), Path(folder)):
         if (candidate / name).is_file():
             return candidate / name
     return None

@@ -47,11 +47,15 @@ from stable_baselines3.common.logger import configure as configure_logger
 from tqdm import tqdm
 
 from ..config import Config
+from ..cycles import load_cycle
+from ..dp.policies import FORWARD_POLICIES
+from ..dp.table import ensure_value_table
 from ..model import Models
 from ..model.expressions import NUMPY, mean_speed_step
 from ..simulation.policy import Policy
-from ..simulation.simulator import to_motor_brake
+from ..simulation.simulator import simulate, to_motor_brake
 from .env import ContinuousActions, DiscreteActions, EcoAccEnv
+from .evaluation import front_km_per_kwh
 
 #: DDPG's brake target where the teacher does not brake: inside the dead band of
 #: ``F_b = max(a1, 0) F_b,max``, so that a small fitting error does not brake.
@@ -99,8 +103,6 @@ def make_teacher(
     name = config.rl.teacher
     if name == "none":
         return None
-    from ..dp.policies import FORWARD_POLICIES
-    from ..dp.table import ensure_value_table
 
     candidates = teacher_chain_candidates(config, train_cycles)
     policies, scores = [], {}
@@ -117,10 +119,6 @@ def make_teacher(
 def _mean_ratio(policy: Policy, cycles: tuple[str, ...], models: Models, config: Config) -> float:
     """Mean km/kWh ratio to the front car over ``cycles`` (paper protocol); -inf on a
     collision."""
-    from ..cycles import load_cycle
-    from ..simulation.simulator import simulate
-    from .evaluation import front_km_per_kwh
-
     front = front_km_per_kwh(models, config, cycles)
     ratios = []
     for name in cycles:

@@ -14,14 +14,19 @@ if TYPE_CHECKING:
 _STYLE = {"idm": "C7", "dp1": "C0", "dp2": "C1", "oracle": "k"}
 
 
-def vehicle_study_figure(results: Sequence[VehicleResult], path: Path) -> Path:
-    """Top: km/kWh in % of the front vehicle; bottom: oracle share (trip protocol)."""
+def vehicle_study_figure(
+    results: Sequence[VehicleResult],
+    controllers: Sequence[str],
+    min_oracle_share: float,
+    path: Path,
+) -> Path:
+    """Top: km/kWh in % of the front vehicle; bottom: each controller's oracle share against
+    the study's rule ``min_oracle_share`` (trip protocol)."""
+    # deferred: matplotlib, loaded only to draw
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from .vehicles import CONTROLLERS, MIN_ORACLE_SHARE
+    import matplotlib.pyplot as plt  # deferred: after the backend is chosen
 
     cycles = sorted({r["cycle"] for r in results[0].rows})
     labels = [f"{r.vehicle}\n{r.peak_accel_mps2:.2f} m/s²" for r in results]
@@ -30,17 +35,17 @@ def vehicle_study_figure(results: Sequence[VehicleResult], path: Path) -> Path:
     fig, axes = plt.subplots(2, len(cycles), figsize=(5.2 * len(cycles), 7.5), squeeze=False)
     for col, cycle in enumerate(cycles):
         top, bottom = axes[0, col], axes[1, col]
-        for policy in ("idm", *CONTROLLERS, "oracle"):
+        for policy in ("idm", *controllers, "oracle"):
             for k, group in enumerate(groups):
                 label = policy if k == 0 else None
                 rows = [results[i].row(policy, cycle, "trip") for i in group]
                 ratio = [row["ratio_vs_front_pct"] for row in rows]
                 top.plot(group, ratio, "o-", color=_STYLE[policy], label=label)
-                if policy in CONTROLLERS:
+                if policy in controllers:
                     share = [row["oracle_gain_share"] for row in rows]
                     bottom.plot(group, share, "o-", color=_STYLE[policy], label=label)
         top.axhline(100.0, color="0.5", lw=0.8)
-        bottom.axhline(MIN_ORACLE_SHARE, color="r", lw=0.8, ls="--", label="rule")
+        bottom.axhline(min_oracle_share, color="r", lw=0.8, ls="--", label="rule")
         top.set_title(f"{cycle} (trip protocol)")
         top.set_ylabel("km/kWh [% of front vehicle]")
         bottom.set_ylabel("oracle share")

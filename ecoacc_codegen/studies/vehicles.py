@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import logging
+import tomllib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,6 +23,7 @@ from ..fileio import write_json_atomic, write_text_atomic
 from ..model import build_models
 from ..policies import PolicyKind, evaluate, names_of
 from ..provenance import digest, toolkit_hash
+from .figures import vehicle_study_figure
 
 _log = logging.getLogger(__name__)
 
@@ -232,8 +234,6 @@ def markdown_table(results: Sequence[VehicleResult], protocol: str = "trip") -> 
 
 def write_study(results: Sequence[VehicleResult], out_dir: Path) -> dict[str, Path]:
     """``vehicles.md`` (both protocols, the findings), ``vehicles.json`` and the figure."""
-    from .figures import vehicle_study_figure
-
     findings = check_acceptance(results)
     verdict = (
         "Every vehicle meets the rule."
@@ -262,12 +262,12 @@ def write_study(results: Sequence[VehicleResult], out_dir: Path) -> dict[str, Pa
                 "findings": [f.__dict__ for f in findings],
             },
         ),
-        "figure": vehicle_study_figure(results, out_dir / "vehicles.png"),
+        "figure": vehicle_study_figure(
+            results, CONTROLLERS, MIN_ORACLE_SHARE, out_dir / "vehicles.png"
+        ),
     }
     return paths
 
 
 def _as_mapping(config: Config) -> dict[str, dict[str, Any]]:
-    import tomllib
-
     return tomllib.loads(config_to_toml(config))
