@@ -3,8 +3,10 @@
 - ``make check``: cppcheck with the MISRA C:2012 addon and clang's static analyser;
   every finding left is justified in generated/cppcheck-suppressions.txt.
 - libFuzzer targets (ASan + UBSan) of every step function and network, each for
-  ECOACC_FUZZ_SECONDS (default 10) seconds: 0 crashes, 0 sanitizer reports, 0 outputs
-  out of limits (the targets abort on any). A longer run: scripts/fuzz.sh SECONDS.
+  ECOACC_FUZZ_SECONDS (default 10) seconds, and of the ECU's receive path (any CAN frame
+  in any order through ecu/ecu_rx.c) for ECOACC_FUZZ_RX_SECONDS (default 30): 0 crashes,
+  0 sanitizer reports, 0 hangs, 0 outputs out of limits (the targets abort on any). A
+  longer run: scripts/fuzz.sh SECONDS.
 - the footprint report: worst-case stack of every step function within 4 KiB.
 """
 
@@ -31,6 +33,8 @@ from ecoacc_codegen.export.onnx_c import load_network
 from ecoacc_codegen.export.render import environment
 
 FUZZ_SECONDS = int(os.environ.get("ECOACC_FUZZ_SECONDS", "10"))
+RX_FUZZ_SECONDS = int(os.environ.get("ECOACC_FUZZ_RX_SECONDS", "30"))
+RX_TARGET = "fuzz_ecu_rx"  # the ECU's receive path
 STACK_LIMIT_BYTES = 4096
 MANIFEST = json.loads((GENERATED / "manifest.json").read_text())
 FUZZ_TARGETS = sorted(
@@ -53,10 +57,11 @@ def _make(target: str, **variables: str) -> subprocess.CompletedProcess:
     )
 
 
-def test_every_step_function_and_network_has_a_fuzz_target():
+def test_every_step_function_network_and_the_receive_path_has_a_fuzz_target():
     policies = [n for n, c in MANIFEST["components"].items() if c["role"].startswith("controller")]
     networks = [n for n in MANIFEST["components"] if n.startswith("net_")]
-    assert sorted([f"fuzz_{p}" for p in policies + networks]) == FUZZ_TARGETS
+    assert "ecu/ecu_rx.c" in MANIFEST["files"]
+    assert sorted([f"fuzz_{p}" for p in policies + networks] + [RX_TARGET]) == FUZZ_TARGETS
 
 
 def _narrowed_onnx(path: Path, out: Path, hidden: int) -> Path:
@@ -149,24 +154,26 @@ def fuzz_build(tmp_path_factory):
 def test_fuzz_target_runs_clean(fuzz_build, target, tmp_path):
     corpus = tmp_path / "corpus"
     corpus.mkdir()
+    seconds = RX_FUZZ_SECONDS if target == RX_TARGET else FUZZ_SECONDS
     result = subprocess.run(
         [
             str(fuzz_build / target),
-            f"-max_total_time={FUZZ_SECONDS}",
+            f"-max_total_time={seconds}",
+            "-timeout=10",  # one input running longer is a hang, reported as a crash
             "-print_final_stats=1",
             "-seed=1",
             str(corpus),
         ],
         capture_output=True,
         text=True,
-        timeout=FUZZ_SECONDS * 3 + 60,
+        timeout=seconds * 3 + 60,
     )
     log = result.stderr
     assert result.returncode == 0, log[-3000:]
     assert "ERROR:" not in log and "runtime error" not in log, log[-3000:]
     runs = int(re.search(r"stat::number_of_executed_units:\s+(\d+)", log).group(1))
     rate = int(re.search(r"stat::average_exec_per_sec:\s+(\d+)", log).group(1))
-    print(f"{target}: {runs} executions in {FUZZ_SECONDS} s ({rate}/s), 0 crashes")
+    print(f"{target}: {runs} executions in {seconds} s ({rate}/s), 0 crashes")
     assert runs > 0
 
 

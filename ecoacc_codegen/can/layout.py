@@ -3,7 +3,8 @@
 Physical values are quantised by rounding to the nearest raw step (C's ``round``:
 half away from zero), clamped to the signal's range, exactly as the generated C does
 (cantools' C generator with ``use_round``, ecu/ecu_main.c); cantools packs the raw
-values into the frame and the E2E CRC and alive counter (e2e.py) are filled in last.
+values into the frame and the E2E Profile 1 counter and CRC (e2e.py, configured by each
+message's E2E attributes in the DBC) are filled in last.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import cantools
 from ..errors import EcoAccError
 from ..resources import dbc_path
 from ..step_api import Status
-from .e2e import protect
+from .e2e import P01_COUNTER_MODULO, P01Config, config_from_dbc, protect
 
 STATE_MESSAGE = "EcoAccState"
 COMMAND_MESSAGE = "EcoAccCommand"
@@ -70,6 +71,10 @@ class CanLayout:
         self.state = self._message(STATE_MESSAGE)
         self.command = self._message(COMMAND_MESSAGE)
         self.plan = self._message(PLAN_MESSAGE)
+        #: each message's E2E Profile 1 configuration, from its DBC attributes
+        self.e2e: dict[str, P01Config] = {
+            m.name: config_from_dbc(m, str(path)) for m in (self.state, self.command, self.plan)
+        }
 
     def _message(self, name: str):
         try:
@@ -85,13 +90,17 @@ class CanLayout:
     def encode_state(self, s: StateValues) -> bytes:
         raw = {
             "Crc": 0,
-            "AliveCounter": s.counter % 16,
+            "AliveCounter": s.counter % P01_COUNTER_MODULO,
             "Valid": int(s.valid) & 1,
             "Gap": raw_value(self.state, "Gap", s.gap_m),
             "HostSpeed": raw_value(self.state, "HostSpeed", s.speed_mps),
             "FrontSpeed": raw_value(self.state, "FrontSpeed", s.front_speed_mps),
         }
-        return protect(self.state.frame_id, self.state.encode(raw, scaling=False), s.counter)
+        return protect(
+            self.e2e[STATE_MESSAGE],
+            self.state.encode(raw, scaling=False),
+            s.counter % P01_COUNTER_MODULO,
+        )
 
     def decode_state(self, data: bytes) -> StateValues:
         raw = self.state.decode(data, scaling=False)
@@ -111,13 +120,17 @@ class CanLayout:
     def encode_command(self, c: CommandValues) -> bytes:
         raw = {
             "Crc": 0,
-            "AliveCounter": c.counter % 16,
+            "AliveCounter": c.counter % P01_COUNTER_MODULO,
             "Status": int(c.status) & 0xFF,
             "MotorForce": raw_value(self.command, "MotorForce", c.motor_force_N),
             "BrakeForce": raw_value(self.command, "BrakeForce", c.brake_force_N),
-            "StateCounter": c.state_counter % 16,
+            "StateCounter": c.state_counter % P01_COUNTER_MODULO,
         }
-        return protect(self.command.frame_id, self.command.encode(raw, scaling=False), c.counter)
+        return protect(
+            self.e2e[COMMAND_MESSAGE],
+            self.command.encode(raw, scaling=False),
+            c.counter % P01_COUNTER_MODULO,
+        )
 
     def decode_command(self, data: bytes) -> CommandValues:
         raw = self.command.decode(data, scaling=False)
@@ -134,11 +147,18 @@ class CanLayout:
 
     # -- command plan: ECU -> plant ------------------------------------------------------
     def encode_plan(self, p: PlanValues) -> bytes:
-        raw = {"Crc": 0, "AliveCounter": p.counter % 16, "StateCounter": p.state_counter % 16}
+        modulo = P01_COUNTER_MODULO
+        raw = {
+            "Crc": 0,
+            "AliveCounter": p.counter % modulo,
+            "StateCounter": p.state_counter % modulo,
+        }
         for k, (motor, brake) in enumerate(p.commands, start=1):
             raw[f"MotorForce{k}"] = raw_value(self.plan, f"MotorForce{k}", motor)
             raw[f"BrakeForce{k}"] = raw_value(self.plan, f"BrakeForce{k}", brake)
-        return protect(self.plan.frame_id, self.plan.encode(raw, scaling=False), p.counter)
+        return protect(
+            self.e2e[PLAN_MESSAGE], self.plan.encode(raw, scaling=False), p.counter % modulo
+        )
 
     def decode_plan(self, data: bytes) -> PlanValues:
         raw = self.plan.decode(data, scaling=False)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
@@ -19,6 +20,7 @@ import numpy as np
 from cantools.database.can.c_source import generate
 
 from .. import activations
+from ..can import e2e
 from ..can.layout import CanLayout
 from ..config import Config
 from ..dp.moves import INFEASIBLE_COST_J, INFEASIBLE_THRESHOLD_J
@@ -555,6 +557,7 @@ def hil_component(env: jinja2.Environment, dbc_path: Path, policies: list[str]) 
         "plan_brake_max": c_double(plan_ranges["BrakeForce1"][1]),
         "plan_steps": PLAN_STEPS,
         "status_fallback": f"0x{int(Status.FALLBACK):02X}u",
+        "e2e": e2e_context(layout),
     }
     files = {
         "ecoacc_can.h": RenderedFile(_without_timestamp(header, banner_text)),
@@ -562,6 +565,8 @@ def hil_component(env: jinja2.Environment, dbc_path: Path, policies: list[str]) 
         "ecoacc_e2e.h": render_planned(env, "ecoacc_e2e.h.j2", context),
         "ecoacc_e2e.c": render_planned(env, "ecoacc_e2e.c.j2", context),
         "ecu/ecu_config.h": render_planned(env, "ecu_config.h.j2", context),
+        "ecu/ecu_rx.h": render_planned(env, "ecu_rx.h.j2", {"banner": banner_text}),
+        "ecu/ecu_rx.c": render_planned(env, "ecu_rx.c.j2", {"banner": banner_text}),
         "ecu/ecu_main.c": render_planned(env, "ecu_main.c.j2", {"banner": banner_text}),
     }
     details = {
@@ -578,6 +583,41 @@ def hil_component(env: jinja2.Environment, dbc_path: Path, policies: list[str]) 
         layout.sha256,
         details,
     )
+
+
+def e2e_context(layout) -> dict[str, Any]:
+    """E2E Profile 1's constants (ecoacc_codegen/can/e2e.py) and each message's DBC config."""
+
+    def symbol(name: str) -> str:  # EcoAccCommandPlan -> eco_acc_command_plan
+        return re.sub(r"(?<!^)(?=[A-Z])", "_", name).lower()
+
+    return {
+        "poly": e2e.CRC8_POLY,
+        "crc8_init": e2e.CRC8_INIT,
+        "crc8_xor_out": e2e.CRC8_XOR_OUT,
+        "start": e2e.P01_CRC_START,
+        "xor_out": e2e.P01_CRC_XOR_OUT,
+        "max_counter": e2e.P01_MAX_COUNTER,
+        "frame_bytes": e2e.P01_FRAME_BYTES,
+        "e_ok": e2e.E2E_E_OK,
+        "e_inputerr_wrong": e2e.E2E_E_INPUTERR_WRONG,
+        "modes": [(m.name, int(m)) for m in e2e.DataIdMode],
+        "statuses": [(s.name, int(s)) for s in e2e.P01Status],
+        "messages": [
+            {
+                "name": name,
+                "symbol": symbol(name),
+                "macro": symbol(name).upper(),
+                "frame_id": layout.db.get_message_by_name(name).frame_id,
+                "data_id": f"0x{config.data_id:04X}",
+                "mode": config.data_id_mode.name,
+                "max_delta_counter_init": config.max_delta_counter_init,
+                "max_no_new_or_repeated_data": config.max_no_new_or_repeated_data,
+                "sync_counter_init": config.sync_counter_init,
+            }
+            for name, config in layout.e2e.items()
+        ],
+    }
 
 
 def _without_timestamp(text: str, first_line: str) -> str:

@@ -300,6 +300,11 @@ def _build_component(env, components, step_policies, networks, table_info) -> Co
         fuzz[f"fuzz/fuzz_net_{net.name}.c"] = render_planned(
             env, "fuzz_net.c.j2", {"banner": banner(f"ecoacc_net_{net.name}"), "net": net}
         )
+    has_ecu = any("ecu/ecu_main.c" in c.files for c in components)
+    if has_ecu:  # the ECU's receive path (ecu/ecu_rx.c), on any bus input
+        fuzz["fuzz/fuzz_ecu_rx.c"] = render_planned(
+            env, "fuzz_ecu_rx.c.j2", {"banner": banner("ecu/ecu_rx.c")}
+        )
     context = {
         "banner": banner("the export's component list"),
         "version": __version__,
@@ -310,7 +315,7 @@ def _build_component(env, components, step_policies, networks, table_info) -> Co
         "fuzz_targets": [Path(name).stem for name in fuzz],
         # cantools' generated pack/unpack is third-party generator output, outside `make check`
         "check_sources": [name for name in sources if name != "ecoacc_can.c"],
-        "has_ecu": any("ecu/ecu_main.c" in c.files for c in components),
+        "has_ecu": has_ecu,
     }
     files = {
         **fuzz,

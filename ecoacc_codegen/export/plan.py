@@ -161,6 +161,7 @@ class CanContext(TypedDict):
     plan_brake_max: str
     plan_steps: int
     status_fallback: str
+    e2e: dict[str, Any]  # E2E Profile 1's constants and each message's DBC configuration
 
 
 class BannerContext(TypedDict):
@@ -263,9 +264,14 @@ EXPORT_PLAN: tuple[PlanEntry, ...] = (
     PlanEntry("ecoacc_e2e.h.j2", ("ecoacc_e2e.h",), CanContext, "E2E protection"),
     PlanEntry("ecoacc_e2e.c.j2", ("ecoacc_e2e.c",), CanContext, "E2E protection"),
     PlanEntry("ecu_config.h.j2", ("ecu/ecu_config.h",), CanContext, "the ECU's generated part"),
+    PlanEntry("ecu_rx.h.j2", ("ecu/ecu_rx.h",), BannerContext, "the ECU's receive path"),
+    PlanEntry("ecu_rx.c.j2", ("ecu/ecu_rx.c",), BannerContext, "the ECU's receive path"),
     PlanEntry("ecu_main.c.j2", ("ecu/ecu_main.c",), BannerContext, "the ECU program (plain C)"),
     PlanEntry("fuzz_step.c.j2", ("fuzz/fuzz_*.c",), FuzzStepContext, "a step function's fuzzer"),
     PlanEntry("fuzz_net.c.j2", ("fuzz/fuzz_net_*.c",), FuzzNetContext, "a network's fuzzer"),
+    PlanEntry(
+        "fuzz_ecu_rx.c.j2", ("fuzz/fuzz_ecu_rx.c",), BannerContext, "the ECU receive path's fuzzer"
+    ),
     PlanEntry("harness.c.j2", ("harness.c",), BuildContext, "the host test harness"),
     PlanEntry("Makefile.j2", ("Makefile",), BuildContext, "the build"),
     PlanEntry(

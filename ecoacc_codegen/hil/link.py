@@ -9,13 +9,20 @@ of metrics:
 - :class:`SilPolicy` runs the same exported C step function in-process (ctypes) on the
   same quantised values, the reference the bus run must agree with.
 
-Reactions of the plant, each counted: a command frame with a bad CRC, a repeated or
-skipped counter, the wrong length or an unknown ID is dropped; one answering an older
+Reactions of the plant, each counted: a command frame that the E2E Profile 1 check does
+not pass (bad CRC, repeated counter, a counter jump beyond the allowed delta, the frames of
+the resynchronisation after one, wrong length; ``can/e2e.py``) or with an unknown ID is
+dropped; one answering an older
 state frame is stale and dropped; when no command arrives by the deadline the plant
 applies the ECU's latest fallback frame of this period if there is one, else the command
 the ECU planned for this period (EcoAccCommandPlan: its commands for the two periods after
 each state, on predicted states; packetized predictive control), else it holds the last
 command (a deadline miss either way).
+
+Against an external ECU (``first_command_wait_s``) the first period repeats its state
+frame, one per period, until a command answers one; if none does within that time the run
+fails with :class:`NoAnswerError` (those repeats are counted as ``wait_frames``, not as
+deadline misses).
 """
 
 from __future__ import annotations
@@ -30,8 +37,16 @@ from typing import Any
 import can
 import numpy as np
 
-from ..can.e2e import E2EReceiver, Verdict
-from ..can.layout import ECU_STATUS_FALLBACK, CanLayout, CommandValues, StateValues
+from ..can.e2e import P01_COUNTER_MODULO, E2EReceiver
+from ..can.layout import (
+    COMMAND_MESSAGE,
+    ECU_STATUS_FALLBACK,
+    PLAN_MESSAGE,
+    STATE_MESSAGE,
+    CanLayout,
+    CommandValues,
+    StateValues,
+)
 from ..errors import EcoAccError
 from ..simulation.policy import Action, MotorBrake, Observation
 
@@ -45,7 +60,7 @@ class FaultPlan:
     drop: float = 0.0  # share of frames lost (state frames not sent, commands not seen)
     crc: float = 0.0  # share of state frames sent with a corrupted CRC
     repeat: float = 0.0  # share sent with the previous alive counter
-    skip: float = 0.0  # share sent with the counter advanced by 2
+    skip: float = 0.0  # share sent with the counter advanced beyond the allowed jump
     unknown: float = 0.0  # share followed by a frame with an unknown ID
     length: float = 0.0  # share followed by a 5-byte EcoAccState frame
     delay_every: int = 0  # the ECU holds every N-th command back ...
@@ -101,6 +116,7 @@ class LinkStats:
     commands: list[tuple[float, float]] = field(default_factory=list)  # (F_m, F_b) per step
     #: per step, what drove it: command, fallback (the ECU's), plan or held
     sources: list[str] = field(default_factory=list)
+    wait_frames: int = 0  # external ECU: state frames sent before the first command answered
 
     def latency_ms(self) -> dict[str, float | None]:
         if not self.latencies_s:
@@ -111,6 +127,10 @@ class LinkStats:
             "p99": float(np.percentile(ms, 99)),
             "max": float(ms.max()),
         }
+
+
+class NoAnswerError(EcoAccError):
+    """No controller answered the plant's state frames in time (external ECU)."""
 
 
 class BusPolicy:
@@ -126,8 +146,11 @@ class BusPolicy:
         faults: FaultPlan | None = None,
         listener: Callable[[Any], None] | None = None,
         on_step: Callable[[int], None] | None = None,
+        first_command_wait_s: float | None = None,
+        bus_name: str = "the bus",
     ) -> None:
         self.name = name
+        self.first_command_wait_s, self.bus_name = first_command_wait_s, bus_name
         self.bus, self.layout = bus, layout
         self.deadline_s, self.period_s = deadline_s, period_s
         self.faults = faults or FaultPlan()
@@ -135,8 +158,8 @@ class BusPolicy:
         self.on_step = on_step
         self.stats = LinkStats()
         self._rng = np.random.default_rng(self.faults.seed)
-        self._rx = E2EReceiver(layout.command.frame_id)
-        self._rx_plan = E2EReceiver(layout.plan.frame_id)
+        self._rx = E2EReceiver(layout.e2e[COMMAND_MESSAGE])
+        self._rx_plan = E2EReceiver(layout.e2e[PLAN_MESSAGE])
         self._counter = 0
         self._step = 0
         self._last = MotorBrake(0.0, 0.0)
@@ -158,16 +181,9 @@ class BusPolicy:
             self.on_step(self._step)
         self._step += 1
         self._wait_for_period()
-        counter = self._counter
-        self._counter = (self._counter + 1) % 16
-        state = StateValues(obs.gap_m, obs.speed_mps, obs.front_speed_mps, 1, counter)
-        self._sent[counter] = self._step
-        # wall clock, the base of the received frames' kernel timestamps: the receive loop
-        # times itself from those instead of reading the clock (under user-mode Linux a
-        # clock read is a system call of tens of microseconds)
-        sent_at = time.time()
-        self._send_state(state, sent_at)
-        command = self._receive(counter, sent_at)
+        command = self._exchange(obs)
+        if self._step == 1 and self.first_command_wait_s is not None:
+            command = self._await_first_command(obs, command)
         entry = self._plan.pop(self._step, None)
         planned = entry[1] if entry is not None else None
         self._plan = {k: v for k, v in self._plan.items() if k > self._step}
@@ -184,6 +200,41 @@ class BusPolicy:
         self.stats.sources.append(source)
         self.stats.commands.append((self._last.motor_force_N, self._last.brake_force_N))
         return self._last
+
+    def _exchange(self, obs: Observation) -> CommandValues | None:
+        """One state frame out, its command (or the ECU's fallback, or None) back."""
+        counter = self._counter
+        self._counter = (self._counter + 1) % P01_COUNTER_MODULO
+        state = StateValues(obs.gap_m, obs.speed_mps, obs.front_speed_mps, 1, counter)
+        self._sent[counter] = self._step
+        # wall clock, the base of the received frames' kernel timestamps: the receive loop
+        # times itself from those instead of reading the clock (under user-mode Linux a
+        # clock read is a system call of tens of microseconds)
+        sent_at = time.time()
+        self._send_state(state, sent_at)
+        return self._receive(counter, sent_at)
+
+    def _await_first_command(
+        self, obs: Observation, command: CommandValues | None
+    ) -> CommandValues:
+        """External ECU: the first state again every period until a command answers it."""
+        assert self.first_command_wait_s is not None
+        end = time.monotonic() + self.first_command_wait_s
+        while command is None or command.status & ECU_STATUS_FALLBACK:
+            # an unanswered frame while waiting is no deadline miss of the run
+            self.stats.deadline_misses -= 1
+            self.stats.fallback_steps -= command is not None
+            self.stats.wait_frames += 1
+            if time.monotonic() >= end:
+                raise NoAnswerError(
+                    f"no valid EcoAccCommand on {self.bus_name} within "
+                    f"{self.first_command_wait_s:g} s: is the ECU running? "
+                    f"({self.stats.wait_frames} EcoAccState frames sent, "
+                    f"{self.stats.frames_rx} frames received)"
+                )
+            self._wait_for_period()
+            command = self._exchange(obs)
+        return command
 
     # -- sending, with the injected faults ---------------------------------------------
     def _send_state(self, state: StateValues, sent_at: float) -> None:
@@ -210,12 +261,14 @@ class BusPolicy:
         sent = state
         if f.repeat and rng.random() < f.repeat:
             # a stuck counter: this frame repeats the last one's, the next continues normally
-            sent = replace(state, counter=(state.counter - 1) % 16)
+            sent = replace(state, counter=(state.counter - 1) % P01_COUNTER_MODULO)
             self._counter = state.counter
             self.stats.injected["repeat"] += 1
         elif f.skip and rng.random() < f.skip:
-            sent = replace(state, counter=(state.counter + 1) % 16)
-            self._counter = (state.counter + 2) % 16  # the next frame continues from the skip
+            # a jump one beyond what the ECU's E2E check allows (a smaller one reads as loss)
+            jump = self.layout.e2e[STATE_MESSAGE].max_delta_counter_init + 2
+            sent = replace(state, counter=(state.counter + jump - 1) % P01_COUNTER_MODULO)
+            self._counter = (state.counter + jump) % P01_COUNTER_MODULO  # continues from it
             self.stats.injected["skip"] += 1
         payload = bytearray(self.layout.encode_state(sent))
         if f.crc and rng.random() < f.crc:
@@ -224,7 +277,9 @@ class BusPolicy:
         return bytes(payload)
 
     def _send(self, arbitration_id: int, data: bytes, sent_at: float) -> None:
-        msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+        msg = can.Message(
+            arbitration_id=arbitration_id, data=data, is_extended_id=False, is_rx=False
+        )
         self.bus.send(msg)
         self.stats.frames_tx += 1
         if self.listener is not None:
@@ -244,6 +299,9 @@ class BusPolicy:
             remaining = self.deadline_s - elapsed
             self.stats.frames_rx += 1
             if self.listener is not None:
+                # received by the plant (SocketCAN calls every frame made on this host,
+                # vcan's included, a sent one)
+                msg.is_rx = True
                 self.listener(msg)
             if msg.arbitration_id == self.layout.plan.frame_id and not msg.is_remote_frame:
                 self._accept_plan(msg)
@@ -272,7 +330,7 @@ class BusPolicy:
             self.stats.dropped["unknown_id"] += 1
             return None
         verdict = self._rx.check(bytes(msg.data))
-        if verdict is not Verdict.OK:
+        if not verdict.usable:
             self.stats.dropped[verdict.value] += 1
             return None
         return self.layout.decode_command(bytes(msg.data))
@@ -280,12 +338,13 @@ class BusPolicy:
     def _accept_plan(self, msg: Any) -> None:
         """A plan covers the two steps after the state it answers; a newer plan wins.
 
-        Its counter may skip (a lost plan is no reason to distrust the next one); a bad
-        CRC, a wrong length or a repeated counter drop it."""
+        Its E2E check must pass: lost plans within the allowed counter jump are no reason to
+        distrust the next one; a bad CRC, a wrong length, a repeated counter or a larger
+        jump (and the resynchronisation after it) drop it."""
         if self._lost():
             return
         verdict = self._rx_plan.check(bytes(msg.data))
-        if verdict not in (Verdict.OK, Verdict.SKIPPED):
+        if not verdict.usable:
             self.stats.dropped[f"plan_{verdict.value}"] += 1
             return
         plan = self.layout.decode_plan(bytes(msg.data))

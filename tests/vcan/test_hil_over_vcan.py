@@ -61,9 +61,10 @@ def test_five_percent_frame_loss_costs_under_one_percent(policy, tmp_path):
     assert row["collisions"] == 0 and row["gap_violations"] == 0
     assert row["injected"]["drop"] > 0
     assert row["deadline_misses"] >= row["injected"]["drop"] // 2
-    assert ecu["skipped_counter"] > 0  # the frame after a loss is dropped, then resync
-    # each resync after lost states bridges the policy's history (no timeout here)
-    assert 0 < ecu["bridged_gaps"] <= ecu["skipped_counter"]
+    # the frame after lost ones passes the E2E check (OKSOMELOST: within the allowed
+    # counter jump) and is used; its step bridges the policy's history (no timeout here)
+    assert ecu["some_lost"] > 0
+    assert 0 < ecu["bridged_gaps"] <= ecu["some_lost"]
     # a missing command is replaced by the ECU's plan for that period where one arrived
     assert row["plan_steps"] > 2 * row["held_steps"]
     assert row["plan_steps"] + row["held_steps"] == row["deadline_misses"]
@@ -99,8 +100,9 @@ def test_each_frame_fault_is_detected_and_counted(fault, ecu_counter):
     injected = row["injected"][kind]
     ecu = _ecu(row)
     assert injected > 0 and row["collisions"] == 0
-    if kind == "crc":  # the frame after a bad one skips a counter value: dropped too
-        assert ecu["bad_crc"] == injected and ecu["skipped_counter"] <= injected
+    if kind == "crc":  # the frame after a bad one is used (OKSOMELOST), none is skipped
+        assert ecu["bad_crc"] == injected and ecu["skipped_counter"] == 0
+        assert 0 < ecu["some_lost"] <= injected
     else:
         assert ecu[ecu_counter] == injected
     if kind in ("unknown", "length"):
@@ -163,6 +165,7 @@ def test_frames_captured_by_candump_decode_with_the_dbc(tmp_path):
     import cantools
 
     from ecoacc_codegen.can.e2e import frame_crc
+    from ecoacc_codegen.can.layout import CanLayout
     from ecoacc_codegen.resources import dbc_path
 
     log = tmp_path / "candump.log"
@@ -175,13 +178,14 @@ def test_frames_captured_by_candump_decode_with_the_dbc(tmp_path):
             dump.terminate()
             dump.wait()
     db = cantools.database.load_file(str(dbc_path()))
+    e2e = CanLayout().e2e
     decoded = 0
     for line in log.read_text().splitlines():  # (timestamp) vcan0 120#0011223344556677
         frame_id, data = line.split()[2].split("#")
         msg = db.get_message_by_frame_id(int(frame_id, 16))
         payload = bytes.fromhex(data)
         msg.decode(payload)
-        assert payload[0] == frame_crc(int(frame_id, 16), payload)
+        assert payload[0] == frame_crc(e2e[msg.name], payload)
         decoded += 1
     assert decoded == 3 * 600  # state, command and command plan per control period
     assert (tmp_path / f"hil-dp1-{CYCLE}.asc").stat().st_size > 0
