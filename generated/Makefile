@@ -40,7 +40,7 @@ comma := ,
 FUZZ_LIB_FLAGS = $(subst -fsanitize=fuzzer$(comma),-fsanitize=fuzzer-no-link$(comma),$(FUZZ_FLAGS))
 FUZZ_OBJECTS = $(SOURCES:%.c=$(FUZZ_BUILD)/lib/%.o)
 FUZZ_SECONDS ?= 30
-FUZZ_TARGETS = fuzz_dp1 fuzz_dp2 fuzz_adp fuzz_dqn fuzz_ddpg fuzz_net_adp_value fuzz_net_dqn fuzz_net_ddpg
+FUZZ_TARGETS = fuzz_dp1 fuzz_dp2 fuzz_adp fuzz_dqn fuzz_ddpg fuzz_net_adp_value fuzz_net_dqn fuzz_net_ddpg fuzz_ecu_rx
 
 all: $(BUILD)/libecoacc.a $(BUILD)/harness
 
@@ -65,8 +65,12 @@ check: | $(BUILD)
 # POSIX and Linux SocketCAN headers: the ECU program is host-side, not part of the library
 ecu: $(BUILD)/ecu
 
-$(BUILD)/ecu: ecu/ecu_main.c $(BUILD)/libecoacc.a $(wildcard *.h)
-	$(CC) $(WARN) -D_DEFAULT_SOURCE $(CFLAGS) -o $@ ecu/ecu_main.c $(BUILD)/libecoacc.a -lm
+$(BUILD)/ecu: ecu/ecu_main.c ecu/ecu_rx.c $(BUILD)/libecoacc.a $(wildcard *.h ecu/*.h)
+	$(CC) $(WARN) -D_DEFAULT_SOURCE $(CFLAGS) -o $@ ecu/ecu_main.c ecu/ecu_rx.c $(BUILD)/libecoacc.a -lm
+
+# the ECU's receive path (plain C, no I/O) on any bus input
+$(FUZZ_BUILD)/fuzz_ecu_rx: fuzz/fuzz_ecu_rx.c ecu/ecu_rx.c $(FUZZ_OBJECTS) $(wildcard *.h ecu/*.h) | $(FUZZ_BUILD)
+	$(FUZZ_CC) $(WARN) $(FUZZ_FLAGS) -o $@ fuzz/fuzz_ecu_rx.c ecu/ecu_rx.c $(FUZZ_OBJECTS) -lm
 
 fuzz: $(FUZZ_TARGETS:%=$(FUZZ_BUILD)/%)
 
