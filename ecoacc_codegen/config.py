@@ -409,23 +409,44 @@ class RlConfig:
     seed: int = _key(0, None, "seed of the agent, the environment and the cycle draw")
 
 
+#: Frame log formats (python-can's writers): Vector ASCII and binary logging, ASAM MDF 4.
+LOG_FORMATS = ("asc", "blf", "mf4")
+
+
 def _log_format(value: str) -> str | None:
-    return None if value in ("asc", "blf") else "must be asc or blf"
+    return None if value in LOG_FORMATS else f"must be one of {', '.join(LOG_FORMATS)}"
 
 
 def _plan_steps(value: int) -> str | None:
     return None if value in (0, PLAN_STEPS) else f"must be 0 (no plan) or {PLAN_STEPS}"
 
 
-def _interface_name(value: str) -> str | None:
-    return None if 0 < len(value) < 16 and value.isascii() else "must be an interface name"
+def _channel_name(value: str) -> str | None:
+    ok = 0 < len(value) <= 64 and value.isascii() and value.isprintable()
+    return None if ok else "must be a channel name (vcan0, can0, PCAN_USBBUS1, 0, ...)"
+
+
+def _python_can_name(value: str) -> str | None:
+    # the list of python-can's interfaces is checked where the bus opens (hil.runner)
+    ok = 0 < len(value) <= 32 and value.isascii() and value.replace("_", "").isalnum()
+    return None if ok else "must be a python-can interface name (socketcan, pcan, vector, ...)"
 
 
 @dataclass(frozen=True)
 class HilConfig:
-    """HiL over SocketCAN (docs/hil.md): the plant shim and the ECU process."""
+    """HiL over CAN (docs/hil.md): the plant shim, its bus and the ECU process."""
 
-    channel: str = _key("vcan0", _interface_name, "SocketCAN interface")
+    interface: str = _key(
+        "socketcan",
+        _python_can_name,
+        "python-can interface of the plant shim (socketcan, pcan, vector, kvaser, virtual, ...)",
+    )
+    channel: str = _key("vcan0", _channel_name, "bus channel (SocketCAN: the network interface)")
+    bitrate: int = _key(
+        500000,
+        _positive_int,
+        "bit rate in bit/s, passed to interfaces that set it (not socketcan or virtual)",
+    )
     plant_substeps: int = _key(
         10, _positive_int, "plant integration steps per control period (finer than the ECU's)"
     )
@@ -438,7 +459,10 @@ class HilConfig:
     ecu_timeout_s: float = _key(
         3.0, _positive, "ECU: no valid state frame for this long gives the fallback command"
     )
-    log_format: str = _key("asc", _log_format, "frame log format (python-can): asc or blf")
+    external_wait_s: float = _key(
+        5.0, _positive, "--ecu external: longest wait for the first valid EcoAccCommand"
+    )
+    log_format: str = _key("asc", _log_format, "frame log format (python-can): asc, blf or mf4")
     plan_steps: int = _key(
         PLAN_STEPS,
         _plan_steps,

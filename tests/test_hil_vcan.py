@@ -1,16 +1,36 @@
 """Runs tests/vcan/ on a real vcan0: directly where the kernel has SocketCAN and vcan0 is
-up, otherwise inside user-mode Linux (ecoacc_codegen.hil.uml), reporting its exit status."""
+up, otherwise inside user-mode Linux (ecoacc_codegen.hil.uml), reporting its exit status;
+and the plant shim on python-can's ``virtual`` interface (no kernel CAN needed): the bus
+keys, external-ECU mode with nothing answering, the frame log formats."""
 
 from __future__ import annotations
 
 import sys
+from dataclasses import replace
 from pathlib import Path
 
+import can
+import cantools
 import pytest
 
-from ecoacc_codegen.hil.uml import interface_exists, kernel_has_can, run_in_uml, uml_available
+from ecoacc_codegen.can.e2e import P01_COUNTER_MODULO
+from ecoacc_codegen.cli.main import main
+from ecoacc_codegen.config import Config, config_from_mapping
+from ecoacc_codegen.errors import ConfigError, EcoAccError
+from ecoacc_codegen.hil.batch import HilBatch, run_hil_batch
+from ecoacc_codegen.hil.link import NoAnswerError
+from ecoacc_codegen.hil.runner import HilRequest, bus_arguments, check_bus_config, run_hil
+from ecoacc_codegen.hil.uml import (
+    interface_exists,
+    kernel_has_can,
+    run_in_uml,
+    uml_available,
+    want_uml,
+)
+from ecoacc_codegen.resources import dbc_path
 
 ROOT = Path(__file__).resolve().parents[1]
+GENERATED = ROOT / "generated"
 
 
 @pytest.mark.slow
@@ -33,3 +53,119 @@ def test_vcan_cases_pass_on_a_real_vcan0():
     print(result.output[-6000:])
     assert result.returncode == 0, result.output[-4000:]
     assert " passed" in result.output and " skipped" not in result.output.splitlines()[-1]
+
+
+# -- the shim on any python-can interface (python-can's `virtual` bus: no UML needed) -------
+
+_STATE_FRAME = 0x120  # EcoAccState in hil/ecoacc.dbc
+
+
+def _virtual(channel: str, **hil) -> Config:
+    keys = {"interface": "virtual", "channel": channel, "realtime_period_s": 0.05, **hil}
+    return config_from_mapping({"hil": keys})
+
+
+def test_the_hil_bus_keys_are_checked():
+    assert config_from_mapping({"hil": {"log_format": "mf4"}}).hil.log_format == "mf4"
+    for key, value, problem in (
+        ("log_format", "csv", "must be one of asc, blf, mf4"),
+        ("bitrate", 0, "must be a whole number > 0"),
+        ("interface", "pcan usb", "must be a python-can interface name"),
+        ("channel", "", "must be a channel name"),
+        ("external_wait_s", 0.0, "must be > 0"),
+    ):
+        with pytest.raises(ConfigError, match=problem):
+            config_from_mapping({"hil": {key: value}})
+    with pytest.raises(EcoAccError, match=r"'nope' is not a python-can interface .*pcan"):
+        check_bus_config(config_from_mapping({"hil": {"interface": "nope"}}).hil)
+    with pytest.raises(EcoAccError, match="at most 15 characters"):
+        check_bus_config(config_from_mapping({"hil": {"channel": "PCAN_USBBUS1_LONG"}}).hil)
+
+
+def test_the_bit_rate_goes_only_to_interfaces_that_set_one():
+    pcan = config_from_mapping(
+        {"hil": {"interface": "pcan", "channel": "PCAN_USBBUS1", "bitrate": 250000}}
+    )
+    assert bus_arguments(pcan.hil) == {
+        "interface": "pcan",
+        "channel": "PCAN_USBBUS1",
+        "bitrate": 250000,
+    }
+    assert bus_arguments(Config().hil) == {"interface": "socketcan", "channel": "vcan0"}
+    assert "bitrate" not in bus_arguments(_virtual("x").hil)
+
+
+def test_user_mode_linux_is_only_for_socketcan_on_vcan():
+    assert want_uml("auto", "virtual", "x") is False
+    assert want_uml("never", "pcan", "PCAN_USBBUS1") is False
+    with pytest.raises(EcoAccError, match="not interface pcan"):
+        want_uml("always", "pcan", "PCAN_USBBUS1")
+    if not kernel_has_can():
+        with pytest.raises(EcoAccError, match="no SocketCAN, so there is no can0"):
+            want_uml("auto", "socketcan", "can0")
+
+
+def test_the_ecu_process_needs_socketcan_and_external_faults_stay_on_the_plant():
+    batch = HilBatch(policies=("dp1",), cycles=("us06",), generated=GENERATED)
+    with pytest.raises(EcoAccError, match=r"SocketCAN only.*--ecu external"):
+        run_hil_batch(_virtual("x"), batch)
+    external = replace(batch, ecu="external", faults="kill=5")
+    with pytest.raises(EcoAccError, match=r"--inject kill: .*--ecu process"):
+        run_hil_batch(_virtual("x"), external)
+
+
+def test_external_mode_with_nothing_on_the_bus_fails_clearly(tmp_path, capsys):
+    """The plant sends its first state each period, then gives up with one error line."""
+    config = tmp_path / "hil.toml"
+    config.write_text(
+        '[hil]\ninterface = "virtual"\nchannel = "no-ecu"\nexternal_wait_s = 0.3\n'
+        "realtime_period_s = 0.05\n"
+    )
+    listener = can.Bus(interface="virtual", channel="no-ecu")
+    try:
+        status = main(["hil", "--config", str(config), "--ecu", "external", "--cycle", "us06"])
+        heard = _drain(listener)
+    finally:
+        listener.shutdown()
+    err = capsys.readouterr().err
+    assert status == 2
+    assert "no valid EcoAccCommand on virtual/no-ecu within 0.3 s: is the ECU running?" in err
+    # what went out are EcoAccState frames of the cycle's first state, one per period
+    db = cantools.database.load_file(str(dbc_path()))
+    assert len(heard) >= 2 and all(m.arbitration_id == _STATE_FRAME for m in heard)
+    states = [db.decode_message(m.arbitration_id, bytes(m.data)) for m in heard]
+    counters = [k % P01_COUNTER_MODULO for k in range(len(states))]
+    assert [s["AliveCounter"] for s in states] == counters
+    assert all(s["Valid"] == 1 for s in states)
+    first = {k: states[0][k] for k in ("Gap", "HostSpeed", "FrontSpeed")}
+    assert all({k: s[k] for k in first} == first for s in states)
+    assert f"({len(heard)} EcoAccState frames sent, 0 frames received)" in err
+
+
+def _drain(bus) -> list:
+    frames = []
+    while (msg := bus.recv(timeout=0)) is not None:
+        frames.append(msg)
+    return frames
+
+
+@pytest.mark.parametrize("log_format", ["asc", "blf", "mf4"])
+def test_the_frame_log_reads_back_with_python_can_and_decodes_with_the_dbc(log_format, tmp_path):
+    """The shim's frames (here: an external run that nothing answers) in each log format."""
+    channel = f"log-{log_format}"
+    config = _virtual(channel, external_wait_s=0.2, log_format=log_format)
+    listener = can.Bus(interface="virtual", channel=channel)
+    request = HilRequest(None, "us06", GENERATED, ecu="external", out_dir=tmp_path)
+    try:
+        with pytest.raises(NoAnswerError):
+            run_hil(config, request)
+        heard = _drain(listener)
+    finally:
+        listener.shutdown()
+    log = tmp_path / f"hil-external-us06.{log_format}"
+    db = cantools.database.load_file(str(dbc_path()))
+    logged = list(can.LogReader(log))
+    assert [bytes(m.data) for m in logged] == [bytes(m.data) for m in heard]
+    for msg in logged:
+        assert msg.arbitration_id == _STATE_FRAME and not msg.is_rx
+        db.decode_message(msg.arbitration_id, bytes(msg.data))

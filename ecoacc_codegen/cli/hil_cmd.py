@@ -1,4 +1,5 @@
-"""``ecoacc hil``: the exported C as an ECU process on SocketCAN, against the Python plant."""
+"""``ecoacc hil``: the Python plant on a CAN bus against the exported C as an ECU process, or
+against an external controller on any python-can interface."""
 
 from __future__ import annotations
 
@@ -10,7 +11,6 @@ from pathlib import Path
 
 from ..config import config_from_mapping, load_config
 from ..errors import EcoAccError
-from ..hil.uml import want_uml
 from ..tables import EVALUATION_COLUMNS, Column, text_table
 from .common import split_names
 
@@ -28,27 +28,54 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
     parser = sub.add_parser(
         "hil",
         parents=[common],
-        help="run an exported controller as an ECU process over SocketCAN (vcan0)",
-        description="Hardware-in-the-loop over virtual SocketCAN: builds generated/ecu "
-        "(the exported controller core plus Linux CAN I/O), starts it, drives the plant "
-        "shim (front vehicle from the cycle, host dynamics with the plant energy model at "
-        "[hil] plant_substeps per control period) over the bus with the frames of "
-        "hil/ecoacc.dbc (CRC-8 + alive counter), stops the ECU, runs the same C in the "
-        "software loop and compares. Prints the evaluate metrics plus frames, latency, "
-        "deadline misses, drops per reason, time in fallback and the SIL agreement.",
+        help="run the plant shim on a CAN bus against the exported ECU or a real controller",
+        description="Hardware-in-the-loop over CAN. --ecu process (the default) builds "
+        "generated/ecu (the exported controller core plus Linux SocketCAN I/O), starts it, "
+        "drives the plant shim (front vehicle from the cycle, host dynamics with the plant "
+        "energy model at [hil] plant_substeps per control period) over the bus with the "
+        "frames of hil/ecoacc.dbc (CRC-8 + alive counter), stops the ECU, runs the same C in "
+        "the software loop and compares. --ecu external starts no ECU: the shim is the plant "
+        "in real time at [hil] realtime_period_s against whatever controller answers on the "
+        "bus (any python-can interface: --interface pcan --channel PCAN_USBBUS1 --bitrate "
+        "500000), waiting at most [hil] external_wait_s for its first valid command. Prints "
+        "the evaluate metrics plus frames, latency, deadline misses, drops per reason, time "
+        "in fallback and the SIL agreement.",
         epilog="Faults (--inject, comma-separated): drop=P (frames lost), crc=P, repeat=P, "
         "skip=P (alive counter), unknown=P (foreign ID), length=P (short frame), "
         "delay=N:MS (the ECU holds every N-th command MS ms), kill=K (ECU killed at step K "
-        "and restarted), seed=S. Where the kernel has no CAN, --uml auto runs it all inside "
-        "user-mode Linux (apt-get install user-mode-linux kmod).",
+        "and restarted), seed=S; delay and kill need --ecu process. Where the kernel has no "
+        "CAN, --uml auto runs socketcan on vcan0 inside user-mode Linux (apt-get install "
+        "user-mode-linux kmod).",
     )
     parser.add_argument(
-        "--policy", required=True, help="exported policy or policies, comma-separated (dp1,adp)"
+        "--policy",
+        help="exported policy or policies, comma-separated (dp1,adp); with --ecu external "
+        "the policy the controller on the bus runs (for the SIL comparison), or none",
     )
     parser.add_argument(
         "--cycle", required=True, help="built-in cycle(s), comma-separated (hwfet,us06,wltc3b)"
     )
-    parser.add_argument("--channel", help="SocketCAN interface (default: [hil] channel, vcan0)")
+    parser.add_argument(
+        "--ecu",
+        default="process",
+        choices=["process", "external"],
+        help="process: start the generated ECU program (SocketCAN); external: a controller "
+        "already on the bus answers, the plant runs in real time (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--interface",
+        help="python-can interface: socketcan, pcan, vector, kvaser, virtual, ... (default: "
+        "[hil] interface, socketcan)",
+    )
+    parser.add_argument(
+        "--channel",
+        help="bus channel: vcan0, can0, PCAN_USBBUS1, ... (default: [hil] channel, vcan0)",
+    )
+    parser.add_argument(
+        "--bitrate",
+        type=int,
+        help="bit rate in bit/s where the interface sets it (default: [hil] bitrate, 500000)",
+    )
     parser.add_argument(
         "--realtime",
         action="store_true",
@@ -63,27 +90,41 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
     parser.add_argument(
         "--out",
         metavar="DIR",
-        help="write each run's frame log (.asc/.blf), trajectory CSV and JSON result here",
+        help="write each run's frame log ([hil] log_format: asc, blf or mf4), trajectory CSV "
+        "and JSON result here",
     )
     parser.add_argument(
         "--uml",
         default="auto",
         choices=["auto", "always", "never"],
-        help="run inside user-mode Linux: auto = only where the kernel has no SocketCAN",
+        help="run inside user-mode Linux: auto = only socketcan on a vcan channel where the "
+        "kernel has no SocketCAN",
     )
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
     parser.set_defaults(handler=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
-    from ..hil.batch import HilBatch, run_hil_batch  # deferred: python-can, cantools
+    # deferred: python-can (with asammdf), cantools
+    from ..hil.batch import HilBatch, run_hil_batch, runs_in_uml
 
     config = load_config(args.config)
-    if args.channel:  # checked like the config key
-        config_from_mapping({"hil": {"channel": args.channel}}, source="--channel")
-        config = replace(config, hil=replace(config.hil, channel=args.channel))
+    given = {
+        key: value
+        for key, value in (
+            ("interface", args.interface),
+            ("channel", args.channel),
+            ("bitrate", args.bitrate),
+        )
+        if value is not None
+    }
+    for key, value in given.items():  # checked like the config keys
+        config_from_mapping({"hil": {key: value}}, source=f"--{key}")
+    config = replace(config, hil=replace(config.hil, **given))
+    if not args.policy and args.ecu == "process":
+        raise EcoAccError("--policy is required (it names the ECU program's controller)")
     batch = HilBatch(
-        policies=tuple(split_names(args.policy)),
+        policies=tuple(split_names(args.policy)) if args.policy else (),
         cycles=tuple(split_names(args.cycle)),
         generated=Path(args.generated),
         protocol=args.protocol,
@@ -91,9 +132,10 @@ def _run(args: argparse.Namespace) -> int:
         faults=args.inject,
         out_dir=Path(args.out) if args.out else None,
         uml=args.uml,
+        ecu=args.ecu,
     )
-    several = len(batch.policies) * len(batch.cycles) > 1
-    if not args.json and _runs_in_uml(args.uml):
+    several = len(batch.run_policies()) * len(batch.cycles) > 1
+    if not args.json and _quietly(runs_in_uml, config, batch):
         print(
             f"ecoacc hil: no SocketCAN in this kernel; running in user-mode Linux "
             f"({config.hil.channel})",
@@ -106,9 +148,9 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _runs_in_uml(mode: str) -> bool:
+def _quietly(check, *args) -> bool:
     try:
-        return want_uml(mode)
+        return check(*args)
     except EcoAccError:
         return False  # run_hil_batch reports it
 
@@ -116,6 +158,11 @@ def _runs_in_uml(mode: str) -> bool:
 def _print_line(row: dict) -> None:
     """One line per run where a command runs several."""
     agreement = row["sil_agreement"]
+    sil = (
+        f"SIL {agreement['identical_steps']}/{agreement['steps_compared']} identical"
+        if agreement is not None
+        else "no SIL run (policy not named)"
+    )
 
     def fmt(key: str, spec: str) -> str:
         return "-" if row.get(key) is None else format(row[key], spec)
@@ -124,7 +171,7 @@ def _print_line(row: dict) -> None:
         f"hil {row['policy']} {row['cycle']}: {fmt('km_per_kWh', '.4f')} km/kWh "
         f"({fmt('ratio_vs_front_pct', '.1f')} %), {row['collisions']} collisions, "
         f"{fmt('steps_per_second', '.0f')} steps/s, latency p99 {fmt('latency_p99_ms', '.2f')} "
-        f"ms, SIL {agreement['identical_steps']}/{agreement['steps_compared']} identical",
+        f"ms, {sil}",
         flush=True,
     )
 
@@ -132,9 +179,12 @@ def _print_line(row: dict) -> None:
 def _print_row(row: dict) -> None:
     print(text_table([row], EVALUATION_COLUMNS + HIL_COLUMNS))
     agreement = row["sil_agreement"]
-    print(
-        f"SIL agreement: {agreement['identical_steps']}/{agreement['steps_compared']} "
-        f"identical commands, largest difference {agreement['max_command_difference_N']} N, "
-        f"km/kWh {agreement['km_per_kWh_difference_pct']:+.4f} %"
-    )
+    if agreement is None:
+        print(f"SIL agreement: none ({row['sil_note']})")
+    else:
+        print(
+            f"SIL agreement: {agreement['identical_steps']}/{agreement['steps_compared']} "
+            f"identical commands, largest difference {agreement['max_command_difference_N']} "
+            f"N, km/kWh {agreement['km_per_kWh_difference_pct']:+.4f} %"
+        )
     print(f"dropped: {row['dropped']}; injected: {row['injected']}")

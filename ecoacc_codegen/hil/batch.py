@@ -1,6 +1,7 @@
 """HiL runs of several policies and cycles in one go (one user-mode Linux boot where needed).
 
-Where the kernel has no SocketCAN, the batch runs inside user-mode Linux: the request
+Where the bus is SocketCAN on a ``vcan`` channel and the kernel has no SocketCAN, the batch
+runs inside user-mode Linux (every other python-can interface runs on the host): the request
 (the config as TOML and the batch) is written to a file on the shared file system, the
 guest (:mod:`.guest`) runs it there with a real ``vcan0`` and writes one result file per
 run, which the host reads back.
@@ -23,7 +24,15 @@ from ..errors import EcoAccError
 from ..export.components import step_policies
 from ..fileio import write_json_atomic
 from .link import FaultPlan
-from .runner import HilRequest, build_ecu, in_uml_environment, run_hil
+from .runner import (
+    HilRequest,
+    build_ecu,
+    check_bus_config,
+    check_ecu_mode,
+    in_uml_environment,
+    run_hil,
+    run_name,
+)
 from .uml import interface_exists, kernel_has_can, run_in_uml, want_uml
 
 #: The environment variable that hands the guest its request file.
@@ -32,7 +41,10 @@ REQUEST_ENV = "ECOACC_HIL_REQUEST"
 
 @dataclass(frozen=True)
 class HilBatch:
-    """Every policy on every cycle, with the same options."""
+    """Every policy on every cycle, with the same options.
+
+    With ``ecu="external"`` the policies name the controller on the bus for the SIL
+    comparison; none (an empty tuple) runs the plant against an unknown controller."""
 
     policies: tuple[str, ...]
     cycles: tuple[str, ...]
@@ -41,43 +53,67 @@ class HilBatch:
     realtime: bool = False
     faults: str | None = None  # the --inject text (FaultPlan.parse)
     out_dir: Path | None = None  # hil-<policy>-<cycle>.json, frame logs and trajectory CSVs
-    uml: str = "auto"  # auto: only where the kernel has no SocketCAN; always; never
+    uml: str = "auto"  # auto: only SocketCAN vcan where the kernel has none; always; never
+    ecu: str = "process"  # process: the shim starts the ECU program; external: it is on the bus
+
+    def run_policies(self) -> tuple[str | None, ...]:
+        """The policy of each run (None: an external controller, not named)."""
+        return self.policies if self.policies else (None,)
 
 
-def hil_unavailable(channel: str) -> str | None:
+def hil_unavailable(channel: str, interface: str = "socketcan") -> str | None:
     """Why no HiL run is possible here (None: it is, natively or in user-mode Linux)."""
     try:
-        in_uml = want_uml("auto")
+        in_uml = want_uml("auto", interface, channel)
     except EcoAccError as exc:
         return str(exc).splitlines()[0]
+    if interface != "socketcan":
+        return f"the generated ECU program runs on SocketCAN only, not on {interface}"
     if not in_uml and kernel_has_can() and not interface_exists(channel):
         return f"no {channel} interface (ip link add dev {channel} type vcan)"
     return None
 
 
-def check_batch(batch: HilBatch) -> None:
-    """The policies, cycles and faults asked for, checked before any ECU or UML starts."""
+def check_batch(batch: HilBatch, config: Config | None = None) -> None:
+    """The policies, cycles, faults and bus asked for, checked before any ECU or UML starts."""
     manifest_path = Path(batch.generated) / "manifest.json"
     if not manifest_path.is_file():
         raise EcoAccError(f"{batch.generated}: no export here (run ecoacc-export)")
     exported = step_policies(json.loads(manifest_path.read_text(encoding="utf-8")))
-    if not batch.policies or not batch.cycles:
+    if not batch.cycles or not (batch.policies or batch.ecu == "external"):
         raise EcoAccError("a HiL batch needs at least one policy and one cycle")
     for policy in batch.policies:
         if policy not in exported:
             raise EcoAccError(f"{batch.generated}: no exported policy '{policy}'")
     for cycle in batch.cycles:
         load_cycle(cycle)
-    FaultPlan.parse(batch.faults)
+    faults = FaultPlan.parse(batch.faults)
+    if config is not None:
+        check_bus_config(config.hil)
+        check_ecu_mode(batch.ecu, config.hil, faults)
+
+
+def runs_in_uml(config: Config, batch: HilBatch) -> bool:
+    """Whether the batch runs inside user-mode Linux (``--uml`` and the bus)."""
+    hil = config.hil
+    in_uml = want_uml(batch.uml, hil.interface, hil.channel)
+    if in_uml and batch.ecu == "external" and batch.uml == "auto":
+        raise EcoAccError(
+            f"--ecu external: this kernel has no SocketCAN, and the {hil.channel} that "
+            "user-mode Linux would make has no ECU on it. Run the shim where the controller's "
+            "bus is (--interface pcan, vector, kvaser, ...; socketcan where the kernel has CAN)"
+        )
+    return in_uml
 
 
 def run_hil_batch(
     config: Config, batch: HilBatch, on_row: Callable[[dict[str, Any]], None] | None = None
 ) -> list[dict[str, Any]]:
     """Every policy x cycle of ``batch``: the ``ecoacc hil --json`` objects, in order."""
-    check_batch(batch)
-    if want_uml(batch.uml):
-        build_ecu(Path(batch.generated))  # faster on the host; the guest reuses it
+    check_batch(batch, config)
+    if runs_in_uml(config, batch):
+        if batch.ecu == "process":
+            build_ecu(Path(batch.generated))  # faster on the host; the guest reuses it
         rows = _run_in_uml(config, batch)
         for row in rows:
             if on_row is not None:
@@ -85,7 +121,7 @@ def run_hil_batch(
         return rows
     faults = FaultPlan.parse(batch.faults)
     rows = []
-    for policy in batch.policies:
+    for policy in batch.run_policies():
         for cycle in batch.cycles:
             request = HilRequest(
                 policy=policy,
@@ -95,6 +131,7 @@ def run_hil_batch(
                 realtime=batch.realtime,
                 faults=faults,
                 out_dir=batch.out_dir,
+                ecu=batch.ecu,
             )
             row = run_hil(config, request)
             if batch.out_dir is not None:
@@ -105,8 +142,8 @@ def run_hil_batch(
     return rows
 
 
-def result_name(policy: str, cycle: str) -> str:
-    return f"hil-{policy}-{cycle}.json"
+def result_name(policy: str | None, cycle: str) -> str:
+    return f"hil-{run_name(policy)}-{cycle}.json"
 
 
 def _run_in_uml(config: Config, batch: HilBatch) -> list[dict[str, Any]]:
@@ -136,7 +173,7 @@ def _run_in_uml(config: Config, batch: HilBatch) -> list[dict[str, Any]]:
             )
         return [
             json.loads((rows_dir / result_name(p, c)).read_text(encoding="utf-8"))
-            for p in batch.policies
+            for p in batch.run_policies()
             for c in batch.cycles
         ]
 

@@ -1,10 +1,19 @@
-"""One HiL run: build and start the ECU program, drive the plant over SocketCAN, compare.
+"""One HiL run: build and start the ECU program, drive the plant over CAN, compare.
 
-The ECU is the exported C (``generated/ecu/ecu_main.c`` linked with ``libecoacc.a``), a
-separate Linux process on the bus; the plant is the ordinary simulator with
-:class:`.link.BusPolicy` and ``[hil] plant_substeps`` integration steps per control
-period. Afterwards the same C runs in the software loop (:class:`.link.SilPolicy`) on
-the same plant, and the two runs are compared step by step.
+The plant is the ordinary simulator with :class:`.link.BusPolicy` and ``[hil]
+plant_substeps`` integration steps per control period, on any python-can bus (``[hil]
+interface``, ``channel``, ``bitrate``). The ECU is either
+
+- ``process`` (the default): the exported C (``generated/ecu/ecu_main.c`` linked with
+  ``libecoacc.a``) as a child process on SocketCAN, started and stopped here, lock-step or
+  real time; or
+- ``external``: whatever controller answers on the bus (a rapid-prototyping ECU, or the
+  generated ECU program started separately); the plant runs in real time at ``[hil]
+  realtime_period_s`` and waits at most ``[hil] external_wait_s`` for the first valid
+  command.
+
+Afterwards, where the policy is known, the same C runs in the software loop
+(:class:`.link.SilPolicy`) on the same plant, and the two runs are compared step by step.
 """
 
 from __future__ import annotations
@@ -12,6 +21,7 @@ from __future__ import annotations
 import csv
 import fcntl
 import hashlib
+import importlib.util
 import json
 import os
 import select
@@ -25,7 +35,7 @@ from typing import Any
 import can
 
 from ..can.layout import CanLayout
-from ..config import Config
+from ..config import Config, HilConfig
 from ..cycles import load_cycle
 from ..errors import EcoAccError
 from ..export.cbinding import ExportedC
@@ -36,17 +46,78 @@ from ..simulation.simulator import SimResult, simulate, simulate_front
 from .link import BusPolicy, FaultPlan, LinkStats, SilPolicy
 
 ECU_READY_TIMEOUT_S = 10.0
+#: ``--ecu``: the shim starts the generated ECU program, or a controller on the bus answers
+ECU_MODES = ("process", "external")
+#: python-can interfaces that take no bit rate (the bus is set up outside, or has none)
+BITRATE_IGNORED = frozenset({"socketcan", "virtual", "socketcand", "udp_multicast"})
+#: faults the shim injects into the ECU process itself (none of them reach an external ECU)
+ECU_SIDE_FAULTS = ("delay", "kill")
 
 
 @dataclass(frozen=True)
 class HilRequest:
-    policy: str
+    policy: str | None  # None: an external controller not known to the export (no SIL run)
     cycle: str
     generated: Path
     protocol: str = "paper"
     realtime: bool = False
     faults: FaultPlan = field(default_factory=FaultPlan)
-    out_dir: Path | None = None  # frame log (.asc/.blf) and trajectory CSV
+    out_dir: Path | None = None  # frame log (.asc/.blf/.mf4) and trajectory CSV
+    ecu: str = "process"  # ECU_MODES
+
+
+def check_bus_config(hil: HilConfig) -> None:
+    """The ``[hil]`` interface and channel, checked before anything starts."""
+    if hil.interface not in can.VALID_INTERFACES:
+        raise EcoAccError(
+            f"[hil] interface '{hil.interface}' is not a python-can interface (known: "
+            f"{', '.join(sorted(can.VALID_INTERFACES))})"
+        )
+    if hil.interface == "socketcan" and len(hil.channel) >= 16:
+        raise EcoAccError(
+            f"[hil] channel '{hil.channel}': a SocketCAN interface name has at most 15 characters"
+        )
+
+
+def check_ecu_mode(ecu: str, hil: HilConfig, faults: FaultPlan) -> None:
+    """What each ``--ecu`` mode can do on this bus."""
+    if ecu not in ECU_MODES:
+        raise EcoAccError(f"--ecu: '{ecu}' is not one of {', '.join(ECU_MODES)}")
+    if ecu == "process" and hil.interface != "socketcan":
+        raise EcoAccError(
+            f"--ecu process starts the generated ECU program, which talks Linux SocketCAN "
+            f"only, so it cannot run on interface {hil.interface}: start the controller on "
+            f"that bus yourself and run the shim with --ecu external"
+        )
+    if ecu == "external":
+        asked = [
+            name
+            for name, on in (("delay", faults.delay_every), ("kill", faults.kill_at_step))
+            if on
+        ]
+        if asked:
+            raise EcoAccError(
+                f"--inject {', '.join(asked)}: faults inside the ECU program need --ecu process "
+                "(an external ECU is not ours to delay or kill)"
+            )
+
+
+def bus_arguments(hil: HilConfig) -> dict[str, Any]:
+    """The keyword arguments of ``can.Bus`` for ``[hil]``: the bit rate only where the
+    interface sets one."""
+    kwargs: dict[str, Any] = {"interface": hil.interface, "channel": hil.channel}
+    if hil.interface not in BITRATE_IGNORED:
+        kwargs["bitrate"] = hil.bitrate
+    return kwargs
+
+
+def open_bus(hil: HilConfig) -> can.BusABC:
+    """The plant shim's bus (one error line if the interface or its driver is missing)."""
+    check_bus_config(hil)
+    try:
+        return can.Bus(**bus_arguments(hil))
+    except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as exc:
+        raise EcoAccError(f"cannot open the CAN bus {hil.interface}/{hil.channel}: {exc}") from None
 
 
 def build_ecu(generated: Path) -> Path:
@@ -67,30 +138,34 @@ def build_ecu(generated: Path) -> Path:
     return build / "ecu"
 
 
+def ecu_command(
+    binary: Path, policy: str, channel: str, config: Config, faults: FaultPlan | None = None
+) -> list[str]:
+    """The ECU program's command line for ``[hil]`` (also for starting it by hand, as the
+    controller of ``--ecu external``)."""
+    args = [
+        str(binary),
+        "--policy",
+        policy,
+        "--channel",
+        channel,
+        "--timeout-ms",
+        str(round(config.hil.ecu_timeout_s * 1000)),
+        "--fallback-period-ms",
+        str(max(1, round(1000 * config.hil.realtime_period_s))),
+        "--plan-steps",
+        str(config.hil.plan_steps),
+    ]
+    if faults is not None and faults.delay_every:
+        args += ["--delay-every", str(faults.delay_every), "--delay-ms", str(faults.delay_ms)]
+    return args
+
+
 class EcuProcess:
     """The ECU program as a child process: start, stop (its counters), kill, restart."""
 
     def __init__(self, binary: Path, policy: str, channel: str, config: Config, faults: FaultPlan):
-        self.args = [
-            str(binary),
-            "--policy",
-            policy,
-            "--channel",
-            channel,
-            "--timeout-ms",
-            str(round(config.hil.ecu_timeout_s * 1000)),
-            "--fallback-period-ms",
-            str(max(1, round(1000 * config.hil.realtime_period_s))),
-            "--plan-steps",
-            str(config.hil.plan_steps),
-        ]
-        if faults.delay_every:
-            self.args += [
-                "--delay-every",
-                str(faults.delay_every),
-                "--delay-ms",
-                str(faults.delay_ms),
-            ]
+        self.args = ecu_command(binary, policy, channel, config, faults)
         self.proc: subprocess.Popen | None = None
         self.finished: list[dict[str, Any]] = []  # counters of every instance that stopped
         self.restarts = 0
@@ -141,40 +216,56 @@ def hil_plant_config(config: Config) -> Config:
     )
 
 
+def run_name(policy: str | None) -> str:
+    """The run's policy name in reports and file names (``external``: not known)."""
+    return policy if policy is not None else "external"
+
+
 def run_hil(config: Config, request: HilRequest) -> dict[str, Any]:
     """The HiL run of one policy on one cycle; the ``ecoacc hil --json`` object."""
+    hil = config.hil
+    external = request.ecu == "external"
+    check_bus_config(hil)
+    check_ecu_mode(request.ecu, hil, request.faults)
     models = build_models(config)
     cycle = load_cycle(request.cycle)
     sim_config = hil_plant_config(config)
     layout = CanLayout()
-    manifest = json.loads((request.generated / "manifest.json").read_text())
-    if request.policy not in manifest["components"]:
-        raise EcoAccError(f"{request.generated}: no exported policy '{request.policy}'")
-    ecu = EcuProcess(
-        build_ecu(request.generated), request.policy, config.hil.channel, config, request.faults
-    )
-    logger = _frame_logger(request, config)
-    ecu.start()
+    if request.policy is None and not external:
+        raise EcoAccError("a HiL run that starts the ECU program needs the policy it runs")
+    if request.policy is not None:
+        manifest = json.loads((request.generated / "manifest.json").read_text())
+        if request.policy not in manifest["components"]:
+            raise EcoAccError(f"{request.generated}: no exported policy '{request.policy}'")
+    ecu = None
+    if not external:
+        assert request.policy is not None
+        binary = build_ecu(request.generated)
+        ecu = EcuProcess(binary, request.policy, hil.channel, config, request.faults)
+    realtime = request.realtime or external
+    logger = _frame_logger(request, cycle.name, config)
     try:
-        bus = can.Bus(interface="socketcan", channel=config.hil.channel)
+        if ecu is not None:
+            ecu.start()
+        bus = open_bus(hil)
         try:
             kill_at = request.faults.kill_at_step
 
             def on_step(k: int) -> None:
-                if kill_at is not None and k == kill_at:
+                if ecu is not None and kill_at is not None and k == kill_at:
                     ecu.kill_and_restart()
 
-            hil = config.hil
-            deadline = hil.realtime_period_s if request.realtime else hil.lockstep_timeout_s
             policy = BusPolicy(
-                request.policy,
+                run_name(request.policy),
                 bus,
                 layout,
-                deadline_s=deadline,
-                period_s=config.hil.realtime_period_s if request.realtime else None,
+                deadline_s=hil.realtime_period_s if realtime else hil.lockstep_timeout_s,
+                period_s=hil.realtime_period_s if realtime else None,
                 faults=request.faults,
                 listener=logger,
                 on_step=on_step,
+                first_command_wait_s=hil.external_wait_s if external else None,
+                bus_name=f"{hil.interface}/{hil.channel}",
             )
             started = time.monotonic()
             run = simulate(policy, cycle, models, sim_config, request.protocol)
@@ -182,54 +273,99 @@ def run_hil(config: Config, request: HilRequest) -> dict[str, Any]:
         finally:
             bus.shutdown()
     finally:
-        ecu.stop()
+        if ecu is not None:
+            ecu.stop()
         if logger is not None:
-            logger.stop()
-    sil_policy = SilPolicy(request.policy, _sil_step(request), layout)
-    sil = simulate(sil_policy, cycle, models, sim_config, request.protocol)
+            logger.write()
+    sil_policy = sil = None
+    if request.policy is not None:
+        sil_policy = SilPolicy(request.policy, _sil_step(request), layout)
+        sil = simulate(sil_policy, cycle, models, sim_config, request.protocol)
     front = simulate_front(cycle, models, sim_config, request.protocol)
     if request.out_dir is not None:
-        path = Path(request.out_dir) / f"hil-{request.policy}-{cycle.name}.csv"
+        path = Path(request.out_dir) / f"hil-{run_name(request.policy)}-{cycle.name}.csv"
         write_trajectory_csv(run, path, {"command_source": policy.stats.sources})
-    return _report(
-        run, sil, front, policy.stats, sil_policy.commands, ecu, elapsed, config, request
-    )
+    return _report(run, sil, front, policy.stats, sil_policy, ecu, elapsed, config, request)
 
 
 def _sil_step(request: HilRequest):
     return ExportedC(request.generated).step_function(request.policy)
 
 
-def _frame_logger(request: HilRequest, config: Config):
+class FrameLog:
+    """Every frame the plant sends and reads, kept in memory during the run and written
+    afterwards (so no writer's cost falls inside the timed loop) in ``[hil] log_format``
+    through python-can's writer: ``.asc``/``.blf`` (Vector), ``.mf4`` (ASAM MDF 4, asammdf)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.frames: list[can.Message] = []
+
+    def __call__(self, msg: can.Message) -> None:
+        self.frames.append(msg)
+
+    def write(self) -> Path:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        writer = can.Logger(str(self.path))
+        try:
+            for msg in self.frames:
+                writer(msg)
+        finally:
+            writer.stop()
+        return self.path
+
+
+def _frame_logger(request: HilRequest, cycle_name: str, config: Config) -> FrameLog | None:
     if request.out_dir is None:
         return None
-    out = Path(request.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / f"hil-{request.policy}-{request.cycle}.{config.hil.log_format}"
-    return can.Logger(str(path))
+    if config.hil.log_format == "mf4" and importlib.util.find_spec("asammdf") is None:
+        raise EcoAccError("[hil] log_format mf4 needs asammdf (pip install asammdf)")
+    name = f"hil-{run_name(request.policy)}-{cycle_name}.{config.hil.log_format}"
+    return FrameLog(Path(request.out_dir) / name)
 
 
 def _report(
     run: SimResult,
-    sil: SimResult,
+    sil: SimResult | None,
     front: SimResult,
     stats: LinkStats,
-    sil_commands: list[tuple[float, float]],
-    ecu: EcuProcess,
+    sil_policy: SilPolicy | None,
+    ecu: EcuProcess | None,
     elapsed_s: float,
     config: Config,
     request: HilRequest,
 ) -> dict[str, Any]:
     row = result_row(run, front)
     latency = stats.latency_ms()
-    ecu_counts = _sum_counts(ecu.finished)
+    ecu_counts = _sum_counts(ecu.finished) if ecu is not None else {}
     dropped = {f"plant_{k}": v for k, v in sorted(stats.dropped.items())}
-    dropped.update({f"ecu_{k}": ecu_counts.get(k, 0) for k in ECU_DROP_KEYS})
+    if ecu is not None:  # an external ECU's own counters are not ours to read
+        dropped.update({f"ecu_{k}": ecu_counts.get(k, 0) for k in ECU_DROP_KEYS})
     steps = len(stats.commands)
+    if ecu is not None:
+        ecu_row: dict[str, Any] = {
+            "mode": "process",
+            "instances": ecu.finished,
+            "restarts": ecu.restarts,
+        }
+    else:
+        ecu_row = {"mode": "external", "waited_frames": stats.wait_frames}
+    if sil is not None and sil_policy is not None:
+        agreement: dict[str, Any] | None = sil_agreement(
+            stats.commands, sil_policy.commands, run, sil
+        )
+        note = None
+    else:
+        agreement = None
+        note = (
+            "no --policy named: the controller on the bus is not known to the export, so "
+            "there is no software-loop run to agree with"
+        )
+    hil = config.hil
     row.update(
         {
-            "transport": f"socketcan:{config.hil.channel}",
-            "mode": "realtime" if request.realtime else "lockstep",
+            "transport": f"{hil.interface}:{hil.channel}",
+            "mode": "realtime" if request.realtime or ecu is None else "lockstep",
             "frames_tx": stats.frames_tx,
             "frames_rx": stats.frames_rx,
             "latency_median_ms": latency["median"],
@@ -243,11 +379,13 @@ def _report(
             "plan_frames": stats.plan_frames,
             "plan_steps": stats.plan_steps,
             "held_steps": stats.held_steps,
-            "ecu": {"instances": ecu.finished, "restarts": ecu.restarts},
+            "ecu": ecu_row,
             "steps_per_second": steps / elapsed_s if elapsed_s > 0 else None,
-            "sil_agreement": sil_agreement(stats.commands, sil_commands, run, sil),
+            "sil_agreement": agreement,
         }
     )
+    if note is not None:
+        row["sil_note"] = note
     return row
 
 

@@ -59,8 +59,20 @@ def uml_available() -> bool:
     return shutil.which(UML_BINARY) is not None and Path("/usr/lib/uml/modules").is_dir()
 
 
-def want_uml(mode: str) -> bool:
-    """``--uml auto|always|never``: auto means only where the kernel has no CAN."""
+def want_uml(mode: str, interface: str = "socketcan", channel: str = "vcan0") -> bool:
+    """``--uml auto|always|never``: auto means only for SocketCAN on a ``vcan`` channel
+    where the kernel has no CAN (every other python-can interface runs on the host)."""
+    if interface != "socketcan":
+        if mode == "always":
+            raise EcoAccError(
+                f"--uml always: user-mode Linux has a vcan channel only, not interface {interface}"
+            )
+        return False
+    if mode == "auto" and not kernel_has_can() and not channel.startswith("vcan"):
+        raise EcoAccError(
+            f"this kernel has no SocketCAN, so there is no {channel}; user-mode Linux (--uml "
+            "auto) gives a virtual vcan channel only"
+        )
     if mode == "never":
         if not kernel_has_can():
             raise EcoAccError(HOW_TO_GET_VCAN)
