@@ -304,7 +304,9 @@ def _footprint(config: Config, options: PipelineOptions) -> None:
 
 def _hil_stage(config: Config, options: PipelineOptions, stages: Stages, key: str) -> None:
     """The HiL runs, or the reason they cannot run here (recorded for the report)."""
-    why_not = "--no-hil" if not options.hil else hil_unavailable(config.hil.channel)
+    why_not = (
+        "--no-hil" if not options.hil else hil_unavailable(config.hil.channel, config.hil.interface)
+    )
     if why_not is None:
         stages.run("hil", key, [options.out / "hil"], lambda: _hil(config, options))
     else:
