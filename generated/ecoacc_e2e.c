@@ -2,6 +2,8 @@
 /* ecoacc_e2e.c - see ecoacc_e2e.h. */
 #include "ecoacc_e2e.h"
 
+#include <stddef.h>
+
 #define CRC8_POLY 0x1Du
 #define CRC8_INIT 0xFFu       /* the CRC library's CRC-8 SAE J1850 */
 #define CRC8_XOR_OUT 0xFFu
@@ -180,7 +182,7 @@ uint8_t ecoacc_e2e_p01_check(const ecoacc_e2e_p01_config_t *config,
         return ECOACC_E2E_E_INPUTERR_WRONG;
     }
     saturating_increment(&state->max_delta_counter);
-    if (frame == 0) {
+    if (frame == NULL) {
         saturating_increment(&state->no_new_or_repeated_data_counter);
         state->status = ECOACC_E2E_P01STATUS_NONEWDATA;
         return ECOACC_E2E_E_OK;
