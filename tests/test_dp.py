@@ -142,6 +142,33 @@ def test_value_iteration_converges_to_a_fixed_point(models, coarse):
     assert sol.feasible[10, 5, 5]
 
 
+def test_compiled_sweep_is_the_textbook_backup(models, coarse):
+    """The numba sweep against the plain-numpy backup (dp/reference.py), from a converged
+    table and from a random one: the same values bit for bit and the same moves."""
+    from ecoacc_codegen.dp.reference import backup, reference_value_iteration, solver_arguments
+
+    gap, speed = dp_table.table_grids(coarse)
+    chain = fit_front_speed_chain([load_cycle("us06"), load_cycle("wltc3b")], speed, 1.0)
+    moves = grid_moves(models, speed, 1.0, 40.0)
+    grid = CarFollowingGrid(gap, speed, moves, coarse.constraints, 1.0)
+    args = solver_arguments(grid, chain, 0.99)
+    solved = value_iteration(grid, chain, 0.99, 1.0, 2000, 15, progress=False).value_J
+    rng = np.random.default_rng(3)
+    for value in (solved, rng.uniform(0.0, 2e6, solved.shape)):
+        out, pol = np.empty_like(value), np.empty(value.shape, dtype=np.int64)
+        stationary_sweep(value, pol, True, **args, out_value=out, out_policy=pol)
+        ref_value, ref_policy = backup(value, args)
+        np.testing.assert_array_equal(out, ref_value)
+        np.testing.assert_array_equal(pol, ref_policy)
+    # the engine's modified policy iteration reaches plain value iteration's fixed point: both
+    # within tolerance * gamma / (1 - gamma) of it (a short horizon, so that plain VI is quick)
+    solved = value_iteration(grid, chain, 0.9, 1.0, 2000, 15, progress=False).value_J
+    reference = reference_value_iteration(grid, chain, 0.9, 1.0)
+    feasible = reference.value_J < INFEASIBLE_COST_J / 2
+    np.testing.assert_array_equal(feasible, solved < INFEASIBLE_COST_J / 2)
+    assert np.max(np.abs(solved - reference.value_J)[feasible]) < 2 * 1.0 * 0.9 / 0.1
+
+
 def test_safety_margin_marks_close_states_infeasible(models):
     config = config_from_mapping(
         {**COARSE, "constraints": {"standstill_gap_m": 2.0, "time_gap_s": 1.0}}

@@ -105,23 +105,18 @@ def value_iteration(
     (a coarser table's values, interpolated) or from zero."""
     args = {**grid.kernel_arguments(), **chain_arguments(chain, grid.dt_s), "discount": discount}
     shape = (grid.gap.n, grid.speed.n, chain.axis.n)
-    value, policy = np.zeros(shape), np.zeros(shape, dtype=np.int64)
+    value, policy = _gap_innermost(shape, float), _gap_innermost(shape, np.int64)
+    value[...], policy[...] = 0.0, 0
     if initial_value_J is not None:
-        value = np.minimum(np.asarray(initial_value_J, dtype=float), INFEASIBLE_COST_J).copy()
-    new_value, new_policy = np.empty(shape), np.empty(shape, dtype=np.int64)
+        value[...] = np.minimum(np.asarray(initial_value_J, dtype=float), INFEASIBLE_COST_J)
+    new_value, new_policy = _gap_innermost(shape, float), _gap_innermost(shape, np.int64)
     n_moves = grid.moves.cost_J.shape[1]
     history: list[float] = []
     evaluations = 0
     converged = False
     iteration = 0  # the sweeps done, for the report
     start = time.perf_counter()
-    with tqdm(
-        total=max_iterations,
-        desc="DP value iteration",
-        unit="it",
-        disable=not progress,
-        leave=False,
-    ) as bar:
+    with _ResidualBar(tolerance_J, disable=not progress) as bar:
         for iteration in range(1, max_iterations + 1):  # noqa: B007 (reported after the loop)
             kernels.stationary_sweep(
                 value, policy, True, **args, out_value=new_value, out_policy=new_policy
@@ -131,8 +126,7 @@ def value_iteration(
             history.append(residual)
             value, new_value = new_value, value
             policy, new_policy = new_policy, policy
-            bar.update(1)
-            bar.set_postfix(residual_J=f"{residual:.3g}")
+            bar.show(residual)
             if residual < tolerance_J:
                 converged = True
                 break
@@ -142,9 +136,10 @@ def value_iteration(
                 )
                 value, new_value = new_value, value
                 evaluations += value.size
+    value = np.ascontiguousarray(value)
     return StationarySolution(
         value_J=value,
-        policy=policy.astype(np.int16),
+        policy=np.ascontiguousarray(policy, dtype=np.int16),
         feasible=value < INFEASIBLE_THRESHOLD_J,
         residual_J=history[-1] if history else 0.0,
         iterations=iteration,
@@ -154,6 +149,47 @@ def value_iteration(
         converged=converged,
         residual_history=history,
     )
+
+
+def _gap_innermost(shape: tuple[int, int, int], dtype) -> np.ndarray:
+    """An (nd, nv, nvf) array stored gap-fastest: the sweeps walk the gap axis innermost, so
+    their reads of V at neighbouring gaps are neighbours in memory (same values, same order
+    of operations as a C-ordered table)."""
+    nd, nv, nvf = shape
+    return np.empty((nv, nvf, nd), dtype=dtype).transpose(2, 0, 1)
+
+
+class _ResidualBar:
+    """Progress of value iteration as the Bellman residual's way down (log scale) from the
+    first greedy sweep's to the tolerance; the bar ends when the residual reaches it."""
+
+    STEPS = 100
+
+    def __init__(self, tolerance_J: float, disable: bool) -> None:
+        self.tolerance_J = tolerance_J
+        self.first_J: float | None = None
+        self.bar = tqdm(
+            total=self.STEPS,
+            desc=f"DP value iteration (to residual < {tolerance_J:g} J)",
+            unit="%",
+            disable=disable,
+            leave=False,
+            bar_format="{desc}: {percentage:3.0f}%|{bar}| [{elapsed}<{remaining}{postfix}]",
+        )
+
+    def __enter__(self) -> _ResidualBar:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.bar.close()
+
+    def show(self, residual_J: float) -> None:
+        self.bar.set_postfix(residual_J=f"{residual_J:.3g}", refresh=False)
+        if self.first_J is None:
+            self.first_J = max(residual_J, self.tolerance_J * 10.0)
+        span = np.log(self.first_J / self.tolerance_J)
+        done = np.log(self.first_J / max(residual_J, self.tolerance_J)) / span
+        self.bar.update(max(0, round(self.STEPS * min(1.0, done)) - self.bar.n))
 
 
 def _residual(new: np.ndarray, old: np.ndarray) -> float:

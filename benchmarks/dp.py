@@ -1,0 +1,149 @@
+"""DP-Backward solve: wall time, sweeps, Bellman residual, state-action evaluations per second.
+
+    .venv/bin/python benchmarks/dp.py [--tables default,fine] [--json FILE]
+
+Solves the value table of the default config (``--tables default``) and, with ``fine``, the
+same problem on a 0.5 m/s speed grid, each from zero with the engine
+(``ecoacc_codegen.dp.engine.value_iteration``, numba, compiled before the clock starts),
+and prints wall time, greedy improvements, sweeps, the final Bellman residual and the
+state-action evaluations per second. In the same run it solves a small grid (``--small``,
+gap step x speed step) twice: with the engine, and with the plain numpy reference
+(``ecoacc_codegen.dp.reference``: textbook value iteration, the expectation inside the
+backup) to the same tolerance, and prints both values' maximum absolute and relative
+difference over the feasible states and the engine's speed-up over the reference.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from ecoacc_codegen.config import Config  # noqa: E402
+from ecoacc_codegen.dp.engine import CarFollowingGrid, value_iteration  # noqa: E402
+from ecoacc_codegen.dp.moves import INFEASIBLE_THRESHOLD_J, grid_moves  # noqa: E402
+from ecoacc_codegen.dp.reference import reference_value_iteration  # noqa: E402
+from ecoacc_codegen.dp.table import table_grids, training_chain, training_cycles  # noqa: E402
+from ecoacc_codegen.model import build_models  # noqa: E402
+
+TABLES = {"default": {}, "fine": {"speed_step_mps": 0.5}}
+
+
+def problem(config: Config) -> tuple[CarFollowingGrid, object]:
+    """The DP's grid and front-speed chain for ``config`` (as ``ecoacc dp solve`` builds them)."""
+    models = build_models(config)
+    gap, speed = table_grids(config)
+    dt = config.simulation.time_step_s
+    moves = grid_moves(
+        models, speed, dt, config.constraints.speed_max_mps, config.dp.full_throttle_moves
+    )
+    grid = CarFollowingGrid(gap, speed, moves, config.constraints, dt, config.dp.gap_weight_W_per_m)
+    return grid, training_chain(config, training_cycles(config))
+
+
+def engine_solve(config: Config, progress: bool = False) -> dict:
+    grid, chain = problem(config)
+    dp = config.dp
+    start = time.perf_counter()
+    solution = value_iteration(
+        grid, chain, dp.discount, dp.tolerance_J, dp.max_iterations, dp.evaluation_sweeps, progress
+    )
+    wall = time.perf_counter() - start
+    return {
+        "shape": list(solution.value_J.shape),
+        "wall_s": wall,
+        "improvements": solution.iterations,
+        "sweeps": solution.sweeps,
+        "residual_J": solution.residual_J,
+        "converged": solution.converged,
+        "evaluations_per_s": solution.state_action_evaluations / wall,
+        "value_J": solution.value_J,
+    }
+
+
+def compare_small(config: Config) -> dict:
+    """The engine against the numpy reference on one small grid, same tolerance."""
+    grid, chain = problem(config)
+    dp = config.dp
+    engine = engine_solve(config)
+    reference = reference_value_iteration(grid, chain, dp.discount, dp.tolerance_J)
+    a, b = engine["value_J"], reference.value_J
+    feasible = (a < INFEASIBLE_THRESHOLD_J) & (b < INFEASIBLE_THRESHOLD_J)
+    diff = np.abs(a - b)[feasible]
+    n_moves = grid.moves.cost_J.shape[1]
+    return {
+        "shape": engine["shape"],
+        "engine_wall_s": engine["wall_s"],
+        "engine_sweeps": engine["sweeps"],
+        "reference_wall_s": reference.seconds,
+        "reference_sweeps": reference.sweeps,
+        "reference_evaluations_per_s": reference.sweeps * a.size * n_moves / reference.seconds,
+        "same_feasible_set": bool(
+            np.array_equal(a < INFEASIBLE_THRESHOLD_J, b < INFEASIBLE_THRESHOLD_J)
+        ),
+        "max_abs_diff_J": float(diff.max()),
+        "max_rel_diff": float((diff / np.maximum(np.abs(b[feasible]), 1.0)).max()),
+        "bound_J": 2 * dp.tolerance_J * dp.discount / (1.0 - dp.discount),
+        "speedup": reference.seconds / engine["wall_s"],
+    }
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--tables", default="default", help="default, fine, or both: default,fine")
+    parser.add_argument(
+        "--small",
+        default="80x4",
+        help="the reference comparison's grid, GAPxSPEED steps in m and m/s (default 80x4)",
+    )
+    parser.add_argument("--json", type=Path, help="also write the figures as JSON")
+    args = parser.parse_args()
+    names = [t.strip() for t in args.tables.split(",") if t.strip()]
+    unknown = sorted(set(names) - set(TABLES))
+    if unknown:
+        parser.error(f"unknown table(s) {', '.join(unknown)}; known: {', '.join(TABLES)}")
+    gap_step, speed_step = (float(x) for x in args.small.split("x"))
+
+    base = Config()
+    tiny = dataclasses.replace(base.dp, gap_step_m=200.0, speed_step_mps=8.0)
+    engine_solve(base.replace(dp=tiny))  # numba compiles (or loads its cache) off the clock
+    figures: dict[str, dict] = {}
+    for name in names:
+        config = base.replace(dp=dataclasses.replace(base.dp, **TABLES[name]))
+        result = engine_solve(config, progress=True)
+        result.pop("value_J")
+        figures[name] = result
+        print(
+            f"{name:8s} {'x'.join(map(str, result['shape']))}: {result['wall_s']:.1f} s, "
+            f"{result['improvements']} improvements, {result['sweeps']} sweeps, residual "
+            f"{result['residual_J']:.3g} J (tolerance {config.dp.tolerance_J:g} J), "
+            f"{result['evaluations_per_s'] / 1e6:.1f} M state-action evaluations/s"
+        )
+    small_dp = dataclasses.replace(base.dp, gap_step_m=gap_step, speed_step_mps=speed_step)
+    small = base.replace(dp=small_dp)
+    result = compare_small(small)
+    figures["small_vs_reference"] = result
+    print(
+        f"small    {'x'.join(map(str, result['shape']))}: engine {result['engine_wall_s']:.2f} s "
+        f"({result['engine_sweeps']} sweeps), numpy reference {result['reference_wall_s']:.1f} s "
+        f"({result['reference_sweeps']} sweeps, "
+        f"{result['reference_evaluations_per_s'] / 1e6:.2f} M evaluations/s): speed-up "
+        f"{result['speedup']:.0f}x; values: max |diff| {result['max_abs_diff_J']:.3g} J, "
+        f"relative {result['max_rel_diff']:.2e} (bound 2 tol gamma/(1-gamma) = "
+        f"{result['bound_J']:.3g} J), same feasible set: {result['same_feasible_set']}"
+    )
+    if args.json:
+        args.json.write_text(json.dumps(figures, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
