@@ -27,6 +27,7 @@ from . import __version__
 from .config import Config, config_to_toml
 from .dp.table import ensure_value_table, training_cycles, value_table_path
 from .errors import EcoAccError
+from .executor import LOCAL, ExecutorOptions
 from .export.components import step_policies
 from .export.exporter import ExportRequest, export_policies
 from .export.fmu import build_fmus
@@ -35,10 +36,11 @@ from .export.footprint import footprint_inputs, footprint_report, format_footpri
 from .fileio import write_atomic, write_json_atomic, write_text_atomic
 from .hil.batch import HilBatch, hil_unavailable, result_name, run_hil_batch
 from .model import build_models
-from .policies import REGISTRY, evaluate, exported_names, learned_names, policy_names
+from .policies import REGISTRY, exported_names, learned_names, policy_names
 from .provenance import digest, file_sha256, toolkit_hash
 from .report import STATE_FILE, write_report
 from .simulation.simulator import EvalProtocol
+from .sweep import Needs, evaluate_sweep, folders, run_phases
 from .tables import EVALUATION_COLUMNS, text_table
 
 _log = logging.getLogger(__name__)
@@ -59,6 +61,7 @@ class PipelineOptions:
     hil: bool = True
     footprint: bool = True
     force: bool = False  # ignore the stage keys: redo everything
+    executor: ExecutorOptions = LOCAL  # where training and evaluation tasks run
 
 
 @dataclass
@@ -202,17 +205,22 @@ def find_artefacts(
 ) -> tuple[dict[str, list[Path]], dict[str, str]]:
     """The metrics JSON of each learned policy's artefact(s); the reason for each one missing.
 
-    With ``options.train`` a missing artefact is trained now (the config's settings)."""
+    With ``options.train`` the missing artefacts are trained now (the config's settings), as
+    tasks of ``options.executor``: their DP tables, then the networks."""
     found: dict[str, list[Path]] = {}
     skipped: dict[str, str] = {}
+    if options.train:
+        needs = Needs()
+        needs.add_artefacts(config, learned_names(), options.cycles, options.artifacts)
+        where = folders(options.artifacts)
+        outcome = run_phases(needs.phases(where), where, options.executor, True, "training")
+        outcome.raise_failures()
     for name in learned_names():
         artefact = REGISTRY[name].artefact
         assert artefact is not None
         paths = []
         for cycles in artefact.training_sets(config, options.cycles):
             path = artefact.find(config, models, cycles, options.artifacts)
-            if path is None and options.train:
-                path = artefact.train(config, models, cycles, options.artifacts)
             if path is None:
                 skipped[name] = (
                     f"no trained {name} model for this config (run '{artefact.train_command}', "
@@ -226,13 +234,13 @@ def find_artefacts(
 
 
 def _evaluate(config: Config, models, policies: list[str], options: PipelineOptions) -> None:
-    result = evaluate(
+    result = evaluate_sweep(
         policies,
         list(options.cycles),
         [p.value for p in EvalProtocol],
         config,
-        models=models,
-        artifacts_dir=options.artifacts,
+        options.artifacts,
+        options.executor,
     )
     write_json_atomic(options.out / "results.json", result.rows)
     arrays = {

@@ -9,12 +9,19 @@ from pathlib import Path
 import numpy as np
 
 from ..config import load_config
-from ..cycles import load_cycle
+from ..cycles import load_cycle, select_training_cycles
 from ..dp.grid import interp_trilinear
 from ..dp.moves import INFEASIBLE_THRESHOLD_J
 from ..model import build_models
 from ..simulation.simulator import simulate
-from .common import add_artifacts_argument, add_cycles_argument, split_names
+from .common import (
+    add_artifacts_argument,
+    add_cycles_argument,
+    add_executor_arguments,
+    executor_options,
+    split_names,
+)
+from .dp_cmd import add_training_arguments, config_with_training
 
 
 def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -33,12 +40,14 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         "check it with onnx.checker and validate it against torch with onnxruntime. The "
         "table is the [dp] table with the speed step divided by [adp] "
         "table_speed_refinement (default 1: the DP controllers' table), solved into "
-        "--artifacts if missing.",
+        "--artifacts if missing. One network per training set (--leave-one-out, "
+        "--per-cycle: one per cycle), each a task (--executor ray: side by side); a network "
+        "already shipped or in --out is not trained again.",
     )
     train.add_argument(
         "--table",
         metavar="FILE.npz",
-        help="DP table (default: the config's table, solved if missing)",
+        help="fit to this DP table, here (default: the config's table(s), solved if missing)",
     )
     train.add_argument(
         "--out",
@@ -47,6 +56,8 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         help="output folder (default: %(default)s)",
     )
     add_artifacts_argument(train)
+    add_training_arguments(train)
+    add_executor_arguments(train)
     train.set_defaults(handler=_train)
     check = actions.add_parser(
         "check-optimizer",
@@ -69,17 +80,43 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
 
 def _train(args: argparse.Namespace) -> int:
     # deferred: torch, onnxruntime (adp) and numba (dp) load only for the command that runs
-    from ..adp.artifact import adp_value_table, train_adp_model
-    from ..dp.table import load_value_table, training_cycles
+    from ..adp.artifact import train_adp_model
+    from ..dp.table import load_value_table
+    from ..sweep import ADP, DP, adp_tasks, run_phases, table_tasks
 
-    config = load_config(args.config)
+    config = config_with_training(args)
     if args.table:
-        table = load_value_table(args.table)
-    else:
-        table = adp_value_table(
-            config, build_models(config), training_cycles(config), Path(args.artifacts) / "dp"
+        path, summary = train_adp_model(load_value_table(args.table), config, args.out)
+        _print_adp(path, summary)
+        return 0
+    train = config.dp.train_cycles
+    for name in train:
+        load_cycle(name)
+    mode = config.dp.training
+    sets = [select_training_cycles(train, mode, c) for c in train] if mode != "all" else [train]
+    where = {DP: Path(args.artifacts) / "dp", ADP: Path(args.out)}
+    missing = [t.args[1] for t in adp_tasks(config, sets, where)]
+    if len(missing) < len(sets):
+        print(
+            f"{len(sets) - len(missing)} of {len(sets)} networks shipped or in {args.out}: reused"
         )
-    path, summary = train_adp_model(table, config, args.out)
+    tasks = []
+
+    def networks() -> list:  # listed once the tables are written: they travel with them
+        tasks.extend(adp_tasks(config, missing, where))
+        return tasks
+
+    phases = [lambda: table_tasks([(config, s) for s in missing], where[DP]), networks]
+    outcome = run_phases(phases, where, executor_options(args), not args.quiet, "adp train")
+    for task in tasks:
+        if task.key in outcome.outputs:
+            print(f"trained on {', '.join(task.args[1])}:")
+            _print_adp(Path(args.out) / f"{task.key}.onnx", outcome.value(task.key))
+    outcome.raise_failures()
+    return 0
+
+
+def _print_adp(path: Path, summary: dict) -> None:
     report, check = summary["training"], summary["onnx_validation"]
     print(
         f"value network {summary['metadata']['architecture']}, {report['epochs']} epochs "
@@ -95,7 +132,6 @@ def _train(args: argparse.Namespace) -> int:
         f"{check['max_abs_error_value_J']:.3g} J, max rel {check['max_rel_error_value']:.2e}"
     )
     print(f"wrote {path}, {path.with_suffix('.json').name}, {path.stem}_loss.png")
-    return 0
 
 
 def _check(args: argparse.Namespace) -> int:

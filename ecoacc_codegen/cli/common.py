@@ -7,6 +7,7 @@ import logging
 import sys
 
 from ..cycles import list_cycles
+from ..executor import EXECUTORS, ExecutorOptions
 
 DEFAULT_ARTIFACTS = "artifacts"
 
@@ -33,6 +34,28 @@ def add_cycles_argument(parser: argparse.ArgumentParser) -> None:
         metavar="NAMES",
         help="comma-separated cycles (default: %(default)s)",
     )
+
+
+def add_executor_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--executor local|ray`` and ``--ray-address``: where the command's tasks run."""
+    parser.add_argument(
+        "--executor",
+        choices=EXECUTORS,
+        default="local",
+        help="local: the tasks one after another in this process; ray: as Ray tasks, on a "
+        "local Ray started on this machine's cores or on --ray-address's cluster; the "
+        "artefacts come back to this machine's folders either way (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--ray-address",
+        metavar="ADDR",
+        help="join a running Ray cluster: 'auto' (the one this machine's 'ray start' "
+        "joined) or HOST:PORT of its head (default: start a local Ray; see docs/ray.md)",
+    )
+
+
+def executor_options(args: argparse.Namespace) -> ExecutorOptions:
+    return ExecutorOptions(args.executor, args.ray_address)
 
 
 def setup_logging(prog: str, level: int = logging.INFO) -> None:

@@ -12,9 +12,14 @@ from ..cycles import load_cycle, select_training_cycles
 from ..errors import EcoAccError
 from ..fileio import write_json_atomic, write_text_atomic
 from ..model import build_models
-from ..policies import evaluate
 from ..tables import Column, markdown_table, text_table
-from .common import add_artifacts_argument, add_cycles_argument, split_names
+from .common import (
+    add_artifacts_argument,
+    add_cycles_argument,
+    add_executor_arguments,
+    executor_options,
+    split_names,
+)
 
 DEFAULT_DP_DIR = Path("artifacts") / "dp"
 
@@ -33,7 +38,8 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         description="Value iteration (discounted, modified policy iteration) on the grid of "
         "[dp] with the front-speed Markov chain fitted to the training cycles. Writes "
         "value_table-<cycles>-<hash>.npz and .json; evaluate reuses a table with the same "
-        "inputs hash.",
+        "inputs hash, and a table --out already holds is not solved again. With "
+        "--leave-one-out the tables are independent tasks (--executor ray: side by side).",
     )
     solve.add_argument(
         "--out",
@@ -42,6 +48,7 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         help="output folder (default: %(default)s)",
     )
     add_training_arguments(solve)
+    add_executor_arguments(solve)
     solve.set_defaults(handler=_solve)
     refine = actions.add_parser(
         "refine",
@@ -49,7 +56,8 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         help="grid refinement study: closed loop vs grid",
         description="Solve the table on several grids (GAPxSPEED steps, e.g. 20x2) and run "
         "DP-I and DP-II on the cycles (paper protocol): how the closed-loop result changes as "
-        "the grid is refined. Writes refinement.md and refinement.json to --out.",
+        "the grid is refined. Writes refinement.md and refinement.json to --out. Each grid's "
+        "table, then each (grid, cycle)'s runs, is a task (--executor ray: side by side).",
     )
     refine.add_argument(
         "--grids",
@@ -60,6 +68,7 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
     add_cycles_argument(refine)
     refine.add_argument("--out", default="results", metavar="DIR")
     add_artifacts_argument(refine)
+    add_executor_arguments(refine)
     refine.set_defaults(handler=_refine)
     risk = actions.add_parser(
         "risk",
@@ -114,10 +123,12 @@ def config_with_training(args: argparse.Namespace) -> Config:
 
 
 def _solve(args: argparse.Namespace) -> int:
-    # deferred: numba (dp), loaded only for the command that runs
-    from ..dp.table import save_value_table, solve_value_table
+    # deferred: numba (dp), torch and SB3 (the sweep's tasks), loaded only for the command
+    from ..executor import run_tasks
+    from ..sweep import table_key, table_tasks
 
     config = config_with_training(args)
+    options = executor_options(args)
     for name in config.dp.train_cycles:
         load_cycle(name)  # a bad name fails before minutes of work
     models = build_models(config)
@@ -128,12 +139,21 @@ def _solve(args: argparse.Namespace) -> int:
         if mode != "all"
         else [tuple(train)]
     )
+    out = Path(args.out)
+    tasks = table_tasks([(config, cycles) for cycles in sets], out, sub="")
     for cycles in sets:
-        print(f"solving the value table, front-speed chain trained on {', '.join(cycles)}")
-        table = solve_value_table(config, models, cycles)
-        path = save_value_table(table, args.out)
-        print(describe_table(table.metadata))
-        print(f"wrote {path} and {path.with_suffix('.json')}")
+        stem = table_key(config, models, cycles)
+        if all(t.key != stem for t in tasks):
+            print(f"{out / stem}.npz: already solved (same inputs hash), reused")
+    for task in tasks:
+        print(f"solving the value table, front-speed chain trained on {', '.join(task.args[1])}")
+    outcome = run_tasks(tasks, out, options, progress=not args.quiet, desc="dp solve")
+    for task in tasks:
+        if task.key in outcome.outputs:
+            print(f"trained on {', '.join(task.args[1])}:")
+            print(describe_table(outcome.value(task.key)))
+            print(f"wrote {out / task.key}.npz and .json")
+    outcome.raise_failures()
     return 0
 
 
@@ -169,27 +189,32 @@ def _parse_grids(text: str) -> list[tuple[float, float]]:
 
 
 def _refine(args: argparse.Namespace) -> int:
+    # deferred: numba (dp), torch and SB3 (the sweep's tasks), loaded only for the command
+    from ..sweep import EvalJob, evaluate_jobs
+
     base = load_config(args.config)
     grids = _parse_grids(args.grids)
     cycles = split_names(args.cycle)
-    models = build_models(base)
-    rows = []
+    for name in cycles:
+        load_cycle(name)
+    jobs, names = [], {}
     for gap_step, speed_step in grids:
         config = base.replace(
             dp=dataclasses.replace(base.dp, gap_step_m=gap_step, speed_step_mps=speed_step)
         )
-        print(f"grid {gap_step:g} m x {speed_step:g} m/s")
-        result = evaluate(
-            ["dp1", "dp2"],
-            cycles,
-            ["paper"],
-            config,
-            models=models,
-            artifacts_dir=args.artifacts,
-            with_oracle=False,
-        )
-        for row in result.rows:
-            rows.append({"grid": f"{gap_step:g} m x {speed_step:g} m/s", **row})
+        grid = f"{gap_step:g} m x {speed_step:g} m/s"
+        for cycle in cycles:
+            key = f"{gap_step:g}x{speed_step:g}:{cycle}"
+            names[key] = grid
+            job = EvalJob(key, config, ("dp1", "dp2"), load_cycle(cycle), "paper", False)
+            jobs.append(job)
+    print(f"{len(grids)} grids x {len(cycles)} cycles: {', '.join(sorted(set(names.values())))}")
+    evaluations, outcome = evaluate_jobs(
+        jobs, args.artifacts, executor_options(args), progress=not args.quiet
+    )
+    rows = [
+        {"grid": names[key], **row} for key, result in evaluations.items() for row in result.rows
+    ]
     columns = (
         Column("grid", "grid"),
         Column("policy", "policy"),
@@ -207,6 +232,7 @@ def _refine(args: argparse.Namespace) -> int:
     )
     print(text_table(rows, columns))
     print(f"wrote {out / 'refinement.md'} and refinement.json")
+    outcome.raise_failures()
     return 0
 
 

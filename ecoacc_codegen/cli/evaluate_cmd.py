@@ -5,12 +5,12 @@ from __future__ import annotations
 import argparse
 import json
 
-from ..cycles import list_cycles
+from ..cycles import list_cycles, load_cycle
 from ..plots import plot_runs
-from ..policies import evaluate, policy_descriptions
+from ..policies import check_policy_names, policy_descriptions
 from ..simulation.simulator import EvalProtocol
 from ..tables import EVALUATION_COLUMNS, text_table
-from .common import add_artifacts_argument, split_names
+from .common import add_artifacts_argument, add_executor_arguments, executor_options, split_names
 from .dp_cmd import add_training_arguments, config_with_training
 
 
@@ -23,7 +23,8 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         description="Closed-loop simulation: the host starts d(0) behind the front vehicle at "
         "v(0) and follows it under the chosen policy. Prints distance, plant and "
         f"controller-model energy, km/kWh, the ratio to the front vehicle and safety figures. "
-        f"Policies: {policies}.",
+        "Each (cycle, protocol) is a task, after the tasks that solve or train the missing "
+        f"artefacts (--executor ray: side by side). Policies: {policies}.",
     )
     parser.add_argument(
         "--policy",
@@ -56,19 +57,28 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         help="skip the oracle DP run that gives oracle_gain_share",
     )
     add_training_arguments(parser)
+    add_executor_arguments(parser)
     parser.set_defaults(handler=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
+    # deferred: numba, torch, SB3 (the policies' packages), loaded only for the command
+    from ..sweep import evaluate_sweep
+
     config = config_with_training(args)
     protocols = [p.value for p in EvalProtocol] if args.protocol == "both" else [args.protocol]
-    result = evaluate(
-        split_names(args.policy),
-        split_names(args.cycle),
+    policies, cycles = split_names(args.policy), split_names(args.cycle)
+    check_policy_names(policies)
+    for name in cycles:
+        load_cycle(name)  # a bad name fails before any task starts
+    result = evaluate_sweep(
+        policies,
+        cycles,
         protocols,
         config,
+        args.artifacts,
+        executor_options(args),
         progress=not args.json,
-        artifacts_dir=args.artifacts,
         with_oracle=not args.no_oracle,
     )
     if args.json:

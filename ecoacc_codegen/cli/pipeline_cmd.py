@@ -7,7 +7,13 @@ from pathlib import Path
 
 from ..config import load_config
 from ..cycles import load_cycle
-from .common import add_artifacts_argument, add_cycles_argument, split_names
+from .common import (
+    add_artifacts_argument,
+    add_cycles_argument,
+    add_executor_arguments,
+    executor_options,
+    split_names,
+)
 
 
 def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -20,7 +26,9 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         "(front, idm, dp1, dp2, adp, dqn, ddpg, oracle) on every cycle under both protocols, "
         "export the C with ecoacc-export, build it, measure its footprint, run every exported "
         "policy over vcan0 (HiL), and write report.md to --out. Each stage is skipped when its "
-        "inputs (config, toolkit sources, artefacts) have not changed since the last run.",
+        "inputs (config, toolkit sources, artefacts) have not changed since the last run. "
+        "With --executor ray, --train's trainings and the evaluation's (cycle, protocol) runs "
+        "are Ray tasks side by side.",
     )
     parser.add_argument(
         "--out", default="results", metavar="DIR", help="output folder (default: %(default)s)"
@@ -46,6 +54,7 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         "--force", action="store_true", help="redo every stage even if its inputs are unchanged"
     )
     add_artifacts_argument(parser)
+    add_executor_arguments(parser)
     parser.set_defaults(handler=_run)
 
 
@@ -65,5 +74,6 @@ def _run(args: argparse.Namespace) -> int:
         hil=not args.no_hil,
         footprint=not args.no_footprint,
         force=args.force,
+        executor=executor_options(args),
     )
     return run_pipeline(load_config(args.config), options)

@@ -10,7 +10,7 @@ from ..config import TRAINING_MODES, load_config
 from ..cycles import select_training_cycles
 from ..errors import EcoAccError
 from ..policies import PolicyKind, names_of
-from .common import split_names
+from .common import add_executor_arguments, executor_options, split_names
 
 ALGOS = names_of(PolicyKind.POLICY_NETWORK)
 
@@ -30,7 +30,9 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         "export the policy as ONNX (observation scaling and force decoding inside), validate "
         "it against the SB3 policy with onnxruntime and plot the episodic rewards. "
         "Writes <algo>-<cycles>-<settings>.onnx/.json/.toml/_rewards.png, checkpoints and "
-        "TensorBoard logs under --out.",
+        "TensorBoard logs under --out. Every (algorithm, training set) is a task (--executor "
+        "ray: side by side, their DP teachers' tables first); a model already shipped or in "
+        "--out is not trained again.",
         epilog="Example: ecoacc rl train --algo ddpg --protocol leave-one-out --episodes 200",
     )
     train.add_argument(
@@ -66,12 +68,14 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         "%(default)s, as ecoacc dp solve)",
     )
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_executor_arguments(train)
     train.set_defaults(handler=_train)
 
 
 def _train(args: argparse.Namespace) -> int:
     # deferred: torch, SB3 (rl), loaded only for the command that runs
-    from ..rl.artifact import train_rl_model
+    from ..rl.artifact import model_stem
+    from ..sweep import DP, RL, rl_config, rl_tasks, run_phases, table_tasks, teacher_tables
 
     config = load_config(args.config)
     algos = split_names(args.algo)
@@ -89,19 +93,29 @@ def _train(args: argparse.Namespace) -> int:
         if args.protocol == "all"
         else [select_training_cycles(cycles, args.protocol, name) for name in cycles]
     )
-    for algo in algos:
-        for train_set in sets:
-            print(f"{algo}: training on {', '.join(train_set)}")
-            path, summary = train_rl_model(
-                algo,
-                config,
-                train_set,
-                args.out,
-                args.episodes,
-                progress=not args.no_progress,
-                tables_dir=args.tables,
-            )
-            _print_summary(path, summary)
+    config = rl_config(config, args.episodes)
+    where = {DP: Path(args.tables), RL: Path(args.out)}
+    jobs = [(algo, config, train_set) for algo in algos for train_set in sets]
+    missing = {t.key for t in rl_tasks(jobs, where)}
+    for algo, _, train_set in jobs:
+        if model_stem(algo, train_set, config) not in missing:
+            print(f"{algo} on {', '.join(train_set)}: shipped or in {args.out} already, reused")
+    jobs = [j for j in jobs if model_stem(j[0], j[2], config) in missing]
+    tasks = []
+
+    def models() -> list:  # listed once the teachers' tables are written: they travel too
+        tasks.extend(rl_tasks(jobs, where))
+        return tasks
+
+    tables = [t for _, c, s in jobs for t in teacher_tables(c, s)]
+    phases = [lambda: table_tasks(tables, where[DP]), models]
+    outcome = run_phases(phases, where, executor_options(args), not args.no_progress, "rl train")
+    for task in tasks:
+        if task.key in outcome.outputs:
+            algo, _, train_set = task.args
+            print(f"{algo}: trained on {', '.join(train_set)}")
+            _print_summary(Path(args.out) / f"{task.key}.onnx", outcome.value(task.key))
+    outcome.raise_failures()
     return 0
 
 
