@@ -9,8 +9,9 @@ and prints wall time, greedy improvements, sweeps, the final Bellman residual an
 state-action evaluations per second. In the same run it solves a small grid (``--small``,
 gap step x speed step) twice: with the engine, and with the plain numpy reference
 (``ecoacc_codegen.dp.reference``: textbook value iteration, the expectation inside the
-backup) to the same tolerance, and prints both values' maximum absolute and relative
-difference over the feasible states and the engine's speed-up over the reference.
+backup) to the same, tighter tolerance (``--small-tolerance``), and prints both values'
+maximum absolute and relative difference over the feasible states and the engine's
+speed-up over the reference.
 """
 
 from __future__ import annotations
@@ -104,6 +105,12 @@ def main() -> int:
         default="80x4",
         help="the reference comparison's grid, GAPxSPEED steps in m and m/s (default 80x4)",
     )
+    parser.add_argument(
+        "--small-tolerance",
+        type=float,
+        default=1.0,
+        help="Bellman residual both solvers of the small grid stop at, J (default 1)",
+    )
     parser.add_argument("--json", type=Path, help="also write the figures as JSON")
     args = parser.parse_args()
     names = [t.strip() for t in args.tables.split(",") if t.strip()]
@@ -127,7 +134,9 @@ def main() -> int:
             f"{result['residual_J']:.3g} J (tolerance {config.dp.tolerance_J:g} J), "
             f"{result['evaluations_per_s'] / 1e6:.1f} M state-action evaluations/s"
         )
-    small_dp = dataclasses.replace(base.dp, gap_step_m=gap_step, speed_step_mps=speed_step)
+    small_dp = dataclasses.replace(
+        base.dp, gap_step_m=gap_step, speed_step_mps=speed_step, tolerance_J=args.small_tolerance
+    )
     small = base.replace(dp=small_dp)
     result = compare_small(small)
     figures["small_vs_reference"] = result
