@@ -10,7 +10,7 @@ from ..config import TRAINING_MODES, load_config
 from ..cycles import select_training_cycles
 from ..errors import EcoAccError
 from ..policies import PolicyKind, names_of
-from .common import add_executor_arguments, executor_options, split_names
+from .common import add_artifacts_argument, add_executor_arguments, executor_options, split_names
 
 ALGOS = names_of(PolicyKind.POLICY_NETWORK)
 
@@ -70,6 +70,50 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_executor_arguments(train)
     train.set_defaults(handler=_train)
+    study = actions.add_parser(
+        "study",
+        parents=[common],
+        help="the RL results over seeds: mean, spread, RL phase against its DAgger start",
+        description="For each algorithm, N seeds ([rl] seed, seed + 1, ...) of the "
+        "protocol's models (all-cycles: one model; per-cycle: one per cycle; leave-one-out: "
+        "one per cycle left out), found (shipped or in --artifacts/rl) or trained as tasks, "
+        "each evaluated on its cycles. Per algorithm and cycle: mean, standard deviation, "
+        "minimum and maximum of the ratio to the front vehicle and of the oracle share, and "
+        "how many seeds' RL phase ended above the DAgger clone it started from. Writes "
+        "rl_study.md, rl_study.json and rl_study.png (the spread) to --out.",
+        epilog="Example: ecoacc rl study --algo dqn,ddpg --seeds 5 --protocol per-cycle "
+        "--executor ray",
+    )
+    study.add_argument(
+        "--algo", required=True, metavar="NAMES", help="dqn, ddpg or both (comma-separated)"
+    )
+    study.add_argument(
+        "--seeds", type=int, required=True, metavar="N", help="seeds per model (at least 1)"
+    )
+    study.add_argument(
+        "--protocol",
+        choices=("all-cycles", "per-cycle", "leave-one-out"),
+        default="all-cycles",
+        help="which models (default: %(default)s)",
+    )
+    study.add_argument(
+        "--eval-protocol",
+        choices=("trip", "paper"),
+        default="trip",
+        help="the evaluation's protocol (default: %(default)s)",
+    )
+    study.add_argument(
+        "--episodes", type=int, metavar="N", help="training episodes (default: [rl] episodes)"
+    )
+    study.add_argument(
+        "--out",
+        default=str(Path("results") / "rl_study"),
+        metavar="DIR",
+        help="output folder (default: %(default)s)",
+    )
+    add_artifacts_argument(study)
+    add_executor_arguments(study)
+    study.set_defaults(handler=_study)
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -116,6 +160,28 @@ def _train(args: argparse.Namespace) -> int:
             print(f"{algo}: trained on {', '.join(train_set)}")
             _print_summary(Path(args.out) / f"{task.key}.onnx", outcome.value(task.key))
     outcome.raise_failures()
+    return 0
+
+
+def _study(args: argparse.Namespace) -> int:
+    # deferred: torch, SB3 (rl), loaded only for the command that runs
+    from ..studies.rl_seeds import StudyOptions, run_rl_study, write_rl_study
+
+    algos = tuple(split_names(args.algo))
+    for algo in algos:
+        if algo not in ALGOS:
+            raise EcoAccError(f"unknown algorithm '{algo}' (known: {', '.join(ALGOS)})")
+    if args.seeds < 1:
+        raise EcoAccError(f"--seeds must be >= 1, got {args.seeds}")
+    if args.episodes is not None and args.episodes <= 0:
+        raise EcoAccError(f"--episodes must be > 0, got {args.episodes}")
+    options = StudyOptions(
+        algos, args.seeds, args.protocol, args.eval_protocol, args.episodes, executor_options(args)
+    )
+    study = run_rl_study(load_config(args.config), options, Path(args.artifacts), not args.quiet)
+    paths = write_rl_study(study, Path(args.out))
+    print(paths["markdown"].read_text(encoding="utf-8"))
+    print(f"wrote {paths['markdown']}, {paths['json']} and {paths['figure']}")
     return 0
 
 

@@ -1,0 +1,86 @@
+"""``ecoacc rl study``: models over seeds, their statistics and the figure (tiny training)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+from coarse_config import COARSE
+from test_rl import TINY_RL, _toml
+
+from ecoacc_codegen.cli.main import main
+from ecoacc_codegen.studies.rl_seeds import describe, summarise
+
+
+def test_describe_gives_the_sample_statistics_and_skips_missing_values():
+    assert describe([1.0, None, 2.0, 3.0]) == {"mean": 2.0, "std": 1.0, "min": 1.0, "max": 3.0}
+    assert describe([4.0]) == {"mean": 4.0, "std": 0.0, "min": 4.0, "max": 4.0}
+    assert describe([None]) == {"mean": None, "std": None, "min": None, "max": None}
+
+
+def test_summarise_counts_the_seeds_whose_rl_phase_beat_dagger():
+    runs = [
+        {
+            "algo": "dqn",
+            "cycle": "us06",
+            "ratio_vs_front_pct": r,
+            "oracle_gain_share": s,
+            "collisions": 0,
+            "rl_beat_dagger": beat,
+        }
+        for r, s, beat in ((110.0, 0.5, True), (112.0, 0.7, False), (114.0, 0.6, True))
+    ]
+    (row,) = summarise(runs)
+    assert row["seeds"] == 3 and row["rl_beat_dagger"] == 2 and row["with_teacher"] == 3
+    assert row["ratio_vs_front_pct"]["mean"] == pytest.approx(112.0)
+    assert row["oracle_gain_share"]["max"] == pytest.approx(0.7)
+
+
+@pytest.mark.slow
+def test_rl_study_trains_each_seed_and_reports_the_spread(tmp_path, capsys):
+    mapping = {
+        **TINY_RL,
+        "oracle": COARSE["oracle"],
+        "rl": {**TINY_RL["rl"], "train_cycles": ["hwfet", "us06"], "seed": 3},
+    }
+    config = tmp_path / "tiny.toml"
+    config.write_text(_toml(mapping))
+    out, artifacts = tmp_path / "study", tmp_path / "artifacts"
+    argv = ["rl", "study", "--algo", "dqn,ddpg", "--seeds", "2", "--episodes", "2", "-q"]
+    argv += ["--config", str(config), "--out", str(out), "--artifacts", str(artifacts)]
+    assert main(argv) == 0, capsys.readouterr().err
+    printed = capsys.readouterr().out
+    study = json.loads((out / "rl_study.json").read_text())
+    assert study["seeds"] == [3, 4] and study["episodes"] == 2
+    models = sorted(p.name for p in (artifacts / "rl").glob("*.onnx"))
+    assert len(models) == 4, "two algorithms x two seeds, one all-cycles model each"
+    assert {(r["algo"], r["seed"], r["cycle"]) for r in study["runs"]} == {
+        (a, s, c) for a in ("dqn", "ddpg") for s in (3, 4) for c in ("hwfet", "us06")
+    }
+    for row in study["summary"]:
+        runs = [r for r in study["runs"] if (r["algo"], r["cycle"]) == (row["algo"], row["cycle"])]
+        ratios = [r["ratio_vs_front_pct"] for r in runs]
+        stats = row["ratio_vs_front_pct"]
+        assert stats["mean"] == pytest.approx(sum(ratios) / 2)
+        assert stats["std"] == pytest.approx(abs(ratios[0] - ratios[1]) / math.sqrt(2))
+        assert stats["min"] == min(ratios) and stats["max"] == max(ratios)
+        share = row["oracle_gain_share"]
+        assert share["min"] <= share["mean"] <= share["max"] < 1.0 + 1e-9
+        assert row["with_teacher"] == 2
+    reports = [json.loads((artifacts / "rl" / m).with_suffix(".json").read_text()) for m in models]
+    beat = sum(r["training"]["best_evaluated_episode"] > 0 for r in reports)
+    assert sum(row["rl_beat_dagger"] for row in study["summary"]) == 2 * beat, "2 cycles each"
+    assert (out / "rl_study.png").stat().st_size > 10_000
+    assert "±" in printed and "rl_study.png" in (out / "rl_study.md").read_text()
+    # a second run finds every model: nothing is trained again
+    stamps = {m: (artifacts / "rl" / m).stat().st_mtime_ns for m in models}
+    assert main(argv) == 0
+    assert {m: (artifacts / "rl" / m).stat().st_mtime_ns for m in models} == stamps
+
+
+def test_rl_study_rejects_bad_arguments(capsys):
+    assert main(["rl", "study", "--algo", "ppo", "--seeds", "2"]) == 2
+    assert "unknown algorithm 'ppo'" in capsys.readouterr().err
+    assert main(["rl", "study", "--algo", "dqn", "--seeds", "0"]) == 2
+    assert "--seeds must be >= 1" in capsys.readouterr().err
