@@ -18,8 +18,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .adp.artifact import adp_table_config, adp_table_key, adp_value_table, train_adp_model
-from .adp.artifact import model_stem as adp_model_stem
 from .config import Config
 from .cycles import DriveCycle, load_cycle
 from .dp.table import (
@@ -34,9 +32,6 @@ from .executor import LOCAL, ExecutorOptions, Outcome, Task, run_tasks
 from .model import Models, build_models
 from .policies import REGISTRY, Evaluation, PolicyKind, evaluate
 from .resources import shipped_adp_models_dir, shipped_rl_models_dir
-from .rl.artifact import model_stem as rl_model_stem
-from .rl.artifact import train_rl_model
-from .rl.demonstrations import teacher_chain_candidates
 
 DP, ADP, RL = "dp", "adp", "rl"
 
@@ -115,6 +110,9 @@ def table_inputs(
 
 def adp_train_task(folder: Path, config: Config, cycles: tuple[str, ...]) -> dict[str, Any]:
     """Worker: the network's table (from the inputs, else solved) and the network."""
+    # deferred: torch, onnxruntime (adp), so that a DP task's worker does not load them
+    from .adp.artifact import adp_value_table, train_adp_model
+
     models = build_models(config)
     table = adp_value_table(config, models, cycles, folder / DP, progress=False)
     _, summary = train_adp_model(table, config, folder / ADP, progress=False)
@@ -129,6 +127,10 @@ def adp_tasks(
 ) -> list[Task]:
     """A training task for each training set whose value network is neither shipped nor in
     ``where["adp"]``; its tables in ``where["dp"]`` travel with it."""
+    # deferred: torch, onnxruntime (adp), loaded only where networks are listed
+    from .adp.artifact import adp_table_config, adp_table_key
+    from .adp.artifact import model_stem as adp_model_stem
+
     models = models or _Models()
     tasks = []
     for cycles in sets:
@@ -151,6 +153,9 @@ def rl_train_task(
     folder: Path, algo: str, config: Config, cycles: tuple[str, ...]
 ) -> dict[str, Any]:
     """Worker: train, export and validate the model; its teacher's tables come as inputs."""
+    # deferred: torch, SB3 (rl), so that a DP task's worker does not load them
+    from .rl.artifact import train_rl_model
+
     _, summary = train_rl_model(
         algo, config, cycles, folder / RL, progress=False, tables_dir=folder / DP
     )
@@ -166,6 +171,9 @@ def rl_config(config: Config, episodes: int | None) -> Config:
 
 def teacher_tables(config: Config, cycles: tuple[str, ...]) -> list[tuple[Config, tuple[str, ...]]]:
     """The DP tables a model's teacher is built on (none without a teacher)."""
+    # deferred: torch, SB3 (rl), loaded only where models are listed
+    from .rl.demonstrations import teacher_chain_candidates
+
     if config.rl.teacher == "none":
         return []
     return [(config, chain) for chain in teacher_chain_candidates(config, cycles)]
@@ -178,6 +186,9 @@ def rl_tasks(
 ) -> list[Task]:
     """A training task for each (algorithm, config, training set) whose model is neither
     shipped nor in ``where["rl"]``; its teacher's tables in ``where["dp"]`` travel with it."""
+    # deferred: torch, SB3 (rl), loaded only where models are listed
+    from .rl.artifact import model_stem as rl_model_stem
+
     models = models or _Models()
     tasks: dict[str, Task] = {}
     for algo, config, cycles in jobs:
@@ -287,6 +298,11 @@ def evaluate_task(folder: Path, job: EvalJob) -> Evaluation:
 
 def _evaluation_inputs(job: EvalJob, artifacts: Path, models: _Models) -> dict[str, bytes]:
     """The driver's artefacts the job's policies read (the shipped ones are on the worker)."""
+    # deferred: torch, onnxruntime, SB3 (adp, rl), loaded only where networks are listed
+    from .adp.artifact import adp_table_key
+    from .adp.artifact import model_stem as adp_model_stem
+    from .rl.artifact import model_stem as rl_model_stem
+
     where, config, m = folders(artifacts), job.config, models(job.config)
     inputs: dict[str, bytes] = {}
     for name in job.policies:
