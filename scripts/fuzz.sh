@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Long fuzzing run of every libFuzzer target of the export (the tests run each for 30 s):
+# Long fuzzing run of every libFuzzer target of the export, the ECU receive path's
+# (fuzz_ecu_rx) included (the tests run the step and network targets 10 s each, it 30 s):
 #   bash scripts/fuzz.sh [SECONDS_PER_TARGET]      (default 600)
 # Builds generated/fuzz/ with clang (ASan + UBSan) into results/fuzz/, runs each target
 # for that long on its own corpus (kept between runs) and prints a summary table, also
