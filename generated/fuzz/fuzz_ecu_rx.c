@@ -9,8 +9,8 @@
  * nibble, the state message's data ID and a correct CRC, so that the fuzzer reaches the
  * counter state and the step, not only the CRC check), the CAN ID (11 bits) with the
  * extended, remote and error flags, the length (any value 0..255) and 8 bytes, of which
- * only the first min(length, 8) are handed over (in a buffer of exactly that size, so
- * that ASan sees any read beyond). Any ID, any length, any bytes, in any order.
+ * only the first min(length, 8) are handed over, at the end of a static 8-byte array, so
+ * that ASan sees any read beyond them. Any ID, any length, any bytes, in any order.
  * After every call: the E2E state within its ranges, every frame sent 8 bytes with a good
  * E2E Profile 1 CRC and a counter 0..14, the command finite and within the actuator
  * limits at the (sanitised) host speed of the state it answers, the planned commands
@@ -29,6 +29,7 @@
 #include "../ecu/ecu_rx.h"
 
 #define RECORD_BYTES 12u
+#define FRAME_BYTES 8u
 #define MAX_FRAMES 128u
 #define TIMEOUT_S 1.5
 #define FALLBACK_PERIOD_S 0.1
@@ -147,6 +148,7 @@ int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size);
 int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
 {
     static ecu_t ecu;
+    static uint8_t handed[FRAME_BYTES]; /* the bytes handed over end where this array ends */
     ecu_reply_t reply;
     size_t offset = 1u;
     uint32_t frames = 0u;
@@ -164,7 +166,7 @@ int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
         const uint32_t given = length < 8u ? length : 8u;
         uint32_t can_id = (uint32_t)r[1] | ((uint32_t)(r[2] & 0x07u) << 8u);
         uint8_t frame[8];
-        uint8_t *copy;
+        uint8_t *copy = &handed[FRAME_BYTES - given];
         t += 0.01 * (double)(r[0] & 0x7Fu);
         if ((r[2] & 0x20u) != 0u) {
             can_id |= ECU_CAN_EFF_FLAG;
@@ -181,13 +183,8 @@ int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size)
             sender.counter = (uint8_t)((frame[1] & 0x0Fu) % (ECOACC_E2E_P01_MAX_COUNTER + 1u));
             (void)ecoacc_e2e_p01_protect(&ecoacc_e2e_eco_acc_state, &sender, frame);
         }
-        copy = (uint8_t *)malloc(given > 0u ? given : 1u);
-        if (copy == NULL) {
-            return 0;
-        }
         memcpy(copy, frame, given);
         ecu_receive(&ecu, can_id, length, copy, t, &reply);
-        free(copy);
         check_reply(&ecu, &reply, plan_steps > 0u ? 2u : 1u);
         ecu_tick(&ecu, t, &reply);
         check_reply(&ecu, &reply, 1u);
