@@ -33,7 +33,7 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         "generated/ecu (the exported controller core plus Linux SocketCAN I/O), starts it, "
         "drives the plant shim (front vehicle from the cycle, host dynamics with the plant "
         "energy model at [hil] plant_substeps per control period) over the bus with the "
-        "frames of hil/ecoacc.dbc (CRC-8 + alive counter), stops the ECU, runs the same C in "
+        "frames of hil/ecoacc.dbc (AUTOSAR E2E Profile 1), stops the ECU, runs the same C in "
         "the software loop and compares. --ecu external starts no ECU: the shim is the plant "
         "in real time at [hil] realtime_period_s against whatever controller answers on the "
         "bus (any python-can interface: --interface pcan --channel PCAN_USBBUS1 --bitrate "

@@ -389,7 +389,15 @@ def _report(
     return row
 
 
-ECU_DROP_KEYS = ("ignored_id", "wrong_length", "bad_crc", "repeated_counter", "skipped_counter")
+#: the ECU's counts of the frames it did not use (its E2E Profile 1 check's statuses included)
+ECU_DROP_KEYS = (
+    "ignored_id",
+    "wrong_length",
+    "bad_crc",
+    "repeated_counter",
+    "skipped_counter",
+    "sync_frames",
+)
 
 
 def _sum_counts(instances: list[dict[str, Any]]) -> dict[str, float]:
