@@ -3,9 +3,9 @@
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/sweep.py [--grid 20x1.5] [--cpus 2] [--json FILE]
 
 The sweep is the DP table of the coarse test config (tests/coarse_config.py) on a
-``--grid`` of gap step x speed step, solved for each non-empty set of the built-in cycles
-and for all three at three more discounts: 10 tasks of several seconds each, through
-``ecoacc_codegen.executor.run_tasks``. numba runs one thread
+``--grid`` of gap step x speed step and on the same grid with a gap step 1 m longer, each
+solved for every non-empty set of the built-in cycles: 14 tasks of several seconds each,
+of about the same work, through ``ecoacc_codegen.executor.run_tasks``. numba runs one thread
 per task in both passes (``NUMBA_NUM_THREADS=1``, as in a Ray worker, which holds one
 core), and the driver solves one table before the clock starts so that the sequential pass
 does not pay numba's start. Prints the load average before each pass, the sequential wall
@@ -43,14 +43,12 @@ from ecoacc_codegen.sweep import solve_table_task, table_tasks  # noqa: E402
 
 def sweep_requests(gap_step: float, speed_step: float):
     coarse = config_from_mapping(COARSE)
-    dp = dataclasses.replace(coarse.dp, gap_step_m=gap_step, speed_step_mps=speed_step)
-    base = coarse.replace(dp=dp)
     cycles = list_cycles()
     sets = [s for n in range(1, len(cycles) + 1) for s in itertools.combinations(cycles, n)]
-    requests = [(base, s) for s in sets]
-    for discount in (0.98, 0.985, 0.995):
-        config = base.replace(dp=dataclasses.replace(base.dp, discount=discount))
-        requests.append((config, tuple(cycles)))
+    requests = []
+    for gap in (gap_step, gap_step + 1.0):
+        dp = dataclasses.replace(coarse.dp, gap_step_m=gap, speed_step_mps=speed_step)
+        requests += [(coarse.replace(dp=dp), s) for s in sets]
     return requests
 
 
@@ -73,7 +71,8 @@ def main() -> int:
         gap_step, speed_step = (float(x) for x in args.grid.split("x"))
         tasks = table_tasks(sweep_requests(gap_step, speed_step), root / "serial", sub="")
         n = len(tasks)
-        print(f"{n} tasks: DP solves on {gap_step:g} m x {speed_step:g} m/s, one core each")
+        grids = f"{gap_step:g} and {gap_step + 1:g} m x {speed_step:g} m/s"
+        print(f"{n} tasks: DP solves on {grids}, one core each")
 
         load_serial = load()
         start = time.perf_counter()
@@ -115,6 +114,8 @@ def main() -> int:
         "speedup": serial_s / ray_s,
         "overhead_per_task_s": (ray_s * args.cpus - ray_work) / n,
         "identical_tables": same,
+        "serial_task_seconds": {k: o.seconds for k, o in serial.outputs.items()},
+        "ray_task_seconds": {k: o.seconds for k, o in on_ray.outputs.items()},
     }
     print(f"load average (1 min) before: sequential {load_serial:.2f}, Ray {load_ray:.2f}")
     print(f"sequential: {serial_s:.1f} s ({serial_work:.1f} s in the tasks)")

@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from coarse_config import COARSE
+from coarse_config import COARSE, TINY_ADP
 from test_rl import TINY_RL, _toml
 
 from ecoacc_codegen.cli.main import main
@@ -179,3 +179,43 @@ def test_rl_train_on_ray_gives_the_same_models(tmp_path, local_ray, capsys):
     capsys.readouterr()
     assert main([*args, "--out", str(tmp_path / "ray"), "--executor", "ray"]) == 0
     assert capsys.readouterr().out.count("already, reused") == 2
+
+
+def test_dp_refine_on_ray_gives_the_rows_of_the_sequence(tmp_path, local_ray):
+    config = tmp_path / "coarse.toml"
+    config.write_text(_toml(COARSE))
+    args = ["dp", "refine", "--config", str(config), "--grids", "40x2,40x4", "--cycle", "us06"]
+    args += ["--artifacts", str(tmp_path / "a"), "-q"]
+    assert main([*args, "--out", str(tmp_path / "local")]) == 0
+    assert main([*args, "--out", str(tmp_path / "ray"), "--executor", "ray"]) == 0
+    local = json.loads((tmp_path / "local" / "refinement.json").read_text())
+    assert json.loads((tmp_path / "ray" / "refinement.json").read_text()) == local
+    assert [(r["grid"], r["policy"]) for r in local] == [
+        ("40 m x 2 m/s", "dp1"),
+        ("40 m x 2 m/s", "dp2"),
+        ("40 m x 4 m/s", "dp1"),
+        ("40 m x 4 m/s", "dp2"),
+    ]
+    assert len(list((tmp_path / "a" / "dp").glob("*.npz"))) == 2, "one table per grid"
+
+
+@pytest.mark.slow
+def test_adp_train_per_training_set_on_ray_gives_the_same_networks(tmp_path, local_ray):
+    config = tmp_path / "tiny.toml"
+    config.write_text(_toml(TINY_ADP))
+    args = ["adp", "train", "--config", str(config), "--train-cycles", "hwfet,us06"]
+    args += ["--leave-one-out", "-q"]
+    assert main([*args, "--artifacts", str(tmp_path / "a"), "--out", str(tmp_path / "l")]) == 0
+    ray_args = ["--artifacts", str(tmp_path / "b"), "--out", str(tmp_path / "r")]
+    assert main([*args, *ray_args, "--executor", "ray"]) == 0
+    local = sorted(p.name for p in (tmp_path / "l").glob("*.onnx"))
+    assert len(local) == 2, "one network per training set (each cycle left out)"
+    assert sorted(p.name for p in (tmp_path / "r").glob("*.onnx")) == local
+    for name in local:
+        a, b = (json.loads((tmp_path / d / name).with_suffix(".json").read_text()) for d in "lr")
+        assert a["metadata"]["table_content_hash"] == b["metadata"]["table_content_hash"]
+        assert a["training"]["holdout_rrmse"] == pytest.approx(
+            b["training"]["holdout_rrmse"], rel=1e-6
+        )
+    tables = sorted(p.name for p in (tmp_path / "b" / "dp").glob("*.npz"))
+    assert tables == sorted(p.name for p in (tmp_path / "a" / "dp").glob("*.npz")) and tables
