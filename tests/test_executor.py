@@ -19,6 +19,7 @@ from test_rl import TINY_RL, _toml
 
 from ecoacc_codegen.cli.main import main
 from ecoacc_codegen.config import config_from_mapping
+from ecoacc_codegen.cycles import load_cycle
 from ecoacc_codegen.errors import EcoAccError
 from ecoacc_codegen.executor import (
     WORKER_ENV,
@@ -28,7 +29,13 @@ from ecoacc_codegen.executor import (
     run_task,
     run_tasks,
 )
-from ecoacc_codegen.sweep import solve_table_task, table_tasks
+from ecoacc_codegen.sweep import (
+    EvalJob,
+    evaluation_needs,
+    folders,
+    solve_table_task,
+    table_tasks,
+)
 
 #: the JSON keys of a table that time its solve (the rest is the same for the same inputs)
 TIMING_KEYS = ("seconds", "evaluations_per_second")
@@ -219,3 +226,18 @@ def test_adp_train_per_training_set_on_ray_gives_the_same_networks(tmp_path, loc
         )
     tables = sorted(p.name for p in (tmp_path / "b" / "dp").glob("*.npz"))
     assert tables == sorted(p.name for p in (tmp_path / "a" / "dp").glob("*.npz")) and tables
+
+
+def test_evaluations_list_each_missing_artefact_once(tmp_path):
+    config = config_from_mapping(
+        {**TINY_ADP, "dp": {**TINY_ADP["dp"], "training": "leave-one-out"}}
+    )
+    jobs = [
+        EvalJob(f"{c}:{p}", config, ("dp1", "adp"), load_cycle(c), p)
+        for c in ("hwfet", "us06")
+        for p in ("paper", "trip")
+    ]
+    needs = evaluation_needs(jobs, tmp_path)
+    assert sorted(s for _, s in needs.adp) == [("hwfet", "wltc3b"), ("us06", "wltc3b")]
+    tables = needs.phases(folders(tmp_path))[0]()
+    assert sorted(t.args[1] for t in tables) == [("hwfet", "wltc3b"), ("us06", "wltc3b")]

@@ -131,7 +131,7 @@ def _adp_training_sets(config: Config, cycles: Sequence[str]) -> list[tuple[str,
     # deferred: numba (dp)
     from ..dp.table import training_cycles
 
-    return [tuple(training_cycles(config))]
+    return sorted({tuple(training_cycles(config, cycle)) for cycle in cycles})
 
 
 def _adp_find(config: Config, models: Models, train: tuple[str, ...], artifacts: Path):
