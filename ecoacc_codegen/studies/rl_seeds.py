@@ -163,7 +163,7 @@ def markdown(study: dict[str, Any]) -> str:
         "km/kWh in % of the front vehicle; oracle share: the share of the oracle's saving. "
         "RL > DAgger: seeds whose RL phase ended above the DAgger clone it started from.\n\n"
         "| algorithm | cycle | ratio mean ± std [%] | ratio min - max [%] | oracle share "
-        "mean ± std | oracle share min - max | RL > DAgger | collisions |\n"
+        "mean ± std | oracle share min - max | RL > DAgger | collisions (all seeds) |\n"
         "|---|---|---|---|---|---|---|---|\n"
     )
     lines = []
@@ -190,7 +190,8 @@ def _range(stats: dict[str, Any], fmt: str) -> str:
 
 
 def spread_figure(study: dict[str, Any], path: Path) -> Path:
-    """Per cycle: each seed's ratio and oracle share (points), the mean ± std (bar)."""
+    """Per cycle: each seed's ratio and oracle share (points; x: a run with a collision),
+    the mean ± std (bar)."""
     # deferred: matplotlib, loaded only to draw
     import matplotlib
 
@@ -207,15 +208,17 @@ def spread_figure(study: dict[str, Any], path: Path) -> Path:
         for k, algo in enumerate(algos):
             for c, cycle in enumerate(cycles):
                 x = c * (len(algos) + 1) + k
-                values = [
-                    r[key]
+                runs = [
+                    r
                     for r in study["runs"]
                     if r["algo"] == algo and r["cycle"] == cycle and r[key] is not None
                 ]
-                if not values:
+                if not runs:
                     continue
-                stats = describe(values)
-                ax.scatter([x] * len(values), values, s=14, color=f"C{k}", alpha=0.7)
+                stats = describe([r[key] for r in runs])
+                for crashed, marker in ((False, "o"), (True, "x")):
+                    values = [r[key] for r in runs if (r["collisions"] > 0) == crashed]
+                    ax.scatter([x] * len(values), values, s=16, marker=marker, color=f"C{k}")
                 ax.errorbar(
                     x + 0.25,
                     stats["mean"],
@@ -232,7 +235,7 @@ def spread_figure(study: dict[str, Any], path: Path) -> Path:
     axes[0].legend()
     axes[0].set_title(
         f"RL over {len(study['seeds'])} seeds: {study['protocol']} models, "
-        f"{study['eval_protocol']} protocol (points: seeds; bars: mean ± std)"
+        f"{study['eval_protocol']} protocol (points: seeds, x with a collision; bars: mean ± std)"
     )
     fig.tight_layout()
     save_figure_atomic(fig, path)
