@@ -16,13 +16,14 @@ executor.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import shutil
 import tempfile
 import time
 import traceback
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -188,9 +189,13 @@ def _collect(task: Task, output: TaskOutput, dest: Any, outcome: Outcome) -> Non
     outcome.outputs[task.key] = output
 
 
-def _run_on_ray(
-    tasks: Sequence[Task], dest: Any, options: ExecutorOptions, outcome: Outcome, bar: Any
-) -> None:
+@contextlib.contextmanager
+def session(options: ExecutorOptions) -> Iterator[None]:
+    """Several :func:`run_tasks` calls on one Ray: started (or joined) here unless Ray is
+    already up, shut down (or left) at the end; nothing for the local executor."""
+    if options.kind != "ray":
+        yield
+        return
     # deferred: ray (seconds to import), loaded only by the Ray executor
     import ray
 
@@ -205,28 +210,40 @@ def _run_on_ray(
             log_to_driver=False,
             logging_level=logging.WARNING,
         )
-    remote = ray.remote(num_cpus=1, max_retries=0)(run_task)
-    pending = {remote.remote(t.fn, t.args, t.inputs): t for t in tasks}
     try:
-        while pending:
-            done, _ = ray.wait(list(pending), num_returns=1)
-            for ref in done:
-                task = pending.pop(ref)
-                try:
-                    output = ray.get(ref)
-                except Exception as exc:  # the worker died, or the task was not run
-                    output = TaskOutput({}, None, f"{type(exc).__name__}: {exc}", 0.0, "", 0, "")
-                _collect(task, output, dest, outcome)
-                bar.set_postfix_str(task.label, refresh=False)
-                bar.update(1)
-    except KeyboardInterrupt:
-        for ref in pending:
-            ray.cancel(ref, force=True)
-        _log.warning("interrupted: %d Ray tasks cancelled", len(pending))
-        raise
+        yield
     finally:
         if started:
             ray.shutdown()
+
+
+def _run_on_ray(
+    tasks: Sequence[Task], dest: Any, options: ExecutorOptions, outcome: Outcome, bar: Any
+) -> None:
+    # deferred: ray (seconds to import), loaded only by the Ray executor
+    import ray
+
+    with session(options):
+        remote = ray.remote(num_cpus=1, max_retries=0)(run_task)
+        pending = {remote.remote(t.fn, t.args, t.inputs): t for t in tasks}
+        try:
+            while pending:
+                done, _ = ray.wait(list(pending), num_returns=1)
+                for ref in done:
+                    task = pending.pop(ref)
+                    try:
+                        output = ray.get(ref)
+                    except Exception as exc:  # the worker died, or the task was not run
+                        error = f"{type(exc).__name__}: {exc}"
+                        output = TaskOutput({}, None, error, 0.0, "", 0, "")
+                    _collect(task, output, dest, outcome)
+                    bar.set_postfix_str(task.label, refresh=False)
+                    bar.update(1)
+        except KeyboardInterrupt:
+            for ref in pending:
+                ray.cancel(ref, force=True)
+            _log.warning("interrupted: %d Ray tasks cancelled", len(pending))
+            raise
 
 
 def _last_line(error: str) -> str:

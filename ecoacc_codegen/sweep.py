@@ -28,7 +28,7 @@ from .dp.table import (
     training_chain,
     training_cycles,
 )
-from .executor import LOCAL, ExecutorOptions, Outcome, Task, run_tasks
+from .executor import LOCAL, ExecutorOptions, Outcome, Task, run_tasks, session
 from .model import Models, build_models
 from .policies import REGISTRY, Evaluation, PolicyKind, evaluate
 from .resources import shipped_adp_models_dir, shipped_rl_models_dir
@@ -218,11 +218,13 @@ def run_phases(
     """Each phase's tasks, listed once the previous phase's files are written (a task's
     inputs are read then); one outcome."""
     total = Outcome()
-    for n, phase in enumerate(phases):
-        outcome = run_tasks(phase(), dest, options, progress, f"{desc} {n + 1}/{len(phases)}")
-        total.outputs.update(outcome.outputs)
-        total.failed.update(outcome.failed)
-        total.written.extend(outcome.written)
+    with session(options):  # one Ray for all the phases
+        for n, phase in enumerate(phases):
+            tasks = phase()
+            outcome = run_tasks(tasks, dest, options, progress, f"{desc} {n + 1}/{len(phases)}")
+            total.outputs.update(outcome.outputs)
+            total.failed.update(outcome.failed)
+            total.written.extend(outcome.written)
     return total
 
 
@@ -344,23 +346,22 @@ def evaluate_jobs(
     and the outcome of all the tasks (the failures of the artefacts' and the jobs' tasks)."""
     models = _Models()
     dest = folders(artifacts)
-    phases = evaluation_needs(jobs, artifacts).phases(dest)
-    outcome = run_phases(phases, dest, options, progress, "artefacts")
-    tasks = [
-        Task(
-            job.key,
-            f"evaluate {job.cycle.name} {job.protocol}",
-            evaluate_task,
-            (job,),
-            _evaluation_inputs(job, Path(artifacts), models),
-        )
-        for job in jobs
-    ]
-    evaluated = run_tasks(tasks, dest, options, progress, "evaluate")
-    outcome.outputs.update(evaluated.outputs)
-    outcome.failed.update(evaluated.failed)
-    outcome.written.extend(evaluated.written)
-    return {j.key: evaluated.value(j.key) for j in jobs if j.key in evaluated.outputs}, outcome
+
+    def evaluations() -> list[Task]:  # listed once the artefacts are written: they travel
+        return [
+            Task(
+                job.key,
+                f"evaluate {job.cycle.name} {job.protocol}",
+                evaluate_task,
+                (job,),
+                _evaluation_inputs(job, Path(artifacts), models),
+            )
+            for job in jobs
+        ]
+
+    phases = [*evaluation_needs(jobs, artifacts).phases(dest), evaluations]
+    outcome = run_phases(phases, dest, options, progress, "evaluate")
+    return {j.key: outcome.value(j.key) for j in jobs if j.key in outcome.outputs}, outcome
 
 
 def evaluate_sweep(
