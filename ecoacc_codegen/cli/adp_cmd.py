@@ -18,6 +18,7 @@ from .common import (
     add_artifacts_argument,
     add_cycles_argument,
     add_executor_arguments,
+    add_out_argument,
     executor_options,
     split_names,
 )
@@ -49,12 +50,7 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         metavar="FILE.npz",
         help="fit to this DP table, here (default: the config's table(s), solved if missing)",
     )
-    train.add_argument(
-        "--out",
-        default=str(Path("artifacts") / "adp"),
-        metavar="DIR",
-        help="output folder (default: %(default)s)",
-    )
+    add_out_argument(train, str(Path("artifacts") / "adp"))
     add_artifacts_argument(train)
     add_training_arguments(train)
     add_executor_arguments(train)

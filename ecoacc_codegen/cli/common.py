@@ -26,6 +26,13 @@ def add_artifacts_argument(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def add_out_argument(parser: argparse.ArgumentParser, default: str) -> None:
+    """``--out DIR``: the command's output folder."""
+    parser.add_argument(
+        "--out", default=default, metavar="DIR", help="output folder (default: %(default)s)"
+    )
+
+
 def add_cycles_argument(parser: argparse.ArgumentParser) -> None:
     """``--cycle NAMES``: comma-separated cycles, by default every built-in one."""
     parser.add_argument(

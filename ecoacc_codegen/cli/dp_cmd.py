@@ -17,6 +17,7 @@ from .common import (
     add_artifacts_argument,
     add_cycles_argument,
     add_executor_arguments,
+    add_out_argument,
     executor_options,
     split_names,
 )
@@ -41,12 +42,7 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         "inputs hash, and a table --out already holds is not solved again. With "
         "--leave-one-out the tables are independent tasks (--executor ray: side by side).",
     )
-    solve.add_argument(
-        "--out",
-        default=str(DEFAULT_DP_DIR),
-        metavar="DIR",
-        help="output folder (default: %(default)s)",
-    )
+    add_out_argument(solve, str(DEFAULT_DP_DIR))
     add_training_arguments(solve)
     add_executor_arguments(solve)
     solve.set_defaults(handler=_solve)
@@ -66,7 +62,7 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         help="comma-separated gap_step_m x speed_step_mps (default: %(default)s)",
     )
     add_cycles_argument(refine)
-    refine.add_argument("--out", default="results", metavar="DIR")
+    add_out_argument(refine, "results")
     add_artifacts_argument(refine)
     add_executor_arguments(refine)
     refine.set_defaults(handler=_refine)

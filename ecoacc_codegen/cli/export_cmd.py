@@ -23,6 +23,7 @@ from ..export.prefix import check_prefix
 from ..fileio import write_json_atomic
 from .common import (
     DEFAULT_ARTIFACTS,
+    add_out_argument,
     add_verbosity_arguments,
     log_level,
     setup_logging,
@@ -49,9 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="where DP tables and trained models are found (default: %(default)s; "
         "shipped models are used first)",
     )
-    parser.add_argument(
-        "--out", default="generated", metavar="DIR", help="output folder (default: %(default)s)"
-    )
+    add_out_argument(parser, "generated")
     parser.add_argument(
         "--policy",
         default="all",

@@ -11,6 +11,7 @@ from ..config import load_config
 from ..fileio import write_text_atomic
 from ..model import ControllerModelFit, build_models
 from ..plots import plot_motor_fit
+from .common import add_out_argument
 
 PAPER_POWER_RRMSE = 0.1917
 PAPER_LIMIT_RRMSE = 0.3000
@@ -25,9 +26,7 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         "P_mot(v, F_m) = c1 v + c2 v^3 + c3 v^5 + c4 v F_m + c5 v F_m^2 + c6 v^3 F_m and "
         "F_m,max(v) = min(F_bar, c0 + c1/v). Writes motor_fit.json and motor_fit.png.",
     )
-    parser.add_argument(
-        "--out", default="results", metavar="DIR", help="output folder (default: %(default)s)"
-    )
+    add_out_argument(parser, "results")
     parser.add_argument("--json", action="store_true", help="print the fit as JSON only")
     parser.set_defaults(handler=_run)
 

@@ -11,6 +11,7 @@ from .common import (
     add_artifacts_argument,
     add_cycles_argument,
     add_executor_arguments,
+    add_out_argument,
     executor_options,
     split_names,
 )
@@ -30,9 +31,7 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         "With --executor ray, --train's trainings and the evaluation's (cycle, protocol) runs "
         "are Ray tasks side by side.",
     )
-    parser.add_argument(
-        "--out", default="results", metavar="DIR", help="output folder (default: %(default)s)"
-    )
+    add_out_argument(parser, "results")
     add_cycles_argument(parser)
     parser.add_argument(
         "--generated",

@@ -10,7 +10,13 @@ from ..config import TRAINING_MODES, load_config
 from ..cycles import select_training_cycles
 from ..errors import EcoAccError
 from ..policies import PolicyKind, names_of
-from .common import add_artifacts_argument, add_executor_arguments, executor_options, split_names
+from .common import (
+    add_artifacts_argument,
+    add_executor_arguments,
+    add_out_argument,
+    executor_options,
+    split_names,
+)
 
 ALGOS = names_of(PolicyKind.POLICY_NETWORK)
 
@@ -54,12 +60,7 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
     train.add_argument(
         "--episodes", type=int, metavar="N", help="training episodes (default: [rl] episodes)"
     )
-    train.add_argument(
-        "--out",
-        default=str(Path("artifacts") / "rl"),
-        metavar="DIR",
-        help="output folder (default: %(default)s)",
-    )
+    add_out_argument(train, str(Path("artifacts") / "rl"))
     train.add_argument(
         "--tables",
         default=str(Path("artifacts") / "dp"),
@@ -105,12 +106,7 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
     study.add_argument(
         "--episodes", type=int, metavar="N", help="training episodes (default: [rl] episodes)"
     )
-    study.add_argument(
-        "--out",
-        default=str(Path("results") / "rl_study"),
-        metavar="DIR",
-        help="output folder (default: %(default)s)",
-    )
+    add_out_argument(study, str(Path("results") / "rl_study"))
     add_artifacts_argument(study)
     add_executor_arguments(study)
     study.set_defaults(handler=_study)
