@@ -323,6 +323,7 @@ def train_agent(
 
 def _scored(evaluator: Any):
     """A DAgger round's greedy figures: the score and each cycle's ratio to the front car."""
+
     def evaluate(agent: BaseAlgorithm) -> dict[str, Any]:
         results = evaluator(agent)
         return {"score": score(results), "cycles": [r.__dict__ for r in results]}
