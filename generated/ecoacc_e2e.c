@@ -205,7 +205,8 @@ uint8_t ecoacc_e2e_p01_check(const ecoacc_e2e_p01_config_t *config,
 
 uint8_t ecoacc_e2e_p01_usable(uint8_t status)
 {
-    return (status == ECOACC_E2E_P01STATUS_OK || status == ECOACC_E2E_P01STATUS_OKSOMELOST
+    return (status == ECOACC_E2E_P01STATUS_OK
+            || status == ECOACC_E2E_P01STATUS_OKSOMELOST
             || status == ECOACC_E2E_P01STATUS_INITIAL)
                ? 1u
                : 0u;

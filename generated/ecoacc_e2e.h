@@ -102,7 +102,7 @@ void ecoacc_e2e_p01_check_init(ecoacc_e2e_p01_check_state_t *state);
 uint8_t ecoacc_e2e_p01_check(const ecoacc_e2e_p01_config_t *config,
                              ecoacc_e2e_p01_check_state_t *state, const uint8_t *frame);
 
-/* 1 when a frame with this status is to be used: OK, OKSOMELOST and INITIAL (the profile's
+/* 1 when a frame with this status is to be used: OK, OKSOMELOST, INITIAL (the profile's
    mapping before R4.2: a resynchronising sender's frames, SYNC, are not used yet). */
 uint8_t ecoacc_e2e_p01_usable(uint8_t status);
 

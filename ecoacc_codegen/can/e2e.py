@@ -81,10 +81,10 @@ class P01Status(IntEnum):
     WRONGSEQUENCE = 0x07
 
 
-#: the statuses whose data the receivers use: the profile's status mapping as it was before
-#: R4.2 (E2E_P01MapStatusToSM with profileBehavior FALSE): INITIAL counts as OK, SYNC as a
-#: wrong sequence (the data of a resynchronising sender is not used yet)
-USABLE_STATUSES = frozenset({P01Status.OK, P01Status.OKSOMELOST, P01Status.INITIAL})
+#: the statuses whose data the receivers use (Python's and the C's): the profile's status
+#: mapping as it was before R4.2 (E2E_P01MapStatusToSM with profileBehavior FALSE): INITIAL
+#: counts as OK, SYNC as a wrong sequence (the data of a resynchronising sender is not used yet)
+USABLE_STATUSES = (P01Status.OK, P01Status.OKSOMELOST, P01Status.INITIAL)
 
 
 @dataclass(frozen=True)
@@ -153,19 +153,6 @@ def protect(config: P01Config, payload: bytes, counter: int) -> bytes:
         frame[1] = (frame[1] & 0x0F) | (((config.data_id >> 8) & 0x0F) << 4)
     frame[0] = frame_crc(config, bytes(frame))
     return bytes(frame)
-
-
-class P01Sender:
-    """E2E_P01ProtectStateType: the counter, written into each frame, then +1 mod 15."""
-
-    def __init__(self, config: P01Config) -> None:
-        self.config = config
-        self.counter = 0
-
-    def protect(self, payload: bytes) -> bytes:
-        frame = protect(self.config, payload, self.counter)
-        self.counter = (self.counter + 1) % P01_COUNTER_MODULO
-        return frame
 
 
 @dataclass
@@ -273,7 +260,8 @@ class Verdict(StrEnum):
 
     @property
     def usable(self) -> bool:
-        return self in (Verdict.OK, Verdict.OK_SOME_LOST, Verdict.INITIAL)
+        """Whether the frame's data is used (its status is one of :data:`USABLE_STATUSES`)."""
+        return self in _USABLE_VERDICTS
 
 
 _VERDICTS = {
@@ -285,6 +273,7 @@ _VERDICTS = {
     P01Status.REPEATED: Verdict.REPEATED,
     P01Status.WRONGSEQUENCE: Verdict.WRONG_SEQUENCE,
 }
+_USABLE_VERDICTS = frozenset(_VERDICTS[s] for s in USABLE_STATUSES)
 
 
 class E2EReceiver:

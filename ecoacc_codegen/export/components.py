@@ -603,6 +603,7 @@ def e2e_context(layout) -> dict[str, Any]:
         "e_inputerr_wrong": e2e.E2E_E_INPUTERR_WRONG,
         "modes": [(m.name, int(m)) for m in e2e.DataIdMode],
         "statuses": [(s.name, int(s)) for s in e2e.P01Status],
+        "usable": [s.name for s in e2e.USABLE_STATUSES],
         "messages": [
             {
                 "name": name,
