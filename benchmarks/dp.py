@@ -30,23 +30,18 @@ sys.path.insert(0, str(ROOT))
 
 from ecoacc_codegen.config import Config  # noqa: E402
 from ecoacc_codegen.dp.engine import CarFollowingGrid, value_iteration  # noqa: E402
-from ecoacc_codegen.dp.moves import INFEASIBLE_THRESHOLD_J, grid_moves  # noqa: E402
+from ecoacc_codegen.dp.markov import FrontSpeedChain  # noqa: E402
+from ecoacc_codegen.dp.moves import INFEASIBLE_THRESHOLD_J  # noqa: E402
 from ecoacc_codegen.dp.reference import reference_value_iteration  # noqa: E402
-from ecoacc_codegen.dp.table import table_grids, training_chain, training_cycles  # noqa: E402
+from ecoacc_codegen.dp.table import table_grid, training_chain, training_cycles  # noqa: E402
 from ecoacc_codegen.model import build_models  # noqa: E402
 
 TABLES = {"default": {}, "fine": {"speed_step_mps": 0.5}}
 
 
-def problem(config: Config) -> tuple[CarFollowingGrid, object]:
+def problem(config: Config) -> tuple[CarFollowingGrid, FrontSpeedChain]:
     """The DP's grid and front-speed chain for ``config`` (as ``ecoacc dp solve`` builds them)."""
-    models = build_models(config)
-    gap, speed = table_grids(config)
-    dt = config.simulation.time_step_s
-    moves = grid_moves(
-        models, speed, dt, config.constraints.speed_max_mps, config.dp.full_throttle_moves
-    )
-    grid = CarFollowingGrid(gap, speed, moves, config.constraints, dt, config.dp.gap_weight_W_per_m)
+    grid = table_grid(config, build_models(config))
     return grid, training_chain(config, training_cycles(config))
 
 

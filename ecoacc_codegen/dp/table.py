@@ -75,6 +75,16 @@ def training_chain(config: Config, train_cycles: Sequence[str]) -> FrontSpeedCha
     return fit_front_speed_chain(cycles, speed, config.simulation.time_step_s)
 
 
+def table_grid(config: Config, models: Models) -> CarFollowingGrid:
+    """The DP's state grid, moves and constraints for ``config``."""
+    gap, speed = table_grids(config)
+    dt = config.simulation.time_step_s
+    moves = grid_moves(
+        models, speed, dt, config.constraints.speed_max_mps, config.dp.full_throttle_moves
+    )
+    return CarFollowingGrid(gap, speed, moves, config.constraints, dt, config.dp.gap_weight_W_per_m)
+
+
 def solve_value_table(
     config: Config,
     models: Models,
@@ -85,13 +95,9 @@ def solve_value_table(
 ) -> ValueTable:
     """Fit the chain (unless given) and solve the stationary DP, from ``start``'s values
     interpolated onto this grid (a coarser table of the same problem) or from zero."""
-    gap, speed = table_grids(config)
-    dt = config.simulation.time_step_s
+    grid = table_grid(config, models)
+    gap, speed, moves, dt = grid.gap, grid.speed, grid.moves, grid.dt_s
     chain = chain or training_chain(config, train_cycles)
-    moves = grid_moves(
-        models, speed, dt, config.constraints.speed_max_mps, config.dp.full_throttle_moves
-    )
-    grid = CarFollowingGrid(gap, speed, moves, config.constraints, dt, config.dp.gap_weight_W_per_m)
     dp = config.dp
     solution = value_iteration(
         grid,
