@@ -50,8 +50,6 @@ ECU_READY_TIMEOUT_S = 10.0
 ECU_MODES = ("process", "external")
 #: python-can interfaces that take no bit rate (the bus is set up outside, or has none)
 BITRATE_IGNORED = frozenset({"socketcan", "virtual", "socketcand", "udp_multicast"})
-#: faults the shim injects into the ECU process itself (none of them reach an external ECU)
-ECU_SIDE_FAULTS = ("delay", "kill")
 
 
 @dataclass(frozen=True)
