@@ -30,6 +30,7 @@ from ..config import Config
 from ..dp.moves import INFEASIBLE_COST_J, gap_infeasible, step_cost
 from ..model import Models
 from ..simulation.policy import Action, Observation, command_for_speed
+from .kernel import pack_model, pack_network, sequence_costs
 from .onnx_model import OnnxValueFunction
 
 
@@ -52,6 +53,14 @@ class AdpForwardPolicy:
         self.max_up_mps = f_bar / veh.mass_kg * self.dt
         self.previous_front_mps: float | None = None
         self.last_step_infeasible = False  # no feasible sequence at the last act
+        self._discount_pow = np.array([self.discount**k for k in range(self.steps + 1)])
+        # the exported network takes the compiled path (adp/kernel.py); any other cost-to-go
+        # callable (a table, a float64 network) the numpy one
+        self._compiled = (
+            (pack_model(models, config), pack_network(value_fn.layers))
+            if isinstance(value_fn, OnnxValueFunction)
+            else None
+        )
 
     @property
     def sequences_per_step(self) -> int:
@@ -99,6 +108,27 @@ class AdpForwardPolicy:
         self, gap_m: float, speed_mps: float, front_mps: np.ndarray, sequences: np.ndarray
     ) -> np.ndarray:
         """Look-ahead cost of each sequence of speeds (M, N); the infeasible cost if any step is."""
+        if self._compiled is None:
+            return self.numpy_sequence_cost(gap_m, speed_mps, front_mps, sequences)
+        params, net = self._compiled
+        return sequence_costs(
+            float(gap_m),
+            float(speed_mps),
+            np.asarray(front_mps, dtype=float),
+            np.ascontiguousarray(sequences, dtype=float),
+            self._discount_pow,
+            params,
+            net.layers,
+            net.weights,
+            net.biases,
+            net.width,
+        )
+
+    def numpy_sequence_cost(
+        self, gap_m: float, speed_mps: float, front_mps: np.ndarray, sequences: np.ndarray
+    ) -> np.ndarray:
+        """:meth:`sequence_cost` in numpy with ``value_fn`` called once per batch (the
+        reference the compiled path is held to, and the path of any other cost-to-go)."""
         gamma, dt = self.discount, self.dt
         weight = self.config.dp.gap_weight_W_per_m * dt
         total = np.full(len(sequences), weight * gap_m)

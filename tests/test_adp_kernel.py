@@ -1,0 +1,109 @@
+"""ADP-Forward's compiled look-ahead (adp/kernel.py) against its numpy reference, bit for bit.
+
+The shipped value network on the default car: the moves against ``dp.moves.step_cost``,
+the network against ``OnnxValueFunction``, whole batches of sequences against
+``AdpForwardPolicy.numpy_sequence_cost``, and the controller's commands on the golden
+input vectors (tests/golden/adp.json holds the exported C to them).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ecoacc_codegen.adp.controller import AdpForwardPolicy
+from ecoacc_codegen.adp.kernel import move_cost, network, pack_model, pack_network
+from ecoacc_codegen.adp.onnx_model import OnnxValueFunction
+from ecoacc_codegen.config import Config
+from ecoacc_codegen.dp.moves import INFEASIBLE_COST_J, step_cost
+from ecoacc_codegen.model import build_models
+from ecoacc_codegen.resources import shipped_adp_models_dir
+from ecoacc_codegen.simulation.policy import Observation
+
+GOLDEN = Path(__file__).parent / "golden"
+
+
+def bits(x) -> np.ndarray:
+    return np.asarray(x, dtype=np.float64).view(np.int64)
+
+
+@pytest.fixture(scope="module")
+def config():
+    return Config()
+
+
+@pytest.fixture(scope="module")
+def models(config):
+    return build_models(config)
+
+
+@pytest.fixture(scope="module")
+def value_fn():
+    (path,) = sorted(shipped_adp_models_dir().glob("value_net-*.onnx"))
+    return OnnxValueFunction(path)
+
+
+@pytest.fixture(scope="module")
+def policy(value_fn, models, config):
+    return AdpForwardPolicy(value_fn, models, config)
+
+
+def test_moves_are_the_numpy_models_bits(models, config):
+    rng = np.random.default_rng(3)
+    v = np.concatenate([rng.uniform(0.0, 40.0, 4000), np.zeros(200), np.full(200, 40.0)])
+    v_next = np.clip(v + rng.uniform(-5.0, 4.0, v.size), -0.5, 40.5)
+    v_next[:100] = 0.0  # standing still and stopping
+    params = pack_model(models, config)
+    want = step_cost(
+        models, v, v_next, config.simulation.time_step_s, config.constraints.speed_max_mps
+    )
+    got = np.array([move_cost(a, b, params) for a, b in zip(v, v_next, strict=True)])
+    assert np.array_equal(bits(got[:, 0]), bits(want.cost_J))
+    assert np.array_equal(bits(got[:, 1]), bits(want.host_dx_m))
+    assert np.array_equal(got[:, 2].astype(bool), want.feasible)
+    assert 0 < want.feasible.sum() < v.size  # both kinds of move checked
+
+
+def test_network_is_the_numpy_evaluators_bits(value_fn):
+    rng = np.random.default_rng(4)
+    states = rng.uniform([-500.0, -10.0, -10.0], [3000.0, 60.0, 60.0], size=(3000, 3))
+    states[:10] *= 1e6  # saturated sigmoids
+    net = pack_network(value_fn.layers)
+    got = network(states.astype(np.float32), net.layers, net.weights, net.biases, net.width)
+    value, logit = value_fn(states[:, 0], states[:, 1], states[:, 2])
+    assert np.array_equal(bits(got[:, 0]), bits(value))
+    assert np.array_equal(bits(got[:, 1]), bits(logit))
+
+
+def test_sequence_costs_are_the_numpy_references_bits(policy):
+    rng = np.random.default_rng(5)
+    checked = feasible = 0
+    for i in range(400):
+        speed = rng.uniform(0.0, 40.0)
+        gap = rng.uniform(5.0, 2100.0) if i % 2 else rng.uniform(10.0, 400.0)
+        front = np.clip(speed + rng.uniform(-4, 4) + rng.uniform(-1.5, 1.5) * np.arange(3), 0, 40)
+        sequences = np.clip(speed + np.cumsum(rng.uniform(-3.0, 2.5, (25, 2)), axis=1), 0, 40)
+        got = policy.sequence_cost(gap, speed, front, sequences)
+        want = policy.numpy_sequence_cost(gap, speed, front, sequences)
+        assert np.array_equal(bits(got), bits(want)), (gap, speed, front)
+        checked += got.size
+        feasible += int(np.sum(got < INFEASIBLE_COST_J))
+    assert 0.2 * checked < feasible < checked
+
+
+def test_commands_on_the_golden_inputs_are_the_numpy_paths(value_fn, models, config):
+    rows = json.loads((GOLDEN / "adp.json").read_text())["inputs"][:120]
+    observations = [
+        Observation(0.0, *map(float, row[:3]))
+        for row in rows
+        if row[3] == 1 and np.all(np.isfinite(row[:3]))
+    ]
+    compiled = AdpForwardPolicy(value_fn, models, config)
+    reference = AdpForwardPolicy(value_fn, models, config)
+    reference._compiled = None  # the numpy path
+    assert observations
+    for obs in observations:
+        assert compiled.act(obs) == reference.act(obs)
