@@ -253,3 +253,65 @@ def test_the_main_job_completes_for_a_car_without_shipped_models(tmp_path: Path)
     assert (out / "c-build" / "ecu").is_file()
     if hil_unavailable("vcan0") is None:
         assert len(sorted((out / "hil").glob("hil-*.json"))) == 2
+
+
+def _seed_study(state: dict, protocol: str, foreign: bool = False) -> dict:
+    """An ``ecoacc rl study`` result of two seeds on US06 (the first seed's models the run's)."""
+    from ecoacc_codegen.studies.rl_seeds import summarise
+
+    stems = {algo: Path(paths[0]).stem for algo, paths in state["artefacts"].items()}
+    runs = []
+    for seed, ratio in ((0, 110.0), (1, 114.0)):
+        for algo in ("dqn", "ddpg"):
+            model = stems[algo] if seed == 0 and not foreign else f"{algo}-us06-0000000{seed}"
+            runs.append(
+                {
+                    "algo": algo,
+                    "seed": seed,
+                    "cycle": "us06",
+                    "train_cycles": ["us06"],
+                    "model": model,
+                    "ratio_vs_front_pct": ratio,
+                    "oracle_gain_share": ratio / 200.0,
+                    "collisions": 0,
+                    "rl_beat_dagger": seed == 1,
+                }
+            )
+    return {
+        "protocol": "all-cycles",
+        "eval_protocol": protocol,
+        "algos": ["dqn", "ddpg"],
+        "seeds": [0, 1],
+        "episodes": 3,
+        "runs": runs,
+        "summary": summarise(runs),
+    }
+
+
+@pytest.mark.slow
+def test_the_seed_study_of_the_runs_models_joins_the_headline(tiny_run, tmp_path: Path) -> None:
+    from ecoacc_codegen.studies.rl_seeds import write_rl_study
+
+    copy = tmp_path / "results"
+    shutil.copytree(tiny_run["out"], copy)
+    state = json.loads((copy / "pipeline.json").read_text(encoding="utf-8"))
+    write_rl_study(_seed_study(state, "trip"), copy / "rl_study_trip")
+    write_rl_study(_seed_study(state, "paper", foreign=True), copy / "rl_study_other")
+    readme = tmp_path / "README.md"
+    readme.write_text("<!-- results:start -->\n<!-- results:end -->\n", encoding="utf-8")
+    assert main(["report", "--out", str(copy), "--readme", str(readme)]) == 0
+    text = readme.read_text(encoding="utf-8")
+    assert "| *dqn, 2 seeds: mean ± std* | 112.0 ± 2.8 |  |" in text  # trip: found; paper: not
+    report = (copy / "report.md").read_text(encoding="utf-8")
+    section = report.split("## Reinforcement learning over seeds")[1].split("\n## ")[0]
+    assert "rl_study_trip/rl_study.json" in section and "rl_study_other" not in section
+    assert (
+        "| ddpg | us06 | 2 | 112.0 ± 2.8 | 110.0 - 114.0 | 0.560 ± 0.014 | 1 of 2 | 0 |" in section
+    )
+    assert (copy / "rl_seeds_trip.png").read_bytes().startswith(b"\x89PNG")
+    sources = json.loads((copy / "report_sources.json").read_text(encoding="utf-8"))
+    assert check_sources(copy, sources) == []
+    shutil.rmtree(copy / "rl_study_trip")
+    assert main(["report", "--out", str(copy)]) == 0
+    report = (copy / "report.md").read_text(encoding="utf-8")
+    assert "No `ecoacc rl study` of this run's models" in report

@@ -6,6 +6,7 @@ are drawn from ``trajectories.npz``, the DP table and the artefacts' metrics fil
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +25,9 @@ STATE_FILE = "pipeline.json"
 #: Every row of the paper's comparison, in the report's order.
 ALL_POLICIES = tuple(policy_names())
 HEADLINE_FIGURE = "cycle_us06.png"
+#: What ``ecoacc rl study`` writes; the report reads it from the folder's subfolders.
+RL_STUDY_FILE = "rl_study.json"
+RL_STUDY_FIGURE = "rl_study.png"
 
 
 class Report:
@@ -42,6 +46,7 @@ class Report:
         self.cycles = list(self.state["cycles"])
         self.policies = [p for p in ALL_POLICIES if any(k[0] == p for k in self.index)]
         self.files_used: list[Path] = []
+        self.rl_studies = self._rl_studies()
 
     # --- cells --------------------------------------------------------------------------
 
@@ -87,7 +92,52 @@ class Report:
             ]
             if any(isinstance(x, Cell) and x.refs for x in paper):
                 rows.append([f"*{policy}, Kim & Kim (CarMaker)*", *paper])
+            seeds = self._seed_row(policy, columns)
+            if seeds:
+                rows.append(seeds)
         return self.ledger.table(headers, rows)
+
+    def _seed_row(self, policy: str, columns: list[tuple[str, str]]) -> list[Any]:
+        """Mean ± std over the seeds of ``ecoacc rl study`` (all-cycles models), if run."""
+        cells: list[Any] = []
+        label = None
+        for protocol, cycle in columns:
+            path = self.rl_studies.get(protocol)
+            i = self._summary_index(path, policy, cycle) if path else None
+            if i is None:
+                cells.append("")
+                continue
+            stat = pointer("summary", i, "ratio_vs_front_pct")
+            cells.append(
+                self.ledger.cells(
+                    "{} ± {}", [(path, f"{stat}/mean", ".1f"), (path, f"{stat}/std", ".1f")]
+                )
+            )
+            label = label or self.ledger.cells(
+                f"*{policy}, {{}} seeds: mean ± std*", [(path, pointer("summary", i, "seeds"), "d")]
+            )
+        return [label, *cells] if label else []
+
+    def _summary_index(self, path: str, policy: str, cycle: str) -> int | None:
+        rows = self.ledger.load(path)["summary"]
+        return next(
+            (i for i, r in enumerate(rows) if r["algo"] == policy and r["cycle"] == cycle), None
+        )
+
+    def _rl_studies(self) -> dict[str, str]:
+        """Evaluation protocol -> the ``ecoacc rl study`` (all-cycles models) of this run's
+        models in a subfolder: its first seed's models are the ones evaluated here."""
+        evaluated = {
+            Path(p).stem for paths in self.state.get("artefacts", {}).values() for p in paths
+        }
+        found: dict[str, str] = {}
+        for path in sorted(self.folder.glob(f"*/{RL_STUDY_FILE}")):
+            relative = path.relative_to(self.folder).as_posix()
+            study = self.ledger.load(relative)
+            first = [r.get("model") for r in study["runs"] if r["seed"] == study["seeds"][0]]
+            if study["protocol"] == "all-cycles" and first and set(first) <= evaluated:
+                found.setdefault(study["eval_protocol"], relative)
+        return found
 
     def rows_in_order(self) -> list[str]:
         """The paper's rows: the evaluated policies and, as empty rows, the skipped ones."""
@@ -276,6 +326,60 @@ class Report:
             parts += [f"**{algo.upper()}**", self.ledger.table(headers, rows), *images]
         return "\n\n".join(parts)
 
+    def rl_seeds(self) -> str:
+        """Per evaluation protocol: the statistics over the seeds and the spread figure."""
+        if not self.rl_studies:
+            return (
+                "No `ecoacc rl study` of this run's models in this folder (for example "
+                f"`ecoacc rl study --algo dqn,ddpg --seeds 5 --out {self.folder}/rl_study_trip`)."
+            )
+        parts = []
+        for protocol, path in sorted(self.rl_studies.items()):
+            study = self.ledger.load(path)
+            rows = []
+            for i, row in enumerate(study["summary"]):
+                ratio, share = (
+                    pointer("summary", i, "ratio_vs_front_pct"),
+                    pointer("summary", i, "oracle_gain_share"),
+                )
+                rows.append(
+                    [
+                        row["algo"],
+                        row["cycle"],
+                        self.ledger.num(path, pointer("summary", i, "seeds"), "d"),
+                        self._mean_std(path, ratio, ".1f"),
+                        self.ledger.cells(
+                            "{} - {}",
+                            [(path, f"{ratio}/min", ".1f"), (path, f"{ratio}/max", ".1f")],
+                        ),
+                        self._mean_std(path, share, ".3f"),
+                        self.ledger.cells(
+                            "{} of {}",
+                            [
+                                (path, pointer("summary", i, "rl_beat_dagger"), "d"),
+                                (path, pointer("summary", i, "with_teacher"), "d"),
+                            ],
+                        ),
+                        self.ledger.num(path, pointer("summary", i, "collisions"), "d"),
+                    ]
+                )
+            headers = ["algorithm", "cycle", "seeds", "ratio [%] mean ± std", "ratio min - max"]
+            headers += ["oracle share mean ± std", "RL phase > its DAgger start", "collisions"]
+            figure = f"rl_seeds_{protocol}.png"
+            shutil.copyfile(self.folder / Path(path).parent / RL_STUDY_FIGURE, self.folder / figure)
+            self.files_used.append(self.folder / path)
+            parts += [
+                f"**{protocol} protocol** (`{path}`; models trained on all cycles, one per seed):",
+                self.ledger.table(headers, rows),
+                f"![RL over seeds, {protocol} protocol]({figure})",
+            ]
+        return "\n\n".join(parts)
+
+    def _mean_std(self, path: str, stat: str, fmt: str) -> Cell:
+        return self.ledger.cells(
+            "{} ± {}", [(path, f"{stat}/mean", fmt), (path, f"{stat}/std", fmt)]
+        )
+
     def _training_cells(self, path: str, metrics: dict[str, Any]) -> list[Any]:
         """Teacher (episode 0 of "best episode" is its DAgger clone), training cost, outcome."""
         pre = metrics.get("pretraining")
@@ -458,6 +562,7 @@ class Report:
         parts += ["## DP-Backward value table", self.value_table()]
         parts += ["## ADP value network", self.adp()]
         parts += ["## Reinforcement learning: episodic rewards", self.rl()]
+        parts += ["## Reinforcement learning over seeds", self.rl_seeds()]
         parts += ["## Footprint of the exported C", self.footprint()]
         parts += ["## FMUs (co-simulation, FMI 3.0 and 2.0)", self.fmu()]
         parts += ["## HiL over virtual SocketCAN", self.hil()]

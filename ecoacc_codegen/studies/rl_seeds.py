@@ -25,7 +25,7 @@ from ..config import Config
 from ..cycles import load_cycle, select_training_cycles
 from ..executor import LOCAL, ExecutorOptions
 from ..fileio import save_figure_atomic, write_json_atomic, write_text_atomic
-from ..rl.artifact import find_rl_model
+from ..rl.artifact import find_rl_model, model_stem
 from ..simulation.metrics import oracle_gain_share
 from ..sweep import EvalJob, evaluate_jobs, rl_config
 
@@ -90,6 +90,7 @@ def run_rl_study(
                         "seed": seed,
                         "cycle": cycle,
                         "train_cycles": list(train),
+                        "model": model_stem(algo, train, seeded),
                         "ratio_vs_front_pct": row["ratio_vs_front_pct"],
                         "oracle_gain_share": oracle_gain_share(row, ref["front"], ref["oracle"]),
                         "collisions": row["collisions"],
