@@ -107,12 +107,7 @@ class Report:
             if i is None:
                 cells.append("")
                 continue
-            stat = pointer("summary", i, "ratio_vs_front_pct")
-            cells.append(
-                self.ledger.cells(
-                    "{} ± {}", [(path, f"{stat}/mean", ".1f"), (path, f"{stat}/std", ".1f")]
-                )
-            )
+            cells.append(self._mean_std(path, pointer("summary", i, "ratio_vs_front_pct"), ".1f"))
             label = label or self.ledger.cells(
                 f"*{policy}, {{}} seeds: mean ± std*", [(path, pointer("summary", i, "seeds"), "d")]
             )
