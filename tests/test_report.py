@@ -285,6 +285,7 @@ def _seed_study(state: dict, protocol: str, foreign: bool = False) -> dict:
         "episodes": 3,
         "runs": runs,
         "summary": summarise(runs),
+        "toolkit_versions": {"0.1.0": [0], "0.2.0": [1]},
     }
 
 
@@ -305,6 +306,7 @@ def test_the_seed_study_of_the_runs_models_joins_the_headline(tiny_run, tmp_path
     report = (copy / "report.md").read_text(encoding="utf-8")
     section = report.split("## Reinforcement learning over seeds")[1].split("\n## ")[0]
     assert "rl_study_trip/rl_study.json" in section and "rl_study_other" not in section
+    assert "by toolkit 0.1.0 (seeds 0); 0.2.0 (seeds 1)" in section
     assert (
         "| ddpg | us06 | 2 | 112.0 ± 2.8 | 110.0 - 114.0 | 0.560 ± 0.014 | 1 of 2 | 0 |" in section
     )

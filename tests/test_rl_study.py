@@ -10,7 +10,7 @@ from coarse_config import COARSE
 from test_rl import TINY_RL, _toml
 
 from ecoacc_codegen.cli.main import main
-from ecoacc_codegen.studies.rl_seeds import describe, summarise
+from ecoacc_codegen.studies.rl_seeds import describe, markdown, summarise
 
 
 def test_describe_gives_the_sample_statistics_and_skips_missing_values():
@@ -71,6 +71,11 @@ def test_rl_study_trains_each_seed_and_reports_the_spread(tmp_path, capsys):
     reports = [json.loads((artifacts / "rl" / m).with_suffix(".json").read_text()) for m in models]
     beat = sum(r["training"]["best_evaluated_episode"] > 0 for r in reports)
     assert sum(row["rl_beat_dagger"] for row in study["summary"]) == 2 * beat, "2 cycles each"
+    stems = {m.removesuffix(".onnx") for m in models}
+    assert {r["model"] for r in study["runs"]} == stems
+    assert {r["toolkit_version"] for r in study["runs"]} == {
+        reports[0]["metadata"]["toolkit_version"]
+    }
     assert (out / "rl_study.png").stat().st_size > 10_000
     assert "±" in printed and "rl_study.png" in (out / "rl_study.md").read_text()
     # a second run finds every model: nothing is trained again
@@ -84,3 +89,24 @@ def test_rl_study_rejects_bad_arguments(capsys):
     assert "unknown algorithm 'ppo'" in capsys.readouterr().err
     assert main(["rl", "study", "--algo", "dqn", "--seeds", "0"]) == 2
     assert "--seeds must be >= 1" in capsys.readouterr().err
+
+
+def test_the_study_says_when_its_models_come_from_different_toolkit_versions():
+    def run(seed, version):
+        return {
+            "algo": "dqn",
+            "seed": seed,
+            "cycle": "us06",
+            "ratio_vs_front_pct": 110.0,
+            "oracle_gain_share": 0.5,
+            "collisions": 0,
+            "rl_beat_dagger": False,
+            "toolkit_version": version,
+        }
+
+    study = {"protocol": "all-cycles", "eval_protocol": "trip", "seeds": [0, 1, 2], "episodes": 100}
+    study["runs"] = [run(0, "0.1.0"), run(1, "0.2.0"), run(2, "0.2.0")]
+    study["summary"] = summarise(study["runs"])
+    assert "Models trained by toolkit 0.1.0 (seeds 0); 0.2.0 (seeds 1, 2)." in markdown(study)
+    study["runs"] = [run(0, "0.2.0"), run(1, "0.2.0")]
+    assert "Models trained by toolkit" not in markdown(study)

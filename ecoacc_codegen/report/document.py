@@ -363,8 +363,13 @@ class Report:
             figure = f"rl_seeds_{protocol}.png"
             shutil.copyfile(self.folder / Path(path).parent / RL_STUDY_FIGURE, self.folder / figure)
             self.files_used.append(self.folder / path)
+            versions = "; ".join(
+                f"{v} (seeds {', '.join(map(str, seeds))})"
+                for v, seeds in study.get("toolkit_versions", {}).items()
+            )
             parts += [
-                f"**{protocol} protocol** (`{path}`; models trained on all cycles, one per seed):",
+                f"**{protocol} protocol** (`{path}`; models trained on all cycles, one per seed, "
+                f"by toolkit {versions}):",
                 self.ledger.table(headers, rows),
                 f"![RL over seeds, {protocol} protocol]({figure})",
             ]

@@ -84,6 +84,7 @@ def run_rl_study(
                 algo = row["policy"]
                 rl = seeded.rl
                 train = select_training_cycles(rl.train_cycles, rl.training, cycle)
+                report = _model_report(algo, train, seeded, artifacts)
                 runs.append(
                     {
                         "algo": algo,
@@ -94,7 +95,8 @@ def run_rl_study(
                         "ratio_vs_front_pct": row["ratio_vs_front_pct"],
                         "oracle_gain_share": oracle_gain_share(row, ref["front"], ref["oracle"]),
                         "collisions": row["collisions"],
-                        "rl_beat_dagger": _rl_beat_dagger(algo, train, seeded, artifacts),
+                        "rl_beat_dagger": _rl_beat_dagger(report),
+                        "toolkit_version": report["metadata"].get("toolkit_version"),
                     }
                 )
     return {
@@ -105,16 +107,21 @@ def run_rl_study(
         "episodes": seed_config(config, options.protocol, seeds[0], options.episodes).rl.episodes,
         "runs": runs,
         "summary": summarise(runs),
+        "toolkit_versions": toolkit_versions(runs),
     }
 
 
-def _rl_beat_dagger(
+def _model_report(
     algo: str, train: tuple[str, ...], config: Config, artifacts: Path
-) -> bool | None:
-    """Whether the RL phase's best policy scored above its DAgger start (None: no teacher)."""
+) -> dict[str, Any]:
+    """The training report (JSON beside the ONNX) of the model these settings evaluate."""
     path = find_rl_model(algo, train, config, artifacts / "rl")
     assert path is not None, "evaluated, so found"
-    report = json.loads(path.with_suffix(".json").read_text(encoding="utf-8"))
+    return json.loads(path.with_suffix(".json").read_text(encoding="utf-8"))
+
+
+def _rl_beat_dagger(report: dict[str, Any]) -> bool | None:
+    """Whether the RL phase's best policy scored above its DAgger start (None: no teacher)."""
     if not report.get("pretraining"):
         return None
     return report["training"]["best_evaluated_episode"] > 0
@@ -162,7 +169,8 @@ def markdown(study: dict[str, Any]) -> str:
         f"# RL over seeds: {study['protocol']} models, {study['eval_protocol']} protocol\n\n"
         f"Seeds {', '.join(map(str, study['seeds']))}; {study['episodes']} episodes. Ratio: "
         "km/kWh in % of the front vehicle; oracle share: the share of the oracle's saving. "
-        "RL > DAgger: seeds whose RL phase ended above the DAgger clone it started from.\n\n"
+        "RL > DAgger: seeds whose RL phase ended above the DAgger clone it started from."
+        f"{versions_note(study)}\n\n"
         "| algorithm | cycle | ratio mean ± std [%] | ratio min - max [%] | oracle share "
         "mean ± std | oracle share min - max | RL > DAgger | collisions (all seeds) |\n"
         "|---|---|---|---|---|---|---|---|\n"
@@ -176,6 +184,24 @@ def markdown(study: dict[str, Any]) -> str:
             f"{row['with_teacher']} | {row['collisions']} |"
         )
     return head + "\n".join(lines) + "\n"
+
+
+def toolkit_versions(runs: Sequence[dict[str, Any]]) -> dict[str, list[int]]:
+    """The toolkit version that trained each seed's models (a shipped model can predate the
+    code that trains the others)."""
+    seeds: dict[str, set[int]] = {}
+    for run in runs:
+        seeds.setdefault(str(run.get("toolkit_version")), set()).add(run["seed"])
+    return {version: sorted(s) for version, s in sorted(seeds.items())}
+
+
+def versions_note(study: dict[str, Any]) -> str:
+    """A sentence naming the toolkit versions of the models, where they differ."""
+    versions = study.get("toolkit_versions") or toolkit_versions(study["runs"])
+    if len(versions) < 2:
+        return ""
+    parts = [f"{v} (seeds {', '.join(map(str, s))})" for v, s in versions.items()]
+    return " Models trained by toolkit " + "; ".join(parts) + "."
 
 
 def _pm(stats: dict[str, Any], fmt: str) -> str:
