@@ -17,6 +17,7 @@ from ecoacc_codegen.rl.demonstrations import (
     STANDSTILL_BRAKE_TARGET,
     Demonstrations,
     drive,
+    kept_round,
     pretrain,
     teacher_chain_candidates,
     teacher_label,
@@ -249,3 +250,12 @@ def test_the_greedy_evaluation_drives_to_the_trips_end(models):
     (crash,) = evaluate_greedy(_GreedyTeacher(env, flat_out), env, front)
     assert crash.ended_by == "collision" and crash.ratio_to_front is None
     assert score([crash]) < 0.0 < score([run])
+
+
+def test_dagger_keeps_the_best_later_round_unless_none_completed_its_trips():
+    assert kept_round([1.20, 1.10, 1.15]) == 2  # round 0 is no candidate while others complete
+    assert kept_round([1.20, 1.15, 1.15]) == 1  # ties: the earlier round
+    # the DDPG seed 3 of the RL seed study: rounds 1-4 collided on every trip, round 0 did not
+    assert kept_round([1.1748, -0.2407, -0.2801, 0.0, 0.0]) == 0
+    assert kept_round([-0.5, -0.2, -0.3]) == 1  # nothing completed: the best later round
+    assert kept_round([0.9]) == 0  # no later rounds

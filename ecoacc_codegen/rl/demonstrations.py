@@ -338,6 +338,22 @@ class Pretraining:
     demonstrations: Demonstrations
 
 
+def kept_round(scores: list[float]) -> int:
+    """The DAgger round to keep, from each round's greedy score (``evaluation.score``: above
+    0 only where every training trip was done).
+
+    DAgger returns its best iterate, and round 0's fit (the teacher's own states only, when
+    later rounds follow) is not a candidate: scored on the training cycles it drove, it
+    generalised worst (beyond 2000 m on an unseen cycle). Unless no later round completed
+    its training trips: then round 0 is kept if it scored higher (a later round that
+    collides on every trip was kept over a round 0 that completed them all)."""
+    later = range(1, len(scores)) if len(scores) > 1 else range(len(scores))
+    best = max(later, key=lambda k: (scores[k], -k))
+    if scores[best] <= 0.0 and scores[0] > scores[best]:
+        return 0
+    return best
+
+
 def pretrain(
     agent: BaseAlgorithm,
     env: EcoAccEnv,
@@ -353,7 +369,8 @@ def pretrain(
     bar = tqdm(
         total=rl.dagger_rounds + 1, desc="DAgger", unit="round", disable=not progress, leave=False
     )
-    best_score, best_state, best_round = -np.inf, None, None
+    scores: list[float] = []
+    states: list[dict[str, Any]] = []
     for round_index in range(rl.dagger_rounds + 1):
         driver = None if round_index == 0 else agent  # round 0: the teacher drives
         for cycle in env.cycles:
@@ -365,18 +382,15 @@ def pretrain(
         report = {"round": round_index, "labelled_states": len(demos), "bc_loss": loss}
         if evaluate is not None:
             report["greedy"] = evaluate(agent)
-            # DAgger returns its best iterate; round 0's fit (the teacher's own states only,
-            # when later rounds follow) is not a candidate: scored on the training cycles it
-            # drove, it generalised worst (beyond 2000 m on an unseen cycle)
-            candidate = round_index > 0 or rl.dagger_rounds == 0
-            if candidate and report["greedy"]["score"] > best_score:
-                best_score, best_round = report["greedy"]["score"], round_index
-                best_state = copy.deepcopy(agent.policy.state_dict())
+            scores.append(report["greedy"]["score"])
+            states.append(copy.deepcopy(agent.policy.state_dict()))
         rounds.append(report)
         bar.update(1)
     bar.close()
-    if best_state is not None:
-        agent.policy.load_state_dict(best_state)
+    best_round = kept_round(scores) if scores else None
+    best_score = scores[best_round] if best_round is not None else -np.inf
+    if best_round is not None:
+        agent.policy.load_state_dict(states[best_round])
     clone = copy.deepcopy(agent.policy.state_dict())
     fill_replay_buffer(agent, demos)
     policy_state = copy.deepcopy(policy_network(agent).state_dict())
