@@ -302,7 +302,10 @@ def test_the_seed_study_of_the_runs_models_joins_the_headline(tiny_run, tmp_path
     readme.write_text("<!-- results:start -->\n<!-- results:end -->\n", encoding="utf-8")
     assert main(["report", "--out", str(copy), "--readme", str(readme)]) == 0
     text = readme.read_text(encoding="utf-8")
-    assert "| *dqn, 2 seeds: mean ± std* | 112.0 ± 2.8 |  |" in text  # trip: found; paper: not
+    assert (
+        "| *dqn over the seeds: mean ± std* | 112.0 ± 2.8 |  |" in text
+    )  # trip: found; paper: not
+    assert "| :--- | ---: | ---: |" in text  # the row labels stay a text column
     report = (copy / "report.md").read_text(encoding="utf-8")
     section = report.split("## Reinforcement learning over seeds")[1].split("\n## ")[0]
     assert "rl_study_trip/rl_study.json" in section and "rl_study_other" not in section

@@ -100,7 +100,7 @@ class Report:
     def _seed_row(self, policy: str, columns: list[tuple[str, str]]) -> list[Any]:
         """Mean ± std over the seeds of ``ecoacc rl study`` (all-cycles models), if run."""
         cells: list[Any] = []
-        label = None
+        label = ""
         for protocol, cycle in columns:
             path = self.rl_studies.get(protocol)
             i = self._summary_index(path, policy, cycle) if path else None
@@ -108,9 +108,7 @@ class Report:
                 cells.append("")
                 continue
             cells.append(self._mean_std(path, pointer("summary", i, "ratio_vs_front_pct"), ".1f"))
-            label = label or self.ledger.cells(
-                f"*{policy}, {{}} seeds: mean ± std*", [(path, pointer("summary", i, "seeds"), "d")]
-            )
+            label = f"*{policy} over the seeds: mean ± std*"  # how many: the seed section
         return [label, *cells] if label else []
 
     def _summary_index(self, path: str, policy: str, cycle: str) -> int | None:
