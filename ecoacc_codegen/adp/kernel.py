@@ -1,11 +1,11 @@
 """ADP-Forward's look-ahead cost of a batch of speed sequences, compiled (numba).
 
-One call per search level replaces about 150 numpy calls on arrays of 9 to 25 elements
-(the sequential-sum network alone was 130 of them). The arithmetic is the numpy
-controller's, operation for operation and in the same order (float64 for the moves, the
-network in float32 with each output summed from its bias in input order, the exported
-C's sigmoid), so the costs are the same bits: tests/test_adp_kernel.py holds it to the
-numpy model (``dp.moves.step_cost``, ``OnnxValueFunction``) and the golden data to it.
+One call per search level replaces the numpy path's many calls on a few dozen sequences
+(docs/experiments.md has the speed-up). The arithmetic is the numpy controller's, operation
+for operation and in the same order (float64 for the moves, the network in float32 with
+each output summed from its bias in input order, the exported C's sigmoid), so the costs
+are the same bits: tests/test_adp_kernel.py holds it to the numpy model
+(``dp.moves.step_cost``, ``OnnxValueFunction``) and the golden data to it.
 
 The model enters as a float64 parameter vector (:func:`pack_model`, indices ``P_*``) and
 the network as flat float32 weights with a layer table (:func:`pack_network`).
