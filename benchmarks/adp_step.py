@@ -49,8 +49,7 @@ def main() -> int:
     (path,) = sorted(shipped_adp_models_dir().glob("value_net-*.onnx"))
     value_fn = OnnxValueFunction(path)
     compiled = AdpForwardPolicy(value_fn, models, config)
-    reference = AdpForwardPolicy(value_fn, models, config)
-    reference._compiled = None  # the numpy path
+    reference = AdpForwardPolicy(value_fn, models, config, compiled=False)
     compiled.optimise(300.0, 18.0, np.array([20.0, 20.5, 21.0]))  # numba: load or compile
     runs = {}
     for name, policy in (("compiled", compiled), ("numpy", reference)):

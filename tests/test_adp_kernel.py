@@ -78,6 +78,27 @@ def test_network_is_the_numpy_evaluators_bits(value_fn):
     assert np.array_equal(bits(got[:, 1]), bits(logit))
 
 
+def test_tanh_and_relu_networks_are_the_numpy_evaluators_bits():
+    """The other activations [adp] can choose, on a random network (zeros and NaN included)."""
+    rng = np.random.default_rng(6)
+    layers = []
+    for n_in, n_out, activation in ((3, 16, "Tanh"), (16, 16, "Relu"), (16, 2, None)):
+        w = rng.normal(size=(n_in, n_out)).astype(np.float32)
+        layers.append(("Gemm", (w, rng.normal(size=n_out).astype(np.float32))))
+        if activation:
+            layers.append((activation, None))
+    reference = OnnxValueFunction.__new__(OnnxValueFunction)  # the evaluator, without a file
+    reference.layers = layers
+    states = rng.normal(scale=3.0, size=(5000, 3))
+    states[0] = 0.0
+    states[1, 0] = np.nan
+    net = pack_network(layers)
+    got = network(states.astype(np.float32), net.layers, net.weights, net.biases, net.width)
+    value, logit = reference(states[:, 0], states[:, 1], states[:, 2])
+    assert np.array_equal(bits(got[:, 0]), bits(value), equal_nan=True)
+    assert np.array_equal(bits(got[:, 1]), bits(logit), equal_nan=True)
+
+
 def test_sequence_costs_are_the_numpy_references_bits(policy):
     rng = np.random.default_rng(5)
     checked = feasible = 0
@@ -102,8 +123,7 @@ def test_commands_on_the_golden_inputs_are_the_numpy_paths(value_fn, models, con
         if row[3] == 1 and np.all(np.isfinite(row[:3]))
     ]
     compiled = AdpForwardPolicy(value_fn, models, config)
-    reference = AdpForwardPolicy(value_fn, models, config)
-    reference._compiled = None  # the numpy path
+    reference = AdpForwardPolicy(value_fn, models, config, compiled=False)
     assert observations
     for obs in observations:
         assert compiled.act(obs) == reference.act(obs)

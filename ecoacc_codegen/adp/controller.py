@@ -39,7 +39,9 @@ class AdpForwardPolicy:
 
     name = "adp"
 
-    def __init__(self, value_fn: OnnxValueFunction, models: Models, config: Config) -> None:
+    def __init__(
+        self, value_fn: OnnxValueFunction, models: Models, config: Config, compiled: bool = True
+    ) -> None:
         self.value_fn, self.models, self.config = value_fn, models, config
         self.dt = config.simulation.time_step_s
         self.speed_max = config.constraints.speed_max_mps
@@ -54,11 +56,11 @@ class AdpForwardPolicy:
         self.previous_front_mps: float | None = None
         self.last_step_infeasible = False  # no feasible sequence at the last act
         self._discount_pow = np.array([self.discount**k for k in range(self.steps + 1)])
-        # the exported network takes the compiled path (adp/kernel.py); any other cost-to-go
-        # callable (a table, a float64 network) the numpy one
+        # the exported network takes the compiled path (adp/kernel.py) unless told otherwise;
+        # any other cost-to-go callable (a table, a float64 network) the numpy one
         self._compiled = (
             (pack_model(models, config), pack_network(value_fn.layers))
-            if isinstance(value_fn, OnnxValueFunction)
+            if compiled and isinstance(value_fn, OnnxValueFunction)
             else None
         )
 

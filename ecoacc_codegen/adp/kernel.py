@@ -217,7 +217,7 @@ def network(
         else:
             for s in range(m):
                 for j in range(n):
-                    if a[s, j] < np.float32(0.0):
+                    if a[s, j] <= np.float32(0.0):  # numpy.maximum(x, 0): -0 -> 0, NaN stays
                         a[s, j] = np.float32(0.0)
     return a[:, :n].copy()
 
