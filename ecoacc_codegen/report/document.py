@@ -360,7 +360,6 @@ class Report:
             headers += ["oracle share mean ± std", "RL phase > its DAgger start", "collisions"]
             figure = f"rl_seeds_{protocol}.png"
             shutil.copyfile(self.folder / Path(path).parent / RL_STUDY_FIGURE, self.folder / figure)
-            self.files_used.append(self.folder / path)
             versions = "; ".join(
                 f"{v} (seeds {', '.join(map(str, seeds))})"
                 for v, seeds in study.get("toolkit_versions", {}).items()

@@ -197,7 +197,7 @@ def toolkit_versions(runs: Sequence[dict[str, Any]]) -> dict[str, list[int]]:
 
 def versions_note(study: dict[str, Any]) -> str:
     """A sentence naming the toolkit versions of the models, where they differ."""
-    versions = study.get("toolkit_versions") or toolkit_versions(study["runs"])
+    versions = toolkit_versions(study["runs"])
     if len(versions) < 2:
         return ""
     parts = [f"{v} (seeds {', '.join(map(str, s))})" for v, s in versions.items()]
