@@ -387,9 +387,10 @@ def pretrain(
         rounds.append(report)
         bar.update(1)
     bar.close()
-    best_round = kept_round(scores) if scores else None
-    best_score = scores[best_round] if best_round is not None else -np.inf
-    if best_round is not None:
+    best_round, best_score = None, -np.inf
+    if scores:
+        best_round = kept_round(scores)
+        best_score = scores[best_round]
         agent.policy.load_state_dict(states[best_round])
     clone = copy.deepcopy(agent.policy.state_dict())
     fill_replay_buffer(agent, demos)
