@@ -143,6 +143,7 @@ def _training_mode(value: str) -> str | None:
 
 
 TRAINING_MODES = ("all", "leave-one-out", "per-cycle")
+DP_SOLVERS = ("sweeps", "accelerated")
 _TRAINING_HELP = (
     "all: train on train_cycles; leave-one-out: drop the evaluated one; per-cycle: the "
     "evaluated cycle alone"
@@ -167,6 +168,13 @@ class DpConfig:
     max_iterations: int = _key(5000, _positive_int, "value iteration sweeps at most")
     evaluation_sweeps: int = _key(
         100, _positive_int, "policy-evaluation sweeps between two greedy improvements"
+    )
+    solver: str = _key(
+        "sweeps",
+        lambda v: None if v in DP_SOLVERS else f"must be one of {', '.join(DP_SOLVERS)}",
+        "sweeps: modified policy iteration as in 0.2.0; accelerated: the never-seen front "
+        "speeds solved apart exactly and the constant-mode error shifted out (a different "
+        "table within the tolerance; docs/experiments.md, DP solve time)",
     )
     train_cycles: tuple[str, ...] = _key(
         ("hwfet", "us06", "wltc3b"), _cycle_list, "cycles the front-speed Markov chain is fitted to"
@@ -535,7 +543,7 @@ def _builtin_config_path(spec: str) -> Path:
 
 #: Keys added after artefacts were keyed: at these values they are left out of every
 #: artefact hash (DP tables, ADP networks, RL models), so the existing keys stay valid.
-HASH_NEUTRAL_DEFAULTS = {("dp", "full_throttle_moves"): True}
+HASH_NEUTRAL_DEFAULTS = {("dp", "full_throttle_moves"): True, ("dp", "solver"): "sweeps"}
 
 
 def hashed_fields(section: str, values: Any) -> dict[str, Any]:

@@ -8,7 +8,8 @@ share one backup:
 - :func:`value_iteration`: stationary, discounted value iteration
   ``V = min_u C + gamma E[V+]`` solved by modified policy iteration (a greedy
   sweep, then a few sweeps evaluating that policy; the greedy sweep's
-  residual ``max |TV - V|`` is the reported Bellman residual).
+  residual ``max |TV - V|`` is the reported Bellman residual), optionally with
+  the accelerations of :mod:`.accelerate` (``solver="accelerated"``).
 - :func:`backward_induction`: time-indexed, front profile known, finite
   horizon with a terminal cost.
 
@@ -27,8 +28,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from tqdm import tqdm
 
+from ..config import DP_SOLVERS as SOLVERS
 from ..config import ConstraintsConfig
 from . import kernels
+from .accelerate import absorbing_front_speeds, constant_mode_shift, solve_absorbing_slice
 from .grid import UniformAxis
 from .markov import FrontSpeedChain
 from .moves import INFEASIBLE_COST_J, INFEASIBLE_THRESHOLD_J, GridMoves
@@ -89,6 +92,9 @@ class StationarySolution:
     state_action_evaluations: int
     converged: bool
     residual_history: list[float] = field(default_factory=list)
+    solver: str = "sweeps"
+    exact_front_speeds: list[int] = field(default_factory=list)  # absorbing slices, solved apart
+    constant_mode_shifts: int = 0
 
 
 def value_iteration(
@@ -100,9 +106,14 @@ def value_iteration(
     evaluation_sweeps: int,
     progress: bool = True,
     initial_value_J: np.ndarray | None = None,
+    solver: str = "sweeps",
 ) -> StationarySolution:
     """Stationary discounted DP by modified policy iteration, from ``initial_value_J``
-    (a coarser table's values, interpolated) or from zero."""
+    (a coarser table's values, interpolated) or from zero. ``solver="accelerated"`` first
+    solves the absorbing front speeds exactly and then shifts out the constant-mode error
+    after each evaluation block where the states move together (:mod:`.accelerate`)."""
+    if solver not in SOLVERS:
+        raise ValueError(f"unknown DP solver {solver!r}; known: {', '.join(SOLVERS)}")
     args = {**grid.kernel_arguments(), **chain_arguments(chain, grid.dt_s), "discount": discount}
     shape = (grid.gap.n, grid.speed.n, chain.axis.n)
     value, policy = _gap_innermost(shape, float), _gap_innermost(shape, np.int64)
@@ -110,6 +121,13 @@ def value_iteration(
     if initial_value_J is not None:
         value[...] = np.minimum(np.asarray(initial_value_J, dtype=float), INFEASIBLE_COST_J)
     new_value, new_policy = _gap_innermost(shape, float), _gap_innermost(shape, np.int64)
+    accelerated = solver == "accelerated"
+    exact = absorbing_front_speeds(chain.matrix) if accelerated else []
+    _solve_apart(args, exact, value, policy)
+    held = np.zeros(shape, dtype=bool)
+    held[:, :, exact] = True
+    older = _gap_innermost(shape, float) if accelerated else None
+    shifts = 0
     n_moves = grid.moves.cost_J.shape[1]
     history: list[float] = []
     evaluations = 0
@@ -130,12 +148,16 @@ def value_iteration(
             if residual < tolerance_J:
                 converged = True
                 break
-            for _ in range(evaluation_sweeps):
+            for sweep in range(evaluation_sweeps):
+                if older is not None and sweep == evaluation_sweeps - 2:
+                    older[...] = value
                 kernels.stationary_sweep(
                     value, policy, False, **args, out_value=new_value, out_policy=new_policy
                 )
                 value, new_value = new_value, value
                 evaluations += value.size
+            if older is not None and evaluation_sweeps >= 2:
+                shifts += _shift_constant_mode(value, new_value, older, held, discount)
     value = np.ascontiguousarray(value)
     return StationarySolution(
         value_J=value,
@@ -148,7 +170,31 @@ def value_iteration(
         state_action_evaluations=evaluations,
         converged=converged,
         residual_history=history,
+        solver=solver,
+        exact_front_speeds=exact,
+        constant_mode_shifts=shifts,
     )
+
+
+def _solve_apart(
+    args: dict, front_speeds: list[int], value: np.ndarray, policy: np.ndarray
+) -> None:
+    """Fill the slices of ``front_speeds`` (absorbing) with their exact solution."""
+    nd, nv, _ = value.shape
+    for f in front_speeds:
+        # the displacement of a front car that keeps its speed: the chain's self-transition
+        front_dx_m = float(args["front_dx"][f, 0])
+        v, p, _ = solve_absorbing_slice(args, front_dx_m, (nd, nv))
+        value[:, :, f], policy[:, :, f] = v, p
+
+
+def _shift_constant_mode(
+    value: np.ndarray, before_last: np.ndarray, older: np.ndarray, held: np.ndarray, discount: float
+) -> bool:
+    """The constant-mode shift after an evaluation block (last sweep: ``before_last`` to
+    ``value``; the one before it: ``older`` to ``before_last``), off the ``held`` slices."""
+    free = (value < INFEASIBLE_THRESHOLD_J) & (older < INFEASIBLE_THRESHOLD_J) & ~held
+    return constant_mode_shift(value, value - before_last, before_last - older, free, discount)
 
 
 def _gap_innermost(shape: tuple[int, int, int], dtype) -> np.ndarray:

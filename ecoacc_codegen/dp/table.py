@@ -108,6 +108,7 @@ def solve_value_table(
         dp.evaluation_sweeps,
         progress=progress,
         initial_value_J=None if start is None else _interpolated(start, gap, speed),
+        solver=dp.solver,
     )
     rows = np.arange(speed.n)[None, :, None]
     accel = (moves.next_speed_mps[rows, solution.policy] - speed.points[None, :, None]) / dt
@@ -188,6 +189,7 @@ def _metadata(
         "value_units": "J (controller-model battery energy, discounted cost-to-go)",
         "policy_units": "m/s^2 (optimal next host speed minus the speed, over the time step)",
         "formulation": "discounted value iteration (modified policy iteration)",
+        "solver": solution.solver,
         "discount": config.dp.discount,
         "infeasible_cost_J": INFEASIBLE_COST_J,
         "time_step_s": config.simulation.time_step_s,
@@ -206,6 +208,8 @@ def _metadata(
             "converged": solution.converged,
             "seconds": solution.seconds,
             "state_action_evaluations": solution.state_action_evaluations,
+            "exact_front_speeds_mps": [float(speed.points[f]) for f in solution.exact_front_speeds],
+            "constant_mode_shifts": solution.constant_mode_shifts,
             "evaluations_per_second": solution.state_action_evaluations
             / max(solution.seconds, 1e-9),
         },

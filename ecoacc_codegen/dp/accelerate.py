@@ -1,0 +1,170 @@
+"""Two accelerations of the stationary DP for its eigenvalue-1 error modes ([dp] solver =
+"accelerated"; see docs/experiments.md, "DP solve time").
+
+With a discount of 0.999 value iteration shrinks an error along an eigenvalue-1 mode of the
+policy's chain by only 0.1 % a sweep. The table has two kinds of such modes:
+
+- **Absorbing front speeds** (never seen in the training cycles: the chain keeps them,
+  P(v_f | v_f) = 1). Their slices V(:, :, f) depend on nothing else and, the front speed being
+  constant, every gap the host holds is its own closed class. Each slice is a deterministic
+  2-D problem, solved here exactly by policy iteration with a sparse LU evaluation.
+- **The constant mode of the main class**: once the policy has settled, every other state
+  changes by the same amount per sweep, ``delta``, and the remaining error is
+  ``delta gamma / (1 - gamma)``. :func:`constant_mode_shift` adds it when at least 90 % of the
+  free states change by ``delta`` within 1 % in the last two sweeps (``gamma delta`` and
+  ``delta``); the sweeps then settle the rest (the states next to the infeasible set, which
+  change by less).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+import scipy.sparse as sparse
+import scipy.sparse.linalg as sparse_linalg
+
+from . import kernels
+from .moves import INFEASIBLE_COST_J
+
+#: the share of the free states that must move together for the constant-mode shift
+SETTLED_SHARE = 0.9
+#: how close (relative to the median change) a state's last two changes must be to it
+SETTLED_RELATIVE = 0.01
+#: policy-iteration steps at most for one absorbing slice
+SLICE_MAX_IMPROVEMENTS = 1000
+
+
+def absorbing_front_speeds(chain_matrix: np.ndarray) -> list[int]:
+    """The front-speed indices the chain never leaves (P(f | f) = 1)."""
+    return [int(f) for f in np.flatnonzero(np.diag(chain_matrix) == 1.0)]
+
+
+def solve_absorbing_slice(
+    sweep_arguments: dict, front_dx_m: float, shape: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """V(:, :, f) and its policy for a front speed the chain keeps (``front_dx_m`` per step),
+    by policy iteration with exact evaluation; returns (value, policy, improvements)."""
+    args = dict(sweep_arguments)
+    args["chain_p"] = np.ones((1, 1))
+    args["chain_next"] = np.zeros((1, 1), dtype=np.int64)
+    args["front_dx"] = np.full((1, 1), front_dx_m)
+    nd, nv = shape
+    value, policy = np.zeros((nd, nv, 1)), np.zeros((nd, nv, 1), dtype=np.int64)
+    greedy_value, greedy_policy = np.empty_like(value), np.empty_like(policy)
+    improvement = 0
+    for improvement in range(1, SLICE_MAX_IMPROVEMENTS + 1):
+        kernels.stationary_sweep(
+            value, policy, True, **args, out_value=greedy_value, out_policy=greedy_policy
+        )
+        stable = np.array_equal(greedy_policy, policy) and improvement > 1
+        value[...], policy[...] = greedy_value, greedy_policy
+        if stable:
+            break
+        value = _policy_value(args, policy, value >= INFEASIBLE_COST_J)
+    return value[:, :, 0], policy[:, :, 0], improvement
+
+
+def _policy_value(args: dict, policy: np.ndarray, pinned: np.ndarray) -> np.ndarray:
+    """The value of ``policy`` (a one-front-speed problem), states in ``pinned`` held at the
+    infeasible cost: (I - gamma P) V = c by sparse LU, then capped at that cost."""
+    rows, cols, weights, rhs, free = _policy_matrix(
+        np.ascontiguousarray(policy[:, :, 0]),
+        np.ascontiguousarray(pinned[:, :, 0]),
+        args["cost"],
+        args["next_index"],
+        args["next_weight"],
+        args["host_dx"],
+        float(args["front_dx"][0, 0]),
+        args["gap_points"],
+        args["gap_cost"],
+        args["margin"],
+        float(args["gap_max"]),
+        float(args["discount"]),
+    )
+    unknown = np.flatnonzero(free)
+    index = np.full(free.size, -1, dtype=np.int64)
+    index[unknown] = np.arange(unknown.size)
+    known = index[cols] < 0  # a node held at the infeasible cost: a constant
+    b = rhs.copy()
+    np.add.at(b, rows[known], weights[known] * INFEASIBLE_COST_J)
+    matrix = sparse.csc_matrix(
+        (-weights[~known], (index[rows[~known]], index[cols[~known]])),
+        shape=(unknown.size, unknown.size),
+    ) + sparse.identity(unknown.size, format="csc")
+    out = np.full(free.size, INFEASIBLE_COST_J)
+    if unknown.size:
+        out[unknown] = np.minimum(sparse_linalg.splu(matrix).solve(b[unknown]), INFEASIBLE_COST_J)
+    return out.reshape(policy.shape)
+
+
+@numba.njit(cache=True)
+def _policy_matrix(
+    policy, pinned, cost, next_index, next_weight, host_dx, front_dx, gap_points, gap_cost,
+    margin, gap_max, discount,
+):  # fmt: skip
+    """gamma P of a policy on one front speed as (row, column, weight) triplets over the flat
+    (gap, speed) states, the stage cost plus the discounted infeasible cost of leaving the
+    feasible set, and which states are unknowns. The interpolation is the sweeps'
+    (:func:`.kernels._next_value`)."""
+    nd, nv = policy.shape
+    size = nd * nv * 4
+    rows = np.empty(size, np.int64)
+    cols = np.empty(size, np.int64)
+    weights = np.empty(size)
+    rhs = np.zeros(nd * nv)
+    free = np.zeros(nd * nv, np.bool_)
+    gap_min = gap_points[0]
+    gap_step = gap_points[1] - gap_points[0]
+    n = 0
+    for i in range(nd):
+        for j in range(nv):
+            s = i * nv + j
+            if gap_points[i] <= margin[j] or pinned[i, j]:
+                continue
+            free[s] = True
+            m = policy[i, j]
+            d_next = gap_points[i] + front_dx - host_dx[j, m]
+            b = cost[j, m] + gap_cost[i]
+            for side in range(2):
+                jp = next_index[j, m] + side
+                w_speed = 1.0 - next_weight[j, m] if side == 0 else next_weight[j, m]
+                if w_speed == 0.0:
+                    continue
+                if d_next <= margin[jp] or d_next > gap_max:
+                    b += discount * w_speed * INFEASIBLE_COST_J
+                    continue
+                pos = (d_next - gap_min) / gap_step
+                k = nd - 2 if pos >= nd - 1 else int(pos)
+                w_gap = pos - k
+                for kk, w in ((k, 1.0 - w_gap), (k + 1, w_gap)):
+                    if w != 0.0:
+                        rows[n] = s
+                        cols[n] = kk * nv + jp
+                        weights[n] = discount * w_speed * w
+                        n += 1
+            rhs[s] = b
+    return rows[:n], cols[:n], weights[:n], rhs, free
+
+
+def constant_mode_shift(
+    value: np.ndarray,
+    last_change: np.ndarray,
+    previous_change: np.ndarray,
+    free: np.ndarray,
+    discount: float,
+) -> bool:
+    """Add the constant-mode error ``delta gamma / (1 - gamma)`` to the ``free`` states of
+    ``value`` when they move together (see the module docstring); returns whether it did."""
+    if not free.any():
+        return False
+    delta = float(np.median(last_change[free]))
+    if delta == 0.0:
+        return False
+    close = SETTLED_RELATIVE * abs(delta)
+    together = (np.abs(last_change - delta) < close) & (
+        np.abs(discount * previous_change - delta) < close
+    )
+    if np.count_nonzero(together & free) <= SETTLED_SHARE * np.count_nonzero(free):
+        return False
+    value[free] = np.minimum(value[free] + delta * discount / (1.0 - discount), INFEASIBLE_COST_J)
+    return True
