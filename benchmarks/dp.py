@@ -1,12 +1,16 @@
 """DP-Backward solve: wall time, sweeps, Bellman residual, state-action evaluations per second.
 
-    .venv/bin/python benchmarks/dp.py [--tables default,fine] [--json FILE]
+    .venv/bin/python benchmarks/dp.py [--tables default,fine] [--solvers sweeps,accelerated:30]
+                                      [--json FILE]
 
 Solves the value table of the default config (``--tables default``) and, with ``fine``, the
 same problem on a 0.5 m/s speed grid, each from zero with the engine
-(``ecoacc_codegen.dp.engine.value_iteration``, numba, compiled before the clock starts),
-and prints wall time, greedy improvements, sweeps, the final Bellman residual and the
-state-action evaluations per second. In the same run it solves a small grid (``--small``,
+(``ecoacc_codegen.dp.engine.value_iteration``, numba, compiled before the clock starts) and
+each solver of ``--solvers`` (``[dp] solver`` values, each with its ``evaluation_sweeps``
+after a colon, the config's 100 without; the first is the baseline), and prints wall time, greedy
+improvements, sweeps, the final Bellman residual, the state-action evaluations per second,
+and for every other solver its speed-up over the baseline and its values' largest
+difference from the baseline's. In the same run it solves a small grid (``--small``,
 gap step x speed step) twice: with the engine, and with the plain numpy reference
 (``ecoacc_codegen.dp.reference``: textbook value iteration, the expectation inside the
 backup) to the same, tighter tolerance (``--small-tolerance``), and prints both values'
@@ -28,8 +32,13 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from ecoacc_codegen.config import Config  # noqa: E402
-from ecoacc_codegen.dp.engine import CarFollowingGrid, value_iteration  # noqa: E402
+from ecoacc_codegen.config import DP_SOLVERS, Config  # noqa: E402
+from ecoacc_codegen.dp.accelerate import solve_absorbing_slice  # noqa: E402
+from ecoacc_codegen.dp.engine import (  # noqa: E402
+    CarFollowingGrid,
+    chain_arguments,
+    value_iteration,
+)
 from ecoacc_codegen.dp.markov import FrontSpeedChain  # noqa: E402
 from ecoacc_codegen.dp.moves import INFEASIBLE_THRESHOLD_J  # noqa: E402
 from ecoacc_codegen.dp.reference import reference_value_iteration  # noqa: E402
@@ -50,7 +59,14 @@ def engine_solve(config: Config, progress: bool = False) -> dict:
     dp = config.dp
     start = time.perf_counter()
     solution = value_iteration(
-        grid, chain, dp.discount, dp.tolerance_J, dp.max_iterations, dp.evaluation_sweeps, progress
+        grid,
+        chain,
+        dp.discount,
+        dp.tolerance_J,
+        dp.max_iterations,
+        dp.evaluation_sweeps,
+        progress,
+        solver=dp.solver,
     )
     wall = time.perf_counter() - start
     return {
@@ -61,7 +77,29 @@ def engine_solve(config: Config, progress: bool = False) -> dict:
         "residual_J": solution.residual_J,
         "converged": solution.converged,
         "evaluations_per_s": solution.state_action_evaluations / wall,
+        "constant_mode_shifts": solution.constant_mode_shifts,
         "value_J": solution.value_J,
+    }
+
+
+def compile_slice_solver(config: Config) -> None:
+    """Compile (or load) the accelerated solver's slice kernels, on a small problem."""
+    grid, chain = problem(config)
+    args = {**grid.kernel_arguments(), **chain_arguments(chain, grid.dt_s), "discount": 0.9}
+    solve_absorbing_slice(args, 0.0, (grid.gap.n, grid.speed.n))
+
+
+def difference(a: np.ndarray, b: np.ndarray) -> dict:
+    """Largest absolute and relative difference of two tables over the states feasible in
+    both, and whether their feasible sets are the same."""
+    feasible = (a < INFEASIBLE_THRESHOLD_J) & (b < INFEASIBLE_THRESHOLD_J)
+    diff = np.abs(a - b)[feasible]
+    return {
+        "same_feasible_set": bool(
+            np.array_equal(a < INFEASIBLE_THRESHOLD_J, b < INFEASIBLE_THRESHOLD_J)
+        ),
+        "max_abs_diff_J": float(diff.max()),
+        "max_rel_diff": float((diff / np.maximum(np.abs(b[feasible]), 1.0)).max()),
     }
 
 
@@ -71,9 +109,6 @@ def compare_small(config: Config) -> dict:
     dp = config.dp
     engine = engine_solve(config)
     reference = reference_value_iteration(grid, chain, dp.discount, dp.tolerance_J)
-    a, b = engine["value_J"], reference.value_J
-    feasible = (a < INFEASIBLE_THRESHOLD_J) & (b < INFEASIBLE_THRESHOLD_J)
-    diff = np.abs(a - b)[feasible]
     n_moves = grid.moves.cost_J.shape[1]
     return {
         "shape": engine["shape"],
@@ -81,12 +116,11 @@ def compare_small(config: Config) -> dict:
         "engine_sweeps": engine["sweeps"],
         "reference_wall_s": reference.seconds,
         "reference_sweeps": reference.sweeps,
-        "reference_evaluations_per_s": reference.sweeps * a.size * n_moves / reference.seconds,
-        "same_feasible_set": bool(
-            np.array_equal(a < INFEASIBLE_THRESHOLD_J, b < INFEASIBLE_THRESHOLD_J)
-        ),
-        "max_abs_diff_J": float(diff.max()),
-        "max_rel_diff": float((diff / np.maximum(np.abs(b[feasible]), 1.0)).max()),
+        "reference_evaluations_per_s": reference.sweeps
+        * reference.value_J.size
+        * n_moves
+        / reference.seconds,
+        **difference(engine["value_J"], reference.value_J),
         "bound_J": 2 * dp.tolerance_J * dp.discount / (1.0 - dp.discount),
         "speedup": reference.seconds / engine["wall_s"],
     }
@@ -106,29 +140,58 @@ def main() -> int:
         default=1.0,
         help="Bellman residual both solvers of the small grid stop at, J (default 1)",
     )
+    parser.add_argument(
+        "--solvers",
+        default="sweeps,accelerated:30",
+        help="[dp] solver values to time, each optionally with its evaluation_sweeps after a "
+        "colon; the first is the baseline (default sweeps,accelerated:30)",
+    )
     parser.add_argument("--json", type=Path, help="also write the figures as JSON")
     args = parser.parse_args()
     names = [t.strip() for t in args.tables.split(",") if t.strip()]
     unknown = sorted(set(names) - set(TABLES))
     if unknown:
         parser.error(f"unknown table(s) {', '.join(unknown)}; known: {', '.join(TABLES)}")
+    solvers = [t.strip() for t in args.solvers.split(",") if t.strip()]
+    bad = sorted({t.split(":")[0] for t in solvers} - set(DP_SOLVERS))
+    if bad or not solvers:
+        parser.error(f"unknown solver(s) {', '.join(bad)}; known: {', '.join(DP_SOLVERS)}")
     gap_step, speed_step = (float(x) for x in args.small.split("x"))
 
     base = Config()
     tiny = dataclasses.replace(base.dp, gap_step_m=200.0, speed_step_mps=8.0)
     engine_solve(base.replace(dp=tiny))  # numba compiles (or loads its cache) off the clock
+    compile_slice_solver(base.replace(dp=tiny))
     figures: dict[str, dict] = {}
     for name in names:
-        config = base.replace(dp=dataclasses.replace(base.dp, **TABLES[name]))
-        result = engine_solve(config, progress=True)
-        result.pop("value_J")
-        figures[name] = result
-        print(
-            f"{name:8s} {'x'.join(map(str, result['shape']))}: {result['wall_s']:.1f} s, "
-            f"{result['improvements']} improvements, {result['sweeps']} sweeps, residual "
-            f"{result['residual_J']:.3g} J (tolerance {config.dp.tolerance_J:g} J), "
-            f"{result['evaluations_per_s'] / 1e6:.1f} M state-action evaluations/s"
-        )
+        baseline = None
+        for label in solvers:
+            solver, _, evaluation = label.partition(":")
+            sweeps = {"evaluation_sweeps": int(evaluation)} if evaluation else {}
+            dp = dataclasses.replace(base.dp, **TABLES[name], **sweeps, solver=solver)
+            config = base.replace(dp=dp)
+            result = engine_solve(config, progress=True)
+            values = result.pop("value_J")
+            line = (
+                f"{name:8s} {'x'.join(map(str, result['shape']))} {label:14s}: "
+                f"{result['wall_s']:.1f} s, {result['improvements']} improvements, "
+                f"{result['sweeps']} sweeps, residual {result['residual_J']:.3g} J (tolerance "
+                f"{config.dp.tolerance_J:g} J), "
+                f"{result['evaluations_per_s'] / 1e6:.1f} M state-action evaluations/s"
+            )
+            if baseline is None:
+                baseline = (result, values)
+            else:
+                result["speedup"] = baseline[0]["wall_s"] / result["wall_s"]
+                result["vs_baseline"] = difference(values, baseline[1])
+                vs = result["vs_baseline"]
+                line += (
+                    f"; {result['speedup']:.2f}x the {solvers[0]} solver, values within "
+                    f"{vs['max_abs_diff_J']:.3g} J (relative {vs['max_rel_diff']:.2e}) of its, "
+                    f"same feasible set: {vs['same_feasible_set']}"
+                )
+            figures[f"{name}/{label}"] = result
+            print(line, flush=True)
     small_dp = dataclasses.replace(
         base.dp, gap_step_m=gap_step, speed_step_mps=speed_step, tolerance_J=args.small_tolerance
     )
