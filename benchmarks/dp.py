@@ -37,12 +37,16 @@ from ecoacc_codegen.dp.accelerate import solve_absorbing_slice  # noqa: E402
 from ecoacc_codegen.dp.engine import (  # noqa: E402
     CarFollowingGrid,
     chain_arguments,
-    value_iteration,
 )
 from ecoacc_codegen.dp.markov import FrontSpeedChain  # noqa: E402
 from ecoacc_codegen.dp.moves import INFEASIBLE_THRESHOLD_J  # noqa: E402
 from ecoacc_codegen.dp.reference import reference_value_iteration  # noqa: E402
-from ecoacc_codegen.dp.table import table_grid, training_chain, training_cycles  # noqa: E402
+from ecoacc_codegen.dp.table import (  # noqa: E402
+    solve_stationary,
+    table_grid,
+    training_chain,
+    training_cycles,
+)
 from ecoacc_codegen.model import build_models  # noqa: E402
 
 TABLES = {"default": {}, "fine": {"speed_step_mps": 0.5}}
@@ -56,18 +60,8 @@ def problem(config: Config) -> tuple[CarFollowingGrid, FrontSpeedChain]:
 
 def engine_solve(config: Config, progress: bool = False) -> dict:
     grid, chain = problem(config)
-    dp = config.dp
     start = time.perf_counter()
-    solution = value_iteration(
-        grid,
-        chain,
-        dp.discount,
-        dp.tolerance_J,
-        dp.max_iterations,
-        dp.evaluation_sweeps,
-        progress,
-        solver=dp.solver,
-    )
+    solution = solve_stationary(grid, chain, config.dp, progress)
     wall = time.perf_counter() - start
     return {
         "shape": list(solution.value_J.shape),

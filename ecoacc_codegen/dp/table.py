@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from .. import __version__
-from ..config import Config, hashed_fields
+from ..config import Config, DpConfig, hashed_fields
 from ..cycles import load_cycle, select_training_cycles
 from ..errors import EcoAccError
 from ..fileio import write_atomic, write_json_atomic
@@ -85,6 +85,27 @@ def table_grid(config: Config, models: Models) -> CarFollowingGrid:
     return CarFollowingGrid(gap, speed, moves, config.constraints, dt, config.dp.gap_weight_W_per_m)
 
 
+def solve_stationary(
+    grid: CarFollowingGrid,
+    chain: FrontSpeedChain,
+    dp: DpConfig,
+    progress: bool = True,
+    initial_value_J: np.ndarray | None = None,
+) -> StationarySolution:
+    """The stationary DP on ``grid`` with the ``[dp]`` solver settings."""
+    return value_iteration(
+        grid,
+        chain,
+        dp.discount,
+        dp.tolerance_J,
+        dp.max_iterations,
+        dp.evaluation_sweeps,
+        progress=progress,
+        initial_value_J=initial_value_J,
+        solver=dp.solver,
+    )
+
+
 def solve_value_table(
     config: Config,
     models: Models,
@@ -99,17 +120,8 @@ def solve_value_table(
     gap, speed, moves, dt = grid.gap, grid.speed, grid.moves, grid.dt_s
     chain = chain or training_chain(config, train_cycles)
     dp = config.dp
-    solution = value_iteration(
-        grid,
-        chain,
-        dp.discount,
-        dp.tolerance_J,
-        dp.max_iterations,
-        dp.evaluation_sweeps,
-        progress=progress,
-        initial_value_J=None if start is None else _interpolated(start, gap, speed),
-        solver=dp.solver,
-    )
+    initial = None if start is None else _interpolated(start, gap, speed)
+    solution = solve_stationary(grid, chain, dp, progress, initial)
     rows = np.arange(speed.n)[None, :, None]
     accel = (moves.next_speed_mps[rows, solution.policy] - speed.points[None, :, None]) / dt
     accel = np.where(solution.feasible, accel, 0.0).astype(np.float32)
