@@ -1,7 +1,7 @@
 """DP-Backward solve: wall time, sweeps, Bellman residual, state-action evaluations per second.
 
     .venv/bin/python benchmarks/dp.py [--tables default,fine] [--solvers sweeps,accelerated:30]
-                                      [--json FILE]
+                                      [--config FILE | builtin:NAME] [--json FILE]
 
 Solves the value table of the default config (``--tables default``) and, with ``fine``, the
 same problem on a 0.5 m/s speed grid, each from zero with the engine
@@ -32,7 +32,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from ecoacc_codegen.config import DP_SOLVERS, Config  # noqa: E402
+from ecoacc_codegen.config import DP_SOLVERS, Config, load_config  # noqa: E402
 from ecoacc_codegen.dp.accelerate import solve_absorbing_slice  # noqa: E402
 from ecoacc_codegen.dp.engine import (  # noqa: E402
     CarFollowingGrid,
@@ -140,6 +140,9 @@ def main() -> int:
         help="[dp] solver values to time, each optionally with its evaluation_sweeps after a "
         "colon; the first is the baseline (default sweeps,accelerated:30)",
     )
+    parser.add_argument(
+        "--config", help="TOML config or builtin:NAME (default: the built-in defaults)"
+    )
     parser.add_argument("--json", type=Path, help="also write the figures as JSON")
     args = parser.parse_args()
     names = [t.strip() for t in args.tables.split(",") if t.strip()]
@@ -152,7 +155,7 @@ def main() -> int:
         parser.error(f"unknown solver(s) {', '.join(bad)}; known: {', '.join(DP_SOLVERS)}")
     gap_step, speed_step = (float(x) for x in args.small.split("x"))
 
-    base = Config()
+    base = load_config(args.config)
     tiny = dataclasses.replace(base.dp, gap_step_m=200.0, speed_step_mps=8.0)
     engine_solve(base.replace(dp=tiny))  # numba compiles (or loads its cache) off the clock
     compile_slice_solver(base.replace(dp=tiny))
