@@ -13,6 +13,7 @@ from ecoacc_codegen.dp import table as dp_table
 from ecoacc_codegen.dp.accelerate import (
     absorbing_front_speeds,
     constant_mode_shift,
+    slice_arguments,
     solve_absorbing_slice,
 )
 from ecoacc_codegen.dp.engine import CarFollowingGrid, chain_arguments, value_iteration
@@ -56,16 +57,12 @@ def test_an_absorbing_slice_is_solved_exactly(problem):
     grid, chain = problem
     f = absorbing_front_speeds(chain.matrix)[-1]
     args = {**grid.kernel_arguments(), **chain_arguments(chain, 1.0), "discount": 0.999}
+    front_dx_m = float(args["front_dx"][f, 0])
     value, policy, improvements = solve_absorbing_slice(
-        args, float(args["front_dx"][f, 0]), (grid.gap.n, grid.speed.n)
+        args, front_dx_m, (grid.gap.n, grid.speed.n)
     )
     assert 1 < improvements < 100
-    one = dict(args)
-    one.update(
-        chain_p=np.ones((1, 1)),
-        chain_next=np.zeros((1, 1), dtype=np.int64),
-        front_dx=args["front_dx"][f : f + 1, :1].copy(),
-    )
+    one = slice_arguments(args, front_dx_m)
     again, moves = np.empty((*value.shape, 1)), np.empty((*value.shape, 1), dtype=np.int64)
     stationary_sweep(
         value[:, :, None], policy[:, :, None].astype(np.int64), True, **one,
@@ -108,7 +105,6 @@ def test_accelerated_solver_reaches_the_same_table_in_fewer_sweeps(small_problem
     assert plain.converged and fast.converged and tight.converged
     assert fast.exact_front_speeds == absorbing_front_speeds(chain.matrix)
     assert fast.constant_mode_shifts >= 1
-    print(f"sweeps: {plain.sweeps} plain, {fast.sweeps} accelerated")
     assert fast.sweeps < plain.sweeps / 3
     np.testing.assert_array_equal(fast.feasible, plain.feasible)
     np.testing.assert_array_equal(tight.feasible, plain.feasible)

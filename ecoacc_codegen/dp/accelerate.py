@@ -39,15 +39,23 @@ def absorbing_front_speeds(chain_matrix: np.ndarray) -> list[int]:
     return [int(f) for f in np.flatnonzero(np.diag(chain_matrix) == 1.0)]
 
 
+def slice_arguments(sweep_arguments: dict, front_dx_m: float) -> dict:
+    """The sweeps' arguments for one front speed the chain keeps (``front_dx_m`` per step):
+    a one-state chain, for value arrays of shape (nd, nv, 1)."""
+    return {
+        **sweep_arguments,
+        "chain_p": np.ones((1, 1)),
+        "chain_next": np.zeros((1, 1), dtype=np.int64),
+        "front_dx": np.full((1, 1), front_dx_m),
+    }
+
+
 def solve_absorbing_slice(
     sweep_arguments: dict, front_dx_m: float, shape: tuple[int, int]
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """V(:, :, f) and its policy for a front speed the chain keeps (``front_dx_m`` per step),
     by policy iteration with exact evaluation; returns (value, policy, improvements)."""
-    args = dict(sweep_arguments)
-    args["chain_p"] = np.ones((1, 1))
-    args["chain_next"] = np.zeros((1, 1), dtype=np.int64)
-    args["front_dx"] = np.full((1, 1), front_dx_m)
+    args = slice_arguments(sweep_arguments, front_dx_m)
     nd, nv = shape
     value, policy = np.zeros((nd, nv, 1)), np.zeros((nd, nv, 1), dtype=np.int64)
     greedy_value, greedy_policy = np.empty_like(value), np.empty_like(policy)
