@@ -304,6 +304,35 @@ def test_uint16_table_codes_and_resampling(coarse_config, tmp_path):
     assert np.array_equal(coarse.lookup(g, s, f) >= 5e8, infeasible)
 
 
+def test_the_split_layout_continues_each_column_over_its_soft_barrier():
+    from ecoacc_codegen.export.lut import SLOPE_CELLS, continued_columns
+
+    gap = np.arange(40.0)
+    interior = 5.0e6 + 1.0e3 * gap + 20.0 * gap**2  # a smooth column, J
+    column = interior.copy()
+    column[:2] = 1e9  # infeasible
+    column[2:5] += [3e8, 1e8, 2e7]  # the soft barrier below: three steep cells
+    column[30:36] += 1e7 * np.arange(1, 7)  # above: six cells
+    column[36:] = 1e9
+    table = np.stack([column, np.full(40, 1e9)], axis=1)[:, :, None]
+    got = continued_columns(table, (3, 6))
+    np.testing.assert_array_equal(got[5:30, 0, 0], column[5:30])  # the interior as it is
+    low, high = 5, 29
+    slope_low = (interior[low + SLOPE_CELLS] - interior[low]) / SLOPE_CELLS
+    slope_high = (interior[high] - interior[high - SLOPE_CELLS]) / SLOPE_CELLS
+    np.testing.assert_allclose(got[:low, 0, 0], interior[low] + slope_low * (gap[:low] - low))
+    np.testing.assert_allclose(
+        got[high + 1 :, 0, 0], interior[high] + slope_high * (gap[high + 1 :] - high)
+    )
+    assert np.all(np.isnan(got[:, 1, 0]))  # no feasible state: nothing to continue
+    # a column shorter than its soft barrier keeps its own ends
+    short = np.full(40, 1e9)
+    short[10:14] = [4e6, 5e6, 6e6, 7e6]
+    kept = continued_columns(short[:, None, None], (3, 6))[:, 0, 0]
+    np.testing.assert_array_equal(kept[10:14], short[10:14])
+    np.testing.assert_allclose(kept[:10], 4e6 - 1e6 * (10 - gap[:10]))
+
+
 # --- ONNX to C -------------------------------------------------------------------------
 
 

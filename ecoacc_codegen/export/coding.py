@@ -3,11 +3,11 @@
 A coarse grid and a narrow storage type cost a DP controller some efficiency, and how
 much depends on the car: a coding measured on one car says nothing about another. So
 for each export the candidate codings (:data:`CANDIDATE_GRIDS`, uint16 in the split
-layout) within the ROM budget are tried from the smallest up: DP-I on its coded
-expected cost-to-go and DP-II on the coded value table drive the three cycles (paper
-protocol), and the first candidate that keeps both within :data:`TOLERANCE_PCT` of the
-float64 tables on every cycle is taken. If none does, the one closest to float64 is
-taken and a warning says so.
+layout, each grid with the soft-barrier widths of :data:`BARRIER_CELLS`) within the ROM
+budget are tried from the smallest up: DP-I on its coded expected cost-to-go and DP-II on
+the coded value table drive the three cycles (paper protocol), and the first candidate
+that keeps both within :data:`TOLERANCE_PCT` of the float64 tables on every cycle is
+taken. If none does, the one closest to float64 is taken and a warning says so.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from ..dp.expected import ExpectedValueTable
 from ..dp.table import ValueTable
 from ..model import Models
 from .closed_loop import CYCLES, closed_loop_km_per_kwh
-from .lut import TableExport, build_table_export
+from .lut import DEFAULT_BARRIER_CELLS, TableExport, build_table_export
 
 _log = logging.getLogger(__name__)
 
@@ -30,12 +30,16 @@ _log = logging.getLogger(__name__)
 #: solved table and within the ROM budget are tried, from the smallest ROM up.
 CANDIDATE_GRIDS = (
     (70.0, 1.0, 2.0),
+    (65.0, 1.0, 2.0),
     (60.0, 1.0, 2.0),
     (55.0, 1.0, 2.0),
     (50.0, 1.0, 2.0),
     (45.0, 1.0, 2.0),
     (40.0, 1.0, 2.0),
 )
+#: The soft-barrier widths (cells below, above; :func:`.lut.continued_columns`) tried on
+#: each grid, in this order.
+BARRIER_CELLS = (DEFAULT_BARRIER_CELLS, (3, 7), (2, 10))
 #: The largest change of km/kWh against the float64 tables a coding may cost, %.
 TOLERANCE_PCT = 0.2
 #: ROM per exported table (the value table, DP-I's expected cost-to-go), bytes.
@@ -58,6 +62,7 @@ class Coding:
             f"float64 tables on {', '.join(CYCLES)} (paper protocol), each table at most "
             f"{ROM_BUDGET_BYTES} bytes",
             "chosen_grid": list(self.grid) if self.grid else None,
+            "chosen_barrier_cells": list(self.value_export.barrier_cells) if self.grid else None,
             "within_tolerance": self.within_tolerance,
             "candidates": self.tried,
         }
@@ -90,13 +95,15 @@ def choose_coding(
         tried.append(
             {
                 "grid": list(grid),
+                "barrier_cells": list(value.barrier_cells),
                 "rom_bytes": [value.rom_bytes, coded_expected.rom_bytes],
                 "change_pct": changes,
                 "largest_change_pct": largest,
             }
         )
         progress(
-            f"  table coding {_name(grid)}: {max(value.rom_bytes, coded_expected.rom_bytes)} "
+            f"  table coding {_name(grid, value)}: "
+            f"{max(value.rom_bytes, coded_expected.rom_bytes)} "
             f"bytes per table, largest km/kWh change {largest:.3f} %"
         )
         if largest <= TOLERANCE_PCT:
@@ -111,7 +118,7 @@ def choose_coding(
         "tables for this vehicle: exporting %s, which changes km/kWh by up to %.2f %%",
         ROM_BUDGET_BYTES,
         TOLERANCE_PCT,
-        _name(best.grid),
+        _name(best.grid, best.value_export),
         worst_change,
     )
     return best
@@ -125,11 +132,12 @@ def _candidates(
     for grid in CANDIDATE_GRIDS:
         if grid[0] < table.gap.step - 1e-9 or min(grid[1:]) < table.speed.step - 1e-9:
             continue
-        value = build_table_export(table, storage, grid)
-        coded_expected = build_table_export(expected, storage, grid)
-        if max(value.rom_bytes, coded_expected.rom_bytes) <= ROM_BUDGET_BYTES:
-            out.append((grid, value, coded_expected))
-    return sorted(out, key=lambda c: c[1].rom_bytes + c[2].rom_bytes)
+        for cells in BARRIER_CELLS:
+            value = build_table_export(table, storage, grid, cells)
+            coded_expected = build_table_export(expected, storage, grid, cells)
+            if max(value.rom_bytes, coded_expected.rom_bytes) <= ROM_BUDGET_BYTES:
+                out.append((grid, value, coded_expected))
+    return sorted(out, key=lambda c: c[1].rom_bytes + c[2].rom_bytes)  # stable: list order
 
 
 def _baseline(table: ValueTable, models: Models, config: Config) -> dict[str, dict[str, float]]:
@@ -147,5 +155,8 @@ def _changes(table, value, coded_expected, models, config, baseline) -> dict[str
     return out
 
 
-def _name(grid: Sequence[float] | None) -> str:
-    return "as solved" if grid is None else " x ".join(f"{s:g}" for s in grid)
+def _name(grid: Sequence[float] | None, export: TableExport) -> str:
+    if grid is None:
+        return "as solved"
+    below, above = export.barrier_cells
+    return " x ".join(f"{s:g}" for s in grid) + f", soft barrier {below} + {above} cells"

@@ -194,6 +194,7 @@ def _table_info(values, export: TableExport, grid) -> dict[str, Any]:
         "storage": export.storage,
         "layout": export.layout,
         "grid": list(grid) if grid else None,
+        "barrier_cells": list(export.barrier_cells) if export.layout == "split" else None,
         "axes": [a.to_dict() for a in export.axes],
         "rom_bytes": export.rom_bytes,
         **table_errors(export, values),

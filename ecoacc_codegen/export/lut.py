@@ -11,9 +11,13 @@ Two layouts, both on uniform axes (min, step, n) with clamping at the borders:
   at the solved resolution as two small index tables: per (speed, front speed)
   of the solved grid, the first and last feasible gap index (the feasible set
   is an interval along the gap in every column; checked). The value itself is
-  stored on the coarse grid with infeasible cells filled from their column's
-  nearest feasible value, and ``V = (1 - w) V_coarse + w V_infeasible`` with ``w``
+  stored on the coarse grid, and ``V = (1 - w) V_coarse + w V_infeasible`` with ``w``
   the trilinear weight of the solved grid's infeasible corners around the state.
+  Next to the barrier each column's value rises steeply over a few cells (the
+  *soft barrier*: the chance of crossing it), which a coarse grid would smear over
+  a whole coarse cell; so the coarse grid samples each column with its soft-barrier
+  cells (``barrier_cells`` = (below, above) in cells of the solved grid) and every
+  infeasible cell replaced by the straight continuation of the column's interior.
 
 Storage: ``float64``, ``float32`` or ``uint16`` (``value = offset + scale * code``
 over the values up to ``cap``; larger feasible values, the states next to the
@@ -41,6 +45,10 @@ UINT16_MAX_CODE = 0xFFFE
 UINT16_CAP_SHARE = 0.02
 #: The feasibility index tables (split layout): int16 first/last feasible gap index.
 BOUND_BYTES = 2
+#: Split layout: the soft-barrier cells (below, above) a coarse grid does not sample.
+DEFAULT_BARRIER_CELLS = (3, 8)
+#: Split layout: the slope of a column's continuation is taken over this many cells.
+SLOPE_CELLS = 4
 
 Axes = tuple[UniformAxis, UniformAxis, UniformAxis]
 
@@ -85,6 +93,8 @@ class TableExport:
     feasible: FeasibleGaps | None = None  # split layout only
     #: split layout: the stored values are V - (q_d d^2 + q_v v^2 + q_f v_f^2), J
     quadratic_J: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    #: split layout: the soft-barrier cells (below, above) the coarse values continue over
+    barrier_cells: tuple[int, int] = (0, 0)
 
     @property
     def layout(self) -> str:
@@ -126,32 +136,34 @@ class TableExport:
 
 
 def build_table_export(
-    table: ValueTable, storage: str, grid: tuple[float, ...] | None = None
+    table: ValueTable,
+    storage: str,
+    grid: tuple[float, ...] | None = None,
+    barrier_cells: tuple[int, int] = DEFAULT_BARRIER_CELLS,
 ) -> TableExport:
     """Code the table; ``grid`` = (gap step m, speed step m/s[, front speed step m/s]):
-    the split layout on that coarser grid."""
+    the split layout on that coarser grid, its soft barrier ``barrier_cells`` wide."""
     if storage not in STORAGE_TYPES:
         raise EcoAccError(f"table storage must be one of {', '.join(STORAGE_TYPES)}, not {storage}")
-    feasible, quadratic = None, (0.0, 0.0, 0.0)
     if grid is None:
-        axes, values = table.axes, table.value_J
-    else:
-        check_grid_request(grid, (table.gap.step, table.speed.step))
-        axes = resampled_axes(table, *grid)
-        feasible = feasible_gaps(table)
-        quadratic = quadratic_trend(table)
-        values = _resample_filled(table, axes, quadratic)
+        return _coded(table.axes, table.value_J, storage, table.content_hash)
+    check_grid_request(grid, (table.gap.step, table.speed.step))
+    axes = resampled_axes(table, *grid)
+    quadratic = quadratic_trend(table)
+    values = _resample_continued(table, axes, quadratic, barrier_cells)
+    split = {
+        "feasible": feasible_gaps(table),
+        "quadratic_J": quadratic,
+        "barrier_cells": tuple(barrier_cells),
+    }
+    return _coded(axes, values, storage, table.content_hash, **split)
+
+
+def _coded(axes: Axes, values: np.ndarray, storage: str, source_hash: str, **split) -> TableExport:
     if storage == "uint16":
-        return _uint16_export(axes, values, table.content_hash, feasible, quadratic)
+        return _uint16_export(axes, values, source_hash, **split)
     dtype = np.float64 if storage == "float64" else np.float32
-    return TableExport(
-        axes,
-        storage,
-        values.astype(dtype),
-        source_hash=table.content_hash,
-        feasible=feasible,
-        quadratic_J=quadratic,
-    )
+    return TableExport(axes, storage, values.astype(dtype), source_hash=source_hash, **split)
 
 
 def quadratic_trend(table: ValueTable) -> tuple[float, float, float]:
@@ -206,31 +218,51 @@ def feasible_gaps(table: ValueTable) -> FeasibleGaps:
     return FeasibleGaps(table.axes, first.astype(np.int16), last.astype(np.int16))
 
 
-def _resample_filled(table: ValueTable, axes: Axes, quadratic) -> np.ndarray:
-    """Infeasible cells filled from the nearest feasible gap of their column, then resampled."""
-    values = table.value_J.copy()
-    feasible = values < INFEASIBLE_THRESHOLD_J
+def _resample_continued(
+    table: ValueTable, axes: Axes, quadratic, barrier_cells: tuple[int, int]
+) -> np.ndarray:
+    """The columns continued over their soft barriers (:func:`continued_columns`), less the
+    quadratic trend, resampled onto ``axes``."""
     cap = UINT16_CAP_SHARE * INFEASIBLE_COST_J
-    n = values.shape[0]
-    index = np.arange(n)[:, None, None]
-    first = np.argmax(feasible, axis=0)
-    last = n - 1 - np.argmax(feasible[::-1], axis=0)
-    nearest = np.clip(index, first, last)
-    filled = np.take_along_axis(values, nearest, axis=0)
-    filled = np.where(feasible.any(axis=0)[None], filled, cap)
+    continued = continued_columns(table.value_J, barrier_cells)
+    continued = np.where(np.isnan(continued), cap, continued)  # no feasible state at all
     fine = np.meshgrid(*(a.points for a in table.axes), indexing="ij")
-    residual = np.minimum(filled, cap) - _quadratic(quadratic, *fine)
+    residual = np.minimum(continued, cap) - _quadratic(quadratic, *fine)
     coarse = np.meshgrid(*(a.points for a in axes), indexing="ij")
     return np.asarray(interp_trilinear(residual, table.axes, *coarse))
+
+
+def continued_columns(values_J: np.ndarray, barrier_cells: tuple[int, int]) -> np.ndarray:
+    """Each gap column with the ``barrier_cells`` (below, above) next to the ends of its
+    feasible interval, and every infeasible cell, replaced by the straight line through the
+    column's interior values (slope over :data:`SLOPE_CELLS` cells); NaN where a column has
+    no feasible state. A column too short for the soft barrier keeps its own ends."""
+    n = values_J.shape[0]
+    feasible = values_J < INFEASIBLE_THRESHOLD_J
+    first = np.argmax(feasible, axis=0)
+    last = n - 1 - np.argmax(feasible[::-1], axis=0)
+    below, above = barrier_cells
+    low, high = first + below, last - above
+    short = high - low < SLOPE_CELLS
+    low, high = np.where(short, first, low), np.where(short, last, high)
+    cells = np.clip(np.minimum(SLOPE_CELLS, high - low), 1, None)
+
+    def at(index):
+        return np.take_along_axis(values_J, np.clip(index, 0, n - 1)[None], axis=0)[0]
+
+    slope_low = np.where(high > low, (at(low + cells) - at(low)) / cells, 0.0)
+    slope_high = np.where(high > low, (at(high) - at(high - cells)) / cells, 0.0)
+    index = np.arange(n)[:, None, None]
+    out = np.where(index < low, at(low) + slope_low * (index - low), values_J)
+    out = np.where(index > high, at(high) + slope_high * (index - high), out)
+    return np.where(feasible.any(axis=0)[None], out, np.nan)
 
 
 def _quadratic(q, gap_m, speed_mps, front_mps):
     return q[0] * gap_m * gap_m + q[1] * speed_mps * speed_mps + q[2] * front_mps * front_mps
 
 
-def _uint16_export(
-    axes, values: np.ndarray, source_hash: str, feasible, quadratic=(0.0, 0.0, 0.0)
-) -> TableExport:
+def _uint16_export(axes, values: np.ndarray, source_hash: str, **split) -> TableExport:
     ok = values < INFEASIBLE_THRESHOLD_J
     if not ok.any():
         raise EcoAccError("the value table has no feasible state")
@@ -239,9 +271,7 @@ def _uint16_export(
     scale = (cap - low) / UINT16_MAX_CODE
     codes = np.rint((np.minimum(values, cap) - low) / scale)
     codes = np.where(ok, np.clip(codes, 0, UINT16_MAX_CODE), UINT16_INFEASIBLE)
-    return TableExport(
-        axes, "uint16", codes.astype(np.uint16), low, scale, source_hash, feasible, quadratic
-    )
+    return TableExport(axes, "uint16", codes.astype(np.uint16), low, scale, source_hash, **split)
 
 
 def table_errors(export: TableExport, table: ValueTable) -> dict[str, float]:
