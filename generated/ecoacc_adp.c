@@ -169,23 +169,6 @@ static double best_sequence(double gap_m, double speed_mps, const double front_m
 void ecoacc_adp_init(ecoacc_adp_state_t *state)
 {
     ecoacc_trend_init(&state->trend);
-    state->next_speeds_mps[0] = 0.0;
-    state->next_speeds_mps[1] = 0.0;
-    state->planned = 0;
-}
-
-int32_t ecoacc_adp_planned(const ecoacc_adp_state_t *state, double speed_mps,
-                          ecoacc_output_t *output)
-{
-    if (state->planned != 1 || N_STEPS < 2) {
-        return 0;
-    }
-    output->motor_force_N = 0.0;
-    output->brake_force_N = 0.0;
-    output->status = 0u;
-    ecoacc_command_for_speed(speed_mps, clip_speed(state->next_speeds_mps[1]), output);
-    ecoacc_limit_output(speed_mps, output);
-    return 1;
 }
 
 void ecoacc_adp_step(ecoacc_adp_state_t *state, const ecoacc_input_t *input,
@@ -201,7 +184,6 @@ void ecoacc_adp_step(ecoacc_adp_state_t *state, const ecoacc_input_t *input,
     double cell_mps;
     int32_t level;
     int32_t k;
-    state->planned = 0;
     if (ecoacc_begin_trend_step(&state->trend, input, &m, &front_change_mps, output) == 0) {
         return;
     }
@@ -230,11 +212,6 @@ void ecoacc_adp_step(ecoacc_adp_state_t *state, const ecoacc_input_t *input,
     }
     if (!(cost < ECOACC_INFEASIBLE_J)) {
         output->status |= ECOACC_STATUS_NO_FEASIBLE;
-    }
-    state->next_speeds_mps[0] = best[0];
-    state->next_speeds_mps[1] = best[N_STEPS > 1 ? 1 : 0];
-    if (N_STEPS > 1 && cost < ECOACC_INFEASIBLE_J) {
-        state->planned = 1;
     }
     ecoacc_command_for_speed(m.speed_mps, best[0], output);
     ecoacc_limit_output(m.speed_mps, output);

@@ -17,8 +17,6 @@ extern "C" {
 
 typedef struct {
     ecoacc_trend_t trend; /* the front speed at the last valid step */
-    double next_speeds_mps[2]; /* the last step's best sequence: its first two speeds */
-    int32_t planned; /* 1: next_speeds_mps holds a feasible look-ahead of 2+ steps */
 } ecoacc_adp_state_t;
 
 /* Reset the state before the first step (and after a restart). */
@@ -27,15 +25,6 @@ void ecoacc_adp_init(ecoacc_adp_state_t *state);
 /* One control step: inputs -> (F_m, F_b, status). Never fails; see ECOACC_STATUS_*. */
 void ecoacc_adp_step(ecoacc_adp_state_t *state, const ecoacc_input_t *input,
                      ecoacc_output_t *output);
-
-/*
- * The command the last step planned for the next period: from speed_mps (where the host
- * is expected then) to the second speed of its best sequence, within the actuator limits.
- * 0 (output untouched) if the last step had no such plan (no feasible sequence, a
- * fallback, a one-step look-ahead, or no step since init).
- */
-int32_t ecoacc_adp_planned(const ecoacc_adp_state_t *state, double speed_mps,
-                          ecoacc_output_t *output);
 
 #ifdef __cplusplus
 }

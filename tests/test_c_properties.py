@@ -156,38 +156,3 @@ def test_model_functions_in_c_equal_the_python_model(exported):
         ]
         for c_value, py_value in cases:
             assert c_value == pytest.approx(float(py_value), rel=1e-14, abs=1e-9)
-
-
-def test_adp_plans_the_second_speed_of_the_sequence_it_chose(exported):
-    """ecoacc_adp_planned (the ECU's first planned command): from a given speed to the second
-    speed of the sequence the Python controller chooses on the same input; none before a
-    step or after a rejected input."""
-    import numpy as np
-
-    from ecoacc_codegen.adp.controller import AdpForwardPolicy
-    from ecoacc_codegen.adp.onnx_model import OnnxValueFunction
-    from ecoacc_codegen.export.reference import limit_output
-    from ecoacc_codegen.resources import shipped_adp_models_dir
-    from ecoacc_codegen.simulation.policy import command_for_speed
-    from ecoacc_codegen.simulation.simulator import to_motor_brake
-
-    if "adp" not in _policies():
-        pytest.skip("no ADP in the export")
-    step = exported.step_function("adp")
-    assert step.planned(10.0) is None  # nothing planned yet
-    (path,) = sorted(shipped_adp_models_dir().glob("value_net-*.onnx"))
-    policy = AdpForwardPolicy(OnnxValueFunction(path), MODELS, CONFIG)
-    dt = CONFIG.simulation.time_step_s
-    for gap_m, speed_mps, front_mps in ((60.0, 15.0, 16.0), (900.0, 30.0, 33.0), (25.0, 2.0, 0.0)):
-        step.reset()
-        step.step(gap_m, speed_mps, front_mps)
-        best = policy.optimise(gap_m, speed_mps, np.full(policy.steps + 1, front_mps))
-        for at_mps in (float(best[0]), speed_mps + 0.5):
-            action = command_for_speed(MODELS, at_mps, float(best[1]), dt)
-            want = limit_output(MODELS, at_mps, *to_motor_brake(MODELS, action, at_mps, dt))
-            got = step.planned(at_mps)
-            assert got is not None
-            np.testing.assert_allclose(got[:2], want[:2], rtol=1e-9, atol=1e-6)
-            assert got[2] == want[2]
-    step.step(60.0, 15.0, 16.0, 0)  # a rejected input: the fallback plans nothing
-    assert step.planned(10.0) is None

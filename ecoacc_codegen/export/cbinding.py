@@ -114,10 +114,6 @@ class CStepFunction:
         self.policy = policy
         self._init = getattr(lib, f"{prefix}_{policy}_init")
         self._step = getattr(lib, f"{prefix}_{policy}_step")
-        self._planned = getattr(lib, f"{prefix}_{policy}_planned", None)
-        if self._planned is not None:
-            self._planned.restype = ctypes.c_int32
-            self._planned.argtypes = [ctypes.c_void_p, ctypes.c_double, ctypes.c_void_p]
         self._state = ctypes.create_string_buffer(STATE_BYTES)
         self.reset()
 
@@ -134,14 +130,4 @@ class CStepFunction:
         x = CInput(gap_m, speed_mps, front_speed_mps, valid)
         y = COutput()
         self._step(self._state, ctypes.byref(x), ctypes.byref(y))
-        return y.motor_force_N, y.brake_force_N, int(y.status)
-
-    def planned(self, speed_mps: float) -> tuple[float, float, int] | None:
-        """``<prefix>_<policy>_planned``: the command the last step planned for the next
-        period, from ``speed_mps``; None if it planned none (or the policy never plans)."""
-        if self._planned is None:
-            return None
-        y = COutput()
-        if self._planned(self._state, speed_mps, ctypes.byref(y)) == 0:
-            return None
         return y.motor_force_N, y.brake_force_N, int(y.status)

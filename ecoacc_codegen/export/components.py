@@ -82,10 +82,6 @@ class Component:
 
 #: The state of the policies that extrapolate the front speed's trend.
 TREND_STATE_FIELD = "ecoacc_trend_t trend; /* the front speed at the last valid step */"
-#: Step functions that keep the command they plan for the next period
-#: (``ecoacc_<policy>_planned``): the ECU's command plan sends it, not a step on a
-#: predicted input.
-PLANNERS = frozenset({"adp"})
 
 
 def model_fit_hash(models: Models) -> str:
@@ -511,10 +507,7 @@ def adp_policy_component(
         ),
         "state_fields": [
             TREND_STATE_FIELD,
-            "double next_speeds_mps[2]; /* the last step's best sequence: its first two speeds */",
-            "int32_t planned; /* 1: next_speeds_mps holds a feasible look-ahead of 2+ steps */",
         ],
-        "planned": "adp" in PLANNERS,
         "net_header": f"{net_prefix}.h",
         "net_prefix": net_prefix,
         "steps": policy.steps,
@@ -563,7 +556,6 @@ def hil_component(env: jinja2.Environment, dbc_path: Path, policies: list[str]) 
         "plan_motor_max": c_double(plan_ranges["MotorForce1"][1]),
         "plan_brake_max": c_double(plan_ranges["BrakeForce1"][1]),
         "plan_steps": PLAN_STEPS,
-        "planners": [p for p in policies if p in PLANNERS],
         "status_fallback": f"0x{int(Status.FALLBACK):02X}u",
         "e2e": e2e_context(layout),
     }

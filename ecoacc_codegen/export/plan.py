@@ -68,7 +68,6 @@ class StepHeaderContext(TypedDict):
     prefix: str
     work_per_step: str
     state_fields: list[str]
-    planned: NotRequired[bool]  # the step keeps the command it plans for the next period
 
 
 class DpForwardContext(TypedDict):
@@ -161,7 +160,6 @@ class CanContext(TypedDict):
     plan_motor_max: str
     plan_brake_max: str
     plan_steps: int
-    planners: list[str]  # the policies with their own planned next command
     status_fallback: str
     e2e: dict[str, Any]  # E2E Profile 1's constants and each message's DBC configuration
 

@@ -19,15 +19,6 @@ extern "C" {
 
 /* X(name) for every exported policy. */
 #define ECU_POLICIES(X) X(dp1) X(dp2) X(adp) X(dqn) X(ddpg)
-/* X(name) for every policy that keeps the command it plans for the next period. */
-#define ECU_PLANNERS(X) X(adp)
-/* Per policy: its planned-command function (ecu_rx.c), or NULL. */
-#define ECU_PLANNED_dp1 NULL
-#define ECU_PLANNED_dp2 NULL
-#define ECU_PLANNED_adp ecu_planned_adp
-#define ECU_PLANNED_dqn NULL
-#define ECU_PLANNED_ddpg NULL
-
 #define ECU_STATE_ID 0x120u
 #define ECU_COMMAND_ID 0x121u
 #define ECU_PLAN_ID 0x122u

@@ -29,17 +29,8 @@
 ECU_POLICIES(ECU_POLICY_FUNCTIONS)
 #undef ECU_POLICY_FUNCTIONS
 
-#define ECU_PLANNED_FUNCTION(p)                                                                 \
-    static int32_t ecu_planned_##p(const ecu_policy_state_t *state, double speed_mps,           \
-                                   ecoacc_output_t *out)                                       \
-    {                                                                                          \
-        return ecoacc_##p##_planned(&state->p, speed_mps, out);                                \
-    }
-ECU_PLANNERS(ECU_PLANNED_FUNCTION)
-#undef ECU_PLANNED_FUNCTION
-
 const ecu_policy_t ecu_policies[] = {
-#define ECU_POLICY_ENTRY(p) { #p, init_##p, step_##p, ECU_PLANNED_##p },
+#define ECU_POLICY_ENTRY(p) { #p, init_##p, step_##p },
     ECU_POLICIES(ECU_POLICY_ENTRY)
 #undef ECU_POLICY_ENTRY
 };
@@ -155,10 +146,7 @@ static void bridge_gap(const ecu_policy_t *policy, ecu_policy_state_t *state,
 /*
  * The commands of the next ECU_PLAN_STEPS periods: each step on the input the controller
  * model predicts from the one before, with a copy of the policy state (the real one
- * only advances on measured inputs). A policy with a plan of its own (a look-ahead) gives
- * the first one itself: the next command of the sequence it chose on the measured input,
- * from the predicted speed, rather than a new search on an input whose front speed is
- * extrapolated once more.
+ * only advances on measured inputs).
  */
 static void plan_ahead(const ecu_policy_t *policy, const ecu_policy_state_t *state,
                        const ecoacc_input_t *in, double previous_front_mps,
@@ -175,12 +163,6 @@ static void plan_ahead(const ecu_policy_t *policy, const ecu_policy_state_t *sta
         front_before_mps = x.front_speed_mps;
         x = next;
         policy->step(&ahead, &x, &plan[k]);
-        if (k == 0u && policy->planned != NULL) {
-            ecoacc_output_t own;
-            if (policy->planned(state, x.speed_mps, &own) != 0) {
-                plan[0] = own;
-            }
-        }
         u = plan[k];
     }
 }

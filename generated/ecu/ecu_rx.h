@@ -36,9 +36,6 @@ typedef struct {
     const char *name;
     void (*init)(ecu_policy_state_t *state);
     void (*step)(ecu_policy_state_t *state, const ecoacc_input_t *in, ecoacc_output_t *out);
-    /* the command the last step planned for the next period, from speed_mps (0: none); NULL
-     * for a policy without its own plan */
-    int32_t (*planned)(const ecu_policy_state_t *state, double speed_mps, ecoacc_output_t *out);
 } ecu_policy_t;
 
 extern const ecu_policy_t ecu_policies[];
