@@ -18,7 +18,7 @@ from ..export.exporter import (
     export_policies,
 )
 from ..export.footprint import footprint_inputs, format_footprint, measure_footprint
-from ..export.lut import STORAGE_TYPES
+from ..export.lut import DEFAULT_BARRIER_CELLS, STORAGE_TYPES
 from ..export.prefix import check_prefix
 from ..fileio import write_json_atomic
 from .common import (
@@ -68,10 +68,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--table-grid",
         metavar="GAP_M,SPEED_MPS[,FRONT_MPS]",
         help="resample the value table to this coarser grid (split layout: the "
-        "infeasibility barrier kept at the solved resolution), e.g. 70,1,2; 'solved' for "
+        "infeasibility barrier kept at the solved resolution, the steep cells next to it "
+        "continued from the interior: {} below, {} above), e.g. 70,1,2; 'solved' for "
         "the grid as solved; default 'auto': the smallest candidate coding within the ROM "
         "budget that keeps DP-I and DP-II within 0.2 %% of the float64 tables in closed loop "
-        "for this vehicle (measured at export, in the manifest)",
+        "for this vehicle (measured at export, in the manifest)".format(*DEFAULT_BARRIER_CELLS),
     )
     parser.add_argument(
         "--no-closed-loop",
