@@ -333,6 +333,54 @@ def test_the_split_layout_continues_each_column_over_its_soft_barrier():
     np.testing.assert_allclose(kept[:10], 4e6 - 1e6 * (10 - gap[:10]))
 
 
+def test_the_coding_takes_the_smallest_candidate_within_tolerance(
+    coarse_config, tmp_path, monkeypatch, caplog
+):
+    """choose_coding with the closed loop stubbed: candidates from the smallest ROM up, the
+    soft-barrier widths in their order on each grid, the first within tolerance taken; with
+    none, the closest one and a warning."""
+    from ecoacc_codegen.dp.expected import expected_value_table
+    from ecoacc_codegen.dp.table import ensure_value_table, training_cycles
+    from ecoacc_codegen.export import coding
+    from ecoacc_codegen.model import build_models
+
+    models = build_models(coarse_config)
+    table = ensure_value_table(
+        coarse_config, models, training_cycles(coarse_config), tmp_path / "dp", progress=False
+    )
+    expected = expected_value_table(table, coarse_config)
+    monkeypatch.setattr(coding, "CANDIDATE_GRIDS", ((120.0, 4.0, 4.0), (80.0, 4.0, 4.0)))
+    monkeypatch.setattr(coding, "BARRIER_CELLS", ((3, 8), (2, 10)))
+    tried = []
+
+    def fake_changes(figures):
+        def changes(_table, value, _expected, _models, _config, _baseline):
+            tried.append((value.axes[0].n, value.barrier_cells))
+            largest = figures[len(tried) - 1]
+            return {"dp1": {"us06": largest}, "dp2": {"us06": -0.01}}
+
+        return changes
+
+    monkeypatch.setattr(coding, "_baseline", lambda *args: {})
+    monkeypatch.setattr(coding, "_changes", fake_changes([0.5, 0.15, 0.1, 0.1]))
+    chosen = coding.choose_coding(table, expected, models, coarse_config, "uint16", lambda _: None)
+    coarse, fine = 18, 26  # gap points at 120 m and 80 m over 0..2000 m
+    assert tried == [(coarse, (3, 8)), (coarse, (2, 10))]
+    assert chosen.within_tolerance and chosen.value_export.barrier_cells == (2, 10)
+    assert chosen.report()["chosen_barrier_cells"] == [2, 10]
+    tried.clear()
+    monkeypatch.setattr(coding, "_changes", fake_changes([0.5, 0.4, 0.3, 0.6]))
+    with caplog.at_level("WARNING"):
+        chosen = coding.choose_coding(
+            table, expected, models, coarse_config, "uint16", lambda _: None
+        )
+    assert [n for n, _ in tried] == [coarse, coarse, fine, fine]
+    assert not chosen.within_tolerance
+    assert (chosen.value_export.axes[0].n, chosen.value_export.barrier_cells) == (fine, (3, 8))
+    assert [c["largest_change_pct"] for c in chosen.report()["candidates"]] == [0.5, 0.4, 0.3, 0.6]
+    assert "no table coding" in caplog.text
+
+
 # --- ONNX to C -------------------------------------------------------------------------
 
 
