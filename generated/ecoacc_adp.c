@@ -6,9 +6,9 @@
  * spanning every reachable change that keeps the speed within [0, ECOACC_SPEED_MAX_MPS]
  * (N_POINTS^N_STEPS sequences); each of the next
  * N_LEVELS - 1 levels halves the cell and tries the best speed and half a cell either
- * side, per step (3^N_STEPS sequences): exactly N_SEQUENCES + (N_LEVELS - 1) *
- * N_REFINE_SEQUENCES network evaluations per control step. Receding horizon: the first
- * speed is applied.
+ * side, per step (3^N_STEPS sequences, the centre one the level before's best, its cost
+ * known): exactly N_SEQUENCES + (N_LEVELS - 1) * (N_REFINE_SEQUENCES - 1) network
+ * evaluations per control step. Receding horizon: the first speed is applied.
  */
 #include "ecoacc_adp.h"
 
@@ -24,6 +24,7 @@
 #define N_SEQUENCES 25  /* N_POINTS^N_STEPS */
 #define N_REFINE_POINTS 3
 #define N_REFINE_SEQUENCES 9  /* 3^N_STEPS */
+#define REFINE_CENTRE ((N_REFINE_SEQUENCES - 1) / 2) /* the sequence (best, ..., best) */
 
 /* Largest speed changes within one step (full brake plus regeneration; full drive), m/s. */
 static const double MAX_DOWN_MPS = 11.346649386503067;
@@ -124,15 +125,19 @@ static void sequence_at(int32_t n, double speed_mps, const double offsets_mps[N_
     }
 }
 
-/* The best sequence of a level; falls back to the slowest first speed if none is feasible. */
+/*
+ * The best sequence of a level and its cost; falls back to the slowest first speed if none
+ * is feasible. A refining level takes its centre's cost, centre_cost, as known.
+ */
 static double best_sequence(double gap_m, double speed_mps, const double front_mps[N_STEPS + 1],
                             const double offsets_mps[N_POINTS],
                             double grids[N_STEPS][N_REFINE_POINTS], int level0,
-                            double best[N_STEPS], uint32_t *status)
+                            double centre_cost, double best[N_STEPS], uint32_t *status)
 {
     const int32_t count = level0 != 0 ? (int32_t)N_SEQUENCES : (int32_t)N_REFINE_SEQUENCES;
     double best_cost = INFINITY;
     double slowest = INFINITY;
+    double slowest_cost = INFINITY;
     double seq[N_STEPS];
     double slowest_seq[N_STEPS];
     int32_t n;
@@ -144,7 +149,11 @@ static double best_sequence(double gap_m, double speed_mps, const double front_m
     for (n = 0; n < count; ++n) {
         double cost;
         sequence_at(n, speed_mps, offsets_mps, grids, level0, seq);
-        cost = sequence_cost(gap_m, speed_mps, front_mps, seq, status);
+        if (level0 == 0 && n == REFINE_CENTRE) {
+            cost = centre_cost; /* the level before's best sequence */
+        } else {
+            cost = sequence_cost(gap_m, speed_mps, front_mps, seq, status);
+        }
         if (cost < best_cost) {
             best_cost = cost;
             for (k = 0; k < N_STEPS; ++k) {
@@ -153,6 +162,7 @@ static double best_sequence(double gap_m, double speed_mps, const double front_m
         }
         if (seq[0] < slowest) {
             slowest = seq[0];
+            slowest_cost = cost;
             for (k = 0; k < N_STEPS; ++k) {
                 slowest_seq[k] = seq[k];
             }
@@ -162,6 +172,7 @@ static double best_sequence(double gap_m, double speed_mps, const double front_m
         for (k = 0; k < N_STEPS; ++k) {
             best[k] = slowest_seq[k];
         }
+        best_cost = slowest_cost;
     }
     return best_cost;
 }
@@ -197,8 +208,8 @@ void ecoacc_adp_step(ecoacc_adp_state_t *state, const ecoacc_input_t *input,
     }
     level0_offsets(m.speed_mps, offsets_mps);
     cell_mps = offsets_mps[1] - offsets_mps[0];
-    cost = best_sequence(m.gap_m, m.speed_mps, front_mps, offsets_mps, grids, 1, best,
-                         &output->status);
+    cost = best_sequence(m.gap_m, m.speed_mps, front_mps, offsets_mps, grids, 1, INFINITY,
+                         best, &output->status);
     for (level = 1; level < N_LEVELS; ++level) {
         /* halve the cell; the best and half a cell either side, per step */
         cell_mps = cell_mps / 2.0;
@@ -207,7 +218,7 @@ void ecoacc_adp_step(ecoacc_adp_state_t *state, const ecoacc_input_t *input,
             grids[k][1] = clip_speed(best[k] + 0.0);
             grids[k][2] = clip_speed(best[k] + cell_mps);
         }
-        cost = best_sequence(m.gap_m, m.speed_mps, front_mps, offsets_mps, grids, 0, best,
+        cost = best_sequence(m.gap_m, m.speed_mps, front_mps, offsets_mps, grids, 0, cost, best,
                              &output->status);
     }
     if (!(cost < ECOACC_INFEASIBLE_J)) {

@@ -4,7 +4,7 @@
  *
  * Reentrant: all state lives in the caller's ecoacc_adp_state_t; no heap, no
  * mutable globals, loops bounded by compile-time constants.
- * Worst-case work per step: 88 look-ahead sequences, one network inference (10150 multiply-accumulates) each.
+ * Worst-case work per step: 81 look-ahead sequences, one network inference (10150 multiply-accumulates) each.
  */
 #ifndef ECOACC_ADP_H
 #define ECOACC_ADP_H

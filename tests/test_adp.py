@@ -150,7 +150,8 @@ def test_bad_onnx_files_are_refused(tmp_path, artefact):
 def test_bounded_search_has_a_fixed_cost_and_beats_its_coarse_level(artefact, models, config):
     policy = AdpForwardPolicy(OnnxValueFunction(artefact[0]), models, config)
     adp = config.adp
-    assert policy.sequences_per_step == adp.search_points**2 + (adp.search_levels - 1) * 3**2
+    # each refining level's centre is the level before's best: 3^2 - 1 new sequences
+    assert policy.sequences_per_step == adp.search_points**2 + (adp.search_levels - 1) * (3**2 - 1)
     calls = []
     original = policy.sequence_cost
 

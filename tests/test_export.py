@@ -41,7 +41,7 @@ POLICY_TOLERANCE_N = 1e-6  # the same decision, computed in C instead of numpy
 #: DQN/DDPG: the network's float32 output is the command, and onnxruntime sums in another
 #: order than the C's sequential loop: the networks' tolerance (1e-5 relative), in N
 RL_POLICY_TOLERANCE = (1e-5, 1e-2)
-#: Under qemu, ADP (88 network evaluations a step) runs on the first steps of its golden
+#: Under qemu, ADP (81 network evaluations a step) runs on the first steps of its golden
 #: sequence only; natively it runs them all, bad inputs included.
 QEMU_ADP_STEPS = 30
 

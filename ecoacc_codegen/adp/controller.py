@@ -8,8 +8,9 @@ coarse-to-fine grid search. Level 0 tries ``search_points`` speed changes per
 step spanning every reachable change that keeps the speed within [0, max]
 (``points**N`` sequences); each of the next
 ``search_levels - 1`` levels halves the cell and tries the best speed and half a
-cell either side of it, per step (``3**N`` sequences): exactly
-``points**N + (levels - 1) * 3**N`` network evaluations per control step. (The
+cell either side of it, per step (``3**N`` sequences, of which the centre is the level
+before's best, its cost known): exactly ``points**N + (levels - 1) * (3**N - 1)`` network
+evaluations per control step. (The
 optimum lies within one cell of a grid's best where the cost is unimodal there,
 so three points per step at half a cell keep it bracketed: 9 sequences per
 halving, where a 5 x 5 grid over the two cells around the best takes 25.)
@@ -66,8 +67,9 @@ class AdpForwardPolicy:
 
     @property
     def sequences_per_step(self) -> int:
-        """Network evaluations per control step (the optimiser's fixed cost)."""
-        return self.points**self.steps + (self.levels - 1) * 3**self.steps
+        """Network evaluations per control step (the optimiser's fixed cost): each refining
+        level's centre is the level before's best, its cost known."""
+        return self.points**self.steps + (self.levels - 1) * (3**self.steps - 1)
 
     def reset(self) -> None:
         self.previous_front_mps = None
@@ -89,12 +91,13 @@ class AdpForwardPolicy:
         )
         cell = offsets[1] - offsets[0]
         best, cost = self._best(gap_m, speed_mps, front_mps, sequences)
+        centre = (3**self.steps - 1) // 2  # (0.0, ..., 0.0) in itertools.product order
         for _ in range(1, self.levels):
             cell = cell / 2.0
             around = np.array([-cell, 0.0, cell])
             grids = [np.clip(best[k] + around, 0.0, self.speed_max) for k in range(self.steps)]
             sequences = np.array(list(itertools.product(*grids)))
-            best, cost = self._best(gap_m, speed_mps, front_mps, sequences)
+            best, cost = self._best(gap_m, speed_mps, front_mps, sequences, (centre, cost))
         self.last_step_infeasible = not cost < INFEASIBLE_COST_J
         return best
 
@@ -172,9 +175,21 @@ class AdpForwardPolicy:
         return stopping > c.standstill_gap_m
 
     def _best(
-        self, gap_m: float, speed_mps: float, front_mps: np.ndarray, sequences: np.ndarray
+        self,
+        gap_m: float,
+        speed_mps: float,
+        front_mps: np.ndarray,
+        sequences: np.ndarray,
+        known: tuple[int, float] | None = None,
     ) -> tuple[np.ndarray, float]:
-        cost = self.sequence_cost(gap_m, speed_mps, front_mps, sequences)
+        """The best sequence and its cost (``known``: the row whose cost is already known,
+        and that cost: it is not evaluated again)."""
+        if known is None:
+            cost = self.sequence_cost(gap_m, speed_mps, front_mps, sequences)
+        else:
+            row, row_cost = known
+            rest = np.delete(sequences, row, axis=0)
+            cost = np.insert(self.sequence_cost(gap_m, speed_mps, front_mps, rest), row, row_cost)
         i = int(np.argmin(cost))
         if cost[i] >= INFEASIBLE_COST_J:  # nothing feasible: brake hardest, keep the most gap
             i = int(np.argmin(sequences[:, 0]))
