@@ -26,7 +26,7 @@ sys.path.insert(0, str(ROOT))
 from ecoacc_codegen.config import load_config  # noqa: E402
 from ecoacc_codegen.dp.expected import expected_value_table  # noqa: E402
 from ecoacc_codegen.dp.table import ensure_value_table, training_cycles  # noqa: E402
-from ecoacc_codegen.export.closed_loop import closed_loop_km_per_kwh  # noqa: E402
+from ecoacc_codegen.export.coding import coding_changes, float64_km_per_kwh  # noqa: E402
 from ecoacc_codegen.export.lut import DEFAULT_BARRIER_CELLS, build_table_export  # noqa: E402
 from ecoacc_codegen.model import build_models  # noqa: E402
 
@@ -52,18 +52,16 @@ def main(argv: list[str] | None = None) -> int:
     config = load_config(args.config)
     models = build_models(config)
     table = ensure_value_table(config, models, training_cycles(config), args.artifacts / "dp")
-    tables = {"dp1": expected_value_table(table, config), "dp2": table}
-    base = {k: closed_loop_km_per_kwh(k, table, None, models, config) for k in tables}
+    expected = expected_value_table(table, config)
+    base = float64_km_per_kwh(table, models, config)
     rows = []
     for cells in args.cells:
-        change = {}
-        for kind, values in tables.items():
-            coded = build_table_export(values, "uint16", args.grid, cells)
-            got = closed_loop_km_per_kwh(kind, table, coded, models, config)
-            change[kind] = {c: 100.0 * (got[c] / base[kind][c] - 1.0) for c in got}
+        value = build_table_export(table, "uint16", args.grid, cells)
+        coded_expected = build_table_export(expected, "uint16", args.grid, cells)
+        change = coding_changes(table, value, coded_expected, models, config, base)
         largest = max(abs(x) for per_cycle in change.values() for x in per_cycle.values())
         rows.append({"barrier_cells": list(cells), "change_pct": change, "largest_pct": largest})
-        cycles = " / ".join(f"{x:+.3f}" for k in tables for x in change[k].values())
+        cycles = " / ".join(f"{x:+.3f}" for k in ("dp1", "dp2") for x in change[k].values())
         print(f"{cells[0]} + {cells[1]} cells: largest {largest:.3f} %  (dp1, dp2: {cycles} %)")
     if args.json:
         args.json.write_text(json.dumps({"grid": list(args.grid), "rows": rows}, indent=2))

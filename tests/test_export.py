@@ -361,15 +361,15 @@ def test_the_coding_takes_the_smallest_candidate_within_tolerance(
 
         return changes
 
-    monkeypatch.setattr(coding, "_baseline", lambda *args: {})
-    monkeypatch.setattr(coding, "_changes", fake_changes([0.5, 0.15, 0.1, 0.1]))
+    monkeypatch.setattr(coding, "float64_km_per_kwh", lambda *args: {})
+    monkeypatch.setattr(coding, "coding_changes", fake_changes([0.5, 0.15, 0.1, 0.1]))
     chosen = coding.choose_coding(table, expected, models, coarse_config, "uint16", lambda _: None)
     coarse, fine = 18, 26  # gap points at 120 m and 80 m over 0..2000 m
     assert tried == [(coarse, (3, 8)), (coarse, (2, 10))]
     assert chosen.within_tolerance and chosen.value_export.barrier_cells == (2, 10)
     assert chosen.report()["chosen_barrier_cells"] == [2, 10]
     tried.clear()
-    monkeypatch.setattr(coding, "_changes", fake_changes([0.5, 0.4, 0.3, 0.6]))
+    monkeypatch.setattr(coding, "coding_changes", fake_changes([0.5, 0.4, 0.3, 0.6]))
     with caplog.at_level("WARNING"):
         chosen = coding.choose_coding(
             table, expected, models, coarse_config, "uint16", lambda _: None

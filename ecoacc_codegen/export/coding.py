@@ -85,12 +85,12 @@ def choose_coding(
         )
         value = build_table_export(table, storage)
         return Coding(None, value, build_table_export(expected, storage), False)
-    baseline = _baseline(table, models, config)
+    baseline = float64_km_per_kwh(table, models, config)
     best: Coding | None = None
     worst_change = float("inf")
     tried: list[dict[str, Any]] = []
     for grid, value, coded_expected in candidates:
-        changes = _changes(table, value, coded_expected, models, config, baseline)
+        changes = coding_changes(table, value, coded_expected, models, config, baseline)
         largest = max(abs(c) for per_cycle in changes.values() for c in per_cycle.values())
         tried.append(
             {
@@ -140,13 +140,25 @@ def _candidates(
     return sorted(out, key=lambda c: c[1].rom_bytes + c[2].rom_bytes)  # stable: list order
 
 
-def _baseline(table: ValueTable, models: Models, config: Config) -> dict[str, dict[str, float]]:
+def float64_km_per_kwh(
+    table: ValueTable, models: Models, config: Config
+) -> dict[str, dict[str, float]]:
+    """km/kWh of DP-I and DP-II per cycle on the float64 tables (paper protocol)."""
     return {
         kind: closed_loop_km_per_kwh(kind, table, None, models, config) for kind in ("dp1", "dp2")
     }
 
 
-def _changes(table, value, coded_expected, models, config, baseline) -> dict[str, dict]:
+def coding_changes(
+    table: ValueTable,
+    value: TableExport,
+    coded_expected: TableExport,
+    models: Models,
+    config: Config,
+    baseline: dict[str, dict[str, float]],
+) -> dict[str, dict[str, float]]:
+    """km/kWh change, %, of DP-I on ``coded_expected`` and DP-II on ``value`` per cycle against
+    ``baseline`` (:func:`float64_km_per_kwh`)."""
     exports = {"dp1": coded_expected, "dp2": value}
     out = {}
     for kind, export in exports.items():
