@@ -228,7 +228,11 @@ class AdpConfig:
     """ADP (paper section V-B): value network fitted to the DP table, N-step look-ahead."""
 
     hidden_layers: int = _key(3, _positive_int, "hidden layers of the value network (paper: 3)")
-    hidden_units: int = _key(70, _positive_int, "units per hidden layer (paper: 70)")
+    hidden_units: int = _key(
+        48,
+        _positive_int,
+        "units per hidden layer (paper: 70; 48 keeps the ADP step within 1 M instructions)",
+    )
     activation: str = _key("sigmoid", _activation, "hidden activation (paper: sigmoid)")
     epochs: int = _key(
         100,
@@ -250,7 +254,9 @@ class AdpConfig:
         _unit_interval_open,
         "states whose DP value exceeds this share of the infeasible cost count as infeasible",
     )
-    seed: int = _key(0, None, "seed of the split, the initial weights and the batches")
+    seed: int = _key(
+        1, None, "seed of the split, the initial weights and the batches (1: the shipped network)"
+    )
     table_speed_refinement: int = _key(
         1,
         _positive_int,

@@ -396,11 +396,17 @@ def network_component(
     )
 
 
+#: The generated sigmoid's block of values: each of its operations is a loop over this many
+#: lanes (two SSE vectors), which gcc -O2 vectorises.
+SIGMOID_LANES = 8
+
+
 def sigmoid_constants(net: CNetwork) -> dict[str, Any] | None:
     """The literals of the generated sigmoid (None if the network has none)."""
     if not any(op.kind == "sigmoid" for op in net.ops):
         return None
     return {
+        "lanes": SIGMOID_LANES,
         "clamp": c_float(activations.SIGMOID_CLAMP),
         "log2e": c_float(activations.LOG2E),
         "ln2_hi": c_float(activations.LN2_HI),
