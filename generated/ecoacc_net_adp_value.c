@@ -919,16 +919,25 @@ static const float K7[8] = {
 };
 
 /*
- * 1 / (1 + e^-x) in float, SIGMOID_LANES values at a time: e^y (y = -x clamped to
- * [-87.0f, 87.0f]: beyond, the float sigmoid is 1 or below 1.7e-38 either way) by range
- * reduction y = k ln2 + r, |r| <= ln2 / 2 (k ln2_hi exact), Cephes' degree-5 minimax
- * polynomial for expf and an exact power of two from a table. Only + - * / and integer
- * conversions: the same bits on every IEEE-754 target, no libm (mirrored by
- * ecoacc_codegen.activations.sigmoid_c). NaN stays NaN.
- * Each operation is a loop over the lanes, so a compiler that vectorises (gcc -O2 on
- * x86-64) computes several lanes per instruction; the result is the same bits either way.
- * x and out may be the same array.
+ * 1 / (1 + e^-x) in float: e^y (y = -x clamped to [-87.0f, 87.0f]: beyond, the
+ * float sigmoid is 1 or below 1.7e-38 either way) by range reduction y = k ln2 + r,
+ * |r| <= ln2 / 2 (k ln2_hi exact), Cephes' degree-5 minimax polynomial for expf and an
+ * exact power of two from a table. Only + - * / and integer conversions: the same bits on every
+ * IEEE-754 target, no libm (mirrored by ecoacc_codegen.activations.sigmoid_c).
+ * NaN stays NaN.
+ *
+ * Two forms of the same operations, the same bits: where the compiler has a vector unit
+ * (SSE2, NEON, AltiVec) sigmoid_lanes computes SIGMOID_LANES values with each step a loop
+ * over the lanes, which gcc -O2 vectorises; a scalar core (the PowerPC 750) calls sigmoid
+ * once per value, which keeps everything in registers. Define
+ * ECOACC_SCALAR_SIGMOID to force the scalar form.
  */
+#if (defined(__SSE2__) || defined(__ARM_NEON) || defined(__ALTIVEC__)) \
+    && !defined(ECOACC_SCALAR_SIGMOID)
+#define SIGMOID_BY_LANES 1
+#else
+#define SIGMOID_BY_LANES 0
+#endif
 #define SIGMOID_LANES 8
 
 /* 2^k, k = -126 .. 126: exact powers of two */
@@ -978,44 +987,69 @@ static const float SIGMOID_POW2[253] = {
     8.50705917e+37f,
 };
 
+/* t = -x clamped to the exponent's range (NaN: -87.0f) */
+static inline float sigmoid_exponent(float y)
+{
+    return y > -87.0f ? (y < 87.0f ? y : 87.0f) : -87.0f;
+}
+
+/* k = round(t / ln2), in [-126, 126] */
+static inline int32_t sigmoid_power(float t)
+{
+    const float shifted = t * 1.44269502f + 128.5f; /* > 0: truncation floors */
+    return (int32_t)shifted - 128;
+}
+
+/* e^r, r = t - k ln2 */
+static inline float sigmoid_mantissa(float t, int32_t k)
+{
+    const float kf = (float)k;
+    const float r = (t - kf * 0.693359375f) - kf * -0.000212194442f;
+    float p = 0.000198756912f;
+    p = p * r + 0.00139819994f;
+    p = p * r + 0.00833345205f;
+    p = p * r + 0.0416657962f;
+    p = p * r + 0.166666657f;
+    p = p * r + 0.5f;
+    return (p * (r * r) + r) + 1.0f;
+}
+
+#if SIGMOID_BY_LANES
+/* SIGMOID_LANES values of x into out (the same array or another) */
 static void sigmoid_lanes(const float *x, float *out)
 {
     float y[SIGMOID_LANES];
     float t[SIGMOID_LANES];
-    float r[SIGMOID_LANES];
-    float p[SIGMOID_LANES];
+    float e[SIGMOID_LANES];
     float two_k[SIGMOID_LANES];
     int32_t k[SIGMOID_LANES];
     int32_t i;
     for (i = 0; i < SIGMOID_LANES; ++i) {
         y[i] = -x[i];
-        t[i] = y[i] > -87.0f ? (y[i] < 87.0f ? y[i] : 87.0f) : -87.0f;
+        t[i] = sigmoid_exponent(y[i]);
     }
     for (i = 0; i < SIGMOID_LANES; ++i) {
-        const float shifted = t[i] * 1.44269502f + 128.5f; /* > 0: truncation floors */
-        k[i] = (int32_t)shifted - 128;                    /* in [-126, 126] */
+        k[i] = sigmoid_power(t[i]);
     }
     for (i = 0; i < SIGMOID_LANES; ++i) {
         two_k[i] = SIGMOID_POW2[k[i] - (-126)];
     }
     for (i = 0; i < SIGMOID_LANES; ++i) {
-        const float kf = (float)k[i];
-        r[i] = (t[i] - kf * 0.693359375f) - kf * -0.000212194442f;
-        p[i] = 0.000198756912f;
-        p[i] = p[i] * r[i] + 0.00139819994f;
-        p[i] = p[i] * r[i] + 0.00833345205f;
-        p[i] = p[i] * r[i] + 0.0416657962f;
-        p[i] = p[i] * r[i] + 0.166666657f;
-        p[i] = p[i] * r[i] + 0.5f;
-        p[i] = (p[i] * (r[i] * r[i]) + r[i]) + 1.0f;
+        e[i] = 1.0f / (1.0f + sigmoid_mantissa(t[i], k[i]) * two_k[i]);
     }
     for (i = 0; i < SIGMOID_LANES; ++i) {
-        p[i] = 1.0f / (1.0f + p[i] * two_k[i]);
-    }
-    for (i = 0; i < SIGMOID_LANES; ++i) {
-        out[i] = isnan(y[i]) ? y[i] : p[i];
+        out[i] = isnan(y[i]) ? y[i] : e[i];
     }
 }
+#else
+static inline float sigmoid(float x)
+{
+    const float y = -x;
+    const float t = sigmoid_exponent(y);
+    const int32_t k = sigmoid_power(t);
+    return isnan(y) ? y : 1.0f / (1.0f + sigmoid_mantissa(t, k) * SIGMOID_POW2[k - (-126)]);
+}
+#endif
 
 static int32_t all_finite(const float *x, int32_t n)
 {
@@ -1091,9 +1125,15 @@ int32_t ecoacc_net_adp_value_infer(const float in[ECOACC_NET_ADP_VALUE_N_INPUTS]
             t1[j + i] = a0[i];
         }
     }
+#if SIGMOID_BY_LANES
     for (i = 0; i < 48; i += SIGMOID_LANES) {
         sigmoid_lanes(&t1[i], &t1[i]);
     }
+#else
+    for (i = 0; i < 48; ++i) {
+        t1[i] = sigmoid(t1[i]);
+    }
+#endif
     /* Gemm 48 -> 48: input-major over blocks of output columns held
        in registers; each output sums its products in input order from the bias */
     for (j = 0; j < 32; j += 32) {
@@ -1148,9 +1188,15 @@ int32_t ecoacc_net_adp_value_infer(const float in[ECOACC_NET_ADP_VALUE_N_INPUTS]
             t3[j + i] = a0[i];
         }
     }
+#if SIGMOID_BY_LANES
     for (i = 0; i < 48; i += SIGMOID_LANES) {
         sigmoid_lanes(&t3[i], &t3[i]);
     }
+#else
+    for (i = 0; i < 48; ++i) {
+        t3[i] = sigmoid(t3[i]);
+    }
+#endif
     /* Gemm 48 -> 48: input-major over blocks of output columns held
        in registers; each output sums its products in input order from the bias */
     for (j = 0; j < 32; j += 32) {
@@ -1205,9 +1251,15 @@ int32_t ecoacc_net_adp_value_infer(const float in[ECOACC_NET_ADP_VALUE_N_INPUTS]
             t5[j + i] = a0[i];
         }
     }
+#if SIGMOID_BY_LANES
     for (i = 0; i < 48; i += SIGMOID_LANES) {
         sigmoid_lanes(&t5[i], &t5[i]);
     }
+#else
+    for (i = 0; i < 48; ++i) {
+        t5[i] = sigmoid(t5[i]);
+    }
+#endif
     /* Gemm 48 -> 2: input-major over blocks of output columns held
        in registers; each output sums its products in input order from the bias */
     for (j = 0; j < 2; j += 8) {

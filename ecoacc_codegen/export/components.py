@@ -396,8 +396,8 @@ def network_component(
     )
 
 
-#: The generated sigmoid's block of values: each of its operations is a loop over this many
-#: lanes (two SSE vectors), which gcc -O2 vectorises.
+#: The generated sigmoid's block of values where the target has a vector unit: each of its
+#: operations is a loop over this many lanes (two SSE vectors), which gcc -O2 vectorises.
 SIGMOID_LANES = 8
 
 
