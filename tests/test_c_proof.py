@@ -27,7 +27,7 @@ from onnx import numpy_helper
 
 from ecoacc_codegen.config import load_config
 from ecoacc_codegen.export.components import network_component, step_policies
-from ecoacc_codegen.export.footprint import measure_footprint
+from ecoacc_codegen.export.footprint import measure_footprint, traced_instructions_per_call
 from ecoacc_codegen.export.golden import find_onnx
 from ecoacc_codegen.export.onnx_c import load_network
 from ecoacc_codegen.export.render import environment
@@ -195,3 +195,27 @@ def test_footprint_of_every_entry_point(tmp_path):
     for kind, table in zip(("dp2", "dp1"), tables, strict=True):
         if table and kind in footprints:  # each step function links its own table
             assert footprints[kind].rom_bytes > table["rom_bytes"]
+
+
+def test_powerpc_instruction_trace_counts_each_call_alone(tmp_path):
+    """qemu-ppc's trace, cut at the entry point and at main: a loop of n iterations counts
+    a fixed cost plus n times the loop body, nothing of the harness around the calls."""
+    _require("powerpc-linux-gnu-gcc", "qemu-ppc")
+    source = tmp_path / "loop.c"
+    source.write_text(
+        "#include <stdio.h>\n"
+        "volatile int sink;\n"
+        "__attribute__((noinline)) void work(int n) { int i; for (i = 0; i < n; ++i) sink += i; }\n"
+        'int main(void) { int n; while (scanf("%d", &n) == 1) { work(n); printf("%d\\n", n); } '
+        "return 0; }\n"
+    )
+    exe = tmp_path / "loop"
+    subprocess.run(
+        ["powerpc-linux-gnu-gcc", "-O2", "-mcpu=750", "-static", str(source), "-o", str(exe)],
+        check=True,
+    )
+    lines = ["0", "1000", "2000", "3000", "1000"]
+    counts = traced_instructions_per_call(exe, "work", lines, tmp_path)
+    assert len(counts) == 5 and 0 < counts[0] < 100
+    assert counts[3] - counts[2] == counts[2] - counts[1] > 1000
+    assert counts[4] == counts[1]

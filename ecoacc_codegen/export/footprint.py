@@ -15,7 +15,11 @@ For every step function and network in ``manifest.json``:
 Everything is built with the export's own flags at ``-O2``, for the host (x86-64) and,
 with ``target=PPC750``, for the PowerPC 750 of the MicroAutoBox II class (cross gcc, its
 binutils): ROM and worst-case stack are measured on the PowerPC objects; instructions per
-call only on the host (callgrind), so the PowerPC time stays an estimate from those.
+call on the host (callgrind), so the footprint's PowerPC time is an estimate from those.
+:func:`ppc750_instructions` counts them on the PowerPC build itself, under qemu-ppc (one
+translation block per instruction, each logged: ``-singlestep -d exec,nochain``), from the
+entry point's first instruction to the harness's ``main`` again; slow (a few million
+instructions a second), so for a sample of inputs (``benchmarks/ppc_step.py``).
 """
 
 from __future__ import annotations
@@ -60,6 +64,9 @@ class Target:
 
 HOST = Target("x86-64", "gcc")
 PPC750 = Target("ppc750", "powerpc-linux-gnu-gcc", ("-mcpu=750",), "powerpc-linux-gnu-")
+#: qemu-ppc logging every executed instruction (one per translation block, none chained) as a
+#: line ``Trace ...: ... [...] SYMBOL`` on stderr
+QEMU_PPC_TRACE = ("qemu-ppc", "-singlestep", "-d", "exec,nochain", "-D", "/dev/stderr")
 
 
 @dataclass
@@ -131,7 +138,7 @@ def measure_footprint(
         objects = _compile(generated, build, target)
         symbols = {obj: _symbols(obj, target) for obj in objects}
         graph, frames = _call_graph(build.glob("*.ci"))
-        harness = _link_harness(generated, build, objects, target.cc) if callgrind else None
+        harness = _link_harness(generated, build, objects, target) if callgrind else None
         states = _state_sizes(generated, build, policies, prefix) if target == HOST else {}
         results = []
         for name in policies + networks:
@@ -143,11 +150,7 @@ def measure_footprint(
             if name.startswith("net_"):
                 fp.macs = int(manifest["components"][name].get("macs", 0)) or None
             if harness is not None:
-                if name in policies:
-                    lines = [f"reset {name}"] + [f"{name} " + _row(r) for r in step_inputs]
-                else:
-                    rows = (network_inputs or {}).get(name, [])
-                    lines = [f"{name} " + _row(r) for r in rows]
+                lines = _harness_lines(name, name in policies, step_inputs, network_inputs)
                 fp.instructions = _instructions_per_call(harness, entry, lines, build)
             results.append(fp)
     return results
@@ -197,6 +200,80 @@ def footprint_report(
     return host, data
 
 
+def ppc750_instructions(
+    generated: Path,
+    step_inputs: Sequence[Sequence[float]],
+    network_inputs: dict[str, Sequence[Sequence[float]]] | None = None,
+) -> dict[str, list[int]]:
+    """Instructions per call of every step function and network on the PowerPC 750 build
+    (static, the export's flags at -O2), counted under qemu-ppc; name -> one count per input."""
+    generated = Path(generated)
+    manifest = json.loads((generated / "manifest.json").read_text())
+    prefix = export_prefix(manifest)
+    policies = [*step_policies(manifest)]
+    networks = [name for name in manifest["components"] if name.startswith("net_")]
+    for tool in (PPC750.cc, QEMU_PPC_TRACE[0]):
+        if shutil.which(tool) is None:
+            raise EcoAccError(f"footprint: {tool} not found (scripts/setup.sh installs it)")
+    counts: dict[str, list[int]] = {}
+    with tempfile.TemporaryDirectory(prefix="ecoacc-ppc-") as tmp:
+        build = Path(tmp)
+        objects = _compile(generated, build, PPC750)
+        harness = _link_harness(generated, build, objects, PPC750, static=True)
+        for name in policies + networks:
+            entry = f"{prefix}_{name}_step" if name in policies else f"{prefix}_{name}_infer"
+            lines = _harness_lines(name, name in policies, step_inputs, network_inputs)
+            counts[name] = traced_instructions_per_call(harness, entry, lines, build)
+    return counts
+
+
+def traced_instructions_per_call(
+    harness: Path, entry: str, lines: list[str], build: Path
+) -> list[int]:
+    """qemu-ppc's instruction trace of the harness on ``lines``: the instructions from each
+    first one in ``entry`` until the harness's ``main`` runs again."""
+    if not lines:
+        return []
+    commands = build / f"{entry}.in"
+    commands.write_text("\n".join(lines) + "\n")
+    counts: list[int] = []
+    inside, count = False, 0
+    with commands.open() as stdin:
+        run = subprocess.Popen(
+            [*QEMU_PPC_TRACE, str(harness)],
+            stdin=stdin,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        assert run.stderr is not None
+        for line in run.stderr:
+            symbol = line.rsplit(None, 1)[-1] if line.startswith("Trace") else ""
+            if inside and symbol == "main":
+                counts.append(count)
+                inside = False
+            elif inside:
+                count += 1
+            elif symbol == entry:
+                inside, count = True, 1
+        if run.wait() != 0:
+            raise EcoAccError(f"footprint: qemu-ppc {harness.name} failed ({run.returncode})")
+    return counts
+
+
+def _harness_lines(
+    name: str,
+    is_policy: bool,
+    step_inputs: Sequence[Sequence[float]],
+    network_inputs: dict[str, Sequence[Sequence[float]]] | None,
+) -> list[str]:
+    """The harness's command lines for one entry point: a step from its reset state over
+    ``step_inputs``, a network over its own inputs."""
+    if is_policy:
+        return [f"reset {name}"] + [f"{name} " + _row(r) for r in step_inputs]
+    return [f"{name} " + _row(r) for r in (network_inputs or {}).get(name, [])]
+
+
 def _compiler_version(target: Target) -> str:
     first = _run([target.cc, "--version"]).splitlines()[0]
     return f"{first} {' '.join(target.flags)}".strip()
@@ -220,11 +297,15 @@ def _compile(generated: Path, build: Path, target: Target) -> list[Path]:
     return objects
 
 
-def _link_harness(generated: Path, build: Path, objects: list[Path], cc: str) -> Path:
+def _link_harness(
+    generated: Path, build: Path, objects: list[Path], target: Target, static: bool = False
+) -> Path:
     exe = build / "harness"
     harness_obj = build / "harness.o"
-    _run([cc, *CFLAGS, "-O2", "-c", str(generated / "harness.c"), "-o", str(harness_obj)])
-    _run([cc, "-o", str(exe), str(harness_obj), *map(str, objects), "-lm"])
+    flags = [*CFLAGS, *target.flags, "-O2"]
+    _run([target.cc, *flags, "-c", str(generated / "harness.c"), "-o", str(harness_obj)])
+    link = ["-static"] if static else []
+    _run([target.cc, *link, "-o", str(exe), str(harness_obj), *map(str, objects), "-lm"])
     return exe
 
 

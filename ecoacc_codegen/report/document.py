@@ -433,8 +433,10 @@ class Report:
             self.ledger.table(headers, rows)
             + "\n\ngcc `-O2`, x86-64, and `powerpc-linux-gnu-gcc -mcpu=750 -O2` (ROM and stack "
             "measured on its objects); instructions from callgrind over the golden input vectors "
-            "on x86-64; the PPC750 time is the x86 count at one instruction per cycle, an "
-            "estimate (no PowerPC instruction count here)."
+            "on x86-64; the PPC750 time is the x86 count at one instruction per cycle, a lower "
+            "bound: the PowerPC build itself, counted under qemu-ppc, needs 1.6 (DP) to 8 "
+            "(DDPG) times the x86-64 instructions, which run the networks on SSE vectors "
+            "(`benchmarks/ppc_step.py`, docs/experiments.md)."
         )
 
     def fmu(self) -> str:
