@@ -104,16 +104,8 @@ def reference_c(net: CNetwork, prefix: str) -> str:
         elif op.kind == "tanh":
             tanh = f"(float)tanh((double){src}[i])"
             lines.append(f"    for (i = 0; i < {op.size}; ++i) {op.out}[i] = {tanh};")
-        elif op.kind == "sigmoid":  # the generated sigmoid, included above, by blocks of lanes
-            n, out = op.size, op.out
-            lines += [
-                f"    for (i = 0; i < {n}; i += SIGMOID_LANES) {{",
-                "        float v[SIGMOID_LANES] = { 0.0f };",
-                f"        for (k = 0; k < SIGMOID_LANES && i + k < {n}; ++k) v[k] = {src}[i + k];",
-                "        sigmoid_lanes(v, v);",
-                f"        for (k = 0; k < SIGMOID_LANES && i + k < {n}; ++k) {out}[i + k] = v[k];",
-                "    }",
-            ]
+        elif op.kind == "sigmoid":  # the generated sigmoid function, included above
+            lines.append(f"    for (i = 0; i < {op.size}; ++i) {op.out}[i] = sigmoid({src}[i]);")
         elif op.kind in ("mul", "add"):
             sym, other = ("*" if op.kind == "mul" else "+"), op.inputs[1]
             loop = f"for (i = 0; i < {op.size}; ++i)"

@@ -4,6 +4,20 @@
 
 #include <math.h>
 
+/*
+ * Where the compiler has a vector unit (SSE2, NEON, AltiVec) the Gemm runs over blocks of
+ * output columns held in vector registers and the sigmoid eight values at a time; a scalar
+ * core (the PowerPC 750) sums one output at a time and takes one value at a time, in its
+ * registers. Both forms sum each output's products in input order from the bias: the same
+ * bits. Define ECOACC_SCALAR_NETWORKS to force the scalar forms.
+ */
+#if (defined(__SSE2__) || defined(__ARM_NEON) || defined(__ALTIVEC__)) \
+    && !defined(ECOACC_SCALAR_NETWORKS)
+#define BY_LANES 1
+#else
+#define BY_LANES 0
+#endif
+
 /* Gemm weights, input-major [3][48] */
 static const float K0[144] = {
     0.000965649146f, 0.00212337496f, -0.00220605754f, -0.00174954522f, 0.000968496781f, -0.00235757418f,
@@ -926,18 +940,11 @@ static const float K7[8] = {
  * IEEE-754 target, no libm (mirrored by ecoacc_codegen.activations.sigmoid_c).
  * NaN stays NaN.
  *
- * Two forms of the same operations, the same bits: where the compiler has a vector unit
- * (SSE2, NEON, AltiVec) sigmoid_lanes computes SIGMOID_LANES values with each step a loop
- * over the lanes, which gcc -O2 vectorises; a scalar core (the PowerPC 750) calls sigmoid
- * once per value, which keeps everything in registers. Define
- * ECOACC_SCALAR_SIGMOID to force the scalar form.
+ * Two forms of the same operations, the same bits (BY_LANES, see above): sigmoid_lanes
+ * computes SIGMOID_LANES values with each step a loop over the lanes, which gcc -O2
+ * vectorises; a scalar core calls sigmoid once per value, which keeps it in registers (a file that
+ * includes this one without BY_LANES gets the scalar form).
  */
-#if (defined(__SSE2__) || defined(__ARM_NEON) || defined(__ALTIVEC__)) \
-    && !defined(ECOACC_SCALAR_SIGMOID)
-#define SIGMOID_BY_LANES 1
-#else
-#define SIGMOID_BY_LANES 0
-#endif
 #define SIGMOID_LANES 8
 
 /* 2^k, k = -126 .. 126: exact powers of two */
@@ -1014,7 +1021,7 @@ static inline float sigmoid_mantissa(float t, int32_t k)
     return (p * (r * r) + r) + 1.0f;
 }
 
-#if SIGMOID_BY_LANES
+#if BY_LANES
 /* SIGMOID_LANES values of x into out (the same array or another) */
 static void sigmoid_lanes(const float *x, float *out)
 {
@@ -1071,8 +1078,9 @@ int32_t ecoacc_net_adp_value_infer(const float in[ECOACC_NET_ADP_VALUE_N_INPUTS]
     int32_t i;
     int32_t j;
     int32_t status = all_finite(in, ECOACC_NET_ADP_VALUE_N_INPUTS) ? 0 : 1;
-    /* Gemm 3 -> 48: input-major over blocks of output columns held
-       in registers; each output sums its products in input order from the bias */
+    /* Gemm 3 -> 48: each output sums its products in input order from
+       the bias; by lanes: input-major over blocks of output columns held in registers */
+#if BY_LANES
     for (j = 0; j < 32; j += 32) {
         int32_t k;
         float a0[8];
@@ -1125,7 +1133,17 @@ int32_t ecoacc_net_adp_value_infer(const float in[ECOACC_NET_ADP_VALUE_N_INPUTS]
             t1[j + i] = a0[i];
         }
     }
-#if SIGMOID_BY_LANES
+#else
+    for (j = 0; j < 48; ++j) {
+        int32_t k;
+        float acc = K1[j];
+        for (k = 0; k < 3; ++k) {
+            acc = acc + in[k] * K0[k * 48 + j];
+        }
+        t1[j] = acc;
+    }
+#endif
+#if BY_LANES
     for (i = 0; i < 48; i += SIGMOID_LANES) {
         sigmoid_lanes(&t1[i], &t1[i]);
     }
@@ -1134,8 +1152,9 @@ int32_t ecoacc_net_adp_value_infer(const float in[ECOACC_NET_ADP_VALUE_N_INPUTS]
         t1[i] = sigmoid(t1[i]);
     }
 #endif
-    /* Gemm 48 -> 48: input-major over blocks of output columns held
-       in registers; each output sums its products in input order from the bias */
+    /* Gemm 48 -> 48: each output sums its products in input order from
+       the bias; by lanes: input-major over blocks of output columns held in registers */
+#if BY_LANES
     for (j = 0; j < 32; j += 32) {
         int32_t k;
         float a0[8];
@@ -1188,7 +1207,17 @@ int32_t ecoacc_net_adp_value_infer(const float in[ECOACC_NET_ADP_VALUE_N_INPUTS]
             t3[j + i] = a0[i];
         }
     }
-#if SIGMOID_BY_LANES
+#else
+    for (j = 0; j < 48; ++j) {
+        int32_t k;
+        float acc = K3[j];
+        for (k = 0; k < 48; ++k) {
+            acc = acc + t1[k] * K2[k * 48 + j];
+        }
+        t3[j] = acc;
+    }
+#endif
+#if BY_LANES
     for (i = 0; i < 48; i += SIGMOID_LANES) {
         sigmoid_lanes(&t3[i], &t3[i]);
     }
@@ -1197,8 +1226,9 @@ int32_t ecoacc_net_adp_value_infer(const float in[ECOACC_NET_ADP_VALUE_N_INPUTS]
         t3[i] = sigmoid(t3[i]);
     }
 #endif
-    /* Gemm 48 -> 48: input-major over blocks of output columns held
-       in registers; each output sums its products in input order from the bias */
+    /* Gemm 48 -> 48: each output sums its products in input order from
+       the bias; by lanes: input-major over blocks of output columns held in registers */
+#if BY_LANES
     for (j = 0; j < 32; j += 32) {
         int32_t k;
         float a0[8];
@@ -1251,7 +1281,17 @@ int32_t ecoacc_net_adp_value_infer(const float in[ECOACC_NET_ADP_VALUE_N_INPUTS]
             t5[j + i] = a0[i];
         }
     }
-#if SIGMOID_BY_LANES
+#else
+    for (j = 0; j < 48; ++j) {
+        int32_t k;
+        float acc = K5[j];
+        for (k = 0; k < 48; ++k) {
+            acc = acc + t3[k] * K4[k * 48 + j];
+        }
+        t5[j] = acc;
+    }
+#endif
+#if BY_LANES
     for (i = 0; i < 48; i += SIGMOID_LANES) {
         sigmoid_lanes(&t5[i], &t5[i]);
     }
@@ -1260,8 +1300,9 @@ int32_t ecoacc_net_adp_value_infer(const float in[ECOACC_NET_ADP_VALUE_N_INPUTS]
         t5[i] = sigmoid(t5[i]);
     }
 #endif
-    /* Gemm 48 -> 2: input-major over blocks of output columns held
-       in registers; each output sums its products in input order from the bias */
+    /* Gemm 48 -> 2: each output sums its products in input order from
+       the bias; by lanes: input-major over blocks of output columns held in registers */
+#if BY_LANES
     for (j = 0; j < 2; j += 8) {
         int32_t k;
         float a0[8];
@@ -1279,6 +1320,16 @@ int32_t ecoacc_net_adp_value_infer(const float in[ECOACC_NET_ADP_VALUE_N_INPUTS]
             t7[j + i] = a0[i];
         }
     }
+#else
+    for (j = 0; j < 2; ++j) {
+        int32_t k;
+        float acc = K7[j];
+        for (k = 0; k < 48; ++k) {
+            acc = acc + t5[k] * K6[k * 8 + j];
+        }
+        t7[j] = acc;
+    }
+#endif
     for (i = 0; i < ECOACC_NET_ADP_VALUE_N_OUTPUTS; ++i) {
         out[i] = t7[i];
     }

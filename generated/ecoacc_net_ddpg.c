@@ -4,6 +4,20 @@
 
 #include <math.h>
 
+/*
+ * Where the compiler has a vector unit (SSE2, NEON, AltiVec) the Gemm runs over blocks of
+ * output columns held in vector registers and the sigmoid eight values at a time; a scalar
+ * core (the PowerPC 750) sums one output at a time and takes one value at a time, in its
+ * registers. Both forms sum each output's products in input order from the bias: the same
+ * bits. Define ECOACC_SCALAR_NETWORKS to force the scalar forms.
+ */
+#if (defined(__SSE2__) || defined(__ARM_NEON) || defined(__ALTIVEC__)) \
+    && !defined(ECOACC_SCALAR_NETWORKS)
+#define BY_LANES 1
+#else
+#define BY_LANES 0
+#endif
+
 /* Gemm weights, input-major [4][256] */
 static const float K0[1024] = {
     0.000141962286f, -0.00233606645f, -0.00044372023f, -0.00602960307f, 0.00183490501f, 0.00161639508f,
@@ -11589,8 +11603,9 @@ int32_t ecoacc_net_ddpg_infer(const float in[ECOACC_NET_DDPG_N_INPUTS], float ou
     int32_t i;
     int32_t j;
     int32_t status = all_finite(in, ECOACC_NET_DDPG_N_INPUTS) ? 0 : 1;
-    /* Gemm 4 -> 256: input-major over blocks of output columns held
-       in registers; each output sums its products in input order from the bias */
+    /* Gemm 4 -> 256: each output sums its products in input order from
+       the bias; by lanes: input-major over blocks of output columns held in registers */
+#if BY_LANES
     for (j = 0; j < 256; j += 32) {
         int32_t k;
         float a0[8];
@@ -11626,11 +11641,22 @@ int32_t ecoacc_net_ddpg_infer(const float in[ECOACC_NET_DDPG_N_INPUTS], float ou
             t1[j + 24 + i] = a3[i];
         }
     }
+#else
+    for (j = 0; j < 256; ++j) {
+        int32_t k;
+        float acc = K1[j];
+        for (k = 0; k < 4; ++k) {
+            acc = acc + in[k] * K0[k * 256 + j];
+        }
+        t1[j] = acc;
+    }
+#endif
     for (i = 0; i < 256; ++i) {
         t1[i] = t1[i] > 0.0f ? t1[i] : 0.0f;
     }
-    /* Gemm 256 -> 256: input-major over blocks of output columns held
-       in registers; each output sums its products in input order from the bias */
+    /* Gemm 256 -> 256: each output sums its products in input order from
+       the bias; by lanes: input-major over blocks of output columns held in registers */
+#if BY_LANES
     for (j = 0; j < 256; j += 32) {
         int32_t k;
         float a0[8];
@@ -11666,11 +11692,22 @@ int32_t ecoacc_net_ddpg_infer(const float in[ECOACC_NET_DDPG_N_INPUTS], float ou
             t3[j + 24 + i] = a3[i];
         }
     }
+#else
+    for (j = 0; j < 256; ++j) {
+        int32_t k;
+        float acc = K3[j];
+        for (k = 0; k < 256; ++k) {
+            acc = acc + t1[k] * K2[k * 256 + j];
+        }
+        t3[j] = acc;
+    }
+#endif
     for (i = 0; i < 256; ++i) {
         t3[i] = t3[i] > 0.0f ? t3[i] : 0.0f;
     }
-    /* Gemm 256 -> 2: input-major over blocks of output columns held
-       in registers; each output sums its products in input order from the bias */
+    /* Gemm 256 -> 2: each output sums its products in input order from
+       the bias; by lanes: input-major over blocks of output columns held in registers */
+#if BY_LANES
     for (j = 0; j < 2; j += 8) {
         int32_t k;
         float a0[8];
@@ -11688,6 +11725,16 @@ int32_t ecoacc_net_ddpg_infer(const float in[ECOACC_NET_DDPG_N_INPUTS], float ou
             t5[j + i] = a0[i];
         }
     }
+#else
+    for (j = 0; j < 2; ++j) {
+        int32_t k;
+        float acc = K5[j];
+        for (k = 0; k < 256; ++k) {
+            acc = acc + t3[k] * K4[k * 8 + j];
+        }
+        t5[j] = acc;
+    }
+#endif
     /* activations in double, rounded once to float: the result does not depend on which
        libm's float tanhf/expf the target has (they differ in the last bit) */
     for (i = 0; i < 2; ++i) {

@@ -4,6 +4,20 @@
 
 #include <math.h>
 
+/*
+ * Where the compiler has a vector unit (SSE2, NEON, AltiVec) the Gemm runs over blocks of
+ * output columns held in vector registers and the sigmoid eight values at a time; a scalar
+ * core (the PowerPC 750) sums one output at a time and takes one value at a time, in its
+ * registers. Both forms sum each output's products in input order from the bias: the same
+ * bits. Define ECOACC_SCALAR_NETWORKS to force the scalar forms.
+ */
+#if (defined(__SSE2__) || defined(__ARM_NEON) || defined(__ALTIVEC__)) \
+    && !defined(ECOACC_SCALAR_NETWORKS)
+#define BY_LANES 1
+#else
+#define BY_LANES 0
+#endif
+
 /* Gemm weights, input-major [4][72], 2 zero columns pad it to whole vectors */
 static const float K0[288] = {
     0.000413737027f, 0.000105208717f, -0.00044372023f, -0.00901024789f, 0.000989517081f, 0.00041672535f,
@@ -2113,8 +2127,9 @@ int32_t ecoacc_net_dqn_infer(const float in[ECOACC_NET_DQN_N_INPUTS], float out[
     int32_t i;
     int32_t j;
     int32_t status = all_finite(in, ECOACC_NET_DQN_N_INPUTS) ? 0 : 1;
-    /* Gemm 4 -> 70: input-major over blocks of output columns held
-       in registers; each output sums its products in input order from the bias */
+    /* Gemm 4 -> 70: each output sums its products in input order from
+       the bias; by lanes: input-major over blocks of output columns held in registers */
+#if BY_LANES
     for (j = 0; j < 64; j += 32) {
         int32_t k;
         float a0[8];
@@ -2167,11 +2182,22 @@ int32_t ecoacc_net_dqn_infer(const float in[ECOACC_NET_DQN_N_INPUTS], float out[
             t1[j + i] = a0[i];
         }
     }
+#else
+    for (j = 0; j < 70; ++j) {
+        int32_t k;
+        float acc = K1[j];
+        for (k = 0; k < 4; ++k) {
+            acc = acc + in[k] * K0[k * 72 + j];
+        }
+        t1[j] = acc;
+    }
+#endif
     for (i = 0; i < 70; ++i) {
         t1[i] = t1[i] > 0.0f ? t1[i] : 0.0f;
     }
-    /* Gemm 70 -> 70: input-major over blocks of output columns held
-       in registers; each output sums its products in input order from the bias */
+    /* Gemm 70 -> 70: each output sums its products in input order from
+       the bias; by lanes: input-major over blocks of output columns held in registers */
+#if BY_LANES
     for (j = 0; j < 64; j += 32) {
         int32_t k;
         float a0[8];
@@ -2224,11 +2250,22 @@ int32_t ecoacc_net_dqn_infer(const float in[ECOACC_NET_DQN_N_INPUTS], float out[
             t3[j + i] = a0[i];
         }
     }
+#else
+    for (j = 0; j < 70; ++j) {
+        int32_t k;
+        float acc = K3[j];
+        for (k = 0; k < 70; ++k) {
+            acc = acc + t1[k] * K2[k * 72 + j];
+        }
+        t3[j] = acc;
+    }
+#endif
     for (i = 0; i < 70; ++i) {
         t3[i] = t3[i] > 0.0f ? t3[i] : 0.0f;
     }
-    /* Gemm 70 -> 70: input-major over blocks of output columns held
-       in registers; each output sums its products in input order from the bias */
+    /* Gemm 70 -> 70: each output sums its products in input order from
+       the bias; by lanes: input-major over blocks of output columns held in registers */
+#if BY_LANES
     for (j = 0; j < 64; j += 32) {
         int32_t k;
         float a0[8];
@@ -2281,11 +2318,22 @@ int32_t ecoacc_net_dqn_infer(const float in[ECOACC_NET_DQN_N_INPUTS], float out[
             t5[j + i] = a0[i];
         }
     }
+#else
+    for (j = 0; j < 70; ++j) {
+        int32_t k;
+        float acc = K5[j];
+        for (k = 0; k < 70; ++k) {
+            acc = acc + t3[k] * K4[k * 72 + j];
+        }
+        t5[j] = acc;
+    }
+#endif
     for (i = 0; i < 70; ++i) {
         t5[i] = t5[i] > 0.0f ? t5[i] : 0.0f;
     }
-    /* Gemm 70 -> 17: input-major over blocks of output columns held
-       in registers; each output sums its products in input order from the bias */
+    /* Gemm 70 -> 17: each output sums its products in input order from
+       the bias; by lanes: input-major over blocks of output columns held in registers */
+#if BY_LANES
     for (j = 0; j < 16; j += 8) {
         int32_t k;
         float a0[8];
@@ -2320,6 +2368,16 @@ int32_t ecoacc_net_dqn_infer(const float in[ECOACC_NET_DQN_N_INPUTS], float out[
             t7[j + i] = a0[i];
         }
     }
+#else
+    for (j = 0; j < 17; ++j) {
+        int32_t k;
+        float acc = K7[j];
+        for (k = 0; k < 70; ++k) {
+            acc = acc + t5[k] * K6[k * 24 + j];
+        }
+        t7[j] = acc;
+    }
+#endif
     /* ArgMax: the first largest value (NaN never wins) */
     t8[0] = 0;
     for (i = 1; i < 17; ++i) {
