@@ -193,7 +193,7 @@ def _report(out_dir: Path, config, artifacts: Path, args) -> None:
     print(
         "stack: deepest call path in the exported code (library calls such as exp not "
         "included); PPC750 time: the x86 count at 1 instruction per cycle, a lower bound (the "
-        "PowerPC build needs 1.6-8x the instructions: benchmarks/ppc_step.py)"
+        "PowerPC build needs 1.7-6.3x the instructions: benchmarks/ppc_step.py)"
     )
     if args.report_json:
         data = {fp.name: fp.as_dict() for fp in footprints}

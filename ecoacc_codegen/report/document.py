@@ -434,7 +434,7 @@ class Report:
             + "\n\ngcc `-O2`, x86-64, and `powerpc-linux-gnu-gcc -mcpu=750 -O2` (ROM and stack "
             "measured on its objects); instructions from callgrind over the golden input vectors "
             "on x86-64; the PPC750 time is the x86 count at one instruction per cycle, a lower "
-            "bound: the PowerPC build itself, counted under qemu-ppc, needs 1.6 (DP) to 8 "
+            "bound: the PowerPC build itself, counted under qemu-ppc, needs 1.7 (DP) to 6.3 "
             "(DDPG) times the x86-64 instructions, which run the networks on SSE vectors "
             "(`benchmarks/ppc_step.py`, docs/experiments.md)."
         )
