@@ -10,8 +10,8 @@ same ``--vectors`` golden input vectors (evenly spaced over tests/golden: the cl
 stretch, random states and bad inputs), so the ratio PowerPC / x86-64 is per vector. Prints
 per entry the max and mean on each target, the ratio of the means, and the PowerPC time of
 the worst call at 900 MHz and one instruction per cycle. x86-64 runs the networks on SSE
-vectors; the PowerPC 750 has no vector unit, which is what the ratio shows. About a minute
-per million PowerPC instructions per vector for ADP.
+vectors; the PowerPC 750 has no vector unit, which is what the ratio shows. With 12 vectors
+about 5 minutes on 2 cores, most of it ADP's trace (some 3.4 million instructions a step).
 """
 
 from __future__ import annotations
@@ -26,14 +26,15 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from c_step import GOLDEN, golden_rows  # noqa: E402
+
 from ecoacc_codegen.export.footprint import (  # noqa: E402
-    PPC750_CLOCK_HZ,
-    PPC750_INSTRUCTIONS_PER_CYCLE,
     measure_footprint,
     ppc750_instructions,
+    ppc750_microseconds,
 )
-
-GOLDEN = ROOT / "tests" / "golden"
 
 
 def sample(rows: list[list[float]], n: int) -> list[list[float]]:
@@ -41,11 +42,6 @@ def sample(rows: list[list[float]], n: int) -> list[list[float]]:
     if n >= len(rows):
         return rows
     return [rows[i] for i in np.linspace(0, len(rows) - 1, n).round().astype(int)]
-
-
-def golden_rows(name: str) -> list[list[float]]:
-    data = json.loads((GOLDEN / f"{name}.json").read_text())
-    return [[float(v) for v in row] for row in data["inputs"]]
 
 
 def main() -> int:
@@ -75,7 +71,7 @@ def main() -> int:
         if not counts or not fp.instructions:
             continue
         ratio = float(np.mean(counts)) / fp.instructions_mean
-        worst_us = max(counts) / PPC750_INSTRUCTIONS_PER_CYCLE / PPC750_CLOCK_HZ * 1e6
+        worst_us = ppc750_microseconds(max(counts))
         print(
             f"| `{fp.entry}` | {fp.instructions_max:,} / {fp.instructions_mean:,.0f} | "
             f"{max(counts):,} / {np.mean(counts):,.0f} | {ratio:.2f} | {worst_us:,.0f} us |"

@@ -69,6 +69,11 @@ PPC750 = Target("ppc750", "powerpc-linux-gnu-gcc", ("-mcpu=750",), "powerpc-linu
 QEMU_PPC_TRACE = ("qemu-ppc", "-singlestep", "-d", "exec,nochain", "-D", "/dev/stderr")
 
 
+def ppc750_microseconds(instructions: float) -> float:
+    """The time of ``instructions`` on the PowerPC 750 at PPC750_INSTRUCTIONS_PER_CYCLE."""
+    return instructions / PPC750_INSTRUCTIONS_PER_CYCLE / PPC750_CLOCK_HZ * 1e6
+
+
 @dataclass
 class Footprint:
     """What one entry point costs on the target."""
@@ -95,7 +100,7 @@ class Footprint:
     @property
     def ppc750_estimate_us(self) -> float:
         """Worst measured call at PPC750_CLOCK_HZ (an estimate: x86 instruction counts)."""
-        return self.instructions_max / PPC750_INSTRUCTIONS_PER_CYCLE / PPC750_CLOCK_HZ * 1e6
+        return ppc750_microseconds(self.instructions_max)
 
     def as_dict(self) -> dict:
         return {
@@ -127,7 +132,6 @@ def measure_footprint(
     manifest = json.loads((generated / "manifest.json").read_text())
     prefix = export_prefix(manifest)
     policies = [*step_policies(manifest)]
-    networks = [name for name in manifest["components"] if name.startswith("net_")]
     callgrind = callgrind and target == HOST
     tools = [target.cc, target.tool("nm"), target.tool("size")]
     for tool in tools + (["valgrind"] if callgrind else []):
@@ -141,8 +145,7 @@ def measure_footprint(
         harness = _link_harness(generated, build, objects, target) if callgrind else None
         states = _state_sizes(generated, build, policies, prefix) if target == HOST else {}
         results = []
-        for name in policies + networks:
-            entry = f"{prefix}_{name}_step" if name in policies else f"{prefix}_{name}_infer"
+        for name, entry in _entry_points(manifest):
             closure = _object_closure(entry, symbols)
             rom, ram = _section_bytes(closure, target)
             stack, path, external = _worst_stack(entry, graph, frames)
@@ -209,9 +212,7 @@ def ppc750_instructions(
     (static, the export's flags at -O2), counted under qemu-ppc; name -> one count per input."""
     generated = Path(generated)
     manifest = json.loads((generated / "manifest.json").read_text())
-    prefix = export_prefix(manifest)
     policies = [*step_policies(manifest)]
-    networks = [name for name in manifest["components"] if name.startswith("net_")]
     for tool in (PPC750.cc, QEMU_PPC_TRACE[0]):
         if shutil.which(tool) is None:
             raise EcoAccError(f"footprint: {tool} not found (scripts/setup.sh installs it)")
@@ -220,8 +221,7 @@ def ppc750_instructions(
         build = Path(tmp)
         objects = _compile(generated, build, PPC750)
         harness = _link_harness(generated, build, objects, PPC750, static=True)
-        for name in policies + networks:
-            entry = f"{prefix}_{name}_step" if name in policies else f"{prefix}_{name}_infer"
+        for name, entry in _entry_points(manifest):
             lines = _harness_lines(name, name in policies, step_inputs, network_inputs)
             counts[name] = traced_instructions_per_call(harness, entry, lines, build)
     return counts
@@ -259,6 +259,14 @@ def traced_instructions_per_call(
         if run.wait() != 0:
             raise EcoAccError(f"footprint: qemu-ppc {harness.name} failed ({run.returncode})")
     return counts
+
+
+def _entry_points(manifest: dict) -> list[tuple[str, str]]:
+    """(name, C function) of every step function, then every network, of an export."""
+    prefix = export_prefix(manifest)
+    steps = [(name, f"{prefix}_{name}_step") for name in step_policies(manifest)]
+    nets = [(n, f"{prefix}_{n}_infer") for n in manifest["components"] if n.startswith("net_")]
+    return steps + nets
 
 
 def _harness_lines(
