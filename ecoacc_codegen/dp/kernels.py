@@ -59,6 +59,83 @@ def _next_value(
     return out
 
 
+@numba.njit(cache=True, inline="always")
+def _add_column_values(
+    expected: np.ndarray,
+    lo: int,
+    hi: int,
+    column: np.ndarray,
+    weight: float,
+    margin: float,
+    front_dx: float,
+    host_dx: float,
+    gap_points: np.ndarray,
+    gap_max: float,
+) -> None:
+    """``expected[i] += weight * V(d_next)`` for ``lo <= i < hi``, with
+    ``d_next = gap_i + front_dx - host_dx`` and V linear in the gap along ``column``
+    (one host speed, one front speed); the same arithmetic as :func:`_gap_value`,
+    without branches."""
+    gap_min = gap_points[0]
+    gap_step = gap_points[1] - gap_points[0]
+    top = column.shape[0] - 2
+    for i in range(lo, hi):
+        d_next = gap_points[i] + front_dx - host_dx
+        pos = (d_next - gap_min) / gap_step
+        k = min(max(int(pos), 0), top)
+        w = pos - k
+        inside = (d_next > margin) & (d_next <= gap_max)
+        at_gap = min((1.0 - w) * column[k] + w * column[k + 1], INF)
+        expected[i] += weight * (at_gap if inside else INF)
+
+
+@numba.njit(cache=True, inline="always")
+def _expected_values(
+    expected: np.ndarray,
+    scratch: np.ndarray,
+    lo: int,
+    hi: int,
+    columns: np.ndarray,
+    jp: int,
+    wv: float,
+    host_dx: float,
+    f: int,
+    chain_p: np.ndarray,
+    chain_next: np.ndarray,
+    front_dx: np.ndarray,
+    margin: np.ndarray,
+    gap_points: np.ndarray,
+    gap_max: float,
+) -> None:
+    """``expected[lo:hi]``: E[V(d_next, v+, v_f+)] over the front speed's transitions from
+    ``f`` for one move (next speed between nodes ``jp`` and ``jp + 1``, weight ``wv``), at
+    the gaps ``lo <= i < hi``; ``columns`` is V stored (nv, nvf, nd), gap innermost."""
+    expected[lo:hi] = 0.0
+    for t in range(chain_p.shape[1]):
+        p = chain_p[f, t]
+        if p == 0.0:
+            continue
+        lp = chain_next[f, t]
+        fdx = front_dx[f, t]
+        if wv > 0.0:
+            scratch[lo:hi] = 0.0
+            _add_column_values(
+                scratch, lo, hi, columns[jp, lp], 1.0 - wv, margin[jp], fdx, host_dx,
+                gap_points, gap_max,
+            )  # fmt: skip
+            _add_column_values(
+                scratch, lo, hi, columns[jp + 1, lp], wv, margin[jp + 1], fdx, host_dx,
+                gap_points, gap_max,
+            )  # fmt: skip
+            for i in range(lo, hi):
+                expected[i] += p * scratch[i]
+        else:
+            _add_column_values(
+                expected, lo, hi, columns[jp, lp], p, margin[jp], fdx, host_dx, gap_points,
+                gap_max,
+            )  # fmt: skip
+
+
 @numba.njit(cache=True, parallel=True)
 def stationary_sweep(
     value: np.ndarray,
@@ -85,50 +162,55 @@ def stationary_sweep(
     Shapes: value/policy/out (nd, nv, nvf); cost, next_index, next_weight, host_dx,
     move_ok (nv, m); chain_p, chain_next, front_dx (nvf, t); gap_points, gap_cost (nd,);
     margin (nv,) per speed.
+
+    Each (speed, front speed) column is computed whole, the gap innermost: a greedy sweep
+    takes each move over all gaps at once; an evaluating sweep takes each run of gaps with
+    the same move at once. Per state the arithmetic and its order are those of the textbook
+    backup (moves in index order, the first best kept; transitions in chain order), so the
+    result does not depend on the loop order; it is fastest with V stored gap-fastest.
     """
     nd, nv, nvf = value.shape
     n_moves = cost.shape[1]
-    gap_min = gap_points[0]
-    gap_step = gap_points[1] - gap_points[0]
+    columns = value.transpose(1, 2, 0)
     for j in numba.prange(nv):
+        best = np.empty(nd)
+        best_move = np.zeros(nd, np.int64)
+        expected = np.empty(nd)
+        scratch = np.empty(nd)
+        first = 0  # the gaps below are inside the margin at this speed: infeasible
+        while first < nd and gap_points[first] <= margin[j]:
+            first += 1
         for f in range(nvf):
-            for i in range(nd):
-                if gap_points[i] <= margin[j]:
-                    out_value[i, j, f] = INF
-                    out_policy[i, j, f] = 0
-                    continue
-                best = np.inf
-                best_move = 0
-                first = 0 if greedy else policy[i, j, f]
-                last = n_moves if greedy else first + 1
-                for m in range(first, last):
-                    if not move_ok[j, m]:
+            best[:] = np.inf
+            best_move[:] = 0
+            lo = first
+            while lo < nd:
+                hi, m, last_move = nd, 0, n_moves
+                if not greedy:  # the run of gaps that share the policy's move
+                    m = policy[lo, j, f]
+                    hi, last_move = lo + 1, m + 1
+                    while hi < nd and policy[hi, j, f] == m:
+                        hi += 1
+                for move in range(m, last_move):
+                    if not move_ok[j, move]:
                         continue
-                    jp = next_index[j, m]
-                    wv = next_weight[j, m]
-                    expected = 0.0
-                    for t in range(chain_p.shape[1]):
-                        p = chain_p[f, t]
-                        if p == 0.0:
-                            continue
-                        d_next = gap_points[i] + front_dx[f, t] - host_dx[j, m]
-                        expected += p * _next_value(
-                            value,
-                            d_next,
-                            jp,
-                            wv,
-                            chain_next[f, t],
-                            gap_min,
-                            gap_step,
-                            margin,
-                            gap_max,
-                        )
-                    q = cost[j, m] + gap_cost[i] + discount * expected
-                    if q < best:
-                        best = q
-                        best_move = m
-                out_value[i, j, f] = min(best, INF)
-                out_policy[i, j, f] = best_move
+                    _expected_values(
+                        expected, scratch, lo, hi, columns, next_index[j, move],
+                        next_weight[j, move], host_dx[j, move], f, chain_p, chain_next,
+                        front_dx, margin, gap_points, gap_max,
+                    )  # fmt: skip
+                    for i in range(lo, hi):
+                        q = cost[j, move] + gap_cost[i] + discount * expected[i]
+                        if q < best[i]:
+                            best[i] = q
+                            best_move[i] = move
+                lo = hi
+            for i in range(first):
+                out_value[i, j, f] = INF
+                out_policy[i, j, f] = 0
+            for i in range(first, nd):
+                out_value[i, j, f] = min(best[i], INF)
+                out_policy[i, j, f] = best_move[i]
 
 
 @numba.njit(cache=True, parallel=True)
