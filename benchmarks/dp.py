@@ -87,6 +87,8 @@ def difference(a: np.ndarray, b: np.ndarray) -> dict:
     """Largest absolute and relative difference of two tables over the states feasible in
     both, and whether their feasible sets are the same."""
     feasible = (a < INFEASIBLE_THRESHOLD_J) & (b < INFEASIBLE_THRESHOLD_J)
+    if not feasible.any():
+        raise SystemExit("no state is feasible in both tables: choose a finer --small grid")
     diff = np.abs(a - b)[feasible]
     return {
         "same_feasible_set": bool(

@@ -52,19 +52,6 @@ def _files(folder: Path, sub: str, stem: str, suffixes: Sequence[str]) -> dict[s
     return found
 
 
-class _Models:
-    """One controller-model fit per distinct vehicle and motor (the key of a table needs it)."""
-
-    def __init__(self) -> None:
-        self._cache: dict[str, Models] = {}
-
-    def __call__(self, config: Config) -> Models:
-        key = repr((config.vehicle, config.motor))
-        if key not in self._cache:
-            self._cache[key] = build_models(config)
-        return self._cache[key]
-
-
 # --- DP tables -----------------------------------------------------------------------
 
 
@@ -85,13 +72,11 @@ def table_tasks(
     requests: Sequence[tuple[Config, tuple[str, ...]]],
     folder: str | Path,
     sub: str = DP,
-    models: _Models | None = None,
 ) -> list[Task]:
     """A solve task for each distinct (config, training cycles) table ``folder`` lacks."""
-    models = models or _Models()
     tasks: dict[str, Task] = {}
     for config, cycles in requests:
-        stem = table_key(config, models(config), cycles)
+        stem = table_key(config, build_models(config), cycles)
         if stem not in tasks and not (Path(folder) / f"{stem}.npz").is_file():
             tasks[stem] = Task(
                 stem, f"DP {'+'.join(cycles)}", solve_table_task, (config, cycles, sub)
@@ -123,7 +108,6 @@ def adp_tasks(
     config: Config,
     sets: Sequence[tuple[str, ...]],
     where: Mapping[str, Path],
-    models: _Models | None = None,
 ) -> list[Task]:
     """A training task for each training set whose value network is neither shipped nor in
     ``where["adp"]``; its tables in ``where["dp"]`` travel with it."""
@@ -131,10 +115,9 @@ def adp_tasks(
     from .adp.artifact import adp_table_config, adp_table_key
     from .adp.artifact import model_stem as adp_model_stem
 
-    models = models or _Models()
     tasks = []
     for cycles in sets:
-        m = models(config)
+        m = build_models(config)
         stem = adp_model_stem(adp_table_key(config, m, cycles), config)
         if any((d / f"{stem}.onnx").is_file() for d in (shipped_adp_models_dir(), where[ADP])):
             continue
@@ -182,14 +165,12 @@ def teacher_tables(config: Config, cycles: tuple[str, ...]) -> list[tuple[Config
 def rl_tasks(
     jobs: Sequence[tuple[str, Config, tuple[str, ...]]],
     where: Mapping[str, Path],
-    models: _Models | None = None,
 ) -> list[Task]:
     """A training task for each (algorithm, config, training set) whose model is neither
     shipped nor in ``where["rl"]``; its teacher's tables in ``where["dp"]`` travel with it."""
     # deferred: torch, SB3 (rl), loaded only where models are listed
     from .rl.artifact import model_stem as rl_model_stem
 
-    models = models or _Models()
     tasks: dict[str, Task] = {}
     for algo, config, cycles in jobs:
         stem = rl_model_stem(algo, cycles, config)
@@ -199,7 +180,7 @@ def rl_tasks(
             continue
         inputs: dict[str, bytes] = {}
         for table_config, chain in teacher_tables(config, cycles):
-            inputs |= table_inputs(table_config, models(table_config), chain, where[DP])
+            inputs |= table_inputs(table_config, build_models(table_config), chain, where[DP])
         label = f"{algo} {'+'.join(cycles)} seed {config.rl.seed}"
         tasks[stem] = Task(stem, label, rl_train_task, (algo, config, cycles), inputs)
     return list(tasks.values())
@@ -260,13 +241,12 @@ class Needs:
 
     def phases(self, where: Mapping[str, Path]) -> list[Phase]:
         """The tables, then the networks (whose tables travel with them)."""
-        models = _Models()
 
         def networks() -> list[Task]:
-            tasks = [t for c, s in self.adp for t in adp_tasks(c, [s], where, models)]
-            return tasks + rl_tasks(self.rl, where, models)
+            tasks = [t for c, s in self.adp for t in adp_tasks(c, [s], where)]
+            return tasks + rl_tasks(self.rl, where)
 
-        return [lambda: table_tasks(self.tables, where[DP], models=models), networks]
+        return [lambda: table_tasks(self.tables, where[DP]), networks]
 
 
 # --- evaluations ---------------------------------------------------------------------
@@ -298,14 +278,14 @@ def evaluate_task(folder: Path, job: EvalJob) -> Evaluation:
     )
 
 
-def _evaluation_inputs(job: EvalJob, artifacts: Path, models: _Models) -> dict[str, bytes]:
+def _evaluation_inputs(job: EvalJob, artifacts: Path) -> dict[str, bytes]:
     """The driver's artefacts the job's policies read (the shipped ones are on the worker)."""
     # deferred: torch, onnxruntime, SB3 (adp, rl), loaded only where networks are listed
     from .adp.artifact import adp_table_key
     from .adp.artifact import model_stem as adp_model_stem
     from .rl.artifact import model_stem as rl_model_stem
 
-    where, config, m = folders(artifacts), job.config, models(job.config)
+    where, config, m = folders(artifacts), job.config, build_models(job.config)
     inputs: dict[str, bytes] = {}
     for name in job.policies:
         spec = REGISTRY[name]
@@ -344,7 +324,6 @@ def evaluate_jobs(
 ) -> tuple[dict[str, Evaluation], Outcome]:
     """Every job's evaluation by its key (in the jobs' order; a failed job's is left out)
     and the outcome of all the tasks (the failures of the artefacts' and the jobs' tasks)."""
-    models = _Models()
     dest = folders(artifacts)
 
     def evaluations() -> list[Task]:  # listed once the artefacts are written: they travel
@@ -354,7 +333,7 @@ def evaluate_jobs(
                 f"evaluate {job.cycle.name} {job.protocol}",
                 evaluate_task,
                 (job,),
-                _evaluation_inputs(job, Path(artifacts), models),
+                _evaluation_inputs(job, Path(artifacts)),
             )
             for job in jobs
         ]

@@ -144,7 +144,8 @@ def test_value_iteration_converges_to_a_fixed_point(models, coarse):
 
 def test_compiled_sweep_is_the_textbook_backup(models, coarse):
     """The numba sweep against the plain-numpy backup (dp/reference.py), from a converged
-    table and from a random one: the same values bit for bit and the same moves."""
+    table and from a random one: the same moves and the same values to rounding (the sweep
+    finds a column's interpolation weight once from its shift, the backup per state)."""
     from ecoacc_codegen.dp.reference import backup, reference_value_iteration, solver_arguments
 
     gap, speed = dp_table.table_grids(coarse)
@@ -158,7 +159,8 @@ def test_compiled_sweep_is_the_textbook_backup(models, coarse):
         out, pol = np.empty_like(value), np.empty(value.shape, dtype=np.int64)
         stationary_sweep(value, pol, True, **args, out_value=out, out_policy=pol)
         ref_value, ref_policy = backup(value, args)
-        np.testing.assert_array_equal(out, ref_value)
+        np.testing.assert_array_equal(out >= INFEASIBLE_COST_J, ref_value >= INFEASIBLE_COST_J)
+        np.testing.assert_allclose(out, ref_value, rtol=1e-12, atol=0.0)
         np.testing.assert_array_equal(pol, ref_policy)
     # the engine's modified policy iteration reaches plain value iteration's fixed point: both
     # within tolerance * gamma / (1 - gamma) of it (a short horizon, so that plain VI is quick)

@@ -6,7 +6,6 @@ import argparse
 import json
 
 from ..cycles import list_cycles, load_cycle
-from ..plots import plot_runs
 from ..policies import check_policy_names, policy_descriptions
 from ..simulation.simulator import EvalProtocol
 from ..tables import EVALUATION_COLUMNS, text_table
@@ -89,6 +88,9 @@ def _run(args: argparse.Namespace) -> int:
         for note in result.notes:
             print(f"note: {note}")
     if args.plot:
+        # deferred: matplotlib (plots), loaded only to draw: every command imports this module
+        from ..plots import plot_runs
+
         path = plot_runs(result.runs, args.plot)
         if not args.json:
             print(f"wrote {path}")

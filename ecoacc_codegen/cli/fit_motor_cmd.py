@@ -10,7 +10,6 @@ from pathlib import Path
 from ..config import load_config
 from ..fileio import write_text_atomic
 from ..model import ControllerModelFit, build_models
-from ..plots import plot_motor_fit
 from .common import add_out_argument
 
 PAPER_POWER_RRMSE = 0.1917
@@ -36,6 +35,9 @@ def _run(args: argparse.Namespace) -> int:
     fit = models.controller.fit
     out = Path(args.out)
     json_path = write_text_atomic(out / "motor_fit.json", fit.to_json())
+    # deferred: matplotlib (plots), loaded only to draw: every command imports this module
+    from ..plots import plot_motor_fit
+
     png_path = plot_motor_fit(models, out / "motor_fit.png")
     if args.json:
         print(json.dumps(asdict(fit), indent=2, sort_keys=True))

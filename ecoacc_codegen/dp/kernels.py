@@ -73,20 +73,37 @@ def _add_column_values(
     gap_max: float,
 ) -> None:
     """``expected[i] += weight * V(d_next)`` for ``lo <= i < hi``, with
-    ``d_next = gap_i + front_dx - host_dx`` and V linear in the gap along ``column``
-    (one host speed, one front speed); the same arithmetic as :func:`_gap_value`,
-    without branches."""
-    gap_min = gap_points[0]
-    gap_step = gap_points[1] - gap_points[0]
-    top = column.shape[0] - 2
-    for i in range(lo, hi):
-        d_next = gap_points[i] + front_dx - host_dx
-        pos = (d_next - gap_min) / gap_step
-        k = min(max(int(pos), 0), top)
-        w = pos - k
+    ``d_next = gap_i + front_dx - host_dx`` and V linear in the gap along ``column`` (one
+    host speed, one front speed); the infeasible cost where ``d_next`` is at or inside
+    ``margin`` or beyond ``gap_max``, as :func:`_gap_value` decides it.
+
+    On the uniform gap grid every ``d_next`` of the column lies the same fraction of a cell
+    past its node, so the node offset and the weight are found once from the shift: a
+    stencil over contiguous values that the compiler vectorises. It rounds the weight once
+    per column where :func:`_gap_value` rounds it per state: the sums agree to 1e-12
+    relative (``tests/test_dp.py``); which next gaps are feasible is decided per state."""
+    nd = column.shape[0]
+    cells = (front_dx - host_dx) / (gap_points[1] - gap_points[0])
+    offset = int(np.floor(cells))
+    w = cells - offset
+    # gaps whose next gap falls in a cell of the grid (node i + offset and the one above)
+    first = min(max(lo, -offset), hi)
+    last = max(min(hi, nd - 1 - offset), first)
+    for i in range(lo, first):
+        expected[i] += weight * INF
+    out = expected[first:last]
+    gaps = gap_points[first:last]
+    below = column[first + offset : last + offset]
+    above = column[first + offset + 1 : last + offset + 1]
+    for q in range(last - first):
+        d_next = gaps[q] + front_dx - host_dx
         inside = (d_next > margin) & (d_next <= gap_max)
-        at_gap = min((1.0 - w) * column[k] + w * column[k + 1], INF)
-        expected[i] += weight * (at_gap if inside else INF)
+        at_gap = min((1.0 - w) * below[q] + w * above[q], INF)
+        out[q] += weight * (at_gap if inside else INF)
+    for i in range(last, hi):  # the next gap at or past the last node: feasible only on it
+        d_next = gap_points[i] + front_dx - host_dx
+        inside = (d_next > margin) & (d_next <= gap_max)
+        expected[i] += weight * (min(column[nd - 1], INF) if inside else INF)
 
 
 @numba.njit(cache=True, inline="always")
@@ -166,8 +183,9 @@ def stationary_sweep(
     Each (speed, front speed) column is computed whole, the gap innermost: a greedy sweep
     takes each move over all gaps at once; an evaluating sweep takes each run of gaps with
     the same move at once. Per state the arithmetic and its order are those of the textbook
-    backup (moves in index order, the first best kept; transitions in chain order), so the
-    result does not depend on the loop order; it is fastest with V stored gap-fastest.
+    backup (moves in index order, the first best kept; transitions in chain order) but for
+    the interpolation weight (:func:`_add_column_values`); it is fastest with V stored
+    gap-fastest.
     """
     nd, nv, nvf = value.shape
     n_moves = cost.shape[1]

@@ -32,8 +32,17 @@ class Models:
     controller: ControllerModel
 
 
+#: the models built in this process, by vehicle and motor (the fit takes about a second)
+_BUILT: dict[str, Models] = {}
+
+
 def build_models(config: Config) -> Models:
-    """Load the motor map named by the config and fit the controller model to it."""
-    plant = PlantModel(config.vehicle, load_motor_map(config.motor, config.vehicle))
-    fit = fit_controller_model(plant, config.motor.fit_speed_max_mps)
-    return Models(config.vehicle, plant, ControllerModel(config.vehicle, fit))
+    """Load the motor map named by the config and fit the controller model to it, once per
+    vehicle and motor in a process (the fit is deterministic, the models frozen; a motor map
+    file is read once)."""
+    key = repr((config.vehicle, config.motor))
+    if key not in _BUILT:
+        plant = PlantModel(config.vehicle, load_motor_map(config.motor, config.vehicle))
+        fit = fit_controller_model(plant, config.motor.fit_speed_max_mps)
+        _BUILT[key] = Models(config.vehicle, plant, ControllerModel(config.vehicle, fit))
+    return _BUILT[key]
