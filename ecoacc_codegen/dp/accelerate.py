@@ -101,7 +101,10 @@ def _policy_value(args: dict, policy: np.ndarray, pinned: np.ndarray) -> np.ndar
     ) + sparse.identity(unknown.size, format="csc")
     out = np.full(free.size, INFEASIBLE_COST_J)
     if unknown.size:
-        out[unknown] = np.minimum(sparse_linalg.splu(matrix).solve(b[unknown]), INFEASIBLE_COST_J)
+        # the states are numbered gap-major and a step moves a few cells in gap and speed:
+        # the matrix is banded, and its natural order fills in less than COLAMD's
+        lu = sparse_linalg.splu(matrix, permc_spec="NATURAL")
+        out[unknown] = np.minimum(lu.solve(b[unknown]), INFEASIBLE_COST_J)
     return out.reshape(policy.shape)
 
 
