@@ -217,10 +217,16 @@ def stationary_sweep(
                         next_weight[j, move], host_dx[j, move], f, chain_p, chain_next,
                         front_dx, margin, gap_points, gap_max,
                     )  # fmt: skip
-                    for i in range(lo, hi):
-                        q = cost[j, move] + gap_cost[i] + discount * expected[i]
-                        if q < best[i]:
-                            best[i] = q
+                    c = cost[j, move]
+                    if greedy:
+                        for i in range(lo, hi):
+                            q = c + gap_cost[i] + discount * expected[i]
+                            if q < best[i]:
+                                best[i] = q
+                                best_move[i] = move
+                    else:  # the one move of the run: no comparison (q is finite)
+                        for i in range(lo, hi):
+                            best[i] = c + gap_cost[i] + discount * expected[i]
                             best_move[i] = move
                 lo = hi
             for i in range(first):
