@@ -115,8 +115,8 @@ def _policy_matrix(
 ):  # fmt: skip
     """gamma P of a policy on one front speed as (row, column, weight) triplets over the flat
     (gap, speed) states, the stage cost plus the discounted infeasible cost of leaving the
-    feasible set, and which states are unknowns. The interpolation is the sweeps'
-    (:func:`.kernels._next_value`)."""
+    feasible set, and which states are unknowns. The interpolation is the per-state one of
+    :func:`.kernels._next_value` (the sweeps' stencils agree with it to rounding)."""
     nd, nv = policy.shape
     size = nd * nv * 4
     rows = np.empty(size, np.int64)

@@ -2,8 +2,9 @@
 
 ``V(d, v, v_f) = min_m C(v, m) + w d dt + gamma sum_t P(v_f, t) V(d + dx_f - dx_h, v+, v_f+)``
 with the expectation inside the minimum, the gap and the next speed interpolated linearly and
-the infeasible cost outside the feasible set, exactly as :func:`.kernels.stationary_sweep`
-states it (same operations in the same order, so one greedy backup agrees bit for bit).
+the infeasible cost outside the feasible set, as :func:`.kernels.stationary_sweep` states
+it (the same operations in the same order, but for the interpolation weight, which the sweep
+rounds once per column: one greedy backup agrees to 1e-12 relative, with the same moves).
 Vectorised over the states, looped over moves and front-speed transitions: slow, for small
 grids (the benchmark's reference solve and the tests).
 """
