@@ -71,7 +71,7 @@ def engine_solve(config: Config, progress: bool = False) -> dict:
         "residual_J": solution.residual_J,
         "converged": solution.converged,
         "evaluations_per_s": solution.state_action_evaluations / wall,
-        "constant_mode_shifts": solution.constant_mode_shifts,
+        "front_speed_corrections": solution.front_speed_corrections,
         "value_J": solution.value_J,
     }
 

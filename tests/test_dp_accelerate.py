@@ -1,5 +1,5 @@
 """The accelerated DP solver ([dp] solver = "accelerated"): the absorbing front speeds solved
-exactly, the constant-mode shift, and the table it reaches against the plain solvers."""
+exactly, the front-speed correction, and the table it reaches against the plain solvers."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from ecoacc_codegen.cycles import load_cycle
 from ecoacc_codegen.dp import table as dp_table
 from ecoacc_codegen.dp.accelerate import (
     absorbing_front_speeds,
-    constant_mode_shift,
+    front_speed_correction,
     slice_arguments,
     solve_absorbing_slice,
 )
@@ -74,21 +74,26 @@ def test_an_absorbing_slice_is_solved_exactly(problem):
     np.testing.assert_allclose(again[:, :, 0][feasible], value[feasible], rtol=1e-9)
 
 
-def test_constant_mode_shift_applies_only_when_the_states_move_together():
+def test_front_speed_correction_solves_an_error_of_the_front_speed_alone():
+    """Where the value depends on the front speed only, one sweep from zero and the correction
+    give the fixed point (I - gamma M)^-1 c; the median ignores states at the feasible set's
+    edge, and states off ``free`` are left as they are."""
     rng = np.random.default_rng(0)
-    value = rng.uniform(1e6, 2e6, 1000)
-    free = np.ones(1000, dtype=bool)
-    last = np.full(1000, -10.0)
-    last[:50] = -3.0  # 5 % of the states (next to the infeasible set) move by less
-    previous = last / 0.999
-    shifted = value.copy()
-    assert constant_mode_shift(shifted, last, previous, free, 0.999)
-    np.testing.assert_allclose(shifted - value, -10.0 * 0.999 / 0.001)
-    last[:500] = -3.0  # half of them: not a settled constant mode
-    untouched = value.copy()
-    assert not constant_mode_shift(untouched, last, last / 0.999, free, 0.999)
-    np.testing.assert_array_equal(untouched, value)
-    assert not constant_mode_shift(untouched, np.zeros(1000), np.zeros(1000), free, 0.999)
+    chain = rng.uniform(0.0, 1.0, (6, 6))
+    chain /= chain.sum(axis=1, keepdims=True)
+    gamma = 0.999
+    cost = rng.uniform(1e3, 5e3, 6)
+    fixed_point = np.linalg.solve(np.eye(6) - gamma * chain, cost)
+    value = np.broadcast_to(cost, (20, 4, 6)).copy()  # one sweep from V = 0
+    change = value.copy()
+    change[0, :, :] = 1e8  # the edge of the infeasible set: far off each median
+    value[0, :, :] = 7.0
+    free = np.ones(value.shape, dtype=bool)
+    free[0, :, :] = False
+    assert front_speed_correction(value, change, free, chain, gamma)
+    np.testing.assert_allclose(value[1:], np.broadcast_to(fixed_point, (19, 4, 6)), rtol=1e-12)
+    np.testing.assert_array_equal(value[0], 7.0)
+    assert not front_speed_correction(value, change, np.zeros_like(free), chain, gamma)
 
 
 def test_accelerated_solver_reaches_the_same_table_in_fewer_sweeps(small_problem):
@@ -104,7 +109,7 @@ def test_accelerated_solver_reaches_the_same_table_in_fewer_sweeps(small_problem
     )
     assert plain.converged and fast.converged and tight.converged
     assert fast.exact_front_speeds == absorbing_front_speeds(chain.matrix)
-    assert fast.constant_mode_shifts >= 1
+    assert fast.front_speed_corrections >= 1
     assert fast.sweeps < plain.sweeps / 3
     np.testing.assert_array_equal(fast.feasible, plain.feasible)
     np.testing.assert_array_equal(tight.feasible, plain.feasible)

@@ -81,6 +81,34 @@ def test_loss_table_follows_advisor_convention(models):
     assert motor.loss_at(w_mid, t) == pytest.approx(expected)
 
 
+def test_loss_is_scipys_bilinear_interpolation_bit_for_bit(models):
+    """The plant's own bilinear loss (numpy, and the simulator's scalar form) gives scipy's
+    RegularGridInterpolator's bits, inside the map, on its nodes and clamped past its edges."""
+    from scipy.interpolate import RegularGridInterpolator  # deferred: the reference only
+
+    motor = models.plant.motor
+    rng = np.random.default_rng(1)
+    w = np.concatenate([rng.uniform(-10.0, 1.1 * motor.speed_radps[-1], 5000), motor.speed_radps])
+    t = np.concatenate(
+        [
+            rng.uniform(-1.1, 1.1, 5000) * motor.torque_Nm[-1],
+            np.full(w.size - 5000, motor.torque_Nm[-1]),
+        ]
+    )
+    clamped = np.column_stack(
+        [
+            np.clip(w, motor.speed_radps[0], motor.speed_radps[-1]),
+            np.clip(np.abs(t), motor.torque_Nm[0], motor.torque_Nm[-1]),
+        ]
+    )
+    scipy_loss = RegularGridInterpolator((motor.speed_radps, motor.torque_Nm), motor.loss_W)(
+        clamped
+    )
+    np.testing.assert_array_equal(motor.loss_at(w, t), scipy_loss)
+    scalar = [motor.electric_power_W_scalar(a, b) for a, b in zip(w[:500], t[:500], strict=True)]
+    np.testing.assert_array_equal(scalar, motor.electric_power_W(w[:500], t[:500]))
+
+
 def test_numpy_and_casadi_evaluate_the_same_model(models):
     ctrl = models.controller
     fns = ctrl.casadi_functions

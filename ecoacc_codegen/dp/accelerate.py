@@ -1,19 +1,27 @@
-"""Two accelerations of the stationary DP for its eigenvalue-1 error modes ([dp] solver =
+"""Two accelerations of the stationary DP for its slow error modes ([dp] solver =
 "accelerated"; see docs/experiments.md, "DP solve time").
 
 With a discount of 0.999 value iteration shrinks an error along an eigenvalue-1 mode of the
-policy's chain by only 0.1 % a sweep. The table has two kinds of such modes:
+policy's chain by only 0.1 % a sweep, and the front-speed chain itself mixes about as slowly.
+Two kinds of slow modes are removed:
 
 - **Absorbing front speeds** (never seen in the training cycles: the chain keeps them,
   P(v_f | v_f) = 1). Their slices V(:, :, f) depend on nothing else and, the front speed being
   constant, every gap the host holds is its own closed class. Each slice is a deterministic
   2-D problem, solved here exactly by policy iteration with a sparse LU evaluation.
-- **The constant mode of the main class**: once the policy has settled, every other state
-  changes by the same amount per sweep, ``delta``, and the remaining error is
-  ``delta gamma / (1 - gamma)``. :func:`constant_mode_shift` adds it when at least 90 % of the
-  free states change by ``delta`` within 1 % in the last two sweeps (``gamma delta`` and
-  ``delta``); the sweeps then settle the rest (the states next to the infeasible set, which
-  change by less).
+- **Errors that vary with the front speed only** (the constant mode among them): a two-grid
+  correction on the front-speed chain, :func:`front_speed_correction`, every
+  :data:`CORRECTION_EVERY_SWEEPS` evaluation sweeps. After a sweep from ``V0`` to
+  ``V = c + gamma P V0`` the error ``e = V* - V0`` solves ``(I - gamma P) e = V - V0``. With
+  ``e`` a function ``y`` of the front speed alone, and P's front-speed part the chain ``M``,
+  that is ``(I - gamma M) y = r``, ``r`` each front speed's median change (the median: the
+  states at the infeasible set's edge change by far more while the set settles). So
+  ``V* ~ V + (I - gamma M)^-1 gamma M r``. The correction changes only how fast the sweeps
+  converge, not their fixed point or the stopping test. Two guards: the correction starts
+  once the greedy residual is below :data:`SETTLED_RESIDUAL_SHARE` of the median feasible
+  value (before, the infeasible set is still spreading and its edge dominates the changes),
+  and it never lifts a state to the infeasibility threshold (a region all at the infeasible
+  cost is a fixed point of the capped backup: a state pushed there would stay).
 """
 
 from __future__ import annotations
@@ -24,12 +32,13 @@ import scipy.sparse as sparse
 import scipy.sparse.linalg as sparse_linalg
 
 from . import kernels
-from .moves import INFEASIBLE_COST_J
+from .moves import INFEASIBLE_COST_J, INFEASIBLE_THRESHOLD_J
 
-#: the share of the free states that must move together for the constant-mode shift
-SETTLED_SHARE = 0.9
-#: how close (relative to the median change) a state's last two changes must be to it
-SETTLED_RELATIVE = 0.01
+#: evaluation sweeps between two front-speed corrections (and one after the last sweep)
+CORRECTION_EVERY_SWEEPS = 10
+#: the front-speed correction starts once the greedy residual is below this share of the
+#: median feasible value
+SETTLED_RESIDUAL_SHARE = 0.01
 #: policy-iteration steps at most for one absorbing slice
 SLICE_MAX_IMPROVEMENTS = 1000
 
@@ -157,25 +166,32 @@ def _policy_matrix(
     return rows[:n], cols[:n], weights[:n], rhs, free
 
 
-def constant_mode_shift(
+def front_speed_correction(
     value: np.ndarray,
     last_change: np.ndarray,
-    previous_change: np.ndarray,
     free: np.ndarray,
+    chain_matrix: np.ndarray,
     discount: float,
 ) -> bool:
-    """Add the constant-mode error ``delta gamma / (1 - gamma)`` to the ``free`` states of
-    ``value`` when they move together (see the module docstring); returns whether it did."""
-    if not free.any():
+    """Add ``(I - gamma M)^-1 gamma M r`` to the ``free`` states of ``value`` (nd, nv, nvf),
+    ``r`` each front speed's median ``last_change`` over its free states and ``M`` the chain
+    among the front speeds that have any (see the module docstring), where that keeps them below
+    the infeasibility threshold; returns whether it did."""
+    live = np.flatnonzero(free.any(axis=(0, 1)))
+    if live.size == 0:
         return False
-    delta = float(np.median(last_change[free]))
-    if delta == 0.0:
-        return False
-    close = SETTLED_RELATIVE * abs(delta)
-    together = (np.abs(last_change - delta) < close) & (
-        np.abs(discount * previous_change - delta) < close
-    )
-    if np.count_nonzero(together & free) <= SETTLED_SHARE * np.count_nonzero(free):
-        return False
-    value[free] = np.minimum(value[free] + delta * discount / (1.0 - discount), INFEASIBLE_COST_J)
+    change = np.array([np.median(last_change[:, :, f][free[:, :, f]]) for f in live])
+    chain = chain_matrix[np.ix_(live, live)]
+    shift = np.zeros(value.shape[2])
+    shift[live] = np.linalg.solve(np.eye(live.size) - discount * chain, discount * chain @ change)
+    corrected = value + shift
+    lifted = free & (corrected < INFEASIBLE_THRESHOLD_J)
+    value[lifted] = corrected[lifted]
     return True
+
+
+def correction_is_due(residual_J: float, value: np.ndarray) -> bool:
+    """Whether the greedy residual has fallen below :data:`SETTLED_RESIDUAL_SHARE` of the
+    median feasible value (the front-speed correction's start)."""
+    feasible = value[value < INFEASIBLE_THRESHOLD_J]
+    return feasible.size > 0 and residual_J < SETTLED_RESIDUAL_SHARE * float(np.median(feasible))

@@ -31,7 +31,13 @@ from tqdm import tqdm
 from ..config import DP_SOLVERS as SOLVERS
 from ..config import ConstraintsConfig
 from . import kernels
-from .accelerate import absorbing_front_speeds, constant_mode_shift, solve_absorbing_slice
+from .accelerate import (
+    CORRECTION_EVERY_SWEEPS,
+    absorbing_front_speeds,
+    correction_is_due,
+    front_speed_correction,
+    solve_absorbing_slice,
+)
 from .grid import UniformAxis
 from .markov import FrontSpeedChain
 from .moves import INFEASIBLE_COST_J, INFEASIBLE_THRESHOLD_J, GridMoves
@@ -94,7 +100,7 @@ class StationarySolution:
     residual_history: list[float] = field(default_factory=list)
     solver: str = "sweeps"
     exact_front_speeds: list[int] = field(default_factory=list)  # absorbing slices, solved apart
-    constant_mode_shifts: int = 0
+    front_speed_corrections: int = 0
 
 
 def value_iteration(
@@ -110,8 +116,8 @@ def value_iteration(
 ) -> StationarySolution:
     """Stationary discounted DP by modified policy iteration, from ``initial_value_J``
     (a coarser table's values, interpolated) or from zero. ``solver="accelerated"`` first
-    solves the absorbing front speeds exactly and then shifts out the constant-mode error
-    after each evaluation block where the states move together (:mod:`.accelerate`)."""
+    solves the absorbing front speeds exactly and then corrects the error that varies with
+    the front speed every few evaluation sweeps (:mod:`.accelerate`)."""
     if solver not in SOLVERS:
         raise ValueError(f"unknown DP solver {solver!r}; known: {', '.join(SOLVERS)}")
     args = {**grid.kernel_arguments(), **chain_arguments(chain, grid.dt_s), "discount": discount}
@@ -126,8 +132,7 @@ def value_iteration(
     _solve_apart(args, exact, value, policy)
     held = np.zeros(shape, dtype=bool)
     held[:, :, exact] = True
-    older = _gap_innermost(shape, float) if accelerated else None
-    shifts = 0
+    corrections = 0
     n_moves = grid.moves.cost_J.shape[1]
     history: list[float] = []
     evaluations = 0
@@ -148,16 +153,17 @@ def value_iteration(
             if residual < tolerance_J:
                 converged = True
                 break
-            for sweep in range(evaluation_sweeps):
-                if older is not None and sweep == evaluation_sweeps - 2:
-                    older[...] = value
+            correcting = accelerated and correction_is_due(residual, value)
+            for sweep in range(1, evaluation_sweeps + 1):
                 kernels.stationary_sweep(
                     value, policy, False, **args, out_value=new_value, out_policy=new_policy
                 )
                 value, new_value = new_value, value
                 evaluations += value.size
-            if older is not None and evaluation_sweeps >= 2:
-                shifts += _shift_constant_mode(value, new_value, older, held, discount)
+                if correcting and (
+                    sweep % CORRECTION_EVERY_SWEEPS == 0 or sweep == evaluation_sweeps
+                ):
+                    corrections += _correct(value, new_value, held, chain.matrix, discount)
     value = np.ascontiguousarray(value)
     return StationarySolution(
         value_J=value,
@@ -172,7 +178,7 @@ def value_iteration(
         residual_history=history,
         solver=solver,
         exact_front_speeds=exact,
-        constant_mode_shifts=shifts,
+        front_speed_corrections=corrections,
     )
 
 
@@ -188,13 +194,17 @@ def _solve_apart(
         value[:, :, f], policy[:, :, f] = v, p
 
 
-def _shift_constant_mode(
-    value: np.ndarray, before_last: np.ndarray, older: np.ndarray, held: np.ndarray, discount: float
+def _correct(
+    value: np.ndarray,
+    before: np.ndarray,
+    held: np.ndarray,
+    chain_matrix: np.ndarray,
+    discount: float,
 ) -> bool:
-    """The constant-mode shift after an evaluation block (last sweep: ``before_last`` to
-    ``value``; the one before it: ``older`` to ``before_last``), off the ``held`` slices."""
-    free = (value < INFEASIBLE_THRESHOLD_J) & (older < INFEASIBLE_THRESHOLD_J) & ~held
-    return constant_mode_shift(value, value - before_last, before_last - older, free, discount)
+    """The front-speed correction after the sweep from ``before`` to ``value``, off the
+    ``held`` slices and the infeasible states."""
+    free = (value < INFEASIBLE_THRESHOLD_J) & (before < INFEASIBLE_THRESHOLD_J) & ~held
+    return front_speed_correction(value, value - before, free, chain_matrix, discount)
 
 
 def _gap_innermost(shape: tuple[int, int, int], dtype) -> np.ndarray:

@@ -221,7 +221,7 @@ def _metadata(
             "seconds": solution.seconds,
             "state_action_evaluations": solution.state_action_evaluations,
             "exact_front_speeds_mps": [float(speed.points[f]) for f in solution.exact_front_speeds],
-            "constant_mode_shifts": solution.constant_mode_shifts,
+            "front_speed_corrections": solution.front_speed_corrections,
             "evaluations_per_second": solution.state_action_evaluations
             / max(solution.seconds, 1e-9),
         },

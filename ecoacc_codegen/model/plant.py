@@ -18,7 +18,6 @@ from importlib import resources
 from pathlib import Path
 
 import numpy as np
-from scipy.interpolate import RegularGridInterpolator
 
 from ..config import MotorConfig, VehicleConfig
 from ..errors import InputDataError
@@ -44,12 +43,16 @@ class MotorMap:
         w = np.clip(speed_radps, self.speed_radps[0], self.speed_radps[-1])
         t = np.clip(np.abs(torque_Nm), self.torque_Nm[0], self.torque_Nm[-1])
         w, t = np.broadcast_arrays(w, t)
-        points = np.column_stack([w.ravel(), t.ravel()])
-        return self._loss_interpolator(points).reshape(w.shape)
-
-    @cached_property
-    def _loss_interpolator(self) -> RegularGridInterpolator:
-        return RegularGridInterpolator((self.speed_radps, self.torque_Nm), self.loss_W)
+        ws, ts, loss = self.speed_radps, self.torque_Nm, self.loss_W
+        i, j = _cells(ws, w), _cells(ts, t)
+        y0 = (w - ws[i]) / (ws[i + 1] - ws[i])
+        y1 = (t - ts[j]) / (ts[j + 1] - ts[j])
+        return (
+            loss[i, j] * (1 - y0) * (1 - y1)
+            + loss[i, j + 1] * (1 - y0) * y1
+            + loss[i + 1, j] * y0 * (1 - y1)
+            + loss[i + 1, j + 1] * y0 * y1
+        )
 
     def electric_power_W(self, speed_radps: np.ndarray, torque_Nm: np.ndarray) -> np.ndarray:
         """Battery-side power ``T w + L(w, |T|)`` in W; zero at rest with zero torque."""
@@ -209,6 +212,11 @@ def load_motor_map(config: MotorConfig, vehicle: VehicleConfig | None = None) ->
 def _cell(grid: list[float], x: float) -> int:
     """The cell ``grid[i] <= x < grid[i + 1]``, the last one for x at the end (as scipy)."""
     return min(max(bisect_right(grid, x) - 1, 0), len(grid) - 2)
+
+
+def _cells(grid: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """:func:`_cell` for an array of points."""
+    return np.clip(np.searchsorted(grid, x, side="right") - 1, 0, grid.size - 2)
 
 
 def _interp(x: float, xs: list[float], ys: list[float]) -> float:
