@@ -1,6 +1,6 @@
 """DP-Backward solve: wall time, sweeps, Bellman residual, state-action evaluations per second.
 
-    .venv/bin/python benchmarks/dp.py [--tables default,fine] [--solvers sweeps,accelerated:30]
+    .venv/bin/python benchmarks/dp.py [--tables default,fine] [--solvers sweeps,accelerated:20]
                                       [--config FILE | builtin:NAME] [--json FILE]
 
 Solves the value table of the default config (``--tables default``) and, with ``fine``, the
@@ -138,9 +138,9 @@ def main() -> int:
     )
     parser.add_argument(
         "--solvers",
-        default="sweeps,accelerated:30",
+        default="sweeps,accelerated:20",
         help="[dp] solver values to time, each optionally with its evaluation_sweeps after a "
-        "colon; the first is the baseline (default sweeps,accelerated:30)",
+        "colon; the first is the baseline (default sweeps,accelerated:20)",
     )
     parser.add_argument(
         "--config", help="TOML config or builtin:NAME (default: the built-in defaults)"

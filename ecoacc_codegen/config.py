@@ -174,8 +174,8 @@ class DpConfig:
         lambda v: None if v in DP_SOLVERS else f"must be one of {', '.join(DP_SOLVERS)}",
         "sweeps: modified policy iteration as in 0.2.0; accelerated: the never-seen front "
         "speeds solved apart exactly and the error along the front speed corrected every 10 "
-        "evaluation sweeps (a different table within the tolerance; docs/experiments.md, "
-        "DP solve time)",
+        "evaluation sweeps, fastest with evaluation_sweeps = 20 (a different table within "
+        "the tolerance; docs/experiments.md, DP solve time)",
     )
     train_cycles: tuple[str, ...] = _key(
         ("hwfet", "us06", "wltc3b"), _cycle_list, "cycles the front-speed Markov chain is fitted to"
