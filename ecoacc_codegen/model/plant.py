@@ -45,14 +45,10 @@ class MotorMap:
         w, t = np.broadcast_arrays(w, t)
         ws, ts, loss = self.speed_radps, self.torque_Nm, self.loss_W
         i, j = _cells(ws, w), _cells(ts, t)
-        y0 = (w - ws[i]) / (ws[i + 1] - ws[i])
-        y1 = (t - ts[j]) / (ts[j + 1] - ts[j])
-        return (
-            loss[i, j] * (1 - y0) * (1 - y1)
-            + loss[i, j + 1] * (1 - y0) * y1
-            + loss[i + 1, j] * y0 * (1 - y1)
-            + loss[i + 1, j + 1] * y0 * y1
-        )
+        return _bilinear(
+            loss[i, j], loss[i, j + 1], loss[i + 1, j], loss[i + 1, j + 1],
+            _fraction(ws, i, w), _fraction(ts, j, t),
+        )  # fmt: skip
 
     def electric_power_W(self, speed_radps: np.ndarray, torque_Nm: np.ndarray) -> np.ndarray:
         """Battery-side power ``T w + L(w, |T|)`` in W; zero at rest with zero torque."""
@@ -69,19 +65,15 @@ class MotorMap:
         return torque_Nm * speed_radps + self._loss_scalar(speed_radps, torque_Nm)
 
     def _loss_scalar(self, speed_radps: float, torque_Nm: float) -> float:
-        """scipy's 2-D linear RegularGridInterpolator arithmetic, in the same order."""
+        """:meth:`loss_at` for one point in plain floats (the same arithmetic)."""
         ws, ts, loss = self._scalar_tables
         w = min(max(speed_radps, ws[0]), ws[-1])
         t = min(max(abs(torque_Nm), ts[0]), ts[-1])
         i, j = _cell(ws, w), _cell(ts, t)
-        y0 = (w - ws[i]) / (ws[i + 1] - ws[i])
-        y1 = (t - ts[j]) / (ts[j + 1] - ts[j])
-        return (
-            loss[i][j] * (1 - y0) * (1 - y1)
-            + loss[i][j + 1] * (1 - y0) * y1
-            + loss[i + 1][j] * y0 * (1 - y1)
-            + loss[i + 1][j + 1] * y0 * y1
-        )
+        return _bilinear(
+            loss[i][j], loss[i][j + 1], loss[i + 1][j], loss[i + 1][j + 1],
+            _fraction(ws, i, w), _fraction(ts, j, t),
+        )  # fmt: skip
 
     def torque_limits_Nm_scalar(self, speed_radps: float) -> tuple[float, float]:
         """(:meth:`torque_min_Nm`, :meth:`torque_max_Nm`) at one speed, numpy.interp's
@@ -212,6 +204,17 @@ def load_motor_map(config: MotorConfig, vehicle: VehicleConfig | None = None) ->
 def _cell(grid: list[float], x: float) -> int:
     """The cell ``grid[i] <= x < grid[i + 1]``, the last one for x at the end (as scipy)."""
     return min(max(bisect_right(grid, x) - 1, 0), len(grid) - 2)
+
+
+def _fraction(grid, i, x):
+    """How far ``x`` lies from ``grid[i]`` towards ``grid[i + 1]`` (floats or arrays)."""
+    return (x - grid[i]) / (grid[i + 1] - grid[i])
+
+
+def _bilinear(l00, l01, l10, l11, y0, y1):
+    """scipy's 2-D linear RegularGridInterpolator arithmetic, in its order, from the cell's
+    corner values and the point's fractions along both axes (floats or arrays)."""
+    return l00 * (1 - y0) * (1 - y1) + l01 * (1 - y0) * y1 + l10 * y0 * (1 - y1) + l11 * y0 * y1
 
 
 def _cells(grid: np.ndarray, x: np.ndarray) -> np.ndarray:
