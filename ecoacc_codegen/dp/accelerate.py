@@ -39,6 +39,16 @@ CORRECTION_EVERY_SWEEPS = 10
 #: the front-speed correction starts once the greedy residual is below this share of the
 #: median feasible value
 SETTLED_RESIDUAL_SHARE = 0.01
+#: an improvement that changes the moves of at most this share of the states starts a short
+#: evaluation block (the tail, where the policy creeps a cell per improvement)
+TAIL_CHANGE_SHARE = 3e-4
+#: evaluation sweeps after such an improvement
+TAIL_EVALUATION_SWEEPS = 10
+#: greedy sweeps at most over the columns whose moves changed, after a tail improvement
+CREEP_SWEEPS_MAX = 200
+#: the correction's statistics are taken over the states whose value is below this share of
+#: the infeasible cost (little chance of ending infeasible)
+SETTLED_VALUE_SHARE = 0.02
 #: policy-iteration steps at most for one absorbing slice
 SLICE_MAX_IMPROVEMENTS = 1000
 
@@ -170,24 +180,132 @@ def front_speed_correction(
     value: np.ndarray,
     last_change: np.ndarray,
     free: np.ndarray,
-    chain_matrix: np.ndarray,
-    discount: float,
+    policy: np.ndarray,
+    sweep_arguments: dict,
 ) -> bool:
-    """Add ``(I - gamma M)^-1 gamma M r`` to the ``free`` states of ``value`` (nd, nv, nvf),
-    ``r`` each front speed's median ``last_change`` over its free states and ``M`` the chain
-    among the front speeds that have any (see the module docstring), where that keeps them below
-    the infeasibility threshold; returns whether it did."""
-    live = np.flatnonzero(free.any(axis=(0, 1)))
+    """Add the coarse correction ``Phi w`` to the ``free`` states of ``value`` (nd, nv, nvf)
+    after a sweep of ``policy`` that changed them by ``last_change``; ``Phi`` is the basis
+    (1, gap) per front speed (see the module docstring). Returns whether it did."""
+    settled = free & (value < SETTLED_VALUE_SHARE * INFEASIBLE_COST_J)
+    a = sweep_arguments
+    gram, moments, operator = _coarse_system(
+        last_change, settled, policy, a["next_index"], a["next_weight"], a["host_dx"],
+        a["chain_p"], a["chain_next"], a["front_dx"], a["gap_points"], a["margin"],
+        float(a["gap_max"]),
+    )  # fmt: skip
+    determinant = gram[:, 0, 0] * gram[:, 1, 1] - gram[:, 0, 1] ** 2
+    live = np.flatnonzero(determinant > 1e-9 * np.maximum(gram[:, 0, 0], 1.0) ** 2)
     if live.size == 0:
         return False
-    change = np.array([np.median(last_change[:, :, f][free[:, :, f]]) for f in live])
-    chain = chain_matrix[np.ix_(live, live)]
-    shift = np.zeros(value.shape[2])
-    shift[live] = np.linalg.solve(np.eye(live.size) - discount * chain, discount * chain @ change)
-    corrected = value + shift
+    n = live.size
+    blocks = gram[live]  # (n, 2, 2)
+    coarse = -float(a["discount"]) * operator[np.ix_(live, [0, 1], live, [0, 1])]
+    coarse = coarse.reshape(2 * n, 2 * n)
+    for k in range(n):
+        coarse[2 * k : 2 * k + 2, 2 * k : 2 * k + 2] += blocks[k]
+    rhs = moments[live].reshape(2 * n)
+    error = np.linalg.solve(coarse, rhs).reshape(n, 2)
+    weights = np.zeros((value.shape[2], 2))
+    weights[live] = error - np.linalg.solve(blocks, moments[live][:, :, None])[:, :, 0]
+    u = _gap_coordinate(a["gap_points"])[:, None, None]
+    corrected = value + weights[:, 0] + u * weights[:, 1]
     lifted = free & (corrected < INFEASIBLE_THRESHOLD_J)
     value[lifted] = corrected[lifted]
     return True
+
+
+def _gap_coordinate(gap_points: np.ndarray) -> np.ndarray:
+    """The gap basis function: 0 at the first gap node, 1 at the last."""
+    return (gap_points - gap_points[0]) / (gap_points[-1] - gap_points[0])
+
+
+@numba.njit(cache=True, parallel=True)
+def _coarse_system(
+    change, settled, policy, next_index, next_weight, host_dx, chain_p, chain_next, front_dx,
+    gap_points, margin, gap_max,
+):  # fmt: skip
+    """The Galerkin system of the coarse correction over the ``settled`` states, per front
+    speed f and basis function b in (1, u), u the gap scaled to [0, 1]: ``gram[f, b, b']`` =
+    sum of b b', ``moments[f, b]`` = sum of b times ``change``, and ``operator[f, b, f', b']``
+    = sum of b times P b' (the policy's transitions into settled nodes, interpolated per state
+    as :func:`.kernels._next_value` does it)."""
+    nd, nv, nvf = settled.shape
+    gram = np.zeros((nvf, 2, 2))
+    moments = np.zeros((nvf, 2))
+    operator = np.zeros((nvf, 2, nvf, 2))
+    gap_min = gap_points[0]
+    gap_step = gap_points[1] - gap_points[0]
+    span = gap_points[nd - 1] - gap_min
+    for f in numba.prange(nvf):
+        for j in range(nv):
+            for i in range(nd):
+                if not settled[i, j, f]:
+                    continue
+                u = (gap_points[i] - gap_min) / span
+                gram[f, 0, 0] += 1.0
+                gram[f, 0, 1] += u
+                gram[f, 1, 1] += u * u
+                moments[f, 0] += change[i, j, f]
+                moments[f, 1] += u * change[i, j, f]
+                m = policy[i, j, f]
+                d_next = gap_points[i] - host_dx[j, m]
+                for t in range(chain_p.shape[1]):
+                    p = chain_p[f, t]
+                    if p == 0.0:
+                        continue
+                    lp = chain_next[f, t]
+                    d = d_next + front_dx[f, t]
+                    mass, mass_u = 0.0, 0.0
+                    for side in range(2):
+                        jp = next_index[j, m] + side
+                        w_speed = 1.0 - next_weight[j, m] if side == 0 else next_weight[j, m]
+                        if w_speed == 0.0 or d <= margin[jp] or d > gap_max:
+                            continue
+                        pos = (d - gap_min) / gap_step
+                        k = nd - 2 if pos >= nd - 1 else int(pos)
+                        w_gap = pos - k
+                        if settled[k, jp, lp]:
+                            mass += p * w_speed * (1.0 - w_gap)
+                            mass_u += p * w_speed * (1.0 - w_gap) * (gap_points[k] - gap_min) / span
+                        if settled[k + 1, jp, lp]:
+                            mass += p * w_speed * w_gap
+                            mass_u += p * w_speed * w_gap * (gap_points[k + 1] - gap_min) / span
+                    operator[f, 0, lp, 0] += mass
+                    operator[f, 0, lp, 1] += mass_u
+                    operator[f, 1, lp, 0] += u * mass
+                    operator[f, 1, lp, 1] += u * mass_u
+        gram[f, 1, 0] = gram[f, 0, 1]
+    return gram, moments, operator
+
+
+def evaluation_block(evaluation_sweeps: int, policy: np.ndarray, previous: np.ndarray) -> int:
+    """How many evaluation sweeps follow the greedy sweep from ``previous`` to ``policy``:
+    :data:`TAIL_EVALUATION_SWEEPS` once it changes few moves, else ``evaluation_sweeps``."""
+    changed = int(np.count_nonzero(policy != previous))
+    few = changed <= TAIL_CHANGE_SHARE * policy.size
+    return min(evaluation_sweeps, TAIL_EVALUATION_SWEEPS) if few else evaluation_sweeps
+
+
+def follow_policy_creep(
+    value: np.ndarray, policy: np.ndarray, previous: np.ndarray, sweep_arguments: dict
+) -> int:
+    """Greedy sweeps over only the (speed, front speed) columns whose moves the last sweep
+    changed, while they change (at most :data:`CREEP_SWEEPS_MAX`), in place. In the tail an
+    improvement moves the better policy one gap cell along a column (a host closing on a front
+    car that stopped far ahead); this carries it along the column without full sweeps. Returns
+    the sweeps done."""
+    columns = (policy != previous).any(axis=0)
+    out_value, out_policy = value.copy(), policy.copy()
+    sweeps = 0
+    while columns.any() and sweeps < CREEP_SWEEPS_MAX:
+        kernels.stationary_sweep(
+            value, policy, True, **sweep_arguments, out_value=out_value, out_policy=out_policy,
+            columns_to_sweep=columns,
+        )  # fmt: skip
+        columns = (out_policy != policy).any(axis=0)
+        value[...], policy[...] = out_value, out_policy
+        sweeps += 1
+    return sweeps
 
 
 def correction_is_due(residual_J: float, value: np.ndarray) -> bool:

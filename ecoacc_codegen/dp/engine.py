@@ -35,6 +35,8 @@ from .accelerate import (
     CORRECTION_EVERY_SWEEPS,
     absorbing_front_speeds,
     correction_is_due,
+    evaluation_block,
+    follow_policy_creep,
     front_speed_correction,
     solve_absorbing_slice,
 )
@@ -137,7 +139,8 @@ def value_iteration(
     history: list[float] = []
     evaluations = 0
     converged = False
-    iteration = 0  # the sweeps done, for the report
+    iteration = 0  # the greedy sweeps done, for the report
+    sweeps = creep_sweeps = 0
     start = time.perf_counter()
     with _ResidualBar(tolerance_J, disable=not progress) as bar:
         for iteration in range(1, max_iterations + 1):  # noqa: B007 (reported after the loop)
@@ -145,6 +148,7 @@ def value_iteration(
                 value, policy, True, **args, out_value=new_value, out_policy=new_policy
             )
             evaluations += value.size * n_moves
+            sweeps += 1
             residual = _residual(new_value, value)
             history.append(residual)
             value, new_value = new_value, value
@@ -153,17 +157,21 @@ def value_iteration(
             if residual < tolerance_J:
                 converged = True
                 break
+            block = evaluation_sweeps
+            if accelerated:  # new_policy: the moves before the greedy sweep
+                block = evaluation_block(evaluation_sweeps, policy, new_policy)
+                if block < evaluation_sweeps:
+                    creep_sweeps += follow_policy_creep(value, policy, new_policy, args)
             correcting = accelerated and correction_is_due(residual, value)
-            for sweep in range(1, evaluation_sweeps + 1):
+            for sweep in range(1, block + 1):
                 kernels.stationary_sweep(
                     value, policy, False, **args, out_value=new_value, out_policy=new_policy
                 )
                 value, new_value = new_value, value
                 evaluations += value.size
-                if correcting and (
-                    sweep % CORRECTION_EVERY_SWEEPS == 0 or sweep == evaluation_sweeps
-                ):
-                    corrections += _correct(value, new_value, held, chain.matrix, discount)
+                sweeps += 1
+                if correcting and (sweep % CORRECTION_EVERY_SWEEPS == 0 or sweep == block):
+                    corrections += _correct(value, new_value, held, policy, args)
     value = np.ascontiguousarray(value)
     return StationarySolution(
         value_J=value,
@@ -171,7 +179,7 @@ def value_iteration(
         feasible=value < INFEASIBLE_THRESHOLD_J,
         residual_J=history[-1] if history else 0.0,
         iterations=iteration,
-        sweeps=iteration + (iteration - 1) * evaluation_sweeps,
+        sweeps=sweeps,
         seconds=time.perf_counter() - start,
         state_action_evaluations=evaluations,
         converged=converged,
@@ -195,16 +203,12 @@ def _solve_apart(
 
 
 def _correct(
-    value: np.ndarray,
-    before: np.ndarray,
-    held: np.ndarray,
-    chain_matrix: np.ndarray,
-    discount: float,
+    value: np.ndarray, before: np.ndarray, held: np.ndarray, policy: np.ndarray, args: dict
 ) -> bool:
-    """The front-speed correction after the sweep from ``before`` to ``value``, off the
-    ``held`` slices and the infeasible states."""
+    """The front-speed correction after the sweep of ``policy`` from ``before`` to ``value``,
+    off the ``held`` slices and the infeasible states."""
     free = (value < INFEASIBLE_THRESHOLD_J) & (before < INFEASIBLE_THRESHOLD_J) & ~held
-    return front_speed_correction(value, value - before, free, chain_matrix, discount)
+    return front_speed_correction(value, value - before, free, policy, args)
 
 
 def _gap_innermost(shape: tuple[int, int, int], dtype) -> np.ndarray:

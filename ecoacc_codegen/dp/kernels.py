@@ -173,12 +173,14 @@ def stationary_sweep(
     discount: float,
     out_value: np.ndarray,
     out_policy: np.ndarray,
+    columns_to_sweep: np.ndarray | None = None,
 ) -> None:
     """One Bellman sweep of the stationary problem (greedy: min over moves; else ``policy``).
 
     Shapes: value/policy/out (nd, nv, nvf); cost, next_index, next_weight, host_dx,
     move_ok (nv, m); chain_p, chain_next, front_dx (nvf, t); gap_points, gap_cost (nd,);
-    margin (nv,) per speed.
+    margin (nv,) per speed; ``columns_to_sweep`` (nv, nvf) bool, if given: only those
+    (speed, front speed) columns are swept, the others' outputs are left as they are.
 
     Each (speed, front speed) column is computed whole, the gap innermost: a greedy sweep
     takes each move over all gaps at once; an evaluating sweep takes each run of gaps with
@@ -199,6 +201,8 @@ def stationary_sweep(
         while first < nd and gap_points[first] <= margin[j]:
             first += 1
         for f in range(nvf):
+            if columns_to_sweep is not None and not columns_to_sweep[j, f]:
+                continue
             best[:] = np.inf
             best_move[:] = 0
             lo = first
