@@ -11,7 +11,10 @@ from ecoacc_codegen.config import Config, ConfigError, config_from_mapping
 from ecoacc_codegen.cycles import load_cycle
 from ecoacc_codegen.dp import table as dp_table
 from ecoacc_codegen.dp.accelerate import (
+    SETTLED_VALUE_SHARE,
+    TAIL_EVALUATION_SWEEPS,
     absorbing_front_speeds,
+    evaluation_block,
     front_speed_correction,
     slice_arguments,
     solve_absorbing_slice,
@@ -19,7 +22,7 @@ from ecoacc_codegen.dp.accelerate import (
 from ecoacc_codegen.dp.engine import CarFollowingGrid, chain_arguments, value_iteration
 from ecoacc_codegen.dp.kernels import stationary_sweep
 from ecoacc_codegen.dp.markov import fit_front_speed_chain
-from ecoacc_codegen.dp.moves import INFEASIBLE_THRESHOLD_J, grid_moves
+from ecoacc_codegen.dp.moves import INFEASIBLE_COST_J, INFEASIBLE_THRESHOLD_J, grid_moves
 from ecoacc_codegen.dp.reference import reference_value_iteration
 from ecoacc_codegen.model import build_models
 
@@ -74,39 +77,51 @@ def test_an_absorbing_slice_is_solved_exactly(problem):
     np.testing.assert_allclose(again[:, :, 0][feasible], value[feasible], rtol=1e-9)
 
 
-def test_front_speed_correction_solves_an_error_of_the_front_speed_alone():
-    """Where the value depends on the front speed only, one sweep from zero and the correction
-    give the fixed point (I - gamma M)^-1 c; the median ignores states at the feasible set's
-    edge, and states off ``free`` are left as they are."""
-    rng = np.random.default_rng(0)
-    chain = rng.uniform(0.0, 1.0, (6, 6))
-    chain /= chain.sum(axis=1, keepdims=True)
+@pytest.fixture(scope="module")
+def small_tight(small_problem):
+    """The small problem solved to 1e-3 J (accelerated), at the default's discount."""
+    grid, chain = small_problem
+    return value_iteration(grid, chain, 0.999, 1e-3, 5000, 30, progress=False, solver="accelerated")
+
+
+def test_front_speed_correction_removes_an_error_in_its_basis(small_problem, small_tight):
+    """An error ``a_f + b_f u`` (u the gap scaled to [0, 1]) on the settled states of the
+    fixed point, one evaluation sweep of its policy, and the correction: what is left is a
+    small part of the error (the states next to the feasible set's edge and the gap limit,
+    whose transitions leave it, keep some). States off ``free`` are left as they are."""
+    grid, chain = small_problem
     gamma = 0.999
-    cost = rng.uniform(1e3, 5e3, 6)
-    fixed_point = np.linalg.solve(np.eye(6) - gamma * chain, cost)
-    value = np.broadcast_to(cost, (20, 4, 6)).copy()  # one sweep from V = 0
-    change = value.copy()
-    change[0, :, :] = 1e8  # the edge of the infeasible set: far off each median
-    value[0, :, :] = 7.0
-    free = np.ones(value.shape, dtype=bool)
-    free[0, :, :] = False
-    assert front_speed_correction(value, change, free, chain, gamma)
-    np.testing.assert_allclose(value[1:], np.broadcast_to(fixed_point, (19, 4, 6)), rtol=1e-12)
-    np.testing.assert_array_equal(value[0], 7.0)
-    assert not front_speed_correction(value, change, np.zeros_like(free), chain, gamma)
+    args = {**grid.kernel_arguments(), **chain_arguments(chain, 1.0), "discount": gamma}
+    fixed, policy = small_tight.value_J, small_tight.policy.astype(np.int64)
+    free = small_tight.feasible.copy()
+    free[:, :, small_tight.exact_front_speeds] = False
+    settled = free & (fixed < SETTLED_VALUE_SHARE * INFEASIBLE_COST_J)
+    rng = np.random.default_rng(1)
+    u = (grid.gap.points - grid.gap.points[0]) / (grid.gap.points[-1] - grid.gap.points[0])
+    nvf = fixed.shape[2]
+    error = rng.uniform(-3e3, 3e3, nvf) + u[:, None, None] * rng.uniform(-3e3, 3e3, nvf)
+    start = fixed - np.where(settled, error, 0.0)
+    swept, moves = np.empty_like(fixed), np.empty_like(policy)
+    stationary_sweep(start, policy, False, **args, out_value=swept, out_policy=moves)
+    corrected = swept.copy()
+    assert front_speed_correction(corrected, swept - start, free, policy, args)
+    before = np.abs(swept - fixed)[settled]
+    after = np.abs(corrected - fixed)[settled]
+    assert np.median(after) < 0.02 * np.median(before)
+    assert np.percentile(after, 95) < 0.05 * np.median(before)
+    np.testing.assert_array_equal(corrected[~free], swept[~free])
+    assert not front_speed_correction(corrected, swept - start, ~np.ones_like(free), policy, args)
 
 
-def test_accelerated_solver_reaches_the_same_table_in_fewer_sweeps(small_problem):
+def test_accelerated_solver_reaches_the_same_table_in_fewer_sweeps(small_problem, small_tight):
     """At a discount of 0.999 (the default's), against the 0.2.0 sweeps and a tightly
     converged solution: the same feasible set, and each within the tolerance bound
     tol gamma / (1 - gamma) of the fixed point."""
     grid, chain = small_problem
     gamma, tol = 0.999, 1.0
     plain = value_iteration(grid, chain, gamma, tol, 5000, 30, progress=False)
-    fast, tight = (
-        value_iteration(grid, chain, gamma, t, 5000, 30, progress=False, solver="accelerated")
-        for t in (tol, 1e-3)
-    )
+    fast = value_iteration(grid, chain, gamma, tol, 5000, 30, progress=False, solver="accelerated")
+    tight = small_tight
     assert plain.converged and fast.converged and tight.converged
     assert fast.exact_front_speeds == absorbing_front_speeds(chain.matrix)
     assert fast.front_speed_corrections >= 1
@@ -133,3 +148,33 @@ def test_solver_is_checked():
         config_from_mapping({"dp": {"solver": "fastest"}})
     with pytest.raises(ValueError, match="unknown DP solver"):
         value_iteration(None, None, 0.9, 1.0, 1, 1, solver="fastest")  # type: ignore[arg-type]
+
+
+def test_a_sweep_over_some_columns_is_the_full_sweep_there(small_problem, small_tight):
+    """``columns_to_sweep``: the chosen (speed, front speed) columns as the full sweep gives
+    them, the others' outputs untouched."""
+    grid, chain = small_problem
+    args = {**grid.kernel_arguments(), **chain_arguments(chain, 1.0), "discount": 0.999}
+    value = small_tight.value_J * np.random.default_rng(2).uniform(0.99, 1.01)
+    policy = small_tight.policy.astype(np.int64)
+    full_value, full_policy = np.empty_like(value), np.empty_like(policy)
+    stationary_sweep(value, policy, True, **args, out_value=full_value, out_policy=full_policy)
+    columns = np.zeros(value.shape[1:], dtype=bool)
+    columns[3, :] = columns[:, 5] = True
+    some_value, some_policy = np.full_like(value, -1.0), np.full_like(policy, -1)
+    stationary_sweep(
+        value, policy, True, **args, out_value=some_value, out_policy=some_policy,
+        columns_to_sweep=columns,
+    )  # fmt: skip
+    np.testing.assert_array_equal(some_value[:, columns], full_value[:, columns])
+    np.testing.assert_array_equal(some_policy[:, columns], full_policy[:, columns])
+    assert np.all(some_value[:, ~columns] == -1.0) and np.all(some_policy[:, ~columns] == -1)
+
+
+def test_the_tail_gets_a_short_evaluation_block():
+    policy = np.zeros((100, 10, 10), dtype=np.int64)
+    assert evaluation_block(20, policy, policy) == TAIL_EVALUATION_SWEEPS
+    changed = policy.copy()
+    changed[:50] = 1
+    assert evaluation_block(20, changed, policy) == 20
+    assert evaluation_block(3, policy, policy) == min(3, TAIL_EVALUATION_SWEEPS)
