@@ -1,27 +1,34 @@
-"""Two accelerations of the stationary DP for its slow error modes ([dp] solver =
-"accelerated"; see docs/experiments.md, "DP solve time").
+"""Accelerations of the stationary DP for its slow error modes ([dp] solver = "accelerated";
+see docs/experiments.md, "DP solve time").
 
 With a discount of 0.999 value iteration shrinks an error along an eigenvalue-1 mode of the
 policy's chain by only 0.1 % a sweep, and the front-speed chain itself mixes about as slowly.
-Two kinds of slow modes are removed:
+What is removed:
 
 - **Absorbing front speeds** (never seen in the training cycles: the chain keeps them,
   P(v_f | v_f) = 1). Their slices V(:, :, f) depend on nothing else and, the front speed being
   constant, every gap the host holds is its own closed class. Each slice is a deterministic
   2-D problem, solved here exactly by policy iteration with a sparse LU evaluation.
-- **Errors that vary with the front speed only** (the constant mode among them): a two-grid
-  correction on the front-speed chain, :func:`front_speed_correction`, every
-  :data:`CORRECTION_EVERY_SWEEPS` evaluation sweeps. After a sweep from ``V0`` to
-  ``V = c + gamma P V0`` the error ``e = V* - V0`` solves ``(I - gamma P) e = V - V0``. With
-  ``e`` a function ``y`` of the front speed alone, and P's front-speed part the chain ``M``,
-  that is ``(I - gamma M) y = r``, ``r`` each front speed's median change (the median: the
-  states at the infeasible set's edge change by far more while the set settles). So
-  ``V* ~ V + (I - gamma M)^-1 gamma M r``. The correction changes only how fast the sweeps
-  converge, not their fixed point or the stopping test. Two guards: the correction starts
+- **Errors smooth in the gap, per front speed** (the constant mode among them): a two-grid
+  correction, :func:`front_speed_correction`, every :data:`CORRECTION_EVERY_SWEEPS`
+  evaluation sweeps. After a sweep of the policy from ``V0`` to ``V = c + gamma P V0`` the
+  error ``e = V* - V0`` solves ``(I - gamma P) e = r``, ``r = V - V0``. With ``e = Phi z``,
+  ``Phi`` the basis (1, u) per front speed (u the gap scaled to [0, 1]), the Galerkin
+  equations over the settled states S (value below :data:`SETTLED_VALUE_SHARE` of the
+  infeasible cost) are ``(Phi' Phi - gamma Phi' P Phi) z = Phi' r``, ``Phi' P Phi`` taken
+  exactly from the policy's transitions into S (what leaves S counts as no error: the states
+  next to the feasible set's edge, whose values are mostly the infeasible cost). Then
+  ``V* ~ V0 + Phi z ~ V + Phi (z - (Phi' Phi)^-1 Phi' r)``. The correction changes only how
+  fast the sweeps converge, not their fixed point or the stopping test. Two guards: it starts
   once the greedy residual is below :data:`SETTLED_RESIDUAL_SHARE` of the median feasible
   value (before, the infeasible set is still spreading and its edge dominates the changes),
   and it never lifts a state to the infeasibility threshold (a region all at the infeasible
   cost is a fixed point of the capped backup: a state pushed there would stay).
+- **The tail's creep**: once an improvement changes few moves (:data:`TAIL_CHANGE_SHARE`),
+  what is left is the better policy moving a gap cell per improvement along a column (a host
+  closing on a front car that stopped far ahead); greedy sweeps over only the columns that
+  changed carry it along (:func:`follow_policy_creep`), and a shorter evaluation block
+  (:data:`TAIL_EVALUATION_SWEEPS`) follows.
 """
 
 from __future__ import annotations
@@ -295,7 +302,8 @@ def follow_policy_creep(
     car that stopped far ahead); this carries it along the column without full sweeps. Returns
     the sweeps done."""
     columns = (policy != previous).any(axis=0)
-    out_value, out_policy = value.copy(), policy.copy()
+    out_value, out_policy = np.empty_like(value), np.empty_like(policy)  # the same layout
+    out_value[...], out_policy[...] = value, policy
     sweeps = 0
     while columns.any() and sweeps < CREEP_SWEEPS_MAX:
         kernels.stationary_sweep(

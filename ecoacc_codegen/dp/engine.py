@@ -134,6 +134,7 @@ def value_iteration(
     _solve_apart(args, exact, value, policy)
     held = np.zeros(shape, dtype=bool)
     held[:, :, exact] = True
+    everywhere = np.ones(shape[1:], dtype=bool)  # all columns: one compiled form with the creep's
     corrections = 0
     n_moves = grid.moves.cost_J.shape[1]
     history: list[float] = []
@@ -145,8 +146,9 @@ def value_iteration(
     with _ResidualBar(tolerance_J, disable=not progress) as bar:
         for iteration in range(1, max_iterations + 1):  # noqa: B007 (reported after the loop)
             kernels.stationary_sweep(
-                value, policy, True, **args, out_value=new_value, out_policy=new_policy
-            )
+                value, policy, True, **args, out_value=new_value, out_policy=new_policy,
+                columns_to_sweep=everywhere,
+            )  # fmt: skip
             evaluations += value.size * n_moves
             sweeps += 1
             residual = _residual(new_value, value)
@@ -165,8 +167,9 @@ def value_iteration(
             correcting = accelerated and correction_is_due(residual, value)
             for sweep in range(1, block + 1):
                 kernels.stationary_sweep(
-                    value, policy, False, **args, out_value=new_value, out_policy=new_policy
-                )
+                    value, policy, False, **args, out_value=new_value, out_policy=new_policy,
+                    columns_to_sweep=everywhere,
+                )  # fmt: skip
                 value, new_value = new_value, value
                 evaluations += value.size
                 sweeps += 1
