@@ -72,6 +72,7 @@ def engine_solve(config: Config, progress: bool = False) -> dict:
         "converged": solution.converged,
         "evaluations_per_s": solution.state_action_evaluations / wall,
         "front_speed_corrections": solution.front_speed_corrections,
+        "creep_sweeps": solution.creep_sweeps,
         "value_J": solution.value_J,
     }
 
@@ -161,6 +162,8 @@ def main() -> int:
     tiny = dataclasses.replace(base.dp, gap_step_m=200.0, speed_step_mps=8.0)
     engine_solve(base.replace(dp=tiny))  # numba compiles (or loads its cache) off the clock
     compile_slice_solver(base.replace(dp=tiny))
+    small = dataclasses.replace(base.dp, gap_step_m=100.0, speed_step_mps=4.0, tolerance_J=1.0)
+    engine_solve(base.replace(dp=dataclasses.replace(small, solver="accelerated")))  # its kernels
     figures: dict[str, dict] = {}
     for name in names:
         baseline = None

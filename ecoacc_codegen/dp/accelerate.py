@@ -170,9 +170,7 @@ def _policy_matrix(
                 if d_next <= margin[jp] or d_next > gap_max:
                     b += discount * w_speed * INFEASIBLE_COST_J
                     continue
-                pos = (d_next - gap_min) / gap_step
-                k = nd - 2 if pos >= nd - 1 else int(pos)
-                w_gap = pos - k
+                k, w_gap = kernels.gap_cell(d_next, gap_min, gap_step, nd)
                 for kk, w in ((k, 1.0 - w_gap), (k + 1, w_gap)):
                     if w != 0.0:
                         rows[n] = s
@@ -235,7 +233,7 @@ def _coarse_system(
     speed f and basis function b in (1, u), u the gap scaled to [0, 1]: ``gram[f, b, b']`` =
     sum of b b', ``moments[f, b]`` = sum of b times ``change``, and ``operator[f, b, f', b']``
     = sum of b times P b' (the policy's transitions into settled nodes, interpolated per state
-    as :func:`.kernels._next_value` does it)."""
+    as :func:`.kernels._next_value` does it, :func:`.kernels.gap_cell`)."""
     nd, nv, nvf = settled.shape
     gram = np.zeros((nvf, 2, 2))
     moments = np.zeros((nvf, 2))
@@ -268,9 +266,7 @@ def _coarse_system(
                         w_speed = 1.0 - next_weight[j, m] if side == 0 else next_weight[j, m]
                         if w_speed == 0.0 or d <= margin[jp] or d > gap_max:
                             continue
-                        pos = (d - gap_min) / gap_step
-                        k = nd - 2 if pos >= nd - 1 else int(pos)
-                        w_gap = pos - k
+                        k, w_gap = kernels.gap_cell(d, gap_min, gap_step, nd)
                         if settled[k, jp, lp]:
                             mass += p * w_speed * (1.0 - w_gap)
                             mass_u += p * w_speed * (1.0 - w_gap) * (gap_points[k] - gap_min) / span

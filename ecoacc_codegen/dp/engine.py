@@ -103,6 +103,7 @@ class StationarySolution:
     solver: str = "sweeps"
     exact_front_speeds: list[int] = field(default_factory=list)  # absorbing slices, solved apart
     front_speed_corrections: int = 0
+    creep_sweeps: int = 0  # greedy sweeps over only the columns whose moves changed (the tail)
 
 
 def value_iteration(
@@ -190,6 +191,7 @@ def value_iteration(
         solver=solver,
         exact_front_speeds=exact,
         front_speed_corrections=corrections,
+        creep_sweeps=creep_sweeps,
     )
 
 

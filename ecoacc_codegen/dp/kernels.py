@@ -18,6 +18,15 @@ INF = INFEASIBLE_COST_J
 
 
 @numba.njit(cache=True, inline="always")
+def gap_cell(d_next: float, gap_min: float, gap_step: float, nd: int) -> tuple[int, float]:
+    """The gap grid's cell of ``d_next`` (its lower node, the last cell at the top) and the
+    linear-interpolation weight of the node above."""
+    pos = (d_next - gap_min) / gap_step
+    k = nd - 2 if pos >= nd - 1 else int(pos)
+    return k, pos - k
+
+
+@numba.njit(cache=True, inline="always")
 def _gap_value(
     value: np.ndarray,
     d_next: float,
@@ -31,10 +40,7 @@ def _gap_value(
     """V(d_next, v_jp, v_f,lp), linear in the gap; the infeasible cost outside the feasible set."""
     if d_next <= margin or d_next > gap_max:
         return INF
-    pos = (d_next - gap_min) / gap_step
-    nd = value.shape[0]
-    k = nd - 2 if pos >= nd - 1 else int(pos)
-    w = pos - k
+    k, w = gap_cell(d_next, gap_min, gap_step, value.shape[0])
     out = (1.0 - w) * value[k, jp, lp] + w * value[k + 1, jp, lp]
     return min(out, INF)
 

@@ -222,6 +222,7 @@ def _metadata(
             "state_action_evaluations": solution.state_action_evaluations,
             "exact_front_speeds_mps": [float(speed.points[f]) for f in solution.exact_front_speeds],
             "front_speed_corrections": solution.front_speed_corrections,
+            "creep_sweeps": solution.creep_sweeps,
             "evaluations_per_second": solution.state_action_evaluations
             / max(solution.seconds, 1e-9),
         },
