@@ -41,6 +41,10 @@ import scipy.sparse.linalg as sparse_linalg
 from . import kernels
 from .moves import INFEASIBLE_COST_J, INFEASIBLE_THRESHOLD_J
 
+#: the accelerated solver's revision, in the inputs hash of its tables: raised when it reaches a
+#: different table (within the tolerance), so that a table cached by an older revision is solved
+#: again (2: the correction linear in the gap, the tail's creep)
+REVISION = 2
 #: evaluation sweeps between two front-speed corrections (and one after the last sweep)
 CORRECTION_EVERY_SWEEPS = 10
 #: the front-speed correction starts once the greedy residual is below this share of the

@@ -25,6 +25,7 @@ from ..cycles import load_cycle, select_training_cycles
 from ..errors import EcoAccError
 from ..fileio import write_atomic, write_json_atomic
 from ..model import Models
+from .accelerate import REVISION as ACCELERATED_REVISION
 from .engine import CarFollowingGrid, StationarySolution, value_iteration
 from .grid import UniformAxis, interp_trilinear
 from .markov import FrontSpeedChain, fit_front_speed_chain
@@ -167,6 +168,8 @@ def inputs_hash(config: Config, models: Models, chain: FrontSpeedChain) -> str:
         "time_step_s": config.simulation.time_step_s,
         "controller_model": asdict(models.controller.fit),
     }
+    if config.dp.solver == "accelerated":
+        keys["accelerated_revision"] = ACCELERATED_REVISION
     digest = hashlib.sha256(json.dumps(keys, sort_keys=True).encode())
     digest.update(np.ascontiguousarray(chain.matrix).tobytes())
     return digest.hexdigest()
