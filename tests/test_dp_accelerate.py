@@ -172,12 +172,12 @@ def test_a_sweep_over_some_columns_is_the_full_sweep_there(small_problem, small_
 
 
 def test_the_tail_gets_a_short_evaluation_block():
-    policy = np.zeros((100, 10, 10), dtype=np.int64)
-    assert evaluation_block(20, policy, policy) == TAIL_EVALUATION_SWEEPS
-    changed = policy.copy()
-    changed[:50] = 1
-    assert evaluation_block(20, changed, policy) == 20
-    assert evaluation_block(3, policy, policy) == min(3, TAIL_EVALUATION_SWEEPS)
+    unchanged = np.zeros((100, 10, 10), dtype=bool)
+    assert evaluation_block(20, unchanged) == TAIL_EVALUATION_SWEEPS
+    changed = unchanged.copy()
+    changed[:50] = True
+    assert evaluation_block(20, changed) == 20
+    assert evaluation_block(3, unchanged) == min(3, TAIL_EVALUATION_SWEEPS)
 
 
 def test_an_accelerated_table_is_keyed_on_the_solvers_revision(monkeypatch):

@@ -285,23 +285,22 @@ def _coarse_system(
     return gram, moments, operator
 
 
-def evaluation_block(evaluation_sweeps: int, policy: np.ndarray, previous: np.ndarray) -> int:
-    """How many evaluation sweeps follow the greedy sweep from ``previous`` to ``policy``:
-    :data:`TAIL_EVALUATION_SWEEPS` once it changes few moves, else ``evaluation_sweeps``."""
-    changed = int(np.count_nonzero(policy != previous))
-    few = changed <= TAIL_CHANGE_SHARE * policy.size
+def evaluation_block(evaluation_sweeps: int, changed_moves: np.ndarray) -> int:
+    """How many evaluation sweeps follow a greedy sweep that changed the moves where
+    ``changed_moves`` (bool, per state): :data:`TAIL_EVALUATION_SWEEPS` once it changes few,
+    else ``evaluation_sweeps``."""
+    few = np.count_nonzero(changed_moves) <= TAIL_CHANGE_SHARE * changed_moves.size
     return min(evaluation_sweeps, TAIL_EVALUATION_SWEEPS) if few else evaluation_sweeps
 
 
 def follow_policy_creep(
-    value: np.ndarray, policy: np.ndarray, previous: np.ndarray, sweep_arguments: dict
+    value: np.ndarray, policy: np.ndarray, columns: np.ndarray, sweep_arguments: dict
 ) -> int:
-    """Greedy sweeps over only the (speed, front speed) columns whose moves the last sweep
-    changed, while they change (at most :data:`CREEP_SWEEPS_MAX`), in place. In the tail an
-    improvement moves the better policy one gap cell along a column (a host closing on a front
-    car that stopped far ahead); this carries it along the column without full sweeps. Returns
-    the sweeps done."""
-    columns = (policy != previous).any(axis=0)
+    """Greedy sweeps over only the (speed, front speed) ``columns`` (bool, (nv, nvf): those
+    whose moves the last sweep changed), then over those each of them changed, while any
+    change (at most :data:`CREEP_SWEEPS_MAX`), in place. In the tail an improvement moves the
+    better policy one gap cell along a column (a host closing on a front car that stopped far
+    ahead); this carries it along the column without full sweeps. Returns the sweeps done."""
     out_value, out_policy = np.empty_like(value), np.empty_like(policy)  # the same layout
     out_value[...], out_policy[...] = value, policy
     sweeps = 0
@@ -310,8 +309,10 @@ def follow_policy_creep(
             value, policy, True, **sweep_arguments, out_value=out_value, out_policy=out_policy,
             columns_to_sweep=columns,
         )  # fmt: skip
+        swept = columns
         columns = (out_policy != policy).any(axis=0)
-        value[...], policy[...] = out_value, out_policy
+        # the outputs differ from the inputs only in the columns swept
+        value[:, swept], policy[:, swept] = out_value[:, swept], out_policy[:, swept]
         sweeps += 1
     return sweeps
 

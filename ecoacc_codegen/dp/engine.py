@@ -162,9 +162,10 @@ def value_iteration(
                 break
             block = evaluation_sweeps
             if accelerated:  # new_policy: the moves before the greedy sweep
-                block = evaluation_block(evaluation_sweeps, policy, new_policy)
+                changed = policy != new_policy
+                block = evaluation_block(evaluation_sweeps, changed)
                 if block < evaluation_sweeps:
-                    creep_sweeps += follow_policy_creep(value, policy, new_policy, args)
+                    creep_sweeps += follow_policy_creep(value, policy, changed.any(axis=0), args)
             correcting = accelerated and correction_is_due(residual, value)
             for sweep in range(1, block + 1):
                 kernels.stationary_sweep(
