@@ -4,6 +4,7 @@ on tiny runs, the ONNX policies and their use as simulator policies."""
 from __future__ import annotations
 
 import json
+import tempfile
 from pathlib import Path
 
 import gymnasium as gym
@@ -129,8 +130,13 @@ def test_ddpg_actions_decode_to_the_actuator_ranges(models):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("algo", ["dqn", "ddpg"])
-def test_tiny_training_exports_a_validated_onnx_policy(tmp_path, capsys, write_file, algo):
+def test_tiny_training_exports_a_validated_onnx_policy(
+    tmp_path, capsys, monkeypatch, write_file, algo
+):
     config_path = write_file(_toml(TINY_RL))
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(scratch))  # where SB3 puts unasked-for logs
     out = tmp_path / "rl"
     status = main(
         [
@@ -161,6 +167,7 @@ def test_tiny_training_exports_a_validated_onnx_policy(tmp_path, capsys, write_f
     assert "teacher dp2: 2 DAgger rounds" in captured.out
     assert list((tmp_path / "dp").glob("value_table-*.npz")), "the teacher's table is cached"
     assert (out / f"{onnx_path.stem}_rewards.png").is_file()
+    assert not list(scratch.glob("SB3-*")), "training leaves no SB3 log folder in the temp dir"
     model = onnx.load(str(onnx_path))
     ops = {n.op_type for n in model.graph.node}
     assert ops <= {"Gemm", "Relu", "Tanh", "Mul", "Add", "ArgMax", "Gather"}

@@ -19,10 +19,11 @@ import torch
 from stable_baselines3 import DDPG, DQN
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.noise import NormalActionNoise
 from tqdm import tqdm
 
-from ..config import Config
+from ..config import Config, RlConfig
 from .demonstrations import TeacherLabels, make_teacher, pretrain
 from .env import EcoAccEnv
 from .evaluation import evaluate_greedy, front_km_per_kwh, score
@@ -94,17 +95,26 @@ def build_agent(
         "verbose": 0,
         "tensorboard_log": str(tensorboard_dir) if tensorboard_dir else None,
     }
-    if algo == "dqn":
-        return _Dqn(
-            "MlpPolicy",
-            env,
-            learning_rate=rl.critic_learning_rate,
-            target_update_interval=1,  # soft target update every step with tau (paper)
-            exploration_fraction=rl.exploration_fraction,
-            exploration_final_eps=rl.exploration_final_eps,
-            policy_kwargs={"net_arch": critic},
-            **common,
-        )
+    agent = _dqn(env, rl, critic, common) if algo == "dqn" else _ddpg(env, rl, critic, common)
+    if tensorboard_dir is None:  # SB3 would otherwise make an empty log folder in /tmp
+        agent.set_logger(Logger(folder=None, output_formats=[]))
+    return agent
+
+
+def _dqn(env: EcoAccEnv, rl: RlConfig, critic: list[int], common: dict[str, Any]) -> BaseAlgorithm:
+    return _Dqn(
+        "MlpPolicy",
+        env,
+        learning_rate=rl.critic_learning_rate,
+        target_update_interval=1,  # soft target update every step with tau (paper)
+        exploration_fraction=rl.exploration_fraction,
+        exploration_final_eps=rl.exploration_final_eps,
+        policy_kwargs={"net_arch": critic},
+        **common,
+    )
+
+
+def _ddpg(env: EcoAccEnv, rl: RlConfig, critic: list[int], common: dict[str, Any]) -> BaseAlgorithm:
     n_actions = env.action_space.shape[0]
     noise = NormalActionNoise(np.zeros(n_actions), np.full(n_actions, 2.0 * rl.action_noise))
     return _Ddpg(

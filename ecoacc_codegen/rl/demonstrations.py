@@ -43,7 +43,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from stable_baselines3.common.base_class import BaseAlgorithm
-from stable_baselines3.common.logger import configure as configure_logger
+from stable_baselines3.common.logger import Logger
 from tqdm import tqdm
 
 from ..config import Config
@@ -250,7 +250,7 @@ def _warm_up_ddpg(agent: Any, steps: int) -> None:
     # critic follows the critic every WARMUP_TARGET_EVERY updates (fitted Q iteration)
     delay, agent.policy_delay = agent.policy_delay, steps + 1
     if not hasattr(agent, "_logger"):  # SB3's train() logs; learn() sets the real logger later
-        agent._logger = configure_logger(folder=None, format_strings=[])
+        agent._logger = Logger(folder=None, output_formats=[])
     agent.actor_target.load_state_dict(agent.actor.state_dict())
     n_updates = agent._n_updates
     try:
