@@ -62,6 +62,9 @@ CREEP_SWEEPS_MAX = 200
 SETTLED_VALUE_SHARE = 0.02
 #: policy-iteration steps at most for one absorbing slice
 SLICE_MAX_IMPROVEMENTS = 1000
+#: greedy sweeps before each exact evaluation of a slice's policy: they carry an improvement
+#: further than one step, so that fewer sparse LU factorisations are needed
+SLICE_GREEDY_SWEEPS = 20
 
 
 def absorbing_front_speeds(chain_matrix: np.ndarray) -> list[int]:
@@ -84,20 +87,23 @@ def solve_absorbing_slice(
     sweep_arguments: dict, front_dx_m: float, shape: tuple[int, int]
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """V(:, :, f) and its policy for a front speed the chain keeps (``front_dx_m`` per step),
-    by policy iteration with exact evaluation; returns (value, policy, improvements)."""
+    by policy iteration with exact evaluation (after :data:`SLICE_GREEDY_SWEEPS` greedy sweeps
+    each); it ends when a greedy sweep of an exactly evaluated policy keeps every move.
+    Returns (value, policy, exact evaluations + 1)."""
     args = slice_arguments(sweep_arguments, front_dx_m)
     nd, nv = shape
     value, policy = np.zeros((nd, nv, 1)), np.zeros((nd, nv, 1), dtype=np.int64)
     greedy_value, greedy_policy = np.empty_like(value), np.empty_like(policy)
     improvement = 0
     for improvement in range(1, SLICE_MAX_IMPROVEMENTS + 1):
-        kernels.stationary_sweep(
-            value, policy, True, **args, out_value=greedy_value, out_policy=greedy_policy
-        )
-        stable = np.array_equal(greedy_policy, policy) and improvement > 1
-        value[...], policy[...] = greedy_value, greedy_policy
-        if stable:
-            break
+        for sweep in range(SLICE_GREEDY_SWEEPS):
+            kernels.stationary_sweep(
+                value, policy, True, **args, out_value=greedy_value, out_policy=greedy_policy
+            )
+            stable = np.array_equal(greedy_policy, policy) and improvement > 1 and sweep == 0
+            value[...], policy[...] = greedy_value, greedy_policy
+            if stable:
+                return value[:, :, 0], policy[:, :, 0], improvement
         value = _policy_value(args, policy, value >= INFEASIBLE_COST_J)
     return value[:, :, 0], policy[:, :, 0], improvement
 
@@ -223,6 +229,7 @@ def front_speed_correction(
     return True
 
 
+@numba.njit(cache=True)
 def _gap_coordinate(gap_points: np.ndarray) -> np.ndarray:
     """The gap basis function: 0 at the first gap node, 1 at the last."""
     return (gap_points - gap_points[0]) / (gap_points[-1] - gap_points[0])
@@ -236,53 +243,84 @@ def _coarse_system(
     """The Galerkin system of the coarse correction over the ``settled`` states, per front
     speed f and basis function b in (1, u), u the gap scaled to [0, 1]: ``gram[f, b, b']`` =
     sum of b b', ``moments[f, b]`` = sum of b times ``change``, and ``operator[f, b, f', b']``
-    = sum of b times P b' (the policy's transitions into settled nodes, interpolated per state
-    as :func:`.kernels._next_value` does it, :func:`.kernels.gap_cell`)."""
+    = sum of b times P b' (the policy's transitions into settled nodes, linear in the gap).
+
+    Like the sweeps (:func:`.kernels._add_column_values`) it takes each run of settled gaps
+    with the same move in a (speed, front speed) column at once: per transition the next gaps
+    lie the same fraction of a cell past their nodes."""
     nd, nv, nvf = settled.shape
     gram = np.zeros((nvf, 2, 2))
     moments = np.zeros((nvf, 2))
     operator = np.zeros((nvf, 2, nvf, 2))
-    gap_min = gap_points[0]
-    gap_step = gap_points[1] - gap_points[0]
-    span = gap_points[nd - 1] - gap_min
+    u_of = _gap_coordinate(gap_points)
     for f in numba.prange(nvf):
+        to = np.zeros((nvf, 2, 2))  # operator[f] with the next front speed first
         for j in range(nv):
-            for i in range(nd):
-                if not settled[i, j, f]:
+            lo = 0
+            while lo < nd:
+                if not settled[lo, j, f]:
+                    lo += 1
                     continue
-                u = (gap_points[i] - gap_min) / span
-                gram[f, 0, 0] += 1.0
-                gram[f, 0, 1] += u
-                gram[f, 1, 1] += u * u
-                moments[f, 0] += change[i, j, f]
-                moments[f, 1] += u * change[i, j, f]
-                m = policy[i, j, f]
-                d_next = gap_points[i] - host_dx[j, m]
+                m, hi = policy[lo, j, f], lo + 1
+                while hi < nd and settled[hi, j, f] and policy[hi, j, f] == m:
+                    hi += 1
+                for i in range(lo, hi):
+                    gram[f, 0, 0] += 1.0
+                    gram[f, 0, 1] += u_of[i]
+                    gram[f, 1, 1] += u_of[i] * u_of[i]
+                    moments[f, 0] += change[i, j, f]
+                    moments[f, 1] += u_of[i] * change[i, j, f]
                 for t in range(chain_p.shape[1]):
-                    p = chain_p[f, t]
-                    if p == 0.0:
+                    if chain_p[f, t] == 0.0:
                         continue
                     lp = chain_next[f, t]
-                    d = d_next + front_dx[f, t]
-                    mass, mass_u = 0.0, 0.0
+                    shift = front_dx[f, t] - host_dx[j, m]
                     for side in range(2):
                         jp = next_index[j, m] + side
-                        w_speed = 1.0 - next_weight[j, m] if side == 0 else next_weight[j, m]
-                        if w_speed == 0.0 or d <= margin[jp] or d > gap_max:
+                        w_speed = next_weight[j, m] if side else 1.0 - next_weight[j, m]
+                        if w_speed == 0.0:
                             continue
-                        k, w_gap = kernels.gap_cell(d, gap_min, gap_step, nd)
-                        if settled[k, jp, lp]:
-                            mass += p * w_speed * (1.0 - w_gap)
-                            mass_u += p * w_speed * (1.0 - w_gap) * (gap_points[k] - gap_min) / span
-                        if settled[k + 1, jp, lp]:
-                            mass += p * w_speed * w_gap
-                            mass_u += p * w_speed * w_gap * (gap_points[k + 1] - gap_min) / span
-                    operator[f, 0, lp, 0] += mass
-                    operator[f, 0, lp, 1] += mass_u
-                    operator[f, 1, lp, 0] += u * mass
-                    operator[f, 1, lp, 1] += u * mass_u
+                        sums = _settled_mass(
+                            lo, hi, shift, settled[:, jp, lp], margin[jp], gap_points, gap_max,
+                            u_of,
+                        )  # fmt: skip
+                        weight = chain_p[f, t] * w_speed
+                        for b in range(4):
+                            to[lp, b // 2, b % 2] += weight * sums[b]
+                lo = hi
         gram[f, 1, 0] = gram[f, 0, 1]
+        for lp in range(nvf):
+            operator[f, :, lp, :] = to[lp]
     return gram, moments, operator
+
+
+@numba.njit(cache=True, inline="always")
+def _settled_mass(lo, hi, shift, settled_column, margin, gap_points, gap_max, u_of):
+    """Over the gaps ``lo <= i < hi`` of a column, the sums of b(i) times b' at the next gap
+    ``gap_i + shift`` (linear between nodes, zero at nodes not settled, at or inside
+    ``margin`` and past ``gap_max``), for (b, b') = (1, 1), (1, u), (u, 1), (u, u)."""
+    nd = settled_column.shape[0]
+    cells = shift / (gap_points[1] - gap_points[0])
+    offset = int(np.floor(cells))
+    w = cells - offset
+    s11, s1u, su1, suu = 0.0, 0.0, 0.0, 0.0
+    for i in range(lo, hi):
+        d_next = gap_points[i] + shift
+        if d_next <= margin or d_next > gap_max:
+            continue
+        k = i + offset
+        if k >= nd - 1:  # at or past the last node: feasible only on it
+            mass = 1.0 if settled_column[nd - 1] else 0.0
+            mass_u = mass * u_of[nd - 1]
+        else:
+            below = 1.0 - w if settled_column[k] else 0.0
+            above = w if settled_column[k + 1] else 0.0
+            mass, mass_u = below + above, below * u_of[k] + above * u_of[k + 1]
+        s11 += mass
+        s1u += mass_u
+        su1 += u_of[i] * mass
+        suu += u_of[i] * mass_u
+    return s11, s1u, su1, suu
 
 
 def evaluation_block(evaluation_sweeps: int, changed_moves: np.ndarray) -> int:
