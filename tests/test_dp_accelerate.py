@@ -13,6 +13,7 @@ from ecoacc_codegen.dp import table as dp_table
 from ecoacc_codegen.dp.accelerate import (
     SETTLED_VALUE_SHARE,
     TAIL_EVALUATION_SWEEPS,
+    _coarse_system,
     absorbing_front_speeds,
     evaluation_block,
     front_speed_correction,
@@ -148,6 +149,57 @@ def test_solver_is_checked():
         config_from_mapping({"dp": {"solver": "fastest"}})
     with pytest.raises(ValueError, match="unknown DP solver"):
         value_iteration(None, None, 0.9, 1.0, 1, 1, solver="fastest")  # type: ignore[arg-type]
+
+
+def test_the_coarse_system_sums_the_policys_transitions_state_by_state(small_problem, small_tight):
+    """The compiled coarse system (runs of gaps at once) against the same sums taken state
+    by state, each next gap interpolated on its own: Gram matrix, moments and operator."""
+    grid, chain = small_problem
+    a = {**grid.kernel_arguments(), **chain_arguments(chain, 1.0)}
+    value, policy = small_tight.value_J, small_tight.policy.astype(np.int64)
+    settled = small_tight.feasible & (value < SETTLED_VALUE_SHARE * INFEASIBLE_COST_J)
+    settled[:, :, small_tight.exact_front_speeds] = False
+    change = np.random.default_rng(3).uniform(-1e3, 1e3, value.shape)
+    got = _coarse_system(
+        change, settled, policy, a["next_index"], a["next_weight"], a["host_dx"], a["chain_p"],
+        a["chain_next"], a["front_dx"], a["gap_points"], a["margin"], float(a["gap_max"]),
+    )  # fmt: skip
+    for name, g, w in zip(
+        ("gram", "moments", "operator"), got, _coarse_sums(a, settled, policy, change), strict=True
+    ):
+        np.testing.assert_allclose(g, w, rtol=1e-12, atol=1e-9, err_msg=name)
+    assert got[2].sum() > 0.5 * settled.sum(), "most transitions stay among settled states"
+
+
+def _coarse_sums(a, settled, policy, change):
+    """The coarse system's sums, state by state and transition by transition."""
+    gaps = a["gap_points"]
+    nd, _, nvf = settled.shape
+    u = (gaps - gaps[0]) / (gaps[-1] - gaps[0])
+    gram, moments = np.zeros((nvf, 2, 2)), np.zeros((nvf, 2))
+    operator = np.zeros((nvf, 2, nvf, 2))
+    for i, j, f in zip(*np.nonzero(settled), strict=True):
+        basis = np.array([1.0, u[i]])
+        gram[f] += np.outer(basis, basis)
+        moments[f] += basis * change[i, j, f]
+        m = policy[i, j, f]
+        for p, lp, front_dx in zip(
+            a["chain_p"][f], a["chain_next"][f], a["front_dx"][f], strict=True
+        ):
+            d_next = gaps[i] + front_dx - a["host_dx"][j, m]
+            for jp, w_speed in (
+                (a["next_index"][j, m], 1.0 - a["next_weight"][j, m]),
+                (a["next_index"][j, m] + 1, a["next_weight"][j, m]),
+            ):
+                if p == 0.0 or w_speed == 0.0 or not a["margin"][jp] < d_next <= a["gap_max"]:
+                    continue
+                pos = (d_next - gaps[0]) / (gaps[1] - gaps[0])
+                k = nd - 2 if pos >= nd - 1 else int(pos)
+                for node, w_gap in ((k, 1.0 - (pos - k)), (k + 1, pos - k)):
+                    if settled[node, jp, lp]:
+                        next_basis = np.array([1.0, u[node]])
+                        operator[f, :, lp, :] += p * w_speed * w_gap * np.outer(basis, next_basis)
+    return gram, moments, operator
 
 
 def test_a_sweep_over_some_columns_is_the_full_sweep_there(small_problem, small_tight):
