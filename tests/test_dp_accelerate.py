@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from coarse_config import COARSE
 
+from ecoacc_codegen.cli.main import main
 from ecoacc_codegen.config import Config, ConfigError, config_from_mapping
 from ecoacc_codegen.cycles import load_cycle
 from ecoacc_codegen.dp import table as dp_table
@@ -242,3 +243,20 @@ def test_an_accelerated_table_is_keyed_on_the_solvers_revision(monkeypatch):
     monkeypatch.setattr(dp_table, "ACCELERATED_REVISION", dp_table.ACCELERATED_REVISION + 1)
     assert dp_table.inputs_hash(accelerated, models, chain) != keys[accelerated]
     assert dp_table.inputs_hash(Config(), models, chain) == keys[Config()]
+
+
+def test_dp_solve_reports_the_accelerated_solvers_work(tmp_path, capsys):
+    """`ecoacc dp solve` names the solver, and for the accelerated one what it did."""
+    config = tmp_path / "fast.toml"
+    config.write_text(
+        '[dp]\nsolver = "accelerated"\nevaluation_sweeps = 20\ngap_step_m = 40.0\n'
+        "speed_step_mps = 2.0\ntolerance_J = 50.0\n"
+    )
+    out = tmp_path / "dp"
+    argv = ["dp", "solve", "--config", str(config), "--out", str(out), "--train-cycles", "us06"]
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert "solver accelerated" in text and "converged" in text
+    (report,) = [line for line in text.splitlines() if "solved exactly" in line]
+    assert "front speeds solved exactly (m/s): 38, 40;" in report, report  # above US06
+    assert "corrections" in report and "creep sweeps" in report

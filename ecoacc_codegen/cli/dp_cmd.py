@@ -158,17 +158,26 @@ def describe_table(meta: dict) -> str:
     conv = meta["convergence"]
     axes = meta["axes"]
     grid = " x ".join(f"{name} {a['n']} (step {a['step']:g})" for name, a in axes.items())
-    return "\n".join(
-        [
-            f"  grid: {grid}; {meta['feasible_states']} of {meta['states']} states feasible",
-            f"  {meta['formulation']}, discount {meta['discount']}",
-            f"  iterations {conv['iterations']} ({conv['sweeps']} sweeps), Bellman residual "
-            f"{conv['residual_J']:.3g} J (tolerance {conv['tolerance_J']:g}), "
-            f"{'converged' if conv['converged'] else 'NOT converged'}",
-            f"  {conv['seconds']:.1f} s, {conv['evaluations_per_second'] / 1e6:.1f} million "
-            "state-action evaluations per second",
-        ]
+    solver = meta.get("solver", "sweeps")
+    lines = [
+        f"  grid: {grid}; {meta['feasible_states']} of {meta['states']} states feasible",
+        f"  {meta['formulation']}, solver {solver}, discount {meta['discount']}",
+        f"  iterations {conv['iterations']} ({conv['sweeps']} sweeps), Bellman residual "
+        f"{conv['residual_J']:.3g} J (tolerance {conv['tolerance_J']:g}), "
+        f"{'converged' if conv['converged'] else 'NOT converged'}",
+    ]
+    if solver == "accelerated":
+        exact = ", ".join(f"{v:g}" for v in conv.get("exact_front_speeds_mps", [])) or "none"
+        lines.append(
+            f"  front speeds solved exactly (m/s): {exact}; "
+            f"{conv.get('front_speed_corrections', 0)} corrections, "
+            f"{conv.get('creep_sweeps', 0)} creep sweeps"
+        )
+    lines.append(
+        f"  {conv['seconds']:.1f} s, {conv['evaluations_per_second'] / 1e6:.1f} million "
+        "state-action evaluations per second"
     )
+    return "\n".join(lines)
 
 
 def _parse_grids(text: str) -> list[tuple[float, float]]:
