@@ -100,10 +100,10 @@ def solve_absorbing_slice(
             kernels.stationary_sweep(
                 value, policy, True, **args, out_value=greedy_value, out_policy=greedy_policy
             )
-            stable = np.array_equal(greedy_policy, policy) and improvement > 1 and sweep == 0
+            evaluated = sweep == 0 and improvement > 1  # the value is the policy's, exactly
+            if evaluated and np.array_equal(greedy_policy, policy):
+                return greedy_value[:, :, 0], policy[:, :, 0], improvement
             value[...], policy[...] = greedy_value, greedy_policy
-            if stable:
-                return value[:, :, 0], policy[:, :, 0], improvement
         value = _policy_value(args, policy, value >= INFEASIBLE_COST_J)
     return value[:, :, 0], policy[:, :, 0], improvement
 
@@ -300,9 +300,7 @@ def _settled_mass(lo, hi, shift, settled_column, margin, gap_points, gap_max, u_
     ``gap_i + shift`` (linear between nodes, zero at nodes not settled, at or inside
     ``margin`` and past ``gap_max``), for (b, b') = (1, 1), (1, u), (u, 1), (u, u)."""
     nd = settled_column.shape[0]
-    cells = shift / (gap_points[1] - gap_points[0])
-    offset = int(np.floor(cells))
-    w = cells - offset
+    offset, w = kernels.stencil_cell(shift, gap_points)
     s11, s1u, su1, suu = 0.0, 0.0, 0.0, 0.0
     for i in range(lo, hi):
         d_next = gap_points[i] + shift

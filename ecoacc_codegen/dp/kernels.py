@@ -27,6 +27,16 @@ def gap_cell(d_next: float, gap_min: float, gap_step: float, nd: int) -> tuple[i
 
 
 @numba.njit(cache=True, inline="always")
+def stencil_cell(shift_m: float, gap_points: np.ndarray) -> tuple[int, float]:
+    """For next gaps ``gap_i + shift_m`` on the uniform gap grid: the node offset (the next
+    gap lies in the cell above node ``i + offset``) and the interpolation weight of the node
+    above, the same for every gap of a column."""
+    cells = shift_m / (gap_points[1] - gap_points[0])
+    offset = int(np.floor(cells))
+    return offset, cells - offset
+
+
+@numba.njit(cache=True, inline="always")
 def _gap_value(
     value: np.ndarray,
     d_next: float,
@@ -89,9 +99,7 @@ def _add_column_values(
     per column where :func:`_gap_value` rounds it per state: the sums agree to 1e-12
     relative (``tests/test_dp.py``); which next gaps are feasible is decided per state."""
     nd = column.shape[0]
-    cells = (front_dx - host_dx) / (gap_points[1] - gap_points[0])
-    offset = int(np.floor(cells))
-    w = cells - offset
+    offset, w = stencil_cell(front_dx - host_dx, gap_points)
     # gaps whose next gap falls in a cell of the grid (node i + offset and the one above)
     first = min(max(lo, -offset), hi)
     last = max(min(hi, nd - 1 - offset), first)
