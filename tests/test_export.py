@@ -381,6 +381,36 @@ def test_the_coding_takes_the_smallest_candidate_within_tolerance(
     assert "no table coding" in caplog.text
 
 
+def test_the_candidates_within_the_budget_on_the_default_grid():
+    """On the default solved grid (10 m x 1 x 1, 0..2000 m, 0..40 m/s) three grids fit
+    65,536 bytes per table, each with every soft-barrier width, smallest ROM first."""
+    from types import SimpleNamespace
+
+    from ecoacc_codegen.dp.grid import UniformAxis
+    from ecoacc_codegen.export import coding
+
+    gap, speed = UniformAxis.spanning(0.0, 2000.0, 10.0), UniformAxis.spanning(0.0, 40.0, 1.0)
+    g = gap.points[:, None, None]
+    value = np.broadcast_to(1e6 + 1e3 * g, (gap.n, speed.n, speed.n)).copy()
+    value[0] = 1e9  # infeasible at zero gap
+    table = SimpleNamespace(
+        gap=gap,
+        speed=speed,
+        axes=(gap, speed, speed),
+        value_J=value,
+        content_hash="synthetic",
+    )
+    got = [
+        (tuple(grid), v.barrier_cells, v.rom_bytes)
+        for grid, v, _ in coding._candidates(table, table, "uint16")
+    ]
+    widths = coding.BARRIER_CELLS
+    want = [((70.0, 1.0, 2.0), c, 58_384) for c in widths]
+    want += [((35.0, 1.0, 4.0), c, 59_942) for c in widths]
+    want += [((65.0, 1.0, 2.0), c, 61_828) for c in widths]
+    assert got == want
+
+
 # --- ONNX to C -------------------------------------------------------------------------
 
 

@@ -27,7 +27,9 @@ from .lut import DEFAULT_BARRIER_CELLS, TableExport, build_table_export
 _log = logging.getLogger(__name__)
 
 #: Candidate grids (gap m, speed m/s, front speed m/s); only those coarser than the
-#: solved table and within the ROM budget are tried, from the smallest ROM up.
+#: solved table and within the ROM budget are tried, from the smallest ROM up. The last
+#: one trades the front speed's resolution for the gap's (half the gap step, twice the
+#: front speed step of the first).
 CANDIDATE_GRIDS = (
     (70.0, 1.0, 2.0),
     (65.0, 1.0, 2.0),
@@ -36,6 +38,7 @@ CANDIDATE_GRIDS = (
     (50.0, 1.0, 2.0),
     (45.0, 1.0, 2.0),
     (40.0, 1.0, 2.0),
+    (35.0, 1.0, 4.0),
 )
 #: The soft-barrier widths (cells below, above; :func:`.lut.continued_columns`) tried on
 #: each grid, in this order.
