@@ -131,6 +131,7 @@ def value_iteration(
         value[...] = np.minimum(np.asarray(initial_value_J, dtype=float), INFEASIBLE_COST_J)
     new_value, new_policy = _gap_innermost(shape, float), _gap_innermost(shape, np.int64)
     accelerated = solver == "accelerated"
+    start = time.perf_counter()  # the slices solved apart are part of the solve
     exact = absorbing_front_speeds(chain.matrix) if accelerated else []
     _solve_apart(args, exact, value, policy)
     held = np.zeros(shape, dtype=bool)
@@ -143,7 +144,6 @@ def value_iteration(
     converged = False
     iteration = 0  # the greedy sweeps done, for the report
     sweeps = creep_sweeps = 0
-    start = time.perf_counter()
     with _ResidualBar(tolerance_J, disable=not progress) as bar:
         for iteration in range(1, max_iterations + 1):  # noqa: B007 (reported after the loop)
             kernels.stationary_sweep(
