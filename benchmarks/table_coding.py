@@ -104,8 +104,9 @@ def main(argv: list[str] | None = None) -> int:
             flush=True,
         )
     if args.json:
-        figures = {"grid": list(args.grid), "storage": args.storage, "rows": rows}
-        if args.noise_J is not None:
+        if args.noise_J is None:
+            figures = {"grid": list(args.grid), "storage": args.storage, "rows": rows}
+        else:
             figures = {"noise_J": args.noise_J, "rows": rows}
         args.json.write_text(json.dumps(figures, indent=2))
     return 0

@@ -22,7 +22,7 @@ from ecoacc_codegen.dp.accelerate import (
     solve_absorbing_slice,
 )
 from ecoacc_codegen.dp.engine import CarFollowingGrid, chain_arguments, value_iteration
-from ecoacc_codegen.dp.kernels import stationary_sweep
+from ecoacc_codegen.dp.kernels import gap_cell, stationary_sweep
 from ecoacc_codegen.dp.markov import fit_front_speed_chain
 from ecoacc_codegen.dp.moves import INFEASIBLE_COST_J, INFEASIBLE_THRESHOLD_J, grid_moves
 from ecoacc_codegen.dp.reference import reference_value_iteration
@@ -194,9 +194,8 @@ def _coarse_sums(a, settled, policy, change):
             ):
                 if p == 0.0 or w_speed == 0.0 or not a["margin"][jp] < d_next <= a["gap_max"]:
                     continue
-                pos = (d_next - gaps[0]) / (gaps[1] - gaps[0])
-                k = nd - 2 if pos >= nd - 1 else int(pos)
-                for node, w_gap in ((k, 1.0 - (pos - k)), (k + 1, pos - k)):
+                k, w = gap_cell(d_next, gaps[0], gaps[1] - gaps[0], nd)  # per state
+                for node, w_gap in ((k, 1.0 - w), (k + 1, w)):
                     if settled[node, jp, lp]:
                         next_basis = np.array([1.0, u[node]])
                         operator[f, :, lp, :] += p * w_speed * w_gap * np.outer(basis, next_basis)
