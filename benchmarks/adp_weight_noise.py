@@ -10,10 +10,9 @@ protocols: once as shipped, then once per seed with every weight and bias multip
 ``--relative 1e-7`` that moves about half of them by one unit in the last place and leaves
 the rest as they are: a change smaller than any refit of the network makes. ``--one-entry``
 moves a single weight or bias per seed, drawn at random, up by one unit in the last place
-instead. Prints the
-ratio to the front vehicle per cycle and protocol, its change per seed, the largest change
-and the collisions and gap violations; the ADP floor study of docs/experiments.md was
-measured with it.
+instead. Prints the ratio to the front vehicle per cycle and protocol, its change per seed,
+the largest change and the collisions and gap violations; the ADP floor study of
+docs/experiments.md was measured with it.
 """
 
 from __future__ import annotations
@@ -97,6 +96,15 @@ def drive(value_fn: OnnxValueFunction, cycles, fronts, models, config) -> dict:
     return out
 
 
+def _violation_count(runs: dict) -> int:
+    return sum(collisions + gap for _, collisions, gap in runs.values())
+
+
+def _violations(runs: dict) -> str:
+    count = _violation_count(runs)
+    return f"  {count} collisions or gap violations" if count else ""
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--relative", type=float, default=1e-7, help="(default: %(default)g)")
@@ -116,7 +124,11 @@ def main() -> int:
     keys = list(shipped)
     print(f"network: {path.name}; change of the ratio to the front vehicle, points")
     print(f"{'':34s}" + "".join(f"{c[:7]:>9s} {p[0]}" for c, p in keys) + "   largest")
-    print(f"{'shipped (ratio, %)':34s}" + "".join(f"{shipped[k][0]:11.3f}" for k in keys))
+    print(
+        f"{'shipped (ratio, %)':34s}"
+        + "".join(f"{shipped[k][0]:11.3f}" for k in keys)
+        + _violations(shipped)
+    )
     rows = []
     for seed in range(1, args.seeds + 1):
         value_fn = OnnxValueFunction(path)
@@ -128,18 +140,17 @@ def main() -> int:
         runs = drive(value_fn, cycles, fronts, models, config)
         deltas = [runs[k][0] - shipped[k][0] for k in keys]
         largest = max(abs(d) for d in deltas)
-        bad = sum(runs[k][1] + runs[k][2] for k in keys)
         label = f"seed {seed} ({what})"
         print(
             f"{label:34s}"
             + "".join(f"{d:+11.3f}" for d in deltas)
             + f"  {largest:8.3f}"
-            + (f"  {bad} collisions or gap violations" if bad else "")
+            + _violations(runs)
         )
         rows.append(
             {"seed": seed, "nudged": what, "largest_points": largest,
              "changes_points": dict(zip([f"{c}/{p}" for c, p in keys], deltas, strict=True)),
-             "collisions_and_gap_violations": bad}
+             "collisions_and_gap_violations": _violation_count(runs)}
         )  # fmt: skip
     if rows:
         largest = max(r["largest_points"] for r in rows)
