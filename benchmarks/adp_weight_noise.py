@@ -122,6 +122,7 @@ def main() -> int:
     (path,) = sorted(shipped_adp_models_dir().glob("value_net-*.onnx"))
     shipped = drive(OnnxValueFunction(path), cycles, fronts, models, config)
     keys = list(shipped)
+    labels = [f"{c}/{p}" for c, p in keys]  # the JSON's row names
     print(f"network: {path.name}; change of the ratio to the front vehicle, points")
     print(f"{'':34s}" + "".join(f"{c[:7]:>9s} {p[0]}" for c, p in keys) + "   largest")
     print(
@@ -149,7 +150,7 @@ def main() -> int:
         )
         rows.append(
             {"seed": seed, "nudged": what, "largest_points": largest,
-             "changes_points": dict(zip([f"{c}/{p}" for c, p in keys], deltas, strict=True)),
+             "changes_points": dict(zip(labels, deltas, strict=True)),
              "collisions_and_gap_violations": _violation_count(runs)}
         )  # fmt: skip
     if rows:
@@ -159,7 +160,7 @@ def main() -> int:
         figures = {
             "network": path.name,
             "nudge": "one entry by one ulp" if args.one_entry else f"relative {args.relative:g}",
-            "shipped_ratio_pct": {f"{c}/{p}": shipped[(c, p)][0] for c, p in keys},
+            "shipped_ratio_pct": {n: shipped[k][0] for n, k in zip(labels, keys, strict=True)},
             "seeds": rows,
         }
         Path(args.json).write_text(json.dumps(figures, indent=2) + "\n")
