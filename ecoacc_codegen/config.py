@@ -98,6 +98,34 @@ class ConstraintsConfig:
         0.0, _non_negative, "safety margin d >= d0 + t_h*v: d0 (0 = paper, gap > 0 only)"
     )
     time_gap_s: float = _key(0.0, _non_negative, "safety margin d >= d0 + t_h*v: t_h")
+    accel_max_mps2: float = _key(
+        0.0, _non_negative, "comfort: largest acceleration (0 = the car's force limits only)"
+    )
+    decel_max_mps2: float = _key(
+        0.0,
+        _non_negative,
+        "comfort: largest deceleration in normal control at or above low_speed_mps "
+        "(0 = the car's force limits only)",
+    )
+    decel_max_low_speed_mps2: float = _key(
+        0.0, _non_negative, "comfort: largest deceleration below low_speed_mps (0 = none)"
+    )
+    jerk_max_mps3: float = _key(
+        0.0,
+        _non_negative,
+        "comfort: largest braking jerk at or above high_speed_mps (0 = no jerk limit)",
+    )
+    jerk_max_low_speed_mps3: float = _key(
+        0.0,
+        _non_negative,
+        "comfort: largest braking jerk at or below low_speed_mps, linear up to high_speed_mps",
+    )
+    low_speed_mps: float = _key(
+        5.0, _non_negative, "comfort: below this speed the low-speed limits apply"
+    )
+    high_speed_mps: float = _key(
+        20.0, _positive, "comfort: from this speed on the braking jerk limit is jerk_max_mps3"
+    )
 
 
 @dataclass(frozen=True)
@@ -528,29 +556,47 @@ _PATH_KEYS = {("motor", "efficiency_map"), ("motor", "torque_limits")}
 BUILTIN_PREFIX = "builtin:"
 
 
+#: Package-data folders of the shipped configurations: example vehicles, constraint profiles.
+BUILTIN_FOLDERS = ("vehicles", "profiles")
+
+
 def example_configs() -> dict[str, str]:
-    """The shipped example vehicle files: name -> the first line of their comment."""
-    folder = resources.files("ecoacc_codegen") / "data" / "vehicles"
+    """The shipped configurations (example vehicles, constraint profiles): name -> the first
+    line of their comment."""
     out = {}
-    for entry in sorted(folder.iterdir(), key=lambda e: e.name):
-        if entry.name.endswith(".toml"):
-            first = entry.read_text(encoding="utf-8").splitlines()[0]
-            out[entry.name.removesuffix(".toml")] = first.lstrip("# ").strip()
+    for folder_name in BUILTIN_FOLDERS:
+        folder = resources.files("ecoacc_codegen") / "data" / folder_name
+        for entry in sorted(folder.iterdir(), key=lambda e: e.name):
+            if entry.name.endswith(".toml"):
+                first = entry.read_text(encoding="utf-8").splitlines()[0]
+                out[entry.name.removesuffix(".toml")] = first.lstrip("# ").strip()
     return out
 
 
 def _builtin_config_path(spec: str) -> Path:
     name = spec.removeprefix(BUILTIN_PREFIX).removesuffix(".toml")
-    path = Path(str(resources.files("ecoacc_codegen") / "data" / "vehicles" / f"{name}.toml"))
-    if not path.is_file():
-        known = ", ".join(example_configs()) or "none"
-        raise ConfigError(f"{spec}: no such built-in config (known: {known})")
-    return path
+    for folder_name in BUILTIN_FOLDERS:
+        folder = resources.files("ecoacc_codegen") / "data" / folder_name
+        path = Path(str(folder / f"{name}.toml"))
+        if path.is_file():
+            return path
+    known = ", ".join(example_configs()) or "none"
+    raise ConfigError(f"{spec}: no such built-in config (known: {known})")
 
 
 #: Keys added after artefacts were keyed: at these values they are left out of every
 #: artefact hash (DP tables, ADP networks, RL models), so the existing keys stay valid.
-HASH_NEUTRAL_DEFAULTS = {("dp", "full_throttle_moves"): True, ("dp", "solver"): "sweeps"}
+HASH_NEUTRAL_DEFAULTS = {
+    ("dp", "full_throttle_moves"): True,
+    ("dp", "solver"): "sweeps",
+    ("constraints", "accel_max_mps2"): 0.0,
+    ("constraints", "decel_max_mps2"): 0.0,
+    ("constraints", "decel_max_low_speed_mps2"): 0.0,
+    ("constraints", "jerk_max_mps3"): 0.0,
+    ("constraints", "jerk_max_low_speed_mps3"): 0.0,
+    ("constraints", "low_speed_mps"): 5.0,
+    ("constraints", "high_speed_mps"): 20.0,
+}
 
 
 def hashed_fields(section: str, values: Any) -> dict[str, Any]:
@@ -567,9 +613,20 @@ def load_config(path: str | Path | None = None) -> Config:
     ``builtin:NAME`` loads a shipped example vehicle (:func:`example_configs`)."""
     if path is None:
         return Config()
-    if str(path).startswith(BUILTIN_PREFIX):
-        path = _builtin_config_path(str(path))
-    path = Path(path)
+    path = _config_path(str(path), None)
+    raw = _read_toml(path)
+    return config_from_mapping(raw, source=str(path), base_dir=path.resolve().parent)
+
+
+def _config_path(spec: str, base_dir: Path | None) -> Path:
+    """A config file's path: ``builtin:NAME``, absolute, or relative to ``base_dir``."""
+    if spec.startswith(BUILTIN_PREFIX):
+        return _builtin_config_path(spec)
+    path = Path(spec)
+    return path if base_dir is None or path.is_absolute() else base_dir / path
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
     try:
         text = path.read_text(encoding="utf-8-sig")  # a byte-order mark is fine
     except OSError as exc:
@@ -577,24 +634,88 @@ def load_config(path: str | Path | None = None) -> Config:
     except UnicodeDecodeError as exc:
         raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start})") from None
     try:
-        raw = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
-    return config_from_mapping(raw, source=str(path), base_dir=path.resolve().parent)
+
+
+#: A config file's top-level key naming the file it starts from (``base = "builtin:road"``).
+BASE_KEY = "base"
+#: How many ``base`` files may stand behind one another.
+MAX_BASE_DEPTH = 8
 
 
 def config_from_mapping(
     raw: Mapping[str, Any], source: str = "<mapping>", base_dir: Path | None = None
 ) -> Config:
-    """Build a validated config from a nested mapping (as parsed from TOML)."""
+    """Build a validated config from a nested mapping (as parsed from TOML).
+
+    A top-level ``base`` names a config (a path, relative to ``base_dir``, or
+    ``builtin:NAME``) whose keys this mapping's override, section by section.
+    """
+    raw = _with_base(raw, source, base_dir, depth=0)
     sections: dict[str, Any] = {}
     for name, values in raw.items():
         if name not in SECTIONS:
-            raise ConfigError(f"{source}: unknown section [{name}] (known: {', '.join(SECTIONS)})")
+            raise ConfigError(
+                f"{source}: unknown section [{name}] (known: {BASE_KEY}, {', '.join(SECTIONS)})"
+            )
         if not isinstance(values, Mapping):
             raise ConfigError(f"{source}: '{name}' must be a table [{name}]")
         sections[name] = _build_section(name, SECTIONS[name], values, source, base_dir)
-    return Config(**sections, source=source)
+    config = Config(**sections, source=source)
+    _check_across_keys(config, source)
+    return config
+
+
+def _with_base(
+    raw: Mapping[str, Any], source: str, base_dir: Path | None, depth: int
+) -> dict[str, Any]:
+    """``raw`` over the mapping its ``base`` names (recursively), ``base`` removed."""
+    raw = dict(raw)
+    base = raw.pop(BASE_KEY, None)
+    if base is None:
+        return raw
+    if not isinstance(base, str) or not base:
+        raise ConfigError(f"{source}: '{BASE_KEY}' must name a config file or builtin:NAME")
+    if depth >= MAX_BASE_DEPTH:
+        raise ConfigError(f"{source}: more than {MAX_BASE_DEPTH} nested '{BASE_KEY}' files")
+    path = _config_path(base, base_dir)
+    parent = _with_base(_read_toml(path), str(path), path.resolve().parent, depth + 1)
+    merged = {name: dict(values) for name, values in parent.items()}
+    for name, values in raw.items():
+        if isinstance(values, Mapping) and isinstance(merged.get(name), Mapping):
+            merged[name].update(values)
+        else:
+            merged[name] = values
+    return merged
+
+
+def _check_across_keys(config: Config, source: str) -> None:
+    """Limits that only make sense together: the gap window is open at every speed."""
+    c = config.constraints
+    widest_margin_m = c.standstill_gap_m + c.time_gap_s * c.speed_max_mps
+    if c.gap_max_m <= widest_margin_m:
+        raise ConfigError(
+            f"{source}: 'constraints.gap_max_m' ({c.gap_max_m:g} m) must exceed the smallest "
+            f"gap at the top speed, standstill_gap_m + time_gap_s * speed_max_mps "
+            f"({widest_margin_m:g} m)"
+        )
+    if c.decel_max_low_speed_mps2 > 0.0 and c.decel_max_low_speed_mps2 < c.decel_max_mps2:
+        raise ConfigError(
+            f"{source}: 'constraints.decel_max_low_speed_mps2' ({c.decel_max_low_speed_mps2:g}) "
+            f"must be 0 or at least decel_max_mps2 ({c.decel_max_mps2:g})"
+        )
+    if (c.jerk_max_mps3 > 0.0) != (c.jerk_max_low_speed_mps3 > 0.0):
+        raise ConfigError(
+            f"{source}: 'constraints.jerk_max_mps3' and 'jerk_max_low_speed_mps3' must both be "
+            "0 (no jerk limit) or both > 0"
+        )
+    if c.low_speed_mps >= c.high_speed_mps:
+        raise ConfigError(
+            f"{source}: 'constraints.low_speed_mps' ({c.low_speed_mps:g}) must be below "
+            f"high_speed_mps ({c.high_speed_mps:g})"
+        )
 
 
 def _build_section(

@@ -57,9 +57,7 @@ def test_moves_are_the_numpy_models_bits(models, config):
     v_next = np.clip(v + rng.uniform(-5.0, 4.0, v.size), -0.5, 40.5)
     v_next[:100] = 0.0  # standing still and stopping
     params = pack_model(models, config)
-    want = step_cost(
-        models, v, v_next, config.simulation.time_step_s, config.constraints.speed_max_mps
-    )
+    want = step_cost(models, v, v_next, config.simulation.time_step_s, config.constraints)
     got = np.array([move_cost(a, b, params) for a, b in zip(v, v_next, strict=True)])
     assert np.array_equal(bits(got[:, 0]), bits(want.cost_J))
     assert np.array_equal(bits(got[:, 1]), bits(want.host_dx_m))

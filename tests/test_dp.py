@@ -23,6 +23,9 @@ from ecoacc_codegen.errors import EcoAccError
 from ecoacc_codegen.model import build_models
 from ecoacc_codegen.policies import evaluate
 
+#: The paper's constraints (no comfort limits).
+PAPER = Config().constraints
+
 
 @pytest.fixture(scope="module")
 def models():
@@ -68,15 +71,15 @@ def test_markov_chain_rows_are_distributions_and_keep_the_drift():
 
 def test_step_cost_is_the_controller_model(models):
     v, v_next = np.array([10.0, 20.0]), np.array([11.0, 19.0])
-    cost = step_cost(models, v, v_next, 1.0, 40.0)
+    cost = step_cost(models, v, v_next, 1.0, PAPER)
     v_mean = 0.5 * (v + v_next)
     np.testing.assert_allclose(
         cost.cost_J, models.controller.motor_power_W(v_mean, cost.motor_force_N) * 1.0
     )
     assert cost.feasible.all()
-    too_fast = step_cost(models, 30.0, 36.0, 1.0, 40.0)  # 6 m/s^2 at 30 m/s: beyond 75 kW
+    too_fast = step_cost(models, 30.0, 36.0, 1.0, PAPER)  # 6 m/s^2 at 30 m/s: beyond 75 kW
     assert not too_fast.feasible and too_fast.cost_J == INFEASIBLE_COST_J
-    rest = step_cost(models, 0.0, 0.0, 1.0, 40.0)
+    rest = step_cost(models, 0.0, 0.0, 1.0, PAPER)
     assert rest.feasible and rest.cost_J == 0.0
 
 
@@ -87,7 +90,11 @@ def brute_force_cost(models, constraints, front, gap0, speed_axis, horizon):
         d, j, total = gap0, 0, 0.0
         for k, j_next in enumerate(seq):
             move = step_cost(
-                models, speed_axis.points[j], speed_axis.points[j_next], 1.0, speed_axis.max
+                models,
+                speed_axis.points[j],
+                speed_axis.points[j_next],
+                1.0,
+                dataclasses.replace(constraints, speed_max_mps=speed_axis.max),
             )
             if not move.feasible:
                 total = np.inf
@@ -108,7 +115,9 @@ def test_backward_induction_equals_brute_force(models):
     gap = UniformAxis(0.0, 0.5, 61)  # displacements are multiples of 0.5 m
     speed = UniformAxis(0.0, 1.0, 5)
     front = np.array([1.0, 2.0, 3.0, 2.0, 2.0])
-    moves = grid_moves(models, speed, 1.0, speed.max)
+    moves = grid_moves(
+        models, speed, 1.0, dataclasses.replace(constraints, speed_max_mps=speed.max)
+    )
     grid = CarFollowingGrid(gap, speed, moves, constraints, 1.0)
     solution = backward_induction(grid, front, np.zeros((gap.n, speed.n)), progress=False)
     for gap0 in (1.0, 6.0, 20.0):
@@ -122,7 +131,7 @@ def test_backward_induction_equals_brute_force(models):
 def test_value_iteration_converges_to_a_fixed_point(models, coarse):
     gap, speed = dp_table.table_grids(coarse)
     chain = fit_front_speed_chain([load_cycle("us06")], speed, 1.0)
-    moves = grid_moves(models, speed, 1.0, 40.0)
+    moves = grid_moves(models, speed, 1.0, PAPER)
     grid = CarFollowingGrid(gap, speed, moves, coarse.constraints, 1.0)
     sol = value_iteration(grid, chain, 0.99, 1.0, 2000, 15, progress=False)
     assert sol.converged and sol.residual_J < 1.0
@@ -150,7 +159,7 @@ def test_compiled_sweep_is_the_textbook_backup(models, coarse):
 
     gap, speed = dp_table.table_grids(coarse)
     chain = fit_front_speed_chain([load_cycle("us06"), load_cycle("wltc3b")], speed, 1.0)
-    moves = grid_moves(models, speed, 1.0, 40.0)
+    moves = grid_moves(models, speed, 1.0, PAPER)
     grid = CarFollowingGrid(gap, speed, moves, coarse.constraints, 1.0)
     args = solver_arguments(grid, chain, 0.99)
     solved = value_iteration(grid, chain, 0.99, 1.0, 2000, 15, progress=False).value_J

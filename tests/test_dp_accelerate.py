@@ -36,7 +36,7 @@ def us06_problem(gap_step_m: float, speed_step_mps: float):
     config = config_from_mapping({**COARSE, "dp": dp})
     gap, speed = dp_table.table_grids(config)
     chain = fit_front_speed_chain([load_cycle("us06")], speed, 1.0)
-    moves = grid_moves(build_models(Config()), speed, 1.0, 40.0)
+    moves = grid_moves(build_models(Config()), speed, 1.0, Config().constraints)
     return CarFollowingGrid(gap, speed, moves, config.constraints, 1.0), chain
 
 

@@ -28,7 +28,13 @@ import itertools
 import numpy as np
 
 from ..config import Config
-from ..dp.moves import INFEASIBLE_COST_J, gap_infeasible, step_cost
+from ..dp.moves import (
+    INFEASIBLE_COST_J,
+    gap_infeasible,
+    on_far_side,
+    regain_next_speed_mps,
+    step_cost,
+)
 from ..model import Models
 from ..simulation.policy import Action, Observation, command_for_speed
 from .kernel import pack_model, pack_network, sequence_costs
@@ -80,8 +86,12 @@ class AdpForwardPolicy:
         previous = vf if self.previous_front_mps is None else self.previous_front_mps
         self.previous_front_mps = vf
         front = np.clip(vf + (vf - previous) * np.arange(self.steps + 1), 0.0, self.speed_max)
-        best = self.optimise(float(obs.gap_m), v, front)
-        return command_for_speed(self.models, v, float(best[0]), self.dt)
+        gap_m = float(obs.gap_m)
+        chosen = float(self.optimise(gap_m, v, front)[0])
+        constraints = self.config.constraints
+        if self.last_step_infeasible and on_far_side(constraints, gap_m, v):
+            chosen = regain_next_speed_mps(constraints, v, vf, self.dt)  # never brake for the gap
+        return command_for_speed(self.models, v, chosen, self.dt)
 
     def optimise(self, gap_m: float, speed_mps: float, front_mps: np.ndarray) -> np.ndarray:
         """The best sequence of N next speeds by coarse-to-fine search."""
@@ -141,7 +151,7 @@ class AdpForwardPolicy:
         gap = np.full(len(sequences), gap_m)
         previous = np.full(len(sequences), speed_mps)
         for k in range(self.steps):
-            move = step_cost(self.models, previous, sequences[:, k], dt, self.speed_max)
+            move = step_cost(self.models, previous, sequences[:, k], dt, self.config.constraints)
             gap = gap + 0.5 * (front_mps[k] + front_mps[k + 1]) * dt - move.host_dx_m
             feasible &= (
                 move.feasible

@@ -50,9 +50,7 @@ def infeasible_risk(
 ) -> InfeasibleRisk:
     """The discounted probability of leaving the feasible set from every state."""
     dt = config.simulation.time_step_s
-    moves = grid_moves(
-        models, table.speed, dt, config.constraints.speed_max_mps, config.dp.full_throttle_moves
-    )
+    moves = grid_moves(models, table.speed, dt, config.constraints, config.dp.full_throttle_moves)
     grid = CarFollowingGrid(table.gap, table.speed, moves, config.constraints, dt)
     args = {**grid.kernel_arguments(), **chain_arguments(table.chain, dt)}
     args["discount"] = table.discount

@@ -6,7 +6,8 @@ rule the net force that reaches ``v+`` is exact
 speed stays on the grid and only the gap needs interpolation. The force is
 split optimally (F_m, F_b) and charged with the controller model P_mot at the
 mean speed. A move is infeasible when the force exceeds the controller model's
-limits at the mean speed, or ``v+`` leaves [0, v_max].
+limits at the mean speed, ``v+`` leaves [0, v_max], or the acceleration leaves the
+profile's comfort limits (:func:`~ecoacc_codegen.simulation.comfort.comfort_feasible`).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import numpy as np
 from ..config import ConstraintsConfig
 from ..model import Models
 from ..model import expressions as ex
+from ..simulation.comfort import accel_limit_mps2, comfort_feasible, without_comfort
 from .grid import UniformAxis
 
 #: The cost given to infeasible states and moves (J). Values at or above half of it are
@@ -38,7 +40,11 @@ class StepCost:
 
 
 def step_cost(
-    models: Models, v: np.ndarray, v_next: np.ndarray, dt_s: float, speed_max_mps: float
+    models: Models,
+    v: np.ndarray,
+    v_next: np.ndarray,
+    dt_s: float,
+    constraints: ConstraintsConfig,
 ) -> StepCost:
     """Controller-model energy of every move ``v -> v_next`` (vectorised)."""
     v, v_next = np.broadcast_arrays(np.asarray(v, float), np.asarray(v_next, float))
@@ -52,7 +58,8 @@ def step_cost(
         (force <= ctrl.force_max_N(v_mean) + 1e-9)
         & (force >= low - 1e-9)
         & (v_next >= 0.0)
-        & (v_next <= speed_max_mps + 1e-9)
+        & (v_next <= constraints.speed_max_mps + 1e-9)
+        & comfort_feasible(constraints, v, v_next, dt_s)
     )
     motor, brake = ctrl.split(v_mean, force)
     cost = ctrl.motor_power_W(v_mean, motor) * dt_s
@@ -93,7 +100,7 @@ def grid_moves(
     models: Models,
     axis: UniformAxis,
     dt_s: float,
-    speed_max_mps: float,
+    constraints: ConstraintsConfig,
     full_throttle: bool = True,
 ) -> GridMoves:
     """The grid moves feasible from at least one speed, then (``full_throttle``) full
@@ -103,17 +110,15 @@ def grid_moves(
     target = j[:, None] + all_offsets[None, :]
     inside = (target >= 0) & (target < axis.n)
     target_speed = axis.min + axis.step * np.clip(target, 0, axis.n - 1)
-    grid_cost = step_cost(models, axis.points[:, None], target_speed, dt_s, speed_max_mps)
+    grid_cost = step_cost(models, axis.points[:, None], target_speed, dt_s, constraints)
     used = (grid_cost.feasible & inside).any(axis=0)
-    extremes = (
-        extreme_next_speeds(models, axis.points, dt_s, speed_max_mps) if full_throttle else ()
-    )
+    extremes = extreme_next_speeds(models, axis.points, dt_s, constraints) if full_throttle else ()
     next_speed = np.concatenate([target_speed[:, used], *(x[:, None] for x in extremes)], axis=1)
     index, weight = axis.locate(next_speed)
     on_next_node = weight >= 1.0 - 1e-12  # a grid speed, or the top of the axis
     index = np.where(on_next_node, index + 1, index)
     weight = np.where(on_next_node, 0.0, weight)
-    cost = step_cost(models, axis.points[:, None], next_speed, dt_s, speed_max_mps)
+    cost = step_cost(models, axis.points[:, None], next_speed, dt_s, constraints)
     feasible = cost.feasible & np.concatenate(
         [inside[:, used], np.ones((axis.n, len(extremes)), dtype=bool)], axis=1
     )
@@ -129,15 +134,16 @@ def grid_moves(
 
 
 def extreme_next_speeds(
-    models: Models, speed_mps: np.ndarray, dt_s: float, speed_max_mps: float
+    models: Models, speed_mps: np.ndarray, dt_s: float, constraints: ConstraintsConfig
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(fastest, slowest) next speed the model's force limits allow from each speed."""
+    """(fastest, slowest) next speed the model's force limits and the comfort limits allow
+    from each speed."""
     v = np.asarray(speed_mps, float)
 
     def feasible(v_next: np.ndarray) -> np.ndarray:
-        return step_cost(models, v, v_next, dt_s, speed_max_mps).feasible
+        return step_cost(models, v, v_next, dt_s, constraints).feasible
 
-    fastest = _bisect(feasible, v, np.full_like(v, speed_max_mps))
+    fastest = _bisect(feasible, v, np.full_like(v, constraints.speed_max_mps))
     slowest = _bisect(feasible, v, np.zeros_like(v))
     return fastest, slowest
 
@@ -172,6 +178,50 @@ def capped_value_J(
     """Interpolated values with the infeasible cost outside the feasible set (and as a cap)."""
     bad = gap_infeasible(constraints, gap_m, speed_mps)
     return np.where(bad, INFEASIBLE_COST_J, np.minimum(value_J, INFEASIBLE_COST_J))
+
+
+#: The far-side fallback's acceleration towards the front car's speed (at most the profile's
+#: comfort acceleration).
+REGAIN_ACCEL_MPS2 = 1.0
+
+
+def on_far_side(constraints: ConstraintsConfig, gap_m: float, speed_mps: float) -> bool:
+    """Whether a state lies in the far half of its gap window, between the safety margin
+    and ``gap_max_m``: a limit passed there is the largest gap, never a reason to brake."""
+    near_m = float(gap_margin_m(constraints, speed_mps))
+    return gap_m > 0.5 * (near_m + constraints.gap_max_m)
+
+
+def regain_next_speed_mps(
+    constraints: ConstraintsConfig, speed_mps: float, front_mps: float, dt_s: float
+) -> float:
+    """The far side's fallback: hold the speed, or speed up towards the front car's at
+    :data:`REGAIN_ACCEL_MPS2` (at most the comfort acceleration); never brake for the gap."""
+    if speed_mps >= front_mps:
+        return speed_mps
+    accel = min(REGAIN_ACCEL_MPS2, accel_limit_mps2(constraints))
+    return min(front_mps, speed_mps + accel * dt_s, constraints.speed_max_mps)
+
+
+def fallback_next_speed_mps(
+    models: Models,
+    constraints: ConstraintsConfig,
+    obs: tuple[float, float, float],
+    candidates_mps: np.ndarray,
+    dt_s: float,
+) -> float:
+    """The next speed when no candidate keeps every limit, by which limit is at stake.
+
+    ``obs`` is (gap, speed, front speed). On the far side of the window
+    (:func:`on_far_side`) :func:`regain_next_speed_mps`; on the near side the host brakes
+    hardest: the slowest of the (ascending) candidates that the car's own force limits
+    allow, beyond the comfort limits.
+    """
+    gap_m, speed_mps, front_mps = obs
+    if on_far_side(constraints, gap_m, speed_mps):
+        return regain_next_speed_mps(constraints, speed_mps, front_mps, dt_s)
+    car = step_cost(models, speed_mps, candidates_mps, dt_s, without_comfort(constraints))
+    return float(candidates_mps[int(np.argmax(car.feasible))] if car.feasible.any() else 0.0)
 
 
 def choose_candidate(q: np.ndarray, feasible: np.ndarray) -> int:

@@ -53,9 +53,7 @@ def solve_oracle(
     speed = UniformAxis.spanning(
         0.0, config.constraints.speed_max_mps, config.oracle.speed_step_mps
     )
-    moves = grid_moves(
-        models, speed, dt, config.constraints.speed_max_mps, config.dp.full_throttle_moves
-    )
+    moves = grid_moves(models, speed, dt, config.constraints, config.dp.full_throttle_moves)
     grid = CarFollowingGrid(gap, speed, moves, config.constraints, dt)
     terminal = np.zeros((gap.n, speed.n))
     if protocol == "trip":
@@ -88,7 +86,7 @@ class OraclePolicy:
         if k >= o.front_speed_mps.size - 1:
             return command_for_speed(self.models, v, 0.0, self.dt)
         cand = o.speed.points
-        move = step_cost(self.models, v, cand, self.dt, self.config.constraints.speed_max_mps)
+        move = step_cost(self.models, v, cand, self.dt, self.config.constraints)
         front_dx = 0.5 * (o.front_speed_mps[k] + o.front_speed_mps[k + 1]) * self.dt
         d_next = obs.gap_m + front_dx - move.host_dx_m
         idx, w = o.gap.locate(d_next)

@@ -25,6 +25,7 @@ import numpy as np
 
 from ..config import Config
 from ..model import Models
+from ..simulation.comfort import ComfortLimiter, has_comfort_limits
 from ..simulation.policy import Action, Observation, command_for_speed
 from .expected import ExpectedValueTable, expected_value_table
 from .grid import interp_trilinear
@@ -32,7 +33,7 @@ from .moves import (
     INFEASIBLE_COST_J,
     INFEASIBLE_THRESHOLD_J,
     capped_value_J,
-    choose_candidate,
+    fallback_next_speed_mps,
     gap_infeasible,
     step_cost,
 )
@@ -67,6 +68,24 @@ class _TableLookAhead:
         self.fine_step_mps = refine_step_mps
         self.fine_offsets = refine_offsets(speed_step_mps, refine_step_mps)
         self.last_step_infeasible = False  # no candidate kept the state feasible (last act)
+        # the braking-jerk limit's state; None on a profile without comfort limits
+        constraints = config.constraints
+        self.comfort = (
+            ComfortLimiter(constraints, self.dt) if has_comfort_limits(constraints) else None
+        )
+        self._first_bounds = (0.0, self.speed_max)
+
+    def start_step(self, speed_mps: float) -> None:
+        """Record the measured speed; the first move's comfort bounds follow from it."""
+        if self.comfort is None:
+            return
+        self.comfort.observe(speed_mps)
+        low, high = self.comfort.bounds(speed_mps)
+        self._first_bounds = (low, min(high, self.speed_max))
+
+    def reset_comfort(self) -> None:
+        if self.comfort is not None:
+            self.comfort.reset()
 
     def lookup(self, gap_m: np.ndarray, speed_mps: np.ndarray, front_mps: np.ndarray) -> np.ndarray:
         """``looked_up`` at continuous states (trilinear; an exported table may replace it)."""
@@ -76,9 +95,23 @@ class _TableLookAhead:
     def candidates(self, speed_mps: np.ndarray) -> np.ndarray:
         return np.clip(np.asarray(speed_mps)[..., None] + self.deltas, 0.0, self.speed_max)
 
-    def refined(self, speed_mps: float) -> np.ndarray:
-        """The fine grid around a coarse best speed."""
-        return np.clip(speed_mps + self.fine_offsets, 0.0, self.speed_max)
+    def first_candidates(self, speed_mps: float) -> np.ndarray:
+        """The first move's candidates, within the comfort bounds (the braking jerk too)."""
+        cand = self.candidates(speed_mps)
+        return cand if self.comfort is None else np.clip(cand, *self._first_bounds)
+
+    def refined(self, speed_mps: float, first_move: bool = True) -> np.ndarray:
+        """The fine grid around a coarse best speed (a first move: within the comfort bounds)."""
+        fine = np.clip(speed_mps + self.fine_offsets, 0.0, self.speed_max)
+        if self.comfort is None or not first_move:
+            return fine
+        return np.clip(fine, *self._first_bounds)
+
+    def fallback(self, d: float, v: float, vf: float) -> float:
+        """The next speed when no candidate keeps every limit (:func:`.fallback_next_speed_mps`)."""
+        obs = (d, v, vf)
+        cand = self.candidates(v)
+        return fallback_next_speed_mps(self.models, self.config.constraints, obs, cand, self.dt)
 
     def gap_cost_J(self, gap_m: np.ndarray) -> np.ndarray:
         return self.config.dp.gap_weight_W_per_m * np.asarray(gap_m) * self.dt
@@ -113,17 +146,19 @@ class DpForward1Policy(_TableLookAhead):
         )
 
     def reset(self) -> None:
-        """DP-I keeps no state."""
+        """DP-I keeps no state but the braking-jerk limit's."""
+        self.reset_comfort()
 
     def act(self, obs: Observation) -> Action:
         d, v, vf = self.measured(obs, self.speed_max)
-        cand = self.candidates(v)
-        q, feasible = self.costs(d, v, vf, cand)
+        self.start_step(v)
+        cand = self.first_candidates(v)
+        q = self.costs(d, v, vf, cand)[0]
         self.last_step_infeasible = not np.min(q) < INFEASIBLE_THRESHOLD_J
-        best = choose_candidate(q, feasible)
-        chosen = float(cand[best])
-        if not self.last_step_infeasible:
-            fine = self.refined(chosen)
+        if self.last_step_infeasible:
+            chosen = self.fallback(d, v, vf)
+        else:
+            fine = self.refined(float(cand[int(np.argmin(q))]))
             chosen = float(fine[np.argmin(self.costs(d, v, vf, fine)[0])])
         return command_for_speed(self.models, v, chosen, self.dt)
 
@@ -131,7 +166,7 @@ class DpForward1Policy(_TableLookAhead):
         self, d: float, v: float, vf: float, cand: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         """(Q of each candidate next speed, inf where the move is infeasible; feasible)."""
-        move = step_cost(self.models, v, cand, self.dt, self.speed_max)
+        move = step_cost(self.models, v, cand, self.dt, self.config.constraints)
         # the gap after the step but for the front car's half of its next speed (in E)
         gap_m = d + 0.5 * vf * self.dt - move.host_dx_m
         expected = np.minimum(self.lookup(gap_m, cand, np.full(cand.shape, vf)), INFEASIBLE_COST_J)
@@ -153,9 +188,11 @@ class DpForward2Policy(_TableLookAhead):
 
     def reset(self) -> None:
         self.previous_front_mps = None
+        self.reset_comfort()
 
     def act(self, obs: Observation) -> Action:
         d, v, vf = self.measured(obs, self.speed_max)
+        self.start_step(v)
         previous = vf if self.previous_front_mps is None else self.previous_front_mps
         self.previous_front_mps = vf
         trend = vf - previous
@@ -164,18 +201,21 @@ class DpForward2Policy(_TableLookAhead):
             float(np.clip(vf + trend, 0.0, self.speed_max)),
             float(np.clip(vf + 2.0 * trend, 0.0, self.speed_max)),
         )
-        first = self.candidates(v)  # (n1,)
+        first = self.first_candidates(v)  # (n1,)
         second = self.candidates(first)  # (n1, n2)
-        q, feasible1 = self.pair_costs(d, v, front, first, second)
+        q = self.pair_costs(d, v, front, first, second)[0]
         best_q = np.min(q, axis=1)
         self.last_step_infeasible = not np.min(best_q) < INFEASIBLE_THRESHOLD_J
-        best_first = choose_candidate(best_q, feasible1)
-        chosen = float(first[best_first])
-        if not self.last_step_infeasible:
+        if self.last_step_infeasible:
+            chosen = self.fallback(d, v, vf)
+        else:
+            best_first = int(np.argmin(best_q))
+            chosen = float(first[best_first])
             best_second = float(second[best_first, np.argmin(q[best_first])])
             fine_first = self.refined(chosen)
             fine_second = np.broadcast_to(
-                self.refined(best_second), (fine_first.size, self.fine_offsets.size)
+                self.refined(best_second, first_move=False),
+                (fine_first.size, self.fine_offsets.size),
             )
             fine_q = self.pair_costs(d, v, front, fine_first, fine_second)[0]
             chosen = float(fine_first[np.argmin(np.min(fine_q, axis=1))])
@@ -193,9 +233,9 @@ class DpForward2Policy(_TableLookAhead):
         whether each first move is feasible)."""
         vf, vf1, vf2 = front
         gamma, dt = self.table.discount, self.dt
-        move1 = step_cost(self.models, v, first, dt, self.speed_max)
+        move1 = step_cost(self.models, v, first, dt, self.config.constraints)
         d1 = d + 0.5 * (vf + vf1) * dt - move1.host_dx_m
-        move2 = step_cost(self.models, first[:, None], second, dt, self.speed_max)
+        move2 = step_cost(self.models, first[:, None], second, dt, self.config.constraints)
         d2 = d1[:, None] + 0.5 * (vf1 + vf2) * dt - move2.host_dx_m
         val = self.value(d2, second, np.full(d2.shape, vf2))
         q = (

@@ -80,9 +80,7 @@ def table_grid(config: Config, models: Models) -> CarFollowingGrid:
     """The DP's state grid, moves and constraints for ``config``."""
     gap, speed = table_grids(config)
     dt = config.simulation.time_step_s
-    moves = grid_moves(
-        models, speed, dt, config.constraints.speed_max_mps, config.dp.full_throttle_moves
-    )
+    moves = grid_moves(models, speed, dt, config.constraints, config.dp.full_throttle_moves)
     return CarFollowingGrid(gap, speed, moves, config.constraints, dt, config.dp.gap_weight_W_per_m)
 
 
@@ -163,7 +161,7 @@ def inputs_hash(config: Config, models: Models, chain: FrontSpeedChain) -> str:
         "dp": {
             k: v for k, v in hashed_fields("dp", config.dp).items() if k not in FORWARD_ONLY_KEYS
         },
-        "constraints": asdict(config.constraints),
+        "constraints": hashed_fields("constraints", config.constraints),
         "vehicle": asdict(config.vehicle),
         "time_step_s": config.simulation.time_step_s,
         "controller_model": asdict(models.controller.fit),

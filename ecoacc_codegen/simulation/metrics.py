@@ -15,9 +15,12 @@ from typing import Any
 
 import numpy as np
 
-from ..config import Config
+from ..config import Config, ConstraintsConfig
+from .comfort import accel_limit_mps2, braking_jerk_limit_mps3, decel_limit_mps2
 
 J_PER_KWH = 3.6e6
+#: Slack on the comfort limits in the metrics (the plant's speeds carry rounding).
+COMFORT_TOLERANCE = 1e-6
 TIME_GAP_MIN_SPEED_MPS = 1.0
 CLOSING_MIN_SPEED_MPS = 0.1
 
@@ -39,9 +42,39 @@ def run_metrics(traj: dict[str, np.ndarray], config: Config, follow: bool) -> di
         "max_abs_accel_mps2": float(np.max(np.abs(accel))) if accel.size else 0.0,
         "rms_jerk_mps3": float(np.sqrt(np.mean(jerk**2))) if jerk.size else 0.0,
         "final_speed_mps": float(traj["speed_mps"][-1]),
+        **comfort_metrics(traj, config.constraints, dt),
     }
     metrics.update(_gap_metrics(traj, config) if follow else dict.fromkeys(_GAP_KEYS))
     return metrics
+
+
+def braking_jerk_mps3(accel_mps2: np.ndarray, dt_s: float) -> np.ndarray:
+    """How fast the deceleration grows at each step after the first:
+    ``(min(a_k-1, 0) - a_k) / dt`` (positive: braking harder)."""
+    return (np.minimum(accel_mps2[:-1], 0.0) - accel_mps2[1:]) / dt_s
+
+
+def comfort_metrics(
+    traj: dict[str, np.ndarray], constraints: ConstraintsConfig, dt_s: float
+) -> dict[str, Any]:
+    """Largest acceleration, deceleration and braking jerk, and the steps beyond the profile's
+    comfort limits that no safety intervention flagged (``flagged`` in the trajectory)."""
+    v = traj["speed_mps"]
+    accel = np.diff(v) / dt_s
+    jerk = braking_jerk_mps3(accel, dt_s)
+    jerk_limit = np.array([braking_jerk_limit_mps3(constraints, x) for x in v[1:-1]])
+    beyond = (accel > accel_limit_mps2(constraints) + COMFORT_TOLERANCE) | (
+        -accel > decel_limit_mps2(constraints, v[:-1]) + COMFORT_TOLERANCE
+    )
+    beyond[1:] |= jerk > jerk_limit + COMFORT_TOLERANCE
+    flagged = np.asarray(traj.get("flagged", np.zeros(accel.size, dtype=bool)), dtype=bool)
+    return {
+        "max_accel_mps2": float(max(np.max(accel), 0.0)) if accel.size else 0.0,
+        "max_decel_mps2": float(max(-np.min(accel), 0.0)) if accel.size else 0.0,
+        "max_braking_jerk_mps3": float(max(np.max(jerk), 0.0)) if jerk.size else 0.0,
+        "comfort_violations": int(np.sum(beyond & ~flagged[: beyond.size])),
+        "safety_interventions": int(np.sum(flagged)),
+    }
 
 
 _GAP_KEYS = (

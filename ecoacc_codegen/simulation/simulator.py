@@ -60,6 +60,7 @@ _STEP_KEYS = (
     "road_load_N",
     "step_distance_m",
     "limited",
+    "flagged",
 )
 
 
@@ -149,6 +150,7 @@ def _run(
             models, v, motor, brake, dt, config.constraints.speed_max_mps, sim.plant_substeps
         )
         _log_step(log, step)
+        log["flagged"].append(bool(getattr(policy, "last_step_infeasible", False)))
         v, x = step.speed_next_mps, x + step.distance_m
         x_front += 0.5 * (vf + vf_next) * dt
         t += dt

@@ -1,0 +1,136 @@
+"""The comfort limits of a constraint profile: acceleration, deceleration and braking jerk.
+
+``[constraints]`` declares them (a 0 leaves a limit to the car's force limits, as in the
+paper); ``builtin:road`` sets them in the spirit of ISO 15622 (docs/profiles.md). The
+acceleration and deceleration limits bound every move: the DP's move set, the oracle and the
+look-ahead candidates (through :func:`comfort_feasible`). The braking jerk needs the last
+acceleration, which no table holds: it is a rate limit on the command
+(:class:`ComfortLimiter`), which the look-ahead controllers also apply to their candidates.
+Braking harder than the limits is left to the safety check (:func:`needs_hard_brake`) and
+is flagged.
+
+Accelerations are the mean over a control step, ``(v+ - v) / dt``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..config import ConstraintsConfig
+
+#: Slack on the limits, so a move exactly at a limit stays inside it after rounding.
+LIMIT_TOLERANCE_MPS2 = 1e-9
+
+
+def accel_limit_mps2(constraints: ConstraintsConfig) -> float:
+    """The largest comfort acceleration (inf: none)."""
+    a = constraints.accel_max_mps2
+    return a if a > 0.0 else math.inf
+
+
+def decel_limit_mps2(constraints: ConstraintsConfig, speed_mps: np.ndarray) -> np.ndarray:
+    """The largest comfort deceleration at each speed (inf: none)."""
+    c = constraints
+    high = c.decel_max_mps2 if c.decel_max_mps2 > 0.0 else math.inf
+    low = c.decel_max_low_speed_mps2 if c.decel_max_low_speed_mps2 > 0.0 else high
+    return np.where(np.asarray(speed_mps, float) < c.low_speed_mps, low, high)
+
+
+def braking_jerk_limit_mps3(constraints: ConstraintsConfig, speed_mps: float) -> float:
+    """The largest braking jerk at a speed: the low-speed value at or below ``low_speed_mps``,
+    ``jerk_max_mps3`` at or above ``high_speed_mps``, linear between (inf: none)."""
+    c = constraints
+    if c.jerk_max_mps3 <= 0.0:
+        return math.inf
+    share = (speed_mps - c.low_speed_mps) / (c.high_speed_mps - c.low_speed_mps)
+    share = min(max(share, 0.0), 1.0)
+    return c.jerk_max_low_speed_mps3 + share * (c.jerk_max_mps3 - c.jerk_max_low_speed_mps3)
+
+
+def has_comfort_limits(constraints: ConstraintsConfig) -> bool:
+    """Whether the profile limits acceleration, deceleration or jerk at all."""
+    return any(getattr(constraints, key) > 0.0 for key in COMFORT_KEYS)
+
+
+#: The [constraints] keys of the comfort limits (0 switches each off).
+COMFORT_KEYS = (
+    "accel_max_mps2",
+    "decel_max_mps2",
+    "decel_max_low_speed_mps2",
+    "jerk_max_mps3",
+    "jerk_max_low_speed_mps3",
+)
+
+
+def without_comfort(constraints: ConstraintsConfig) -> ConstraintsConfig:
+    """The same constraints with the comfort limits off: what the car itself can do."""
+    return dataclasses.replace(constraints, **dict.fromkeys(COMFORT_KEYS, 0.0))
+
+
+def comfort_feasible(
+    constraints: ConstraintsConfig, speed_mps: np.ndarray, next_speed_mps: np.ndarray, dt_s: float
+) -> np.ndarray:
+    """Whether each move ``v -> v+`` keeps the acceleration and deceleration limits."""
+    v, v_next = np.broadcast_arrays(np.asarray(speed_mps, float), np.asarray(next_speed_mps, float))
+    accel = (v_next - v) / dt_s
+    return (accel <= accel_limit_mps2(constraints) + LIMIT_TOLERANCE_MPS2) & (
+        -accel <= decel_limit_mps2(constraints, v) + LIMIT_TOLERANCE_MPS2
+    )
+
+
+def needs_hard_brake(
+    constraints: ConstraintsConfig, gap_m: float, speed_mps: float, front_speed_mps: float
+) -> bool:
+    """The safety check behind braking beyond the comfort limits: the host closes in and
+    braking at the comfort deceleration would still enter the safety margin
+    ``d0 + t_h v`` with the front car holding its speed."""
+    closing_mps = speed_mps - front_speed_mps
+    if closing_mps <= 0.0:
+        return False
+    decel = float(decel_limit_mps2(constraints, speed_mps))
+    if not math.isfinite(decel):
+        return False
+    travel_m = closing_mps**2 / (2.0 * decel)  # the gap lost while the speeds equalise
+    margin_m = constraints.standstill_gap_m + constraints.time_gap_s * front_speed_mps
+    return gap_m - travel_m <= margin_m
+
+
+@dataclass
+class ComfortLimiter:
+    """The comfort limits as bounds on the next speed, with the braking-jerk state.
+
+    ``bounds`` gives the range of next speeds the limits allow from the current speed;
+    ``observe`` records the speed reached, from which the last acceleration follows.
+    The braking jerk bounds how fast the deceleration grows: ``a >= min(a_last, 0) - J dt``.
+    """
+
+    constraints: ConstraintsConfig
+    dt_s: float
+    last_speed_mps: float | None = None
+    last_accel_mps2: float = 0.0
+
+    def reset(self) -> None:
+        self.last_speed_mps, self.last_accel_mps2 = None, 0.0
+
+    def observe(self, speed_mps: float) -> None:
+        """The speed measured at the start of a step (call once per step, before bounds)."""
+        if self.last_speed_mps is not None:
+            self.last_accel_mps2 = (speed_mps - self.last_speed_mps) / self.dt_s
+        self.last_speed_mps = speed_mps
+
+    def lowest_accel_mps2(self, speed_mps: float) -> float:
+        """The hardest braking the deceleration and jerk limits allow this step."""
+        decel = float(decel_limit_mps2(self.constraints, speed_mps))
+        jerk = braking_jerk_limit_mps3(self.constraints, speed_mps)
+        jerk_floor = min(self.last_accel_mps2, 0.0) - jerk * self.dt_s
+        return max(-decel, jerk_floor)
+
+    def bounds(self, speed_mps: float) -> tuple[float, float]:
+        """(slowest, fastest) next speed the comfort limits allow (never below 0)."""
+        low = speed_mps + self.lowest_accel_mps2(speed_mps) * self.dt_s
+        high = speed_mps + accel_limit_mps2(self.constraints) * self.dt_s
+        return max(low, 0.0), high
