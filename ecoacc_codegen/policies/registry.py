@@ -18,6 +18,7 @@ from ..config import Config
 from ..cycles import DriveCycle, select_training_cycles
 from ..errors import EcoAccError
 from ..model import Models
+from ..simulation.comfort import with_comfort_limits
 from ..simulation.policy import IdmPolicy, Policy
 
 
@@ -281,9 +282,11 @@ def check_policy_names(names: Sequence[str], allowed: Sequence[str] | None = Non
 
 
 def make_policy(name: str, context: PolicyContext) -> Policy:
-    """Build the named follower policy."""
+    """Build the named follower policy, held to the profile's comfort limits."""
     check_policy_names([name])
     build = REGISTRY[name].build
     if build is None:
         raise EcoAccError(f"'{name}' is the reference run, not a follower policy")
-    return build(context)
+    config = context.config
+    dt = config.simulation.time_step_s
+    return with_comfort_limits(build(context), context.models, config.constraints, dt)

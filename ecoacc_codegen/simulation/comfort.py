@@ -17,10 +17,14 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from ..config import ConstraintsConfig
+from ..model import Models
+from ..model import expressions as ex
+from .policy import Action, MotorBrake, NetForce, Observation, Policy, command_for_speed
 
 #: Slack on the limits, so a move exactly at a limit stays inside it after rounding.
 LIMIT_TOLERANCE_MPS2 = 1e-9
@@ -134,3 +138,59 @@ class ComfortLimiter:
         low = speed_mps + self.lowest_accel_mps2(speed_mps) * self.dt_s
         high = speed_mps + accel_limit_mps2(self.constraints) * self.dt_s
         return max(low, 0.0), high
+
+
+class ComfortLimitedPolicy:
+    """Any controller's commands held to the profile's comfort limits.
+
+    The next speed a command reaches is kept within :meth:`ComfortLimiter.bounds`, except
+    where the controller itself flags a safety intervention (``last_step_infeasible``) or
+    :func:`needs_hard_brake` finds that comfort braking would not do: then the command
+    brakes as the controller asked, and the step is flagged. Other attributes are the
+    wrapped controller's.
+    """
+
+    def __init__(self, policy: Policy, models: Models, constraints: ConstraintsConfig, dt_s: float):
+        self.policy, self.models, self.constraints = policy, models, constraints
+        self.limiter = ComfortLimiter(constraints, dt_s)
+        self.name = policy.name
+        self.last_step_infeasible = False
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.policy, name)
+
+    def reset(self) -> None:
+        self.policy.reset()
+        self.limiter.reset()
+        self.last_step_infeasible = False
+
+    def act(self, obs: Observation) -> Action:
+        v = max(obs.speed_mps, 0.0)
+        self.limiter.observe(v)
+        action = self.policy.act(obs)
+        inner_flag = bool(getattr(self.policy, "last_step_infeasible", False))
+        dt = self.limiter.dt_s
+        force = action.force_N if isinstance(action, NetForce) else None
+        if isinstance(action, MotorBrake):
+            force = action.motor_force_N - action.brake_force_N
+        if force is None or not math.isfinite(force):
+            self.last_step_infeasible = inner_flag
+            return action  # the simulator rejects it and counts the violation
+        wanted = max(float(ex.mean_speed_step(v, force, self.models.vehicle, dt, ex.NUMPY)), 0.0)
+        low, high = self.limiter.bounds(v)
+        hard = wanted < low and (
+            inner_flag or needs_hard_brake(self.constraints, obs.gap_m, v, obs.front_speed_mps)
+        )
+        self.last_step_infeasible = inner_flag or hard
+        if hard or low - LIMIT_TOLERANCE_MPS2 <= wanted <= high + LIMIT_TOLERANCE_MPS2:
+            return action
+        return command_for_speed(self.models, v, min(max(wanted, low), high), dt)
+
+
+def with_comfort_limits(
+    policy: Policy, models: Models, constraints: ConstraintsConfig, dt_s: float
+) -> Policy:
+    """``policy`` held to the profile's comfort limits (itself on a profile without any)."""
+    if not has_comfort_limits(constraints):
+        return policy
+    return ComfortLimitedPolicy(policy, models, constraints, dt_s)
