@@ -27,7 +27,8 @@ STEP_STATUS_DOCS = {
     Status.OK: "",
     Status.INPUT_INVALID: "invalid flag or non-finite input: fallback command",
     Status.INPUT_CLAMPED: "an input outside its range was clamped",
-    Status.NO_FEASIBLE: "no candidate keeps the state feasible: hardest brake",
+    Status.NO_FEASIBLE: "no candidate keeps every limit: hardest brake when too close, "
+    "hold or regain speed when too far",
     Status.OUTPUT_LIMITED: "the raw command was limited to the actuators",
     Status.MODEL_ERROR: "a network returned a non-finite value",
 }

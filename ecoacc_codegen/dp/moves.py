@@ -199,8 +199,13 @@ def regain_next_speed_mps(
     :data:`REGAIN_ACCEL_MPS2` (at most the comfort acceleration); never brake for the gap."""
     if speed_mps >= front_mps:
         return speed_mps
-    accel = min(REGAIN_ACCEL_MPS2, accel_limit_mps2(constraints))
-    return min(front_mps, speed_mps + accel * dt_s, constraints.speed_max_mps)
+    accel = regain_accel_mps2(constraints)
+    return min(min(front_mps, speed_mps + accel * dt_s), constraints.speed_max_mps)
+
+
+def regain_accel_mps2(constraints: ConstraintsConfig) -> float:
+    """:data:`REGAIN_ACCEL_MPS2`, at most the profile's comfort acceleration."""
+    return min(REGAIN_ACCEL_MPS2, accel_limit_mps2(constraints))
 
 
 def fallback_next_speed_mps(

@@ -23,7 +23,7 @@ from .. import activations
 from ..can import e2e
 from ..can.layout import CanLayout
 from ..config import Config
-from ..dp.moves import INFEASIBLE_COST_J, INFEASIBLE_THRESHOLD_J
+from ..dp.moves import INFEASIBLE_COST_J, INFEASIBLE_THRESHOLD_J, regain_accel_mps2
 from ..dp.policies import FORWARD_POLICIES, DpForward1Policy, DpForward2Policy
 from ..dp.table import ValueTable
 from ..errors import EcoAccError
@@ -113,6 +113,7 @@ def core_component(env: jinja2.Environment, models: Models, config: Config) -> C
         "standstill_gap_m": c_double(config.constraints.standstill_gap_m),
         "time_gap_s": c_double(config.constraints.time_gap_s),
         "fallback_decel_mps2": c_double(FALLBACK_DECEL_MPS2),
+        "regain_accel_mps2": c_double(regain_accel_mps2(config.constraints)),
         "infeasible_J": c_double(INFEASIBLE_COST_J),
         "status_bits": [
             {"macro": f"ECOACC_STATUS_{bit.name}", "value": f"0x{int(bit):02x}u", "doc": doc}

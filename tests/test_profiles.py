@@ -1,0 +1,215 @@
+"""Constraint profiles: the road profile's keys, its refusals, the comfort limits and the
+controllers on it (coarse grids: behaviour, not the figures)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from coarse_config import COARSE
+
+from ecoacc_codegen.config import Config, config_from_mapping, load_config
+from ecoacc_codegen.cycles import DriveCycle
+from ecoacc_codegen.dp.grid import UniformAxis
+from ecoacc_codegen.dp.moves import fallback_next_speed_mps, grid_moves, on_far_side, step_cost
+from ecoacc_codegen.errors import ConfigError
+from ecoacc_codegen.model import build_models
+from ecoacc_codegen.policies import evaluate
+from ecoacc_codegen.simulation.comfort import (
+    ComfortLimitedPolicy,
+    ComfortLimiter,
+    braking_jerk_limit_mps3,
+    comfort_feasible,
+    decel_limit_mps2,
+    has_comfort_limits,
+    without_comfort,
+)
+from ecoacc_codegen.simulation.metrics import braking_jerk_mps3, comfort_metrics
+from ecoacc_codegen.simulation.policy import NetForce, Observation
+
+ROAD = load_config("builtin:road")
+
+
+@pytest.fixture(scope="module")
+def models():
+    return build_models(Config())
+
+
+def test_the_road_profile_sets_every_limit():
+    c = ROAD.constraints
+    assert (c.gap_max_m, c.standstill_gap_m, c.time_gap_s) == (150.0, 2.0, 1.0)
+    assert (c.accel_max_mps2, c.decel_max_mps2, c.decel_max_low_speed_mps2) == (2.0, 3.5, 5.0)
+    assert (c.jerk_max_mps3, c.jerk_max_low_speed_mps3) == (2.5, 5.0)
+    assert has_comfort_limits(c) and not has_comfort_limits(Config().constraints)
+    assert ROAD.vehicle == Config().vehicle  # a profile, not a car
+
+
+def test_a_users_file_starts_from_the_road_profile(write_file):
+    path = write_file('base = "builtin:road"\n[constraints]\ngap_max_m = 200.0\n')
+    config = load_config(path)
+    assert config.constraints.gap_max_m == 200.0
+    assert config.constraints.time_gap_s == 1.0  # from the base
+    assert config.dp.gap_step_m == ROAD.dp.gap_step_m
+
+
+def test_a_base_file_relative_to_the_including_one(write_file):
+    write_file("[vehicle]\nmass_kg = 1800.0\n", "cars/heavy.toml")
+    path = write_file('base = "heavy.toml"\n[constraints]\ntime_gap_s = 1.5\n', "cars/mine.toml")
+    config = load_config(path)
+    assert (config.vehicle.mass_kg, config.constraints.time_gap_s) == (1800.0, 1.5)
+
+
+@pytest.mark.parametrize(
+    ("constraints", "names"),
+    [
+        ({"gap_max_m": 40.0, "time_gap_s": 1.0, "standstill_gap_m": 2.0}, "gap_max_m"),
+        ({"decel_max_mps2": -1.0}, "decel_max_mps2"),
+        ({"accel_max_mps2": -0.5}, "accel_max_mps2"),
+        ({"decel_max_mps2": 3.5, "decel_max_low_speed_mps2": 2.0}, "decel_max_low_speed"),
+        ({"jerk_max_mps3": 2.5}, "jerk_max_low_speed_mps3"),
+        ({"low_speed_mps": 25.0}, "low_speed_mps"),
+    ],
+)
+def test_a_mis_set_profile_is_refused_in_one_line(constraints, names):
+    with pytest.raises(ConfigError) as err:
+        config_from_mapping({"constraints": constraints}, source="p.toml")
+    message = str(err.value)
+    assert "\n" not in message and message.startswith("p.toml: ") and names in message
+
+
+def test_a_base_that_names_itself_is_refused(write_file):
+    path = write_file('base = "loop.toml"\n', "loop.toml")
+    with pytest.raises(ConfigError, match="nested 'base'"):
+        load_config(path)
+
+
+def test_the_limits_follow_the_speed():
+    c = ROAD.constraints
+    assert decel_limit_mps2(c, np.array([0.0, 4.9, 5.0, 30.0])).tolist() == [5.0, 5.0, 3.5, 3.5]
+    assert braking_jerk_limit_mps3(c, 2.0) == 5.0
+    assert braking_jerk_limit_mps3(c, 12.5) == pytest.approx(3.75)
+    assert braking_jerk_limit_mps3(c, 30.0) == 2.5
+    assert math.isinf(braking_jerk_limit_mps3(Config().constraints, 10.0))
+    v, v_next = np.array([20.0, 20.0, 20.0, 3.0]), np.array([22.0, 22.1, 16.4, 0.0])
+    assert comfort_feasible(c, v, v_next, 1.0).tolist() == [True, False, False, True]
+
+
+def test_the_jerk_state_bounds_how_fast_braking_grows():
+    limiter = ComfortLimiter(ROAD.constraints, 1.0)
+    limiter.observe(25.0)
+    assert limiter.bounds(25.0) == pytest.approx((22.5, 27.0))  # jerk 2.5 from a = 0
+    limiter.observe(22.5)  # a = -2.5
+    assert limiter.bounds(22.5) == pytest.approx((19.0, 24.5))  # then the 3.5 m/s² limit
+    limiter.observe(24.5)  # accelerating: braking may start from a = 0 again
+    assert limiter.bounds(24.5)[0] == pytest.approx(22.0)
+
+
+def test_the_dp_moves_keep_the_comfort_limits(models):
+    axis = UniformAxis(0.0, 1.0, 41)
+    moves = grid_moves(models, axis, 1.0, ROAD.constraints)
+    accel = (moves.next_speed_mps - axis.points[:, None])[moves.feasible]
+    assert accel.max() <= 2.0 + 1e-9 and accel.min() >= -5.0 - 1e-9
+    paper = grid_moves(models, axis, 1.0, Config().constraints)
+    assert (paper.next_speed_mps - axis.points[:, None])[paper.feasible].min() < -5.0
+    car = step_cost(models, 30.0, 24.0, 1.0, without_comfort(ROAD.constraints))
+    assert car.feasible and not step_cost(models, 30.0, 24.0, 1.0, ROAD.constraints).feasible
+
+
+def test_the_far_side_fallback_never_brakes(models):
+    """Near the largest gap with the front car pulling away: hold or speed up, gently."""
+    paper = Config().constraints
+    cand = np.linspace(0.0, 24.0, 49)
+    assert on_far_side(paper, 1999.0, 20.0) and not on_far_side(paper, 30.0, 20.0)
+    far = fallback_next_speed_mps(models, paper, (1999.0, 20.0, 25.0), cand, 1.0)
+    assert far == pytest.approx(21.0)
+    assert fallback_next_speed_mps(models, paper, (1999.0, 25.0, 20.0), cand, 1.0) == 25.0
+    near = fallback_next_speed_mps(models, paper, (5.0, 20.0, 10.0), cand, 1.0)
+    assert near < 20.0 - 5.0  # brakes hardest, beyond any comfort limit
+
+
+def test_metrics_measure_the_braking_jerk_and_the_violations():
+    accel = np.array([0.0, -2.0, -5.0, 1.0, -1.0])
+    assert braking_jerk_mps3(accel, 1.0).tolist() == [2.0, 3.0, -6.0, 1.0]
+    speed = np.array([20.0, 20.0, 18.0, 13.0, 14.0, 13.0])
+    traj = {"speed_mps": speed, "flagged": np.zeros(5, dtype=bool)}
+    m = comfort_metrics(traj, ROAD.constraints, 1.0)
+    assert (m["max_decel_mps2"], m["max_braking_jerk_mps3"]) == (5.0, 3.0)
+    assert m["comfort_violations"] == 1  # 5 m/s² at 18 m/s with jerk 3 (one step)
+    traj["flagged"][2] = True
+    assert comfort_metrics(traj, ROAD.constraints, 1.0)["comfort_violations"] == 0
+
+
+class _Brake:
+    name = "brake"
+
+    def reset(self):
+        pass
+
+    def act(self, obs):
+        return NetForce(-12000.0)  # about 7.5 m/s² on the default car
+
+
+def test_the_comfort_layer_limits_a_hard_brake_unless_safety_needs_it(models):
+    policy = ComfortLimitedPolicy(_Brake(), models, ROAD.constraints, 1.0)
+    policy.reset()
+    policy.act(Observation(0.0, 100.0, 25.0, 25.0))  # far behind, same speed: comfort
+    assert not policy.last_step_infeasible
+    policy.reset()
+    policy.act(Observation(0.0, 20.0, 25.0, 10.0))  # closing in fast: the hard brake stands
+    assert policy.last_step_infeasible
+
+
+def _road_coarse(**constraints) -> Config:
+    mapping = {**COARSE, "dp": {**COARSE["dp"], "gap_step_m": 10.0}}
+    config = config_from_mapping(mapping)
+    return config.replace(
+        constraints=dataclasses.replace(ROAD.constraints, **constraints),
+        oracle=dataclasses.replace(config.oracle, gap_step_m=5.0),
+    )
+
+
+@pytest.mark.slow
+def test_the_road_profiles_controllers_keep_its_limits_and_beat_idm(models, tmp_path):
+    config = _road_coarse()
+    result = evaluate(
+        ["front", "idm", "dp1", "dp2", "oracle"],
+        ["us06"],
+        ["trip"],
+        config,
+        models,
+        progress=False,
+        artifacts_dir=tmp_path,
+    )
+    rows = {r["policy"]: r for r in result.rows}
+    for name in ("dp1", "dp2", "oracle"):
+        row = rows[name]
+        assert row["collisions"] == 0 and row["gap_violations"] == 0, name
+        assert row["comfort_violations"] == 0, name
+        assert row["max_gap_m"] <= 150.0
+        assert row["km_per_kWh"] <= rows["oracle"]["km_per_kWh"] * (1 + 1e-9)
+    for name in ("dp1", "dp2"):
+        assert rows[name]["km_per_kWh"] > rows["idm"]["km_per_kWh"], name
+
+
+def test_a_trace_that_pulls_away_is_followed_without_phantom_braking(models, tmp_path):
+    """The front car speeds up from 20 to 30 m/s at the window's edge: DP-I and DP-II
+    never brake for the gap."""
+    t = np.arange(0.0, 121.0)
+    speed = np.clip(20.0 + 0.5 * (t - 20.0), 20.0, 30.0)
+    speed[-15:] = np.linspace(30.0, 0.0, 15)
+    cycle = DriveCycle("pull-away", t, speed, "test")
+    config = _road_coarse()
+    config = config.replace(
+        simulation=dataclasses.replace(
+            config.simulation, initial_gap_m=140.0, initial_speed_mps=20.0
+        )
+    )
+    result = evaluate(
+        ["dp1", "dp2"], [cycle], ["paper"], config, models, progress=False, artifacts_dir=tmp_path
+    )
+    for run in result.runs:
+        accel = np.diff(run.trajectory["speed_mps"])
+        assert run.metrics["collisions"] == 0, run.policy
+        assert accel[:100].min() >= -1.0, (run.policy, accel[:100].min())
