@@ -25,7 +25,6 @@ import numpy as np
 
 from ..config import Config
 from ..model import Models
-from ..simulation.comfort import ComfortLimiter, has_comfort_limits
 from ..simulation.policy import Action, Observation, command_for_speed
 from .expected import ExpectedValueTable, expected_value_table
 from .grid import interp_trilinear
@@ -68,24 +67,6 @@ class _TableLookAhead:
         self.fine_step_mps = refine_step_mps
         self.fine_offsets = refine_offsets(speed_step_mps, refine_step_mps)
         self.last_step_infeasible = False  # no candidate kept the state feasible (last act)
-        # the braking-jerk limit's state; None on a profile without comfort limits
-        constraints = config.constraints
-        self.comfort = (
-            ComfortLimiter(constraints, self.dt) if has_comfort_limits(constraints) else None
-        )
-        self._first_bounds = (0.0, self.speed_max)
-
-    def start_step(self, speed_mps: float) -> None:
-        """Record the measured speed; the first move's comfort bounds follow from it."""
-        if self.comfort is None:
-            return
-        self.comfort.observe(speed_mps)
-        low, high = self.comfort.bounds(speed_mps)
-        self._first_bounds = (low, min(high, self.speed_max))
-
-    def reset_comfort(self) -> None:
-        if self.comfort is not None:
-            self.comfort.reset()
 
     def lookup(self, gap_m: np.ndarray, speed_mps: np.ndarray, front_mps: np.ndarray) -> np.ndarray:
         """``looked_up`` at continuous states (trilinear; an exported table may replace it)."""
@@ -95,17 +76,9 @@ class _TableLookAhead:
     def candidates(self, speed_mps: np.ndarray) -> np.ndarray:
         return np.clip(np.asarray(speed_mps)[..., None] + self.deltas, 0.0, self.speed_max)
 
-    def first_candidates(self, speed_mps: float) -> np.ndarray:
-        """The first move's candidates, within the comfort bounds (the braking jerk too)."""
-        cand = self.candidates(speed_mps)
-        return cand if self.comfort is None else np.clip(cand, *self._first_bounds)
-
-    def refined(self, speed_mps: float, first_move: bool = True) -> np.ndarray:
-        """The fine grid around a coarse best speed (a first move: within the comfort bounds)."""
-        fine = np.clip(speed_mps + self.fine_offsets, 0.0, self.speed_max)
-        if self.comfort is None or not first_move:
-            return fine
-        return np.clip(fine, *self._first_bounds)
+    def refined(self, speed_mps: float) -> np.ndarray:
+        """The fine grid around a coarse best speed."""
+        return np.clip(speed_mps + self.fine_offsets, 0.0, self.speed_max)
 
     def fallback(self, d: float, v: float, vf: float) -> float:
         """The next speed when no candidate keeps every limit (:func:`.fallback_next_speed_mps`)."""
@@ -146,13 +119,11 @@ class DpForward1Policy(_TableLookAhead):
         )
 
     def reset(self) -> None:
-        """DP-I keeps no state but the braking-jerk limit's."""
-        self.reset_comfort()
+        """DP-I keeps no state."""
 
     def act(self, obs: Observation) -> Action:
         d, v, vf = self.measured(obs, self.speed_max)
-        self.start_step(v)
-        cand = self.first_candidates(v)
+        cand = self.candidates(v)
         q = self.costs(d, v, vf, cand)[0]
         self.last_step_infeasible = not np.min(q) < INFEASIBLE_THRESHOLD_J
         if self.last_step_infeasible:
@@ -188,11 +159,9 @@ class DpForward2Policy(_TableLookAhead):
 
     def reset(self) -> None:
         self.previous_front_mps = None
-        self.reset_comfort()
 
     def act(self, obs: Observation) -> Action:
         d, v, vf = self.measured(obs, self.speed_max)
-        self.start_step(v)
         previous = vf if self.previous_front_mps is None else self.previous_front_mps
         self.previous_front_mps = vf
         trend = vf - previous
@@ -201,7 +170,7 @@ class DpForward2Policy(_TableLookAhead):
             float(np.clip(vf + trend, 0.0, self.speed_max)),
             float(np.clip(vf + 2.0 * trend, 0.0, self.speed_max)),
         )
-        first = self.first_candidates(v)  # (n1,)
+        first = self.candidates(v)  # (n1,)
         second = self.candidates(first)  # (n1, n2)
         q = self.pair_costs(d, v, front, first, second)[0]
         best_q = np.min(q, axis=1)
@@ -214,8 +183,7 @@ class DpForward2Policy(_TableLookAhead):
             best_second = float(second[best_first, np.argmin(q[best_first])])
             fine_first = self.refined(chosen)
             fine_second = np.broadcast_to(
-                self.refined(best_second, first_move=False),
-                (fine_first.size, self.fine_offsets.size),
+                self.refined(best_second), (fine_first.size, self.fine_offsets.size)
             )
             fine_q = self.pair_costs(d, v, front, fine_first, fine_second)[0]
             chosen = float(fine_first[np.argmin(np.min(fine_q, axis=1))])

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import re
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -22,13 +23,14 @@ from cantools.database.can.c_source import generate
 from .. import activations
 from ..can import e2e
 from ..can.layout import CanLayout
-from ..config import Config
+from ..config import Config, ConstraintsConfig
 from ..dp.moves import INFEASIBLE_COST_J, INFEASIBLE_THRESHOLD_J, regain_accel_mps2
 from ..dp.policies import FORWARD_POLICIES, DpForward1Policy, DpForward2Policy
 from ..dp.table import ValueTable
 from ..errors import EcoAccError
 from ..model import Models
 from ..model import expressions as ex
+from ..simulation.comfort import accel_limit_mps2, decel_limit_mps2, has_comfort_limits
 from ..step_api import FALLBACK_DECEL_MPS2, PLAN_STEPS, STEP_STATUS_DOCS, Status
 from .casadi_c import CFunction, emit
 from .cformat import c_array_body, c_double, c_float, c_identifier
@@ -82,6 +84,34 @@ class Component:
 
 #: The state of the policies that extrapolate the front speed's trend.
 TREND_STATE_FIELD = "ecoacc_trend_t trend; /* the front speed at the last valid step */"
+COMFORT_STATE_FIELD = "ecoacc_comfort_t comfort; /* the last speed and acceleration */"
+
+
+def comfort_context(constraints: ConstraintsConfig) -> dict[str, Any] | None:
+    """The profile's comfort limits as C constants (``INFINITY``: none); ``None`` on a
+    profile without any (the C then has no comfort code)."""
+    if not has_comfort_limits(constraints):
+        return None
+
+    def limit(value: float) -> str:
+        return "INFINITY" if math.isinf(value) else c_double(value)
+
+    low_speed = constraints.low_speed_mps
+    return {
+        "accel_max_mps2": limit(accel_limit_mps2(constraints)),
+        "decel_max_mps2": limit(float(decel_limit_mps2(constraints, low_speed))),
+        "decel_max_low_speed_mps2": limit(float(decel_limit_mps2(constraints, 0.0))),
+        "jerk_limited": constraints.jerk_max_mps3 > 0.0,
+        "jerk_max_mps3": c_double(constraints.jerk_max_mps3),
+        "jerk_max_low_speed_mps3": c_double(constraints.jerk_max_low_speed_mps3),
+        "low_speed_mps": c_double(low_speed),
+        "high_speed_mps": c_double(constraints.high_speed_mps),
+    }
+
+
+def state_fields(fields: list[str], constraints: ConstraintsConfig) -> list[str]:
+    """A step function's state fields, with the comfort limits' where the profile has them."""
+    return fields + ([COMFORT_STATE_FIELD] if has_comfort_limits(constraints) else [])
 
 
 def model_fit_hash(models: Models) -> str:
@@ -114,6 +144,7 @@ def core_component(env: jinja2.Environment, models: Models, config: Config) -> C
         "time_gap_s": c_double(config.constraints.time_gap_s),
         "fallback_decel_mps2": c_double(FALLBACK_DECEL_MPS2),
         "regain_accel_mps2": c_double(regain_accel_mps2(config.constraints)),
+        "comfort": comfort_context(config.constraints),
         "infeasible_J": c_double(INFEASIBLE_COST_J),
         "status_bits": [
             {"macro": f"ECOACC_STATUS_{bit.name}", "value": f"0x{int(bit):02x}u", "doc": doc}
@@ -299,11 +330,13 @@ def dp_policy_component(
         "prefix": prefix,
         "kind": kind,
         "work_per_step": work,
-        "state_fields": (
+        "state_fields": state_fields(
             ["uint32_t steps; /* steps since init (DP-I keeps no other state) */"]
             if kind == "dp1"
-            else [TREND_STATE_FIELD]
+            else [TREND_STATE_FIELD],
+            config.constraints,
         ),
+        "comfort": comfort_context(config.constraints),
         "table_header": f"ecoacc_{table_name}.h",
         "table_prefix": f"ecoacc_{table_name}",
         "n_candidates": n,
@@ -447,7 +480,9 @@ def _constant_doc(net: CNetwork, name: str, values: np.ndarray) -> str:
     return f"constant [{values.size}]"
 
 
-def rl_policy_component(env: jinja2.Environment, algo: str, net: CNetwork) -> Component:
+def rl_policy_component(
+    env: jinja2.Environment, algo: str, net: CNetwork, constraints: ConstraintsConfig
+) -> Component:
     """The DQN or DDPG step function around its exported network."""
     prefix = f"ecoacc_{algo}"
     net_prefix = f"ecoacc_net_{c_identifier(net.name)}"
@@ -467,9 +502,8 @@ def rl_policy_component(env: jinja2.Environment, algo: str, net: CNetwork) -> Co
         "prefix": prefix,
         "kind": algo,
         "work_per_step": f"one network inference ({net.macs} multiply-accumulates)",
-        "state_fields": [
-            TREND_STATE_FIELD,
-        ],
+        "state_fields": state_fields([TREND_STATE_FIELD], constraints),
+        "comfort": comfort_context(constraints),
         "net_header": f"{net_prefix}.h",
         "net_prefix": net_prefix,
         "net_macro": net_prefix.upper(),
@@ -512,9 +546,8 @@ def adp_policy_component(
             f"{policy.sequences_per_step} look-ahead sequences, one network inference "
             f"({net.macs} multiply-accumulates) each"
         ),
-        "state_fields": [
-            TREND_STATE_FIELD,
-        ],
+        "state_fields": state_fields([TREND_STATE_FIELD], config.constraints),
+        "comfort": comfort_context(config.constraints),
         "net_header": f"{net_prefix}.h",
         "net_prefix": net_prefix,
         "steps": policy.steps,

@@ -30,8 +30,10 @@ class CoreContext(TypedDict):
     standstill_gap_m: str
     time_gap_s: str
     fallback_decel_mps2: str
+    regain_accel_mps2: str
     infeasible_J: str
     status_bits: list[dict[str, str]]  # macro, value, doc
+    comfort: dict[str, Any] | None  # the comfort limits (None: the profile has none)
 
 
 class TableContext(TypedDict):
@@ -90,6 +92,7 @@ class DpForwardContext(TypedDict):
     discount_squared: str
     gap_weight: str
     infeasible_threshold_J: str
+    comfort: dict[str, Any] | None  # the comfort limits (None: the profile has none)
 
 
 class AdpContext(TypedDict):
@@ -113,6 +116,7 @@ class AdpContext(TypedDict):
     safety_host: str
     safety_front: str
     standstill_gap: str
+    comfort: dict[str, Any] | None  # the comfort limits (None: the profile has none)
 
 
 class RlPolicyContext(TypedDict):
@@ -127,6 +131,7 @@ class RlPolicyContext(TypedDict):
     net_macro: str
     obs_low: list[str]
     obs_high: list[str]
+    comfort: dict[str, Any] | None  # the comfort limits (None: the profile has none)
 
 
 class NetworkContext(TypedDict):

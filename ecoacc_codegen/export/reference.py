@@ -15,6 +15,7 @@ import numpy as np
 
 from ..config import Config
 from ..model import Models
+from ..simulation.comfort import ComfortLimitedPolicy, with_comfort_limits
 from ..simulation.policy import NetForce, Observation, Policy
 from ..simulation.simulator import to_motor_brake
 from ..step_api import FALLBACK_DECEL_MPS2, Status
@@ -77,10 +78,13 @@ def _split_force(models: Models, config: Config, v: float, force: float) -> tupl
 
 
 class ReferenceStep:
-    """A Python policy behind the exported step function's input and output checks."""
+    """A Python policy behind the exported step function's input and output checks, held to
+    the profile's comfort limits as the C is (their state restarts at an invalid input)."""
 
     def __init__(self, policy: Policy, models: Models, config: Config, resets_on_invalid: bool):
-        self.policy, self.models, self.config = policy, models, config
+        dt = config.simulation.time_step_s
+        self.policy = with_comfort_limits(policy, models, config.constraints, dt)
+        self.models, self.config = models, config
         self.resets_on_invalid = resets_on_invalid
         self.policy.reset()
 
@@ -92,6 +96,8 @@ class ReferenceStep:
         if measured is None:
             if self.resets_on_invalid:
                 self.policy.reset()
+            if isinstance(self.policy, ComfortLimitedPolicy):
+                self.policy.limiter.reset()
             fm, fb, limited = fallback(self.models, self.config, x)
             return StepOutput(fm, fb, status | limited)
         gap, v, vf = measured
