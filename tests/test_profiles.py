@@ -4,6 +4,7 @@ controllers on it (coarse grids: behaviour, not the figures)."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 
 import numpy as np
@@ -28,6 +29,7 @@ from ecoacc_codegen.simulation.comfort import (
 )
 from ecoacc_codegen.simulation.metrics import braking_jerk_mps3, comfort_metrics
 from ecoacc_codegen.simulation.policy import NetForce, Observation
+from ecoacc_codegen.step_api import Status
 
 ROAD = load_config("builtin:road")
 
@@ -213,3 +215,30 @@ def test_a_trace_that_pulls_away_is_followed_without_phantom_braking(models, tmp
         accel = np.diff(run.trajectory["speed_mps"])
         assert run.metrics["collisions"] == 0, run.policy
         assert accel[:100].min() >= -1.0, (run.policy, accel[:100].min())
+
+
+@pytest.mark.slow
+def test_the_exported_steps_keep_the_comfort_limits_as_python_does(tmp_path):
+    """DP-I and DP-II exported for a coarse road profile: the C's comfort layer, safety check
+    and far-side fallback take the Python reference's decisions, step by step."""
+    from c_harness import build, command_lines, have, run_harness, step_outputs
+
+    from ecoacc_codegen.export import exporter
+    from ecoacc_codegen.export.golden import write_golden
+
+    if not have("gcc"):
+        pytest.skip("gcc not installed: run scripts/setup.sh")
+    config = _road_coarse()
+    request = exporter.ExportRequest(policies=("dp1", "dp2"), closed_loop=False, explicit=True)
+    out, art = tmp_path / "out", tmp_path / "art"
+    exporter.export_policies(config, art, out, request, progress=lambda _: None)
+    write_golden(out, tmp_path / "golden", config, art)
+    binary = build(out, tmp_path / "build", "gcc")
+    for name in ("dp1", "dp2"):
+        data = json.loads((tmp_path / "golden" / f"{name}.json").read_text())
+        got = step_outputs(run_harness(binary, command_lines(name, data["inputs"])))
+        want = np.array(data["outputs"])
+        np.testing.assert_array_equal(got[:, 2], want[:, 2], err_msg=f"{name}: status")
+        np.testing.assert_allclose(got[:, :2], want[:, :2], rtol=1e-9, atol=1e-6)
+        flagged = (want[:, 2].astype(int) & int(Status.NO_FEASIBLE)) != 0
+        assert flagged.any() and not flagged.all()  # the safety paths ran, not only them

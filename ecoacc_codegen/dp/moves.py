@@ -226,7 +226,7 @@ def fallback_next_speed_mps(
     if on_far_side(constraints, gap_m, speed_mps):
         return regain_next_speed_mps(constraints, speed_mps, front_mps, dt_s)
     car = step_cost(models, speed_mps, candidates_mps, dt_s, without_comfort(constraints))
-    return float(candidates_mps[int(np.argmax(car.feasible))] if car.feasible.any() else 0.0)
+    return float(candidates_mps[int(np.argmax(car.feasible))])  # the first if none is
 
 
 def choose_candidate(q: np.ndarray, feasible: np.ndarray) -> int:

@@ -154,6 +154,10 @@ FORWARD_ONLY_KEYS = (
 )
 
 
+#: [constraints] keys of the braking-jerk limit: a rate limit on the command, not the table's
+JERK_ONLY_KEYS = ("jerk_max_mps3", "jerk_max_low_speed_mps3", "high_speed_mps")
+
+
 def inputs_hash(config: Config, models: Models, chain: FrontSpeedChain) -> str:
     """Hash of everything the table depends on (reuse key)."""
     keys = {
@@ -161,7 +165,11 @@ def inputs_hash(config: Config, models: Models, chain: FrontSpeedChain) -> str:
         "dp": {
             k: v for k, v in hashed_fields("dp", config.dp).items() if k not in FORWARD_ONLY_KEYS
         },
-        "constraints": hashed_fields("constraints", config.constraints),
+        "constraints": {
+            k: v
+            for k, v in hashed_fields("constraints", config.constraints).items()
+            if k not in JERK_ONLY_KEYS
+        },
         "vehicle": asdict(config.vehicle),
         "time_step_s": config.simulation.time_step_s,
         "controller_model": asdict(models.controller.fit),

@@ -82,7 +82,23 @@ def policy_inputs(models: Models, config: Config, rng: np.random.Generator) -> n
             np.ones(80),
         ]
     )
-    return np.vstack([loop, random_states, np.array(BAD_INPUTS), loop[:10]])
+    return np.vstack(
+        [loop, random_states, far_side_states(config), np.array(BAD_INPUTS), loop[:10]]
+    )
+
+
+def far_side_states(config: Config) -> np.ndarray:
+    """States near the largest gap with the front car pulling away: where a fallback that
+    treated "too far" like "too close" braked hard."""
+    gap_max = config.constraints.gap_max_m
+    return np.array(
+        [
+            [gap_max - 1.0, 20.0, 25.0, 1.0],
+            [gap_max - 10.0, 25.0, 27.0, 1.0],
+            [0.95 * gap_max, 25.0, 26.0, 1.0],
+            [gap_max, 30.0, 35.0, 1.0],
+        ]
+    )
 
 
 def policy_vectors(reference, rows: np.ndarray) -> dict[str, Any]:
