@@ -113,6 +113,12 @@ class SimulationConfig:
     trip_timeout_s: float = _key(
         900.0, _positive, "trip protocol: longest extra time after the cycle ends"
     )
+    trip_end_decel_mps2: float = _key(
+        2.5,
+        _positive,
+        "trip protocol: where a trace ends in motion, the front car then brakes to rest at this "
+        "deceleration (2.5: the lead car of the ISO 22179 full-speed-range ACC stop test)",
+    )
     plant_substeps: int = _key(
         1, _positive_int, "plant integration steps per control step (the HiL plant uses [hil])"
     )
@@ -550,7 +556,11 @@ def _builtin_config_path(spec: str) -> Path:
 
 #: Keys added after artefacts were keyed: at these values they are left out of every
 #: artefact hash (DP tables, ADP networks, RL models), so the existing keys stay valid.
-HASH_NEUTRAL_DEFAULTS = {("dp", "full_throttle_moves"): True, ("dp", "solver"): "sweeps"}
+HASH_NEUTRAL_DEFAULTS = {
+    ("dp", "full_throttle_moves"): True,
+    ("dp", "solver"): "sweeps",
+    ("simulation", "trip_end_decel_mps2"): 2.5,
+}
 
 
 def hashed_fields(section: str, values: Any) -> dict[str, Any]:

@@ -8,6 +8,7 @@ from ..config import load_config
 from ..cycles import list_cycles, load_cycle
 from ..model import build_models
 from ..simulation.simulator import vehicle_top_speed_mps
+from ..simulation.trip import trip_end_braking
 from ..tables import Column, text_table
 
 
@@ -17,7 +18,10 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         parents=[common],
         help="list drive cycles",
         description="List the built-in drive cycles, or check user CSV files "
-        "(columns time_s,speed_mps) and show their figures.",
+        "(columns time_s,speed_mps) and show their figures. Notes say where a cycle asks "
+        "for more than the vehicle's top speed, and where it does not end at rest (the "
+        "trip protocol then brakes the front car to rest at [simulation] "
+        "trip_end_decel_mps2).",
     )
     parser.add_argument("files", nargs="*", metavar="CYCLE", help="cycle names or CSV paths")
     parser.set_defaults(handler=_run)
@@ -43,6 +47,9 @@ def _run(args: argparse.Namespace) -> int:
                 f"note: {cycle.name} asks for up to {cycle.speed_mps.max():.1f} m/s, beyond the "
                 f"vehicle's top speed of {top_speed:.1f} m/s"
             )
+        braking = trip_end_braking(cycle, config.simulation.trip_end_decel_mps2)
+        if braking is not None:
+            notes.append(f"note: {braking.describe(cycle.name)}")
     columns = (
         Column("cycle", "cycle"),
         Column("duration_s", "duration [s]", ".0f"),

@@ -3,8 +3,9 @@
 It gives the best efficiency the controller model allows on one cycle: the
 bound every deployable controller is measured against. Terminal condition by
 protocol: ``paper``, the gap is free at the end of the cycle (within the
-constraints); ``trip``, the front car stays parked after the cycle and the host
-must be at rest within ``trip_stop_gap_m`` of it by ``oracle.trip_extra_s``.
+constraints); ``trip``, the front car stays parked after the cycle (braking to rest
+first where the trace ends in motion) and the host must be at rest within
+``trip_stop_gap_m`` of it by ``oracle.trip_extra_s``.
 In closed loop the oracle re-optimises one step at the actual state against
 V_k+1, so plant-side deviations do not accumulate.
 """
@@ -19,6 +20,7 @@ from ..config import Config
 from ..cycles import DriveCycle
 from ..model import Models
 from ..simulation.policy import Action, Observation, command_for_speed
+from ..simulation.simulator import front_profile
 from .engine import CarFollowingGrid, TimeIndexedSolution, backward_induction
 from .grid import UniformAxis
 from .moves import INFEASIBLE_COST_J, choose_candidate, gap_infeasible, grid_moves, step_cost
@@ -36,11 +38,14 @@ class OracleSolution:
 
 
 def oracle_profile(cycle: DriveCycle, config: Config, protocol: str) -> np.ndarray:
-    """The front speed at every step, parked for ``trip_extra_s`` after a trip cycle."""
+    """The front speed at every step (the simulator's front profile); after a trip cycle
+    parked until ``trip_extra_s`` after the trace's end (at least until it is parked)."""
     dt = config.simulation.time_step_s
-    speed = cycle.resample(dt).speed_mps
+    speed = front_profile(cycle, config, protocol).speed_mps
     if protocol == "trip":
-        speed = np.concatenate([speed, np.zeros(int(np.ceil(config.oracle.trip_extra_s / dt)))])
+        n_trace = cycle.resample(dt).speed_mps.size
+        extra = int(np.ceil(config.oracle.trip_extra_s / dt))
+        speed = np.concatenate([speed, np.zeros(max(n_trace + extra - speed.size, 0))])
     return speed
 
 

@@ -4,7 +4,8 @@ The dynamics are the simulator's own (:func:`..simulation.vehicle_step.step_vehi
 the plant's limits and energy), the front vehicle drives a cycle drawn from the
 training set at every reset, and the episode is the paper protocol's run or, for a
 share ``rl.trip_share`` of episodes, the trip protocol's (after the cycle the front car
-stays parked until the host has stopped behind it).
+stays parked until the host has stopped behind it; a cycle that ends in motion brakes to
+rest first, as in the simulator).
 
 - Observation (scaled, see :class:`ObservationScaling`): gap, host speed, front
   speed and the front speed's last change (what DP-II and ADP extrapolate from;
@@ -44,7 +45,8 @@ from ..cycles import DriveCycle, load_cycle
 from ..dp.moves import gap_margin_m
 from ..model import Models, build_models
 from ..simulation.policy import MotorBrake, NetForce, Observation
-from ..simulation.simulator import front_speeds, to_motor_brake, trip_done
+from ..simulation.simulator import front_profile, front_speeds, to_motor_brake
+from ..simulation.trip import trip_done
 from ..simulation.vehicle_step import step_vehicle
 
 ENV_ID = "EcoAcc-v0"
@@ -143,6 +145,7 @@ class EcoAccEnv(gym.Env):
         else:
             self.action_space = gym.spaces.Discrete(len(self.decoder.levels_N))
         self._cycle = self.cycles[0]
+        self._front = self._cycle  # the front car's profile this episode (parked after it)
         self._k = 0
         self._gap = self._speed = 0.0
         self._previous_front = 0.0
@@ -171,7 +174,7 @@ class EcoAccEnv(gym.Env):
     def measurement(self) -> Observation:
         """What a controller measures now, in physical units (a teacher's input)."""
         dt = self.config.simulation.time_step_s
-        front = front_speeds(self._cycle, self._k)[0]
+        front = front_speeds(self._front, self._k)[0]
         return Observation(self._k * dt, self._gap, self._speed, front)
 
     def reset(
@@ -201,6 +204,7 @@ class EcoAccEnv(gym.Env):
         self._trip = bool(
             self.np_random.random() < self.config.rl.trip_share if trip is None else trip
         )
+        self._front = front_profile(self._cycle, self.config, "trip" if self._trip else "paper")
         self._previous_front = float(self._cycle.speed_mps[max(self._k - 1, 0)])
         return self._observation(), {"cycle": self._cycle.name}
 
@@ -218,7 +222,7 @@ class EcoAccEnv(gym.Env):
         self._gap = float(self.np_random.uniform(5.0, 120.0))
 
     def _observation(self) -> np.ndarray:
-        front = front_speeds(self._cycle, self._k)[0]
+        front = front_speeds(self._front, self._k)[0]
         obs = self.scaling.scale(self._gap, self._speed, front, front - self._previous_front)
         return np.clip(obs, self.observation_space.low, self.observation_space.high)
 
@@ -229,7 +233,7 @@ class EcoAccEnv(gym.Env):
         result = step_vehicle(
             self.models, self._speed, motor, brake, dt, cfg.constraints.speed_max_mps
         )
-        front, front_next = front_speeds(self._cycle, self._k)
+        front, front_next = front_speeds(self._front, self._k)
         self._gap += 0.5 * (front + front_next) * dt - result.distance_m
         self._speed = result.speed_next_mps
         self._previous_front = front
@@ -250,16 +254,16 @@ class EcoAccEnv(gym.Env):
         return self._observation(), reward, bool(collided or lost), truncated, info
 
     def _parked_behind(self) -> bool:
-        """A trip episode's goal: after the cycle, the host at rest behind the parked car."""
-        sim, cycle_end = self.config.simulation, self._cycle.speed_mps.size - 1
+        """A trip episode's goal: the front car parked, the host at rest behind it."""
+        sim, parked_from = self.config.simulation, self._front.speed_mps.size - 1
         at_goal = trip_done(self._speed, self._gap, sim.trip_stop_gap_m)
-        return self._trip and self._k >= cycle_end and at_goal
+        return self._trip and self._k >= parked_from and at_goal
 
     def _run_over(self) -> bool:
         """The cycle's end, or in a trip episode the trip's time-out after it."""
         sim, cycle_end = self.config.simulation, self._cycle.speed_mps.size - 1
         extra = math.ceil(sim.trip_timeout_s / sim.time_step_s) if self._trip else 0
-        return self._k >= cycle_end + extra
+        return self._k >= max(cycle_end + extra, self._front.speed_mps.size - 1)
 
     @property
     def trip(self) -> bool:

@@ -9,7 +9,8 @@ Protocols (docs/design.md, "Protocols"):
 - ``trip``: after the cycle the front vehicle stays parked and the run goes on
   until the host has stopped within ``trip_stop_gap_m`` behind it (or the
   ``trip_timeout_s`` runs out: ``trip_completed`` is then false), so both cars
-  cover the same road and end at rest.
+  cover the same road and end at rest. A trace that ends in motion is first
+  extended by braking to rest at ``trip_end_decel_mps2`` (:mod:`.trip`).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from ..model import Models
 from ..model import expressions as ex
 from .metrics import run_metrics, trace_following_metrics
 from .policy import Action, FrontTrackingPolicy, MotorBrake, NetForce, Observation, Policy
+from .trip import trip_done, trip_front_profile, warn_trip_end
 from .vehicle_step import StepResult, step_vehicle_substeps
 
 _log = logging.getLogger(__name__)
@@ -87,13 +89,25 @@ def simulate_front(
     speed limits is driven as closely as the limits allow, and a trace beyond the
     top speed is logged as a warning.
     """
+    protocol = EvalProtocol(protocol)
     dt = config.simulation.time_step_s
     trace = cycle.resample(dt)
     warn_beyond_top_speed(trace, models, config)
-    tracker = FrontTrackingPolicy(trace, models, dt)
-    run = _run(tracker, cycle, models, config, EvalProtocol(protocol), follow=False)
-    run.metrics.update(trace_following_metrics(run.trajectory, trace.speed_mps))
+    if protocol is EvalProtocol.TRIP:
+        warn_trip_end(trace, config.simulation.trip_end_decel_mps2)
+    profile = front_profile(cycle, config, protocol)
+    tracker = FrontTrackingPolicy(profile, models, dt)
+    run = _run(tracker, cycle, models, config, protocol, follow=False)
+    run.metrics.update(trace_following_metrics(run.trajectory, profile.speed_mps))
     return run
+
+
+def front_profile(cycle: DriveCycle, config: Config, protocol: EvalProtocol | str) -> DriveCycle:
+    """The front car's speeds at every step under ``protocol`` (parked after the end)."""
+    sim = config.simulation
+    if EvalProtocol(protocol) is EvalProtocol.TRIP:
+        return trip_front_profile(cycle, sim.time_step_s, sim.trip_end_decel_mps2)
+    return cycle.resample(sim.time_step_s)
 
 
 def vehicle_top_speed_mps(models: Models, config: Config) -> float:
@@ -130,8 +144,9 @@ def _run(
 ) -> SimResult:
     sim = config.simulation
     dt = sim.time_step_s
-    trace = cycle.resample(dt)
-    n_cycle = trace.time_s.size - 1
+    trace = front_profile(cycle, config, protocol)
+    n_cycle = cycle.resample(dt).time_s.size - 1  # the trip's time-out counts from here
+    n_front = trace.time_s.size - 1  # the front car parked from here on
     extra = math.ceil(sim.trip_timeout_s / dt) if protocol is EvalProtocol.TRIP and follow else 0
     log: dict[str, list[Any]] = {key: [] for key in _STATE_KEYS + _STEP_KEYS}
     t, v = float(trace.time_s[0]), sim.initial_speed_mps
@@ -139,7 +154,7 @@ def _run(
     gap0 = sim.initial_gap_m if follow else math.nan
     completed = False
     policy.reset()
-    for k in range(n_cycle + extra):
+    for k in range(max(n_cycle + extra, n_front)):
         vf, vf_next = front_speeds(trace, k)
         gap = gap0 + x_front - x
         _log_state(log, t, gap, v, vf, x, x_front)
@@ -152,9 +167,9 @@ def _run(
         v, x = step.speed_next_mps, x + step.distance_m
         x_front += 0.5 * (vf + vf_next) * dt
         t += dt
-        if k + 1 >= n_cycle and (protocol is EvalProtocol.PAPER or not follow):
+        if k + 1 >= n_front and (protocol is EvalProtocol.PAPER or not follow):
             break
-        if k + 1 >= n_cycle and trip_done(v, gap0 + x_front - x, sim.trip_stop_gap_m):
+        if k + 1 >= n_front and trip_done(v, gap0 + x_front - x, sim.trip_stop_gap_m):
             completed = True
             break
     _log_state(log, t, gap0 + x_front - x, v, front_speeds(trace, k + 1)[0], x, x_front)
@@ -166,22 +181,11 @@ def _run(
 
 
 def front_speeds(trace: DriveCycle, k: int) -> tuple[float, float]:
-    """Front speed at sample k and k+1; parked (0) once the trace has ended."""
+    """Front speed at sample k and k+1 of a front profile; parked (0) after its end."""
     n = trace.speed_mps.size
     now = float(trace.speed_mps[k]) if k < n else 0.0
     nxt = float(trace.speed_mps[k + 1]) if k + 1 < n else 0.0
     return now, nxt
-
-
-#: "At rest" for the trip's end: below 1 cm/s. A continuous controller can balance the rolling
-#: resistance at a creep (a DDPG clone sat at 0.0001 m/s, 5.8 m behind the parked car, for the
-#: whole time-out); a wheel-speed sensor reads 0 far above this.
-AT_REST_MPS = 0.01
-
-
-def trip_done(speed_mps: float, gap_m: float, stop_gap_m: float) -> bool:
-    """The trip protocol's end: the host at rest, at most ``stop_gap_m`` behind."""
-    return speed_mps < AT_REST_MPS and 0.0 < gap_m <= stop_gap_m
 
 
 def to_motor_brake(models: Models, action: Action, v: float, dt: float) -> tuple[float, float]:
