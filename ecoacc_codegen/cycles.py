@@ -25,6 +25,7 @@ from ecoacc_codegen.errors import EcoAccError, InputDataError
 __all__ = [
     "BUILTIN_CYCLES",
     "DriveCycle",
+    "cycle_spec",
     "list_cycles",
     "load_cycle",
     "load_cycle_csv",
@@ -41,6 +42,7 @@ TIME_COLUMN = "time_s"
 SPEED_COLUMN = "speed_mps"
 _REQUIRED_COLUMNS = (TIME_COLUMN, SPEED_COLUMN)
 _GRID_TOLERANCE_S = 1e-9
+_BUILTIN_SOURCE = "builtin:"  # a built-in cycle's source: builtin:NAME
 
 
 @dataclass(frozen=True, eq=False)
@@ -146,6 +148,14 @@ def load_cycle(name_or_path: str | os.PathLike[str]) -> DriveCycle:
     return load_cycle_csv(path)
 
 
+def cycle_spec(cycle: DriveCycle) -> str:
+    """What :func:`load_cycle` loads ``cycle`` again from, in any working directory: a
+    built-in's name, a user file's absolute path."""
+    if cycle.source.startswith(_BUILTIN_SOURCE):
+        return cycle.source.removeprefix(_BUILTIN_SOURCE)
+    return cycle.source
+
+
 def load_cycle_csv(path: str | os.PathLike[str]) -> DriveCycle:
     """Load a user CSV with the columns ``time_s`` and ``speed_mps``.
 
@@ -163,7 +173,7 @@ def load_cycle_csv(path: str | os.PathLike[str]) -> DriveCycle:
 
 def _load_builtin(name: str) -> DriveCycle:
     resource = files("ecoacc_codegen") / "data" / "cycles" / BUILTIN_CYCLES[name]
-    source = f"builtin:{name}"
+    source = f"{_BUILTIN_SOURCE}{name}"
     text = resource.read_text(encoding="utf-8-sig")
     time_s, speed_mps = _parse_cycle_csv(io.StringIO(text, newline=""), source)
     return DriveCycle(name=name, time_s=time_s, speed_mps=speed_mps, source=source)

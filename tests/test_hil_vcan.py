@@ -5,6 +5,8 @@ keys, external-ECU mode with nothing answering, the frame log formats."""
 
 from __future__ import annotations
 
+import csv
+import json
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -17,7 +19,7 @@ from ecoacc_codegen.can.e2e import P01_COUNTER_MODULO
 from ecoacc_codegen.cli.main import main
 from ecoacc_codegen.config import Config, config_from_mapping
 from ecoacc_codegen.errors import ConfigError, EcoAccError
-from ecoacc_codegen.hil.batch import HilBatch, run_hil_batch
+from ecoacc_codegen.hil.batch import HilBatch, hil_unavailable, result_name, run_hil_batch
 from ecoacc_codegen.hil.link import NoAnswerError
 from ecoacc_codegen.hil.runner import HilRequest, bus_arguments, check_bus_config, run_hil
 from ecoacc_codegen.hil.uml import (
@@ -53,6 +55,47 @@ def test_vcan_cases_pass_on_a_real_vcan0():
     print(result.output[-6000:])
     assert result.returncode == 0, result.output[-4000:]
     assert " passed" in result.output and " skipped" not in result.output.splitlines()[-1]
+
+
+def _write_cycle(path: Path, speeds) -> str:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rows = [f"{t},{v!r}" for t, v in enumerate(speeds)]
+    path.write_text("time_s,speed_mps\n" + "\n".join(rows) + "\n", encoding="utf-8")
+    return str(path)
+
+
+@pytest.mark.slow
+def test_a_user_cycle_runs_over_vcan0_like_a_builtin(tmp_path, monkeypatch, capsys):
+    """Two 30 s user CSVs by relative path (one ends at 22 m/s) under the trip protocol:
+    files named after the stems, the front car braking at 2.5 m/s² after the trace."""
+    if (why := hil_unavailable("vcan0")) is not None:
+        pytest.fail(f"no HiL here: {why}")
+    monkeypatch.chdir(tmp_path)
+    _write_cycle(
+        tmp_path / "cycles" / "my cycle.csv", [10.0 * min(t, 30 - t) / 15 for t in range(31)]
+    )
+    _write_cycle(tmp_path / "cycles" / "ends_moving.csv", [min(1.1 * t, 22.0) for t in range(31)])
+    argv = ["hil", "--policy", "dp1", "--cycle", "cycles/my cycle.csv,cycles/ends_moving.csv"]
+    argv += ["--protocol", "trip", "--generated", str(GENERATED), "--out", "out", "--json"]
+    status = main(argv)
+    captured = capsys.readouterr()
+    assert status == 0, captured.err
+    rows = json.loads(captured.out)
+    assert [row["cycle"] for row in rows] == ["my cycle", "ends_moving"]
+    for row in rows:
+        assert row["collisions"] == 0 and row["trip_completed"] is True
+        agreement = row["sil_agreement"]
+        assert agreement["identical_steps"] == agreement["steps_compared"] > 30
+    names = sorted(p.name for p in (tmp_path / "out").iterdir())
+    assert names == [
+        f"hil-dp1-{c}.{x}" for c in ("ends_moving", "my_cycle") for x in ("asc", "csv", "json")
+    ]
+    with (tmp_path / "out" / "hil-dp1-ends_moving.csv").open() as f:
+        front = [float(r["front_speed_mps"]) for r in csv.DictReader(f)]
+    assert front[30:41] == pytest.approx(
+        [22.0, 19.5, 17.0, 14.5, 12.0, 9.5, 7.0, 4.5, 2.0, 0.0, 0.0]
+    )
+    assert "cycle 'ends_moving' ends at 22.0 m/s, not at rest" in captured.err
 
 
 # -- the shim on any python-can interface (python-can's `virtual` bus: no UML needed) -------
@@ -169,3 +212,31 @@ def test_the_frame_log_reads_back_with_python_can_and_decodes_with_the_dbc(log_f
     for msg in logged:
         assert msg.arbitration_id == _STATE_FRAME and not msg.is_rx
         db.decode_message(msg.arbitration_id, bytes(msg.data))
+
+
+def test_a_user_cycles_runs_are_named_after_its_stem(tmp_path):
+    """A user CSV by absolute path: the frame log (written even when nothing answers) is
+    named after the file's stem, its odd characters replaced."""
+    cycle = _write_cycle(tmp_path / "cycles" / "my cycle (v2).csv", [0.0, 5.0, 10.0, 5.0, 0.0])
+    config = _virtual("user-cycle", external_wait_s=0.2)
+    request = HilRequest(None, cycle, GENERATED, ecu="external", out_dir=tmp_path / "out")
+    with pytest.raises(NoAnswerError):
+        run_hil(config, request)
+    assert [p.name for p in (tmp_path / "out").iterdir()] == ["hil-external-my_cycle__v2_.asc"]
+    assert result_name("dp1", "my cycle (v2)") == "hil-dp1-my_cycle__v2_.json"
+
+
+def test_hil_refuses_a_bad_cycle_in_one_line(tmp_path, capsys):
+    (tmp_path / "a").mkdir()
+    folder = tmp_path / "folder.csv"
+    folder.mkdir()
+    twins = [_write_cycle(tmp_path / d / "x.csv", [0.0, 1.0, 0.0]) for d in ("a", "b")]
+    for cycles, problem in (
+        ("nope.csv", "unknown cycle 'nope.csv': not a built-in (hwfet, us06, wltc3b)"),
+        (str(folder), "is a directory, not a CSV file"),
+        (",".join(twins), "are both named 'x'"),
+    ):
+        status = main(["hil", "--policy", "dp1", "--cycle", cycles, "--generated", str(GENERATED)])
+        err = capsys.readouterr().err
+        assert status == 2
+        assert len(err.splitlines()) == 1 and problem in err, err

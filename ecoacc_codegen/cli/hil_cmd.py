@@ -53,7 +53,11 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         "the policy the controller on the bus runs (for the SIL comparison), or none",
     )
     parser.add_argument(
-        "--cycle", required=True, help="built-in cycle(s), comma-separated (hwfet,us06,wltc3b)"
+        "--cycle",
+        required=True,
+        metavar="NAMES",
+        help="comma-separated built-in cycles (hwfet,us06,wltc3b) or CSV files "
+        "(time_s,speed_mps); a file's runs are named after its stem (hil-dp1-my_cycle.json)",
     )
     parser.add_argument(
         "--ecu",
@@ -106,7 +110,7 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
 
 def _run(args: argparse.Namespace) -> int:
     # deferred: python-can (with asammdf), cantools
-    from ..hil.batch import HilBatch, run_hil_batch, runs_in_uml
+    from ..hil.batch import HilBatch, check_batch, run_hil_batch, runs_in_uml
 
     config = load_config(args.config)
     given = {
@@ -134,6 +138,7 @@ def _run(args: argparse.Namespace) -> int:
         uml=args.uml,
         ecu=args.ecu,
     )
+    check_batch(batch, config)  # a bad cycle name or file fails before anything starts
     several = len(batch.run_policies()) * len(batch.cycles) > 1
     if not args.json and _quietly(runs_in_uml, config, batch):
         print(

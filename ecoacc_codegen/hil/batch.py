@@ -19,10 +19,11 @@ from pathlib import Path
 from typing import Any
 
 from ..config import Config, config_from_mapping, config_to_toml
-from ..cycles import load_cycle
+from ..cycles import DriveCycle, cycle_spec, load_cycle
 from ..errors import EcoAccError
 from ..export.components import step_policies
 from ..fileio import write_json_atomic
+from ..simulation.trip import warn_trip_end
 from .link import FaultPlan
 from .runner import (
     HilRequest,
@@ -30,8 +31,8 @@ from .runner import (
     check_bus_config,
     check_ecu_mode,
     in_uml_environment,
+    run_file_stem,
     run_hil,
-    run_name,
 )
 from .uml import interface_exists, kernel_has_can, run_in_uml, want_uml
 
@@ -47,12 +48,12 @@ class HilBatch:
     comparison; none (an empty tuple) runs the plant against an unknown controller."""
 
     policies: tuple[str, ...]
-    cycles: tuple[str, ...]
+    cycles: tuple[str, ...]  # built-in names or CSV paths (cycles.load_cycle)
     generated: Path = Path("generated")
     protocol: str = "paper"
     realtime: bool = False
     faults: str | None = None  # the --inject text (FaultPlan.parse)
-    out_dir: Path | None = None  # hil-<policy>-<cycle>.json, frame logs and trajectory CSVs
+    out_dir: Path | None = None  # hil-POLICY-CYCLE.json, frame logs, trajectory CSVs
     uml: str = "auto"  # auto: only SocketCAN vcan where the kernel has none; always; never
     ecu: str = "process"  # process: the shim starts the ECU program; external: it is on the bus
 
@@ -74,8 +75,9 @@ def hil_unavailable(channel: str, interface: str = "socketcan") -> str | None:
     return None
 
 
-def check_batch(batch: HilBatch, config: Config | None = None) -> None:
-    """The policies, cycles, faults and bus asked for, checked before any ECU or UML starts."""
+def check_batch(batch: HilBatch, config: Config | None = None) -> list[DriveCycle]:
+    """The policies, cycles, faults and bus asked for, checked before any ECU or UML starts;
+    the cycles, loaded."""
     manifest_path = Path(batch.generated) / "manifest.json"
     if not manifest_path.is_file():
         raise EcoAccError(f"{batch.generated}: no export here (run ecoacc-export)")
@@ -85,12 +87,27 @@ def check_batch(batch: HilBatch, config: Config | None = None) -> None:
     for policy in batch.policies:
         if policy not in exported:
             raise EcoAccError(f"{batch.generated}: no exported policy '{policy}'")
-    for cycle in batch.cycles:
-        load_cycle(cycle)
+    cycles = [load_cycle(spec) for spec in batch.cycles]
+    _check_distinct_names(batch.cycles, cycles)
     faults = FaultPlan.parse(batch.faults)
     if config is not None:
         check_bus_config(config.hil)
         check_ecu_mode(batch.ecu, config.hil, faults)
+    return cycles
+
+
+def _check_distinct_names(specs: tuple[str, ...], cycles: list[DriveCycle]) -> None:
+    """Each cycle's files are named after it: two cycles of one name would share them."""
+    seen: dict[str, str] = {}
+    for spec, cycle in zip(specs, cycles, strict=True):
+        stem = run_file_stem(None, cycle.name)
+        if stem in seen:
+            raise EcoAccError(
+                f"cycles '{seen[stem]}' and '{spec}' are both named '{cycle.name}' (a HiL "
+                "run's files are named after its cycle): give each cycle once, user files "
+                "under different names"
+            )
+        seen[stem] = spec
 
 
 def runs_in_uml(config: Config, batch: HilBatch) -> bool:
@@ -110,11 +127,14 @@ def run_hil_batch(
     config: Config, batch: HilBatch, on_row: Callable[[dict[str, Any]], None] | None = None
 ) -> list[dict[str, Any]]:
     """Every policy x cycle of ``batch``: the ``ecoacc hil --json`` objects, in order."""
-    check_batch(batch, config)
+    cycles = check_batch(batch, config)
     if runs_in_uml(config, batch):
         if batch.ecu == "process":
             build_ecu(Path(batch.generated))  # faster on the host; the guest reuses it
-        rows = _run_in_uml(config, batch)
+        if batch.protocol == "trip":  # the guest's log is not shown: say it here
+            for cycle in cycles:
+                warn_trip_end(cycle, config.simulation.trip_end_decel_mps2)
+        rows = _run_in_uml(config, batch, cycles)
         for row in rows:
             if on_row is not None:
                 on_row(row)
@@ -135,23 +155,25 @@ def run_hil_batch(
             )
             row = run_hil(config, request)
             if batch.out_dir is not None:
-                write_json_atomic(Path(batch.out_dir) / result_name(policy, cycle), row)
+                write_json_atomic(Path(batch.out_dir) / result_name(policy, row["cycle"]), row)
             rows.append(row)
             if on_row is not None:
                 on_row(row)
     return rows
 
 
-def result_name(policy: str | None, cycle: str) -> str:
-    return f"hil-{run_name(policy)}-{cycle}.json"
+def result_name(policy: str | None, cycle_name: str) -> str:
+    """The result file of one run, named after the policy and the cycle's name."""
+    return f"{run_file_stem(policy, cycle_name)}.json"
 
 
-def _run_in_uml(config: Config, batch: HilBatch) -> list[dict[str, Any]]:
+def _run_in_uml(config: Config, batch: HilBatch, cycles: list[DriveCycle]) -> list[dict[str, Any]]:
     """The same batch inside user-mode Linux, with a real vcan0."""
     with tempfile.TemporaryDirectory(prefix="ecoacc-hil-") as tmp:
         rows_dir = Path(tmp) / "rows"
         guest_batch = {
             **asdict(batch),
+            "cycles": [cycle_spec(cycle) for cycle in cycles],  # user files: absolute paths
             "generated": str(Path(batch.generated).resolve()),
             "out_dir": str(Path(batch.out_dir).resolve()) if batch.out_dir else None,
             "uml": "never",
@@ -172,9 +194,9 @@ def _run_in_uml(config: Config, batch: HilBatch) -> list[dict[str, Any]]:
                 + "\n".join(result.output.splitlines()[-20:])
             )
         return [
-            json.loads((rows_dir / result_name(p, c)).read_text(encoding="utf-8"))
+            json.loads((rows_dir / result_name(p, c.name)).read_text(encoding="utf-8"))
             for p in batch.run_policies()
-            for c in batch.cycles
+            for c in cycles
         ]
 
 

@@ -24,6 +24,7 @@ import hashlib
 import importlib.util
 import json
 import os
+import re
 import select
 import signal
 import subprocess
@@ -219,6 +220,16 @@ def run_name(policy: str | None) -> str:
     return policy if policy is not None else "external"
 
 
+def run_file_stem(policy: str | None, cycle_name: str) -> str:
+    """``hil-POLICY-CYCLE``: the name of a run's files (result JSON, trajectory CSV, frame
+    log); in the cycle's name (a user file's stem) every character but letters, digits and
+    ``._+-`` becomes ``_``."""
+    return f"hil-{run_name(policy)}-{_FILE_UNSAFE.sub('_', cycle_name)}"
+
+
+_FILE_UNSAFE = re.compile(r"[^A-Za-z0-9._+-]")
+
+
 def run_hil(config: Config, request: HilRequest) -> dict[str, Any]:
     """The HiL run of one policy on one cycle; the ``ecoacc hil --json`` object."""
     hil = config.hil
@@ -281,7 +292,7 @@ def run_hil(config: Config, request: HilRequest) -> dict[str, Any]:
         sil = simulate(sil_policy, cycle, models, sim_config, request.protocol)
     front = simulate_front(cycle, models, sim_config, request.protocol)
     if request.out_dir is not None:
-        path = Path(request.out_dir) / f"hil-{run_name(request.policy)}-{cycle.name}.csv"
+        path = Path(request.out_dir) / f"{run_file_stem(request.policy, cycle.name)}.csv"
         write_trajectory_csv(run, path, {"command_source": policy.stats.sources})
     return _report(run, sil, front, policy.stats, sil_policy, ecu, elapsed, config, request)
 
@@ -318,7 +329,7 @@ def _frame_logger(request: HilRequest, cycle_name: str, config: Config) -> Frame
         return None
     if config.hil.log_format == "mf4" and importlib.util.find_spec("asammdf") is None:
         raise EcoAccError("[hil] log_format mf4 needs asammdf (pip install asammdf)")
-    name = f"hil-{run_name(request.policy)}-{cycle_name}.{config.hil.log_format}"
+    name = f"{run_file_stem(request.policy, cycle_name)}.{config.hil.log_format}"
     return FrameLog(Path(request.out_dir) / name)
 
 
