@@ -43,7 +43,8 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         default="paper",
         choices=["paper", "trip", "both"],
         help="paper: ends with the cycle; trip: goes on until the host stops "
-        "within 50 m of the parked front car (default: %(default)s)",
+        "within 50 m of the parked front car (a cycle that ends in motion: the front car "
+        "brakes to rest first, [simulation] trip_end_decel_mps2) (default: %(default)s)",
     )
     parser.add_argument(
         "--json", action="store_true", help="print JSON (an object for one run, a list for several)"

@@ -87,7 +87,13 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         "the bus allows)",
     )
     parser.add_argument("--inject", metavar="FAULTS", help="fault injection (see below)")
-    parser.add_argument("--protocol", default="paper", choices=["paper", "trip"])
+    parser.add_argument(
+        "--protocol",
+        default="paper",
+        choices=["paper", "trip"],
+        help="paper: ends with the cycle; trip: goes on until the host stops behind the "
+        "parked front car, as in ecoacc evaluate (default: %(default)s)",
+    )
     parser.add_argument(
         "--generated", default="generated", metavar="DIR", help="the export (default: %(default)s)"
     )
