@@ -141,6 +141,12 @@ class SimulationConfig:
     trip_timeout_s: float = _key(
         900.0, _positive, "trip protocol: longest extra time after the cycle ends"
     )
+    trip_end_decel_mps2: float = _key(
+        2.5,
+        _positive,
+        "trip protocol: where a trace ends in motion, the front car then brakes to rest at this "
+        "deceleration (2.5: the lead car of the ISO 22179 full-speed-range ACC stop test)",
+    )
     plant_substeps: int = _key(
         1, _positive_int, "plant integration steps per control step (the HiL plant uses [hil])"
     )
@@ -596,6 +602,7 @@ HASH_NEUTRAL_DEFAULTS = {
     ("constraints", "jerk_max_low_speed_mps3"): 0.0,
     ("constraints", "low_speed_mps"): 5.0,
     ("constraints", "high_speed_mps"): 20.0,
+    ("simulation", "trip_end_decel_mps2"): 2.5,
 }
 
 
