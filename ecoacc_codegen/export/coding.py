@@ -26,10 +26,12 @@ from .lut import DEFAULT_BARRIER_CELLS, TableExport, build_table_export
 
 _log = logging.getLogger(__name__)
 
-#: Candidate grids (gap m, speed m/s, front speed m/s); only those coarser than the
-#: solved table and within the ROM budget are tried, from the smallest ROM up. The last
-#: one trades the front speed's resolution for the gap's (half the gap step, twice the
-#: front speed step of the first).
+#: Candidate grids (gap m, speed m/s, front speed m/s) for a gap window of
+#: :data:`REFERENCE_GAP_MAX_M`; a narrower or wider window scales the gap steps with it
+#: (:func:`candidate_grids`). Only those coarser than the solved table and within the ROM
+#: budget are tried, from the smallest ROM up. The last one trades the front speed's
+#: resolution for the gap's (half the gap step, twice the front speed step of the first).
+REFERENCE_GAP_MAX_M = 2000.0
 CANDIDATE_GRIDS = (
     (70.0, 1.0, 2.0),
     (65.0, 1.0, 2.0),
@@ -127,12 +129,18 @@ def choose_coding(
     return best
 
 
+def candidate_grids(gap_max_m: float) -> list[tuple[float, ...]]:
+    """:data:`CANDIDATE_GRIDS` with the gap steps scaled to a window of ``gap_max_m``."""
+    scale = gap_max_m / REFERENCE_GAP_MAX_M
+    return [(gap * scale, *steps) for gap, *steps in CANDIDATE_GRIDS]
+
+
 def _candidates(
     table: ValueTable, expected: ExpectedValueTable, storage: str
 ) -> list[tuple[tuple[float, ...], TableExport, TableExport]]:
     """(grid, coded V, coded E) for the candidates that fit, smallest ROM first."""
     out = []
-    for grid in CANDIDATE_GRIDS:
+    for grid in candidate_grids(table.gap.max):
         if grid[0] < table.gap.step - 1e-9 or min(grid[1:]) < table.speed.step - 1e-9:
             continue
         for cells in BARRIER_CELLS:
