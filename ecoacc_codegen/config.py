@@ -126,6 +126,21 @@ class ConstraintsConfig:
     high_speed_mps: float = _key(
         20.0, _positive, "comfort: from this speed on the braking jerk limit is jerk_max_mps3"
     )
+    safety_front_decel_mps2: float = _key(
+        0.0,
+        _non_negative,
+        "safety check of every command: the front car may brake this hard at any moment "
+        "(0 = no check, the paper)",
+    )
+    safety_host_decel_mps2: float = _key(
+        6.0, _positive, "safety check: the host then brakes this hard to stop behind it"
+    )
+    safety_reaction_s: float = _key(
+        0.0,
+        _non_negative,
+        "safety check: ... reacting this long after the next control step (the measurement "
+        "and actuator delays)",
+    )
 
 
 @dataclass(frozen=True)
@@ -602,6 +617,9 @@ HASH_NEUTRAL_DEFAULTS = {
     ("constraints", "jerk_max_low_speed_mps3"): 0.0,
     ("constraints", "low_speed_mps"): 5.0,
     ("constraints", "high_speed_mps"): 20.0,
+    ("constraints", "safety_front_decel_mps2"): 0.0,
+    ("constraints", "safety_host_decel_mps2"): 6.0,
+    ("constraints", "safety_reaction_s"): 0.0,
     ("simulation", "trip_end_decel_mps2"): 2.5,
 }
 

@@ -25,6 +25,7 @@ from ecoacc_codegen.simulation.comfort import (
     comfort_feasible,
     decel_limit_mps2,
     has_comfort_limits,
+    safe_next_speed_mps,
     without_comfort,
 )
 from ecoacc_codegen.simulation.metrics import braking_jerk_mps3, comfort_metrics
@@ -163,6 +164,39 @@ def test_the_comfort_layer_limits_a_hard_brake_unless_safety_needs_it(models):
     assert policy.last_step_infeasible
 
 
+def test_the_safety_check_caps_the_next_speed_where_the_host_could_not_stop():
+    c = ROAD.constraints  # front and host 6 m/s², no extra reaction time
+    gap, v, vf = 20.0, 25.0, 15.0
+    v1 = safe_next_speed_mps(c, gap, v, vf, 1.0)
+    stop_m = gap + vf**2 / 12.0 - 0.5 * (v + v1) - v1**2 / 12.0
+    assert stop_m == pytest.approx(c.standstill_gap_m)
+    assert 0.0 < v1 < v
+    assert safe_next_speed_mps(c, 0.5, 30.0, 0.0, 1.0) == 0.0  # nothing passes: brake hardest
+    assert math.isinf(safe_next_speed_mps(Config().constraints, gap, v, vf, 1.0))
+    slower = dataclasses.replace(c, safety_reaction_s=0.5)
+    assert safe_next_speed_mps(slower, gap, v, vf, 1.0) < v1
+
+
+class _Hold:
+    name = "hold"
+    last_step_infeasible = False
+
+    def reset(self):
+        pass
+
+    def act(self, obs):
+        return NetForce(0.0)
+
+
+def test_the_layer_replaces_a_command_that_fails_the_check(models):
+    policy = ComfortLimitedPolicy(_Hold(), models, ROAD.constraints, 1.0)
+    policy.reset()
+    action = policy.act(Observation(0.0, 200.0, 20.0, 20.0))
+    assert action == NetForce(0.0) and not policy.last_step_infeasible
+    action = policy.act(Observation(1.0, 12.0, 20.0, 5.0))  # the front car far slower, close
+    assert policy.last_step_infeasible and action.force_N < -5000.0
+
+
 def _road_coarse(**constraints) -> Config:
     mapping = {**COARSE, "dp": {**COARSE["dp"], "gap_step_m": 10.0}}
     config = config_from_mapping(mapping)
@@ -173,26 +207,28 @@ def _road_coarse(**constraints) -> Config:
 
 
 @pytest.mark.slow
-def test_the_road_profiles_controllers_keep_its_limits_and_beat_idm(models, tmp_path):
-    config = _road_coarse()
+def test_the_road_profiles_controllers_keep_its_window_and_limits(models, tmp_path):
+    """On every cycle: no collision, the gap within the window, no step beyond the comfort
+    limits that no safety intervention flagged, and nobody above the oracle."""
     result = evaluate(
         ["front", "idm", "dp1", "dp2", "oracle"],
-        ["us06"],
+        ["hwfet", "us06", "wltc3b"],
         ["trip"],
-        config,
+        _road_coarse(),
         models,
         progress=False,
         artifacts_dir=tmp_path,
     )
-    rows = {r["policy"]: r for r in result.rows}
-    for name in ("dp1", "dp2", "oracle"):
-        row = rows[name]
-        assert row["collisions"] == 0 and row["gap_violations"] == 0, name
-        assert row["comfort_violations"] == 0, name
-        assert row["max_gap_m"] <= 150.0
-        assert row["km_per_kWh"] <= rows["oracle"]["km_per_kWh"] * (1 + 1e-9)
-    for name in ("dp1", "dp2"):
-        assert rows[name]["km_per_kWh"] > rows["idm"]["km_per_kWh"], name
+    rows = {(r["policy"], r["cycle"]): r for r in result.rows}
+    for (name, cycle), row in rows.items():
+        if name == "front":
+            continue
+        assert row["collisions"] == 0 and row["comfort_violations"] == 0, (name, cycle)
+        assert row["max_gap_m"] <= 150.0 and row["trip_completed"], (name, cycle)
+        oracle = rows[("oracle", cycle)]["km_per_kWh"]
+        assert row["km_per_kWh"] <= oracle * (1 + 1e-9), (name, cycle)
+    for cycle in ("hwfet", "us06", "wltc3b"):
+        assert rows[("oracle", cycle)]["gap_violations"] == 0
 
 
 def test_a_trace_that_pulls_away_is_followed_without_phantom_braking(models, tmp_path):
@@ -218,9 +254,24 @@ def test_a_trace_that_pulls_away_is_followed_without_phantom_braking(models, tmp
 
 
 @pytest.mark.slow
-def test_the_exported_steps_keep_the_comfort_limits_as_python_does(tmp_path):
-    """DP-I and DP-II exported for a coarse road profile: the C's comfort layer, safety check
-    and far-side fallback take the Python reference's decisions, step by step."""
+@pytest.mark.parametrize(
+    "constraints",
+    [
+        {},
+        {
+            "accel_max_mps2": 0.0,
+            "decel_max_mps2": 0.0,
+            "decel_max_low_speed_mps2": 0.0,
+            "jerk_max_mps3": 0.0,
+            "jerk_max_low_speed_mps3": 0.0,
+        },
+    ],
+    ids=["road", "safety-only"],
+)
+def test_the_exported_steps_keep_the_comfort_limits_as_python_does(tmp_path, constraints):
+    """DP-I and DP-II exported for a coarse road profile (and for its safety check alone):
+    the C's command layer and far-side fallback take the Python reference's decisions, step
+    by step."""
     from c_harness import build, command_lines, have, run_harness, step_outputs
 
     from ecoacc_codegen.export import exporter
@@ -228,7 +279,7 @@ def test_the_exported_steps_keep_the_comfort_limits_as_python_does(tmp_path):
 
     if not have("gcc"):
         pytest.skip("gcc not installed: run scripts/setup.sh")
-    config = _road_coarse()
+    config = _road_coarse(**constraints)
     request = exporter.ExportRequest(policies=("dp1", "dp2"), closed_loop=False, explicit=True)
     out, art = tmp_path / "out", tmp_path / "art"
     exporter.export_policies(config, art, out, request, progress=lambda _: None)

@@ -154,8 +154,15 @@ FORWARD_ONLY_KEYS = (
 )
 
 
-#: [constraints] keys of the braking-jerk limit: a rate limit on the command, not the table's
-JERK_ONLY_KEYS = ("jerk_max_mps3", "jerk_max_low_speed_mps3", "high_speed_mps")
+#: [constraints] keys of the command layer (braking jerk, safety check), not the table's
+COMMAND_ONLY_KEYS = (
+    "jerk_max_mps3",
+    "jerk_max_low_speed_mps3",
+    "high_speed_mps",
+    "safety_front_decel_mps2",
+    "safety_host_decel_mps2",
+    "safety_reaction_s",
+)
 
 
 def inputs_hash(config: Config, models: Models, chain: FrontSpeedChain) -> str:
@@ -168,7 +175,7 @@ def inputs_hash(config: Config, models: Models, chain: FrontSpeedChain) -> str:
         "constraints": {
             k: v
             for k, v in hashed_fields("constraints", config.constraints).items()
-            if k not in JERK_ONLY_KEYS
+            if k not in COMMAND_ONLY_KEYS
         },
         "vehicle": asdict(config.vehicle),
         "time_step_s": config.simulation.time_step_s,

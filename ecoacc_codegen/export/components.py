@@ -30,7 +30,12 @@ from ..dp.table import ValueTable
 from ..errors import EcoAccError
 from ..model import Models
 from ..model import expressions as ex
-from ..simulation.comfort import accel_limit_mps2, decel_limit_mps2, has_comfort_limits
+from ..simulation.comfort import (
+    accel_limit_mps2,
+    decel_limit_mps2,
+    has_comfort_limits,
+    has_command_layer,
+)
 from ..step_api import FALLBACK_DECEL_MPS2, PLAN_STEPS, STEP_STATUS_DOCS, Status
 from .casadi_c import CFunction, emit
 from .cformat import c_array_body, c_double, c_float, c_identifier
@@ -88,9 +93,9 @@ COMFORT_STATE_FIELD = "ecoacc_comfort_t comfort; /* the last speed and accelerat
 
 
 def comfort_context(constraints: ConstraintsConfig) -> dict[str, Any] | None:
-    """The profile's comfort limits as C constants (``INFINITY``: none); ``None`` on a
-    profile without any (the C then has no comfort code)."""
-    if not has_comfort_limits(constraints):
+    """The profile's command layer as C constants (``INFINITY``: no limit); ``None`` on a
+    profile without one (the C then has no layer code)."""
+    if not has_command_layer(constraints):
         return None
 
     def limit(value: float) -> str:
@@ -98,6 +103,7 @@ def comfort_context(constraints: ConstraintsConfig) -> dict[str, Any] | None:
 
     low_speed = constraints.low_speed_mps
     return {
+        "limits": has_comfort_limits(constraints),
         "accel_max_mps2": limit(accel_limit_mps2(constraints)),
         "decel_max_mps2": limit(float(decel_limit_mps2(constraints, low_speed))),
         "decel_max_low_speed_mps2": limit(float(decel_limit_mps2(constraints, 0.0))),
@@ -106,12 +112,16 @@ def comfort_context(constraints: ConstraintsConfig) -> dict[str, Any] | None:
         "jerk_max_low_speed_mps3": c_double(constraints.jerk_max_low_speed_mps3),
         "low_speed_mps": c_double(low_speed),
         "high_speed_mps": c_double(constraints.high_speed_mps),
+        "safety": constraints.safety_front_decel_mps2 > 0.0,
+        "safety_front_decel_mps2": c_double(constraints.safety_front_decel_mps2),
+        "safety_host_decel_mps2": c_double(constraints.safety_host_decel_mps2),
+        "safety_reaction_s": c_double(constraints.safety_reaction_s),
     }
 
 
 def state_fields(fields: list[str], constraints: ConstraintsConfig) -> list[str]:
     """A step function's state fields, with the comfort limits' where the profile has them."""
-    return fields + ([COMFORT_STATE_FIELD] if has_comfort_limits(constraints) else [])
+    return fields + ([COMFORT_STATE_FIELD] if has_command_layer(constraints) else [])
 
 
 def model_fit_hash(models: Models) -> str:

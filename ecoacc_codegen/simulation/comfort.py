@@ -1,13 +1,15 @@
-"""The comfort limits of a constraint profile: acceleration, deceleration and braking jerk.
+"""The command layer of a constraint profile: comfort limits and the safety check.
 
-``[constraints]`` declares them (a 0 leaves a limit to the car's force limits, as in the
-paper); ``builtin:road`` sets them in the spirit of ISO 15622 (docs/profiles.md). The
-acceleration and deceleration limits bound every move: the DP's move set, the oracle and the
-look-ahead candidates (through :func:`comfort_feasible`). The braking jerk needs the last
-acceleration, which no table holds: it is a rate limit on the command
-(:class:`ComfortLimiter`), which the look-ahead controllers also apply to their candidates.
-Braking harder than the limits is left to the safety check (:func:`needs_hard_brake`) and
-is flagged.
+``[constraints]`` declares them (a 0 leaves a limit to the car's force limits, and a
+``safety_front_decel_mps2`` of 0 switches the check off, as in the paper); ``builtin:road``
+sets them in the spirit of ISO 15622 (docs/profiles.md). The acceleration and
+deceleration limits bound every move: the DP's move set, the oracle and the look-ahead
+candidates (through :func:`comfort_feasible`). The braking jerk needs the last
+acceleration, which no table holds: it is a rate limit on the command. The safety check
+(:func:`safe_next_speed_mps`) caps every command at the fastest next speed from which the
+host can still stop behind a front car that brakes now. Both run as one layer around any
+controller (:class:`ComfortLimitedPolicy`); braking harder than the comfort limits is left
+to the safety check and the controllers' own fallbacks, and is flagged.
 
 Accelerations are the mean over a control step, ``(v+ - v) / dt``.
 """
@@ -58,6 +60,39 @@ def braking_jerk_limit_mps3(constraints: ConstraintsConfig, speed_mps: float) ->
 def has_comfort_limits(constraints: ConstraintsConfig) -> bool:
     """Whether the profile limits acceleration, deceleration or jerk at all."""
     return any(getattr(constraints, key) > 0.0 for key in COMFORT_KEYS)
+
+
+def has_command_layer(constraints: ConstraintsConfig) -> bool:
+    """Whether every command passes the layer: comfort limits or the safety check."""
+    return has_comfort_limits(constraints) or constraints.safety_front_decel_mps2 > 0.0
+
+
+def safe_next_speed_mps(
+    constraints: ConstraintsConfig,
+    gap_m: float,
+    speed_mps: float,
+    front_speed_mps: float,
+    dt_s: float,
+) -> float:
+    """The fastest next speed ``v1`` from which the host still stops outside the safety
+    margin ``d0`` if the front car brakes at ``safety_front_decel_mps2`` now: with the host
+    reacting ``safety_reaction_s`` after the step, then braking at ``safety_host_decel_mps2``,
+    ``gap + vf^2 / 2a_f - (v + v1) dt / 2 - v1 t_r - v1^2 / 2a_h >= d0`` (inf: no check;
+    0: no next speed passes, brake hardest)."""
+    c = constraints
+    if c.safety_front_decel_mps2 <= 0.0:
+        return math.inf
+    a = 1.0 / (2.0 * c.safety_host_decel_mps2)
+    b = 0.5 * dt_s + c.safety_reaction_s
+    room_m = (
+        gap_m
+        + front_speed_mps * front_speed_mps / (2.0 * c.safety_front_decel_mps2)
+        - 0.5 * speed_mps * dt_s
+        - c.standstill_gap_m
+    )
+    if room_m <= 0.0:
+        return 0.0
+    return (math.sqrt(b * b + 4.0 * a * room_m) - b) / (2.0 * a)
 
 
 #: The [constraints] keys of the comfort limits (0 switches each off).
@@ -141,18 +176,21 @@ class ComfortLimiter:
 
 
 class ComfortLimitedPolicy:
-    """Any controller's commands held to the profile's comfort limits.
+    """Any controller's commands through the profile's command layer.
 
-    The next speed a command reaches is kept within :meth:`ComfortLimiter.bounds`, except
-    where the controller itself flags a safety intervention (``last_step_infeasible``) or
-    :func:`needs_hard_brake` finds that comfort braking would not do: then the command
-    brakes as the controller asked, and the step is flagged. Other attributes are the
-    wrapped controller's.
+    1. The safety check caps the next speed at :func:`safe_next_speed_mps` (flagged).
+    2. The comfort limits keep it within :meth:`ComfortLimiter.bounds`, except where the step
+       is flagged (by the safety check or by the controller itself, ``last_step_infeasible``)
+       or :func:`needs_hard_brake` finds that comfort braking would not do: then it brakes as
+       asked, flagged.
+
+    Other attributes are the wrapped controller's.
     """
 
     def __init__(self, policy: Policy, models: Models, constraints: ConstraintsConfig, dt_s: float):
         self.policy, self.models, self.constraints = policy, models, constraints
         self.limiter = ComfortLimiter(constraints, dt_s)
+        self.comfort = has_comfort_limits(constraints)
         self.name = policy.name
         self.last_step_infeasible = False
 
@@ -168,29 +206,45 @@ class ComfortLimitedPolicy:
         v = max(obs.speed_mps, 0.0)
         self.limiter.observe(v)
         action = self.policy.act(obs)
-        inner_flag = bool(getattr(self.policy, "last_step_infeasible", False))
-        dt = self.limiter.dt_s
+        flagged = bool(getattr(self.policy, "last_step_infeasible", False))
+        self.last_step_infeasible = flagged
         force = action.force_N if isinstance(action, NetForce) else None
         if isinstance(action, MotorBrake):
             force = action.motor_force_N - action.brake_force_N
         if force is None or not math.isfinite(force):
-            self.last_step_infeasible = inner_flag
             return action  # the simulator rejects it and counts the violation
+        dt = self.limiter.dt_s
         wanted = max(float(ex.mean_speed_step(v, force, self.models.vehicle, dt, ex.NUMPY)), 0.0)
-        low, high = self.limiter.bounds(v)
-        hard = wanted < low and (
-            inner_flag or needs_hard_brake(self.constraints, obs.gap_m, v, obs.front_speed_mps)
-        )
-        self.last_step_infeasible = inner_flag or hard
-        if hard or low - LIMIT_TOLERANCE_MPS2 <= wanted <= high + LIMIT_TOLERANCE_MPS2:
+        limited = self._limited(obs, v, wanted, flagged)
+        if limited is None:
             return action
-        return command_for_speed(self.models, v, min(max(wanted, low), high), dt)
+        return command_for_speed(self.models, v, limited, dt)
+
+    def _limited(self, obs: Observation, v: float, wanted: float, flagged: bool) -> float | None:
+        """The next speed the layer allows in place of ``wanted`` (None: ``wanted`` stands);
+        sets ``last_step_infeasible`` where the safety check acts or comfort gives way."""
+        dt = self.limiter.dt_s
+        safe = safe_next_speed_mps(self.constraints, obs.gap_m, v, obs.front_speed_mps, dt)
+        capped = wanted > safe
+        next_mps = safe if capped else wanted
+        flagged = flagged or capped
+        if self.comfort:
+            low, high = self.limiter.bounds(v)
+            hard = next_mps < low and (
+                flagged or needs_hard_brake(self.constraints, obs.gap_m, v, obs.front_speed_mps)
+            )
+            flagged = flagged or hard
+            inside = low - LIMIT_TOLERANCE_MPS2 <= next_mps <= high + LIMIT_TOLERANCE_MPS2
+            if not (hard or inside):
+                next_mps, capped = min(max(next_mps, low), high), True
+        self.last_step_infeasible = flagged
+        return next_mps if capped else None
 
 
 def with_comfort_limits(
     policy: Policy, models: Models, constraints: ConstraintsConfig, dt_s: float
 ) -> Policy:
-    """``policy`` held to the profile's comfort limits (itself on a profile without any)."""
-    if not has_comfort_limits(constraints):
+    """``policy`` through the profile's command layer (itself on a profile without one)."""
+    if not has_command_layer(constraints):
         return policy
     return ComfortLimitedPolicy(policy, models, constraints, dt_s)
