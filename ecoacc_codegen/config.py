@@ -10,6 +10,8 @@ resolved against the config file's folder; ``builtin:NAME`` names package data.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import math
 import tomllib
 from collections.abc import Callable, Mapping
@@ -560,6 +562,52 @@ def hashed_fields(section: str, values: Any) -> dict[str, Any]:
         for k, v in dataclasses.asdict(values).items()
         if HASH_NEUTRAL_DEFAULTS.get((section, k), object()) != v
     }
+
+
+#: The name :func:`config_name` gives the defaults (and any config equal to them).
+DEFAULTS_NAME = "<defaults>"
+
+
+def config_overrides(config: Config) -> dict[str, Any]:
+    """``{"section.key": value}`` for every key whose value differs from its default; a data
+    file named by path stands for its name and content (``name sha256:...``)."""
+    defaults = Config()
+    out: dict[str, Any] = {}
+    for name in SECTIONS:
+        ours, base = getattr(config, name), getattr(defaults, name)
+        for fld in dataclasses.fields(ours):
+            value = getattr(ours, fld.name)
+            if value == getattr(base, fld.name):
+                continue
+            if (name, fld.name) in _PATH_KEYS and not value.startswith(BUILTIN_PREFIX):
+                value = _file_identity(Path(value))
+            out[f"{name}.{fld.name}"] = list(value) if isinstance(value, tuple) else value
+    return out
+
+
+def _file_identity(path: Path) -> str:
+    try:
+        return f"{path.name} sha256:{hashlib.sha256(path.read_bytes()).hexdigest()}"
+    except OSError:
+        return str(path)
+
+
+def config_hash(config: Config) -> str:
+    """SHA-256 of :func:`config_overrides`: the same for the same values wherever the file
+    lies, and for the defaults always the same (keys added later do not change it)."""
+    text = json.dumps(config_overrides(config), sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def config_name(config: Config) -> str | None:
+    """:data:`DEFAULTS_NAME` for the defaults, the file name for a config loaded from a
+    file (``my_car.toml``), None for one built otherwise (a mapping)."""
+    if config == Config():
+        return DEFAULTS_NAME
+    source = config.source
+    if source.startswith("<") and source.endswith(">"):
+        return None
+    return Path(source).name
 
 
 def load_config(path: str | Path | None = None) -> Config:

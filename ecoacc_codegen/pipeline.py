@@ -17,19 +17,24 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from . import __version__
-from .config import Config, config_to_toml
+from .config import DEFAULTS_NAME, Config, config_name, config_to_toml
 from .dp.table import ensure_value_table, training_cycles, value_table_path
 from .errors import EcoAccError
 from .executor import LOCAL, ExecutorOptions
 from .export.components import step_policies
-from .export.exporter import ExportRequest, export_policies
+from .export.exporter import (
+    DEFAULT_EXPORT_FOLDER,
+    ExportRequest,
+    check_export_folder,
+    export_policies,
+)
 from .export.fmu import build_fmus
 from .export.fmu_check import fmu_closed_loop
 from .export.footprint import footprint_inputs, footprint_report, format_footprint
@@ -56,11 +61,12 @@ class PipelineOptions:
     out: Path
     cycles: Sequence[str]
     artifacts: Path
-    generated: Path = Path("generated")
+    #: where the C goes (None: generated/ for the defaults, out/generated for another config)
+    generated: Path | None = None
     train: bool = False  # train learned artefacts that are missing (else: skip those policies)
     hil: bool = True
     footprint: bool = True
-    force: bool = False  # ignore the stage keys: redo everything
+    force: bool = False  # ignore the stage keys: redo everything; replace another config's C
     executor: ExecutorOptions = LOCAL  # where training and evaluation tasks run
 
 
@@ -108,6 +114,8 @@ class Stages:
 
 def run_pipeline(config: Config, options: PipelineOptions) -> int:
     """The main job; the report is ``options.out / report.md``."""
+    options = replace(options, generated=export_folder(config, options))
+    check_export_folder(options.generated, config, options.force)  # before minutes of work
     out = options.out
     out.mkdir(parents=True, exist_ok=True)
     stages = Stages.load(out, options.force)
@@ -191,6 +199,16 @@ def run_pipeline(config: Config, options: PipelineOptions) -> int:
     return 0
 
 
+def export_folder(config: Config, options: PipelineOptions) -> Path:
+    """``options.generated``, else the checkout's ``generated/`` for the default
+    configuration and ``<out>/generated`` for any other (the default car's stays as it is)."""
+    if options.generated is not None:
+        return options.generated
+    if config_name(config) == DEFAULTS_NAME:
+        return DEFAULT_EXPORT_FOLDER
+    return options.out / "generated"
+
+
 class _Progress:
     def __init__(self, total: int) -> None:
         self.total, self.k, self.started = total, 0, time.monotonic()
@@ -259,7 +277,9 @@ def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
 
 def _export(config: Config, options: PipelineOptions, policies: Sequence[str]) -> None:
     """The C of every evaluated policy that has a step function (the rest was skipped)."""
-    request = ExportRequest(policies=tuple(p for p in exported_names() if p in policies))
+    request = ExportRequest(
+        policies=tuple(p for p in exported_names() if p in policies), force=options.force
+    )
     result = export_policies(config, options.artifacts, options.generated, request)
     for name, why in sorted(result.manifest["skipped"].items()):
         _log.info(f"      {name}: not exported, {why}")

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -28,13 +30,17 @@ from coarse_config import COARSE, TINY_DAGGER
 from onnx import TensorProto, helper, numpy_helper
 
 from ecoacc_codegen.cli.export_cmd import main as export_main
-from ecoacc_codegen.config import config_from_mapping
+from ecoacc_codegen.cli.main import main as cli_main
+from ecoacc_codegen.config import Config, config_from_mapping, load_config
+from ecoacc_codegen.dp.table import ensure_value_table, training_cycles
 from ecoacc_codegen.errors import EcoAccError
 from ecoacc_codegen.export import exporter
 from ecoacc_codegen.export.cformat import c_double, c_float
 from ecoacc_codegen.export.components import step_policies
 from ecoacc_codegen.export.lut import UINT16_INFEASIBLE, build_table_export
 from ecoacc_codegen.export.onnx_c import load_network, reference_forward
+from ecoacc_codegen.model import build_models
+from ecoacc_codegen.pipeline import PipelineOptions, export_folder
 
 COMPILERS = {"gcc": "gcc", "clang": "clang", "ppc": "powerpc-linux-gnu-gcc"}
 POLICY_TOLERANCE_N = 1e-6  # the same decision, computed in C instead of numpy
@@ -190,6 +196,142 @@ def test_failed_export_leaves_the_previous_output(tmp_path, coarse_config, monke
         _export(coarse_config, tmp_path / "art", out)
     assert _digest(out) == before
     assert not any(p.name.startswith(".out.") for p in tmp_path.iterdir())
+
+
+# --- the output folder: whose export it holds ------------------------------------------
+
+COARSE_TOML = "[dp]\n" + "".join(f"{k} = {v}\n" for k, v in COARSE["dp"].items())
+
+
+def _default_car_export(folder: Path) -> dict[str, str]:
+    """``folder`` as a copy of the committed export's manifest and README, recording the
+    defaults; returns its digest."""
+    folder.mkdir(parents=True)
+    manifest = json.loads((GENERATED / "manifest.json").read_text(encoding="utf-8"))
+    manifest["config"] = exporter.config_record(Config())
+    (folder / "manifest.json").write_text(json.dumps(manifest), encoding="utf-8")
+    (folder / "README.md").write_text((GENERATED / "README.md").read_text(encoding="utf-8"))
+    return _digest(folder)
+
+
+@pytest.fixture(scope="module")
+def coarse_artifacts(tmp_path_factory):
+    """An artefacts folder holding COARSE's DP table (solved once for the module)."""
+    root = tmp_path_factory.mktemp("coarse-art")
+    config = config_from_mapping(COARSE)
+    ensure_value_table(config, build_models(config), training_cycles(config), root / "dp", False)
+    return root
+
+
+def _export_argv(config: Path, artifacts: Path, *more: str) -> list[str]:
+    argv = ["--config", str(config), "--artifacts", str(artifacts), "--policy", "dp1,dp2"]
+    return [*argv, "--no-closed-loop", "--table-grid", "solved", *more]
+
+
+def test_an_export_refuses_a_folder_holding_another_configurations(tmp_path, capsys, write_file):
+    out = tmp_path / "generated"
+    before = _default_car_export(out)
+    car = write_file("[vehicle]\nmass_kg = 1700.0\n", "my_car.toml")
+    assert export_main(_export_argv(car, tmp_path / "art", "--out", str(out))) == 2
+    errors = capsys.readouterr().err.splitlines()
+    assert len(errors) == 1, errors
+    assert errors[0].startswith(f"ecoacc-export: error: {out}/ holds the export of the defaults")
+    assert "my_car.toml (config " in errors[0] and "--force" in errors[0]
+    assert _digest(out) == before
+    results = tmp_path / "results"
+    argv = ["pipeline", "--config", str(car), "--generated", str(out), "--out", str(results)]
+    assert cli_main([*argv, "--artifacts", str(tmp_path / "art")]) == 2  # before any work
+    assert "holds the export of the defaults" in capsys.readouterr().err
+    assert _digest(out) == before and not results.exists()
+
+
+def test_force_replaces_another_configurations_export_and_says_what(
+    tmp_path, capsys, write_file, coarse_artifacts
+):
+    out = tmp_path / "out"
+    _default_car_export(out)
+    coarse = write_file(COARSE_TOML, "coarse.toml")
+    assert export_main(_export_argv(coarse, coarse_artifacts, "--out", str(out), "--force")) == 0
+    warnings = capsys.readouterr().err.splitlines()
+    assert warnings == [
+        f"ecoacc-export: warning: replacing the export of the defaults in {out}/ (--force)"
+    ]
+    manifest = json.loads((out / "manifest.json").read_text(encoding="utf-8"))
+    assert manifest["config"] == exporter.config_record(load_config(coarse))
+    assert manifest["config"]["name"] == "coarse.toml"
+    # the same file, edited: its own export, replaced without --force and without a word
+    write_file(COARSE_TOML + "[idm]\ntime_headway_s = 1.6\n", "coarse.toml")
+    assert export_main(_export_argv(coarse, coarse_artifacts, "--out", str(out))) == 0
+    assert capsys.readouterr().err == ""
+    edited = json.loads((out / "manifest.json").read_text(encoding="utf-8"))["config"]
+    assert edited["name"] == "coarse.toml" and edited["sha256"] != manifest["config"]["sha256"]
+
+
+def test_a_config_without_out_exports_beside_the_default_folder(
+    tmp_path, capsys, monkeypatch, write_file, coarse_artifacts
+):
+    monkeypatch.chdir(tmp_path)
+    before = _default_car_export(tmp_path / "generated")
+    coarse = write_file(COARSE_TOML, "my car.toml")
+    assert export_main(_export_argv(coarse, coarse_artifacts)) == 0
+    assert _digest(tmp_path / "generated") == before
+    manifest = json.loads((tmp_path / "generated-my-car" / "manifest.json").read_text())
+    assert manifest["config"]["name"] == "my car.toml"
+    assert "to generated-my-car/" in capsys.readouterr().out
+
+
+def test_the_default_export_folders(tmp_path, write_file):
+    defaults_file = write_file("[vehicle]\nmass_kg = 1600.0\n", "same_as_defaults.toml")
+    car = load_config(write_file("[vehicle]\nmass_kg = 1700.0\n", "my_car.toml"))
+    assert load_config(defaults_file) == Config()
+    assert exporter.default_export_folder(Config()) == Path("generated")
+    assert exporter.default_export_folder(load_config(defaults_file)) == Path("generated")
+    assert exporter.default_export_folder(car) == Path("generated-my_car")
+    unnamed = config_from_mapping(COARSE)
+    hashed = Path(f"generated-{exporter.config_record(unnamed)['sha256'][:12]}")
+    assert exporter.default_export_folder(unnamed) == hashed
+    options = PipelineOptions(out=tmp_path / "results", cycles=["us06"], artifacts=tmp_path)
+    assert export_folder(Config(), options) == Path("generated")
+    assert export_folder(car, options) == tmp_path / "results" / "generated"
+    explicit = replace(options, generated=tmp_path / "c")
+    assert export_folder(car, explicit) == tmp_path / "c"
+
+
+SAME = "<the hash of the config asked for>"
+
+
+@pytest.mark.parametrize(
+    "manifest, holds",
+    [
+        (None, None),  # an empty folder
+        ({"config": {"name": "my_car.toml", "sha256": SAME}}, None),
+        ({"config": {"name": "my_car.toml", "sha256": "edited"}}, None),  # same file name
+        ({"config": {"name": "renamed.toml", "sha256": SAME}}, None),  # same values
+        ({"config": {"name": None, "sha256": "other"}}, "the export of config other"),
+        ({"config": {"name": "b.toml", "sha256": "abc"}}, "the export of b.toml (config abc)"),
+        ({"files": {}}, "an export that does not record its configuration (an older toolkit's)"),
+        ("not json", "an export with an unreadable manifest.json"),
+    ],
+)
+def test_whose_export_a_folder_holds(tmp_path, write_file, manifest, holds):
+    car = load_config(write_file("[vehicle]\nmass_kg = 1700.0\n", "my_car.toml"))
+    folder = tmp_path / "out"
+    folder.mkdir()
+    if manifest is not None:
+        text = json.dumps(manifest) if isinstance(manifest, dict) else manifest
+        text = text.replace(SAME, exporter.config_record(car)["sha256"])
+        (folder / "manifest.json").write_text(text, encoding="utf-8")
+    assert exporter.check_export_folder(folder, car, force=True) == holds
+    if holds is not None:
+        with pytest.raises(EcoAccError, match=re.escape(f"{folder}/ holds {holds}; this export")):
+            exporter.check_export_folder(folder, car, force=False)
+
+
+def test_a_folder_that_is_no_export_is_refused(tmp_path):
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep me")
+    with pytest.raises(EcoAccError, match=r"holds files that are no export \(no manifest.json\)"):
+        exporter.check_export_folder(tmp_path / "mine", Config(), force=False)
 
 
 @pytest.mark.parametrize(

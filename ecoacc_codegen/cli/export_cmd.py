@@ -15,6 +15,7 @@ from ..export.exporter import (
     DEFAULT_TABLE_DTYPE,
     POLICIES,
     ExportRequest,
+    default_export_folder,
     export_policies,
 )
 from ..export.footprint import footprint_inputs, format_footprint, measure_footprint
@@ -23,7 +24,6 @@ from ..export.prefix import check_prefix
 from ..fileio import write_json_atomic
 from .common import (
     DEFAULT_ARTIFACTS,
-    add_out_argument,
     add_verbosity_arguments,
     log_level,
     setup_logging,
@@ -38,7 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
         "the DP value table as a static const lookup table, the ONNX networks as plain C, "
         "one step function per policy, a Makefile, a test harness and manifest.json.",
         epilog="Then: make -C generated (gcc), make -C generated CC=clang, or "
-        "make -C generated CC=powerpc-linux-gnu-gcc TARGET_FLAGS=-mcpu=750 LDFLAGS=-static.",
+        "make -C generated CC=powerpc-linux-gnu-gcc TARGET_FLAGS=-mcpu=750 LDFLAGS=-static. "
+        "manifest.json records the configuration: an export into a folder that holds "
+        "another configuration's export needs --force.",
     )
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     add_verbosity_arguments(parser)
@@ -50,7 +52,18 @@ def build_parser() -> argparse.ArgumentParser:
         help="where DP tables and trained models are found (default: %(default)s; "
         "shipped models are used first)",
     )
-    add_out_argument(parser, "generated")
+    parser.add_argument(
+        "--out",
+        metavar="DIR",
+        help="output folder (default: generated for the default configuration, "
+        "generated-<config file stem> for --config FILE, e.g. generated-my_car)",
+    )
+    parser.add_argument(
+        "--force",
+        action="store_true",
+        help="replace --out even if it holds the export of another configuration (or files "
+        "that are no export); without it such a folder is refused",
+    )
     parser.add_argument(
         "--policy",
         default="all",
@@ -167,8 +180,10 @@ def _run(args: argparse.Namespace) -> int:
         closed_loop=not args.no_closed_loop,
         explicit=explicit,
         prefix=check_prefix(args.prefix),
+        force=args.force,
     )
-    result = export_policies(config, Path(args.artifacts), Path(args.out), request)
+    out = Path(args.out) if args.out else default_export_folder(config)
+    result = export_policies(config, Path(args.artifacts), out, request)
     _print_summary(result.manifest, result.out_dir)
     if args.golden:
         from ..export.golden import write_golden  # deferred: torch, onnxruntime

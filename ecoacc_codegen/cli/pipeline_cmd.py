@@ -35,9 +35,9 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
     add_cycles_argument(parser)
     parser.add_argument(
         "--generated",
-        default="generated",
         metavar="DIR",
-        help="where ecoacc-export writes the C (default: %(default)s)",
+        help="where ecoacc-export writes the C (default: generated for the default "
+        "configuration, OUT/generated for --config FILE)",
     )
     parser.add_argument(
         "--train",
@@ -50,7 +50,10 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         "--no-footprint", action="store_true", help="leave out the footprint measurement"
     )
     parser.add_argument(
-        "--force", action="store_true", help="redo every stage even if its inputs are unchanged"
+        "--force",
+        action="store_true",
+        help="redo every stage even if its inputs are unchanged, and replace the export "
+        "folder even if it holds another configuration's export (refused without it)",
     )
     add_artifacts_argument(parser)
     add_executor_arguments(parser)
@@ -68,7 +71,7 @@ def _run(args: argparse.Namespace) -> int:
         out=Path(args.out),
         cycles=cycles,
         artifacts=Path(args.artifacts),
-        generated=Path(args.generated),
+        generated=Path(args.generated) if args.generated else None,
         train=args.train,
         hil=not args.no_hil,
         footprint=not args.no_footprint,
