@@ -28,10 +28,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from tqdm import tqdm
-
 from .errors import EcoAccError
 from .fileio import write_atomic
+from .progress import progress_bar
 
 _log = logging.getLogger(__name__)
 
@@ -153,7 +152,7 @@ def run_tasks(
     outcome = Outcome()
     if not tasks:
         return outcome
-    bar = tqdm(total=len(tasks), desc=desc, unit="task", disable=not progress, leave=False)
+    bar = progress_bar(total=len(tasks), desc=desc, unit="task", disable=not progress)
     try:
         if options.kind == "local":
             for task in tasks:

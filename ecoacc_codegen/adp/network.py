@@ -24,11 +24,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 from torch import nn
-from tqdm import tqdm
 
 from ..config import AdpConfig
 from ..dp.moves import INFEASIBLE_COST_J
 from ..dp.table import ValueTable
+from ..progress import progress_bar
 
 ACTIVATION_MODULES = {"sigmoid": nn.Sigmoid, "tanh": nn.Tanh, "relu": nn.ReLU}
 #: Weight of the feasibility classifier's loss beside the value loss.
@@ -173,12 +173,8 @@ def train_value_network(
     report = TrainingReport(config.epochs, 0.0, train_points=len(train), holdout_points=n_hold)
     slope = config.slope_loss_weight
     start = time.perf_counter()
-    for _ in tqdm(
-        range(config.epochs),
-        desc="ADP value network",
-        unit="epoch",
-        disable=not progress,
-        leave=False,
+    for _ in progress_bar(
+        range(config.epochs), desc="ADP value network", unit="epoch", disable=not progress
     ):
         shuffled = train[torch.randperm(len(train), generator=generator)]
         total = 0.0

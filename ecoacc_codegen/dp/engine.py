@@ -26,10 +26,10 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from tqdm import tqdm
 
 from ..config import DP_SOLVERS as SOLVERS
 from ..config import ConstraintsConfig
+from ..progress import progress_bar
 from . import kernels
 from .accelerate import (
     CORRECTION_EVERY_SWEEPS,
@@ -234,12 +234,11 @@ class _ResidualBar:
     def __init__(self, tolerance_J: float, disable: bool) -> None:
         self.tolerance_J = tolerance_J
         self.first_J: float | None = None
-        self.bar = tqdm(
+        self.bar = progress_bar(
             total=self.STEPS,
             desc=f"DP value iteration (to residual < {tolerance_J:g} J)",
             unit="%",
             disable=disable,
-            leave=False,
             bar_format="{desc}: {percentage:3.0f}%|{bar}| [{elapsed}<{remaining}{postfix}]",
         )
 
@@ -291,8 +290,8 @@ def backward_induction(
     values[n_steps] = value
     out_value, out_policy = np.empty((nd, nv)), np.empty((nd, nv), dtype=np.int64)
     start = time.perf_counter()
-    for k in tqdm(
-        range(n_steps - 1, -1, -1), desc="oracle DP", unit="step", disable=not progress, leave=False
+    for k in progress_bar(
+        range(n_steps - 1, -1, -1), desc="oracle DP", unit="step", disable=not progress
     ):
         front_dx = 0.5 * (front_speed_mps[k] + front_speed_mps[k + 1]) * grid.dt_s
         kernels.time_step_sweep(

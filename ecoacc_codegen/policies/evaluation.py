@@ -14,11 +14,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from tqdm import tqdm
-
 from ..config import Config
 from ..cycles import DriveCycle, load_cycle
 from ..model import Models, build_models
+from ..progress import progress_bar
 from ..simulation.metrics import oracle_gain_share, ratio_vs_front_pct
 from ..simulation.simulator import EvalProtocol, SimResult, simulate, simulate_front
 from .registry import FRONT, ORACLE, PolicyContext, check_policy_names, make_policy
@@ -81,8 +80,8 @@ def evaluate(
         )
         return simulate(make_policy(name, context), cycle, models, config, protocol)
 
-    for cycle, protocol, name in tqdm(
-        jobs, desc="evaluate", unit="run", disable=not progress, leave=False
+    for cycle, protocol, name in progress_bar(
+        jobs, desc="evaluate", unit="run", disable=not progress
     ):
         key = (cycle.source, protocol.value)
         if key not in refs:

@@ -21,9 +21,9 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.noise import NormalActionNoise
-from tqdm import tqdm
 
 from ..config import Config, RlConfig
+from ..progress import progress_bar
 from .demonstrations import TeacherLabels, make_teacher, pretrain
 from .env import EcoAccEnv
 from .evaluation import evaluate_greedy, front_km_per_kwh, score
@@ -185,7 +185,9 @@ class TrainingMonitor(BaseCallback):
 
     def _on_training_start(self) -> None:
         if self.progress:
-            self._bar = tqdm(total=self.episodes, unit="episode", desc="training", leave=True)
+            self._bar = progress_bar(
+                total=self.episodes, unit="episode", desc="training", leave=True
+            )
         if self.evaluator is not None:
             self._evaluate(0)  # the starting policy (a teacher's clone) is a candidate too
 

@@ -44,7 +44,6 @@ import torch
 import torch.nn.functional as F
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.logger import Logger
-from tqdm import tqdm
 
 from ..config import Config
 from ..cycles import load_cycle
@@ -52,6 +51,7 @@ from ..dp.policies import FORWARD_POLICIES
 from ..dp.table import ensure_value_table
 from ..model import Models
 from ..model.expressions import NUMPY, mean_speed_step
+from ..progress import progress_bar
 from ..simulation.policy import Policy
 from ..simulation.simulator import simulate, to_motor_brake
 from .env import ContinuousActions, DiscreteActions, EcoAccEnv
@@ -366,8 +366,8 @@ def pretrain(
     rl = config.rl
     demos = Demonstrations()
     rounds: list[dict[str, Any]] = []
-    bar = tqdm(
-        total=rl.dagger_rounds + 1, desc="DAgger", unit="round", disable=not progress, leave=False
+    bar = progress_bar(
+        total=rl.dagger_rounds + 1, desc="DAgger", unit="round", disable=not progress
     )
     scores: list[float] = []
     states: list[dict[str, Any]] = []
