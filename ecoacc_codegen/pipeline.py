@@ -29,14 +29,10 @@ from .dp.table import ensure_value_table, training_cycles, value_table_path
 from .errors import EcoAccError
 from .executor import LOCAL, ExecutorOptions
 from .export.components import step_policies
-from .export.exporter import (
-    DEFAULT_EXPORT_FOLDER,
-    ExportRequest,
-    check_export_folder,
-    export_policies,
-)
+from .export.exporter import ExportRequest, export_policies
 from .export.fmu import build_fmus
 from .export.fmu_check import fmu_closed_loop
+from .export.folder import DEFAULT_EXPORT_FOLDER, check_export_folder
 from .export.footprint import footprint_inputs, footprint_report, format_footprint
 from .fileio import write_atomic, write_json_atomic, write_text_atomic
 from .hil.batch import HilBatch, hil_unavailable, result_name, run_hil_batch

@@ -37,6 +37,7 @@ from ecoacc_codegen.errors import EcoAccError
 from ecoacc_codegen.export import exporter
 from ecoacc_codegen.export.cformat import c_double, c_float
 from ecoacc_codegen.export.components import step_policies
+from ecoacc_codegen.export.folder import check_export_folder, config_record, default_export_folder
 from ecoacc_codegen.export.lut import UINT16_INFEASIBLE, build_table_export
 from ecoacc_codegen.export.onnx_c import load_network, reference_forward
 from ecoacc_codegen.model import build_models
@@ -208,7 +209,7 @@ def _default_car_export(folder: Path) -> dict[str, str]:
     defaults; returns its digest."""
     folder.mkdir(parents=True)
     manifest = json.loads((GENERATED / "manifest.json").read_text(encoding="utf-8"))
-    manifest["config"] = exporter.config_record(Config())
+    manifest["config"] = config_record(Config())
     (folder / "manifest.json").write_text(json.dumps(manifest), encoding="utf-8")
     (folder / "README.md").write_text((GENERATED / "README.md").read_text(encoding="utf-8"))
     return _digest(folder)
@@ -257,7 +258,7 @@ def test_force_replaces_another_configurations_export_and_says_what(
         f"ecoacc-export: warning: replacing the export of the defaults in {out}/ (--force)"
     ]
     manifest = json.loads((out / "manifest.json").read_text(encoding="utf-8"))
-    assert manifest["config"] == exporter.config_record(load_config(coarse))
+    assert manifest["config"] == config_record(load_config(coarse))
     assert manifest["config"]["name"] == "coarse.toml"
     # the same file, edited: its own export, replaced without --force and without a word
     write_file(COARSE_TOML + "[idm]\ntime_headway_s = 1.6\n", "coarse.toml")
@@ -284,12 +285,12 @@ def test_the_default_export_folders(tmp_path, write_file):
     defaults_file = write_file("[vehicle]\nmass_kg = 1600.0\n", "same_as_defaults.toml")
     car = load_config(write_file("[vehicle]\nmass_kg = 1700.0\n", "my_car.toml"))
     assert load_config(defaults_file) == Config()
-    assert exporter.default_export_folder(Config()) == Path("generated")
-    assert exporter.default_export_folder(load_config(defaults_file)) == Path("generated")
-    assert exporter.default_export_folder(car) == Path("generated-my_car")
+    assert default_export_folder(Config()) == Path("generated")
+    assert default_export_folder(load_config(defaults_file)) == Path("generated")
+    assert default_export_folder(car) == Path("generated-my_car")
     unnamed = config_from_mapping(COARSE)
-    hashed = Path(f"generated-{exporter.config_record(unnamed)['sha256'][:12]}")
-    assert exporter.default_export_folder(unnamed) == hashed
+    hashed = Path(f"generated-{config_record(unnamed)['sha256'][:12]}")
+    assert default_export_folder(unnamed) == hashed
     options = PipelineOptions(out=tmp_path / "results", cycles=["us06"], artifacts=tmp_path)
     assert export_folder(Config(), options) == Path("generated")
     assert export_folder(car, options) == tmp_path / "results" / "generated"
@@ -319,19 +320,19 @@ def test_whose_export_a_folder_holds(tmp_path, write_file, manifest, holds):
     folder.mkdir()
     if manifest is not None:
         text = json.dumps(manifest) if isinstance(manifest, dict) else manifest
-        text = text.replace(SAME, exporter.config_record(car)["sha256"])
+        text = text.replace(SAME, config_record(car)["sha256"])
         (folder / "manifest.json").write_text(text, encoding="utf-8")
-    assert exporter.check_export_folder(folder, car, force=True) == holds
+    assert check_export_folder(folder, car, force=True) == holds
     if holds is not None:
         with pytest.raises(EcoAccError, match=re.escape(f"{folder}/ holds {holds}; this export")):
-            exporter.check_export_folder(folder, car, force=False)
+            check_export_folder(folder, car, force=False)
 
 
 def test_a_folder_that_is_no_export_is_refused(tmp_path):
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "notes.txt").write_text("keep me")
     with pytest.raises(EcoAccError, match=r"holds files that are no export \(no manifest.json\)"):
-        exporter.check_export_folder(tmp_path / "mine", Config(), force=False)
+        check_export_folder(tmp_path / "mine", Config(), force=False)
 
 
 @pytest.mark.parametrize(

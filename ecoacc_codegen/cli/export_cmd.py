@@ -15,9 +15,9 @@ from ..export.exporter import (
     DEFAULT_TABLE_DTYPE,
     POLICIES,
     ExportRequest,
-    default_export_folder,
     export_policies,
 )
+from ..export.folder import default_export_folder
 from ..export.footprint import footprint_inputs, format_footprint, measure_footprint
 from ..export.lut import DEFAULT_BARRIER_CELLS, STORAGE_TYPES
 from ..export.prefix import check_prefix
