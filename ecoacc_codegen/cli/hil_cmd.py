@@ -11,7 +11,6 @@ from pathlib import Path
 
 from ..config import config_from_mapping, load_config
 from ..errors import EcoAccError
-from ..export.folder import default_export_folder
 from ..tables import EVALUATION_COLUMNS, Column, text_table
 from .common import split_names
 
@@ -88,8 +87,9 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
     parser.add_argument(
         "--generated",
         metavar="DIR",
-        help="the export (default: where ecoacc-export writes the config's: generated, "
-        "generated-my_car for --config my_car.toml)",
+        default="generated",
+        help="the export (default: %(default)s, the default car's; ecoacc-export --config "
+        "my_car.toml writes generated-my_car)",
     )
     parser.add_argument(
         "--out",
@@ -113,7 +113,6 @@ def _run(args: argparse.Namespace) -> int:
     from ..hil.batch import HilBatch, run_hil_batch, runs_in_uml
 
     config = load_config(args.config)
-    generated = Path(args.generated) if args.generated else default_export_folder(config)
     given = {
         key: value
         for key, value in (
@@ -131,7 +130,7 @@ def _run(args: argparse.Namespace) -> int:
     batch = HilBatch(
         policies=tuple(split_names(args.policy)) if args.policy else (),
         cycles=tuple(split_names(args.cycle)),
-        generated=generated,
+        generated=Path(args.generated),
         protocol=args.protocol,
         realtime=args.realtime,
         faults=args.inject,
