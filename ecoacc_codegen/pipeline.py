@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from . import __version__
-from .config import DEFAULTS_NAME, Config, config_name, config_to_toml
+from .config import Config, config_to_toml
 from .dp.table import ensure_value_table, training_cycles, value_table_path
 from .errors import EcoAccError
 from .executor import LOCAL, ExecutorOptions
@@ -32,7 +32,7 @@ from .export.components import step_policies
 from .export.exporter import ExportRequest, export_policies
 from .export.fmu import build_fmus
 from .export.fmu_check import fmu_closed_loop
-from .export.folder import DEFAULT_EXPORT_FOLDER, check_export_folder
+from .export.folder import DEFAULT_EXPORT_FOLDER, check_export_folder, default_export_folder
 from .export.footprint import footprint_inputs, footprint_report, format_footprint
 from .fileio import write_atomic, write_json_atomic, write_text_atomic
 from .hil.batch import HilBatch, hil_unavailable, result_name, run_hil_batch
@@ -200,9 +200,8 @@ def export_folder(config: Config, options: PipelineOptions) -> Path:
     configuration and ``<out>/generated`` for any other (the default car's stays as it is)."""
     if options.generated is not None:
         return options.generated
-    if config_name(config) == DEFAULTS_NAME:
-        return DEFAULT_EXPORT_FOLDER
-    return options.out / "generated"
+    folder = default_export_folder(config)
+    return folder if folder == DEFAULT_EXPORT_FOLDER else options.out / "generated"
 
 
 class _Progress:
