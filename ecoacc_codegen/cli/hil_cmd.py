@@ -95,7 +95,11 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         "parked front car, as in ecoacc evaluate (default: %(default)s)",
     )
     parser.add_argument(
-        "--generated", default="generated", metavar="DIR", help="the export (default: %(default)s)"
+        "--generated",
+        metavar="DIR",
+        default="generated",
+        help="the export (default: %(default)s, the default car's; ecoacc-export --config "
+        "my_car.toml writes generated-my_car)",
     )
     parser.add_argument(
         "--out",

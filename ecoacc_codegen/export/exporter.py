@@ -3,7 +3,10 @@
 The output folder is written as a whole: everything is rendered into a fresh
 temporary folder beside it, which then replaces the old one, so a failed
 export leaves the previous output as it was. Identical inputs give
-byte-identical files (no timestamps, no absolute paths, sorted JSON).
+byte-identical files (no timestamps, no absolute paths, sorted JSON). The
+manifest records the configuration; a folder that holds another
+configuration's export (or files that are no export) is replaced only with
+``force`` (:mod:`.folder`).
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ from .components import (
     rl_policy_component,
     table_component,
 )
+from .folder import check_export_folder, config_record
 from .footprint import target_footprints
 from .lut import TableExport, build_table_export, check_grid_request, table_errors
 from .onnx_c import load_network
@@ -76,6 +80,8 @@ class ExportRequest:
     dbc: Path | None = field(default_factory=dbc_path)
     #: the export's symbol prefix (every external symbol, macro, type and file name)
     prefix: str = DEFAULT_PREFIX
+    #: replace a folder that holds another configuration's export (or no export)
+    force: bool = False
 
 
 @dataclass
@@ -94,6 +100,9 @@ def export_policies(
     """Render every requested component and replace ``out_dir`` with the result
     (``progress``: a line per step; default: this module's log at INFO)."""
     progress = progress or _log.info
+    replaced = check_export_folder(out_dir, config, request.force)
+    if replaced is not None:
+        _log.warning(f"replacing {replaced} in {out_dir}/ (--force)")
     models = build_models(config)
     env = environment()
     components: list[Component] = [core_component(env, models, config)]
@@ -378,6 +387,7 @@ def _manifest(components, config, request, table_info, expected_info, skipped) -
             }
     return {
         "toolkit_version": __version__,
+        "config": config_record(config),
         "prefix": request.prefix,
         "policies_requested": list(request.policies),
         "table_dtype": request.table_dtype,
