@@ -1,5 +1,6 @@
-"""``ecoacc study vehicles`` (the controllers on a family of cars) and ``ecoacc study
-adp-values`` (ADP-Forward with the network and with the DP tables as cost-to-go)."""
+"""``ecoacc study vehicles`` (the controllers on a family of cars), ``ecoacc study
+adp-values`` (ADP-Forward with the network and with the DP tables as cost-to-go) and
+``ecoacc study string-stability`` (a speed dip along a column of hosts)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ from pathlib import Path
 
 from ..config import load_config
 from ..fileio import write_text_atomic
+from ..studies import string_stability as strings
 from ..studies.vehicles import DEFAULT_VEHICLES, run_study, vehicle_from_file, write_study
 from .common import add_artifacts_argument, add_cycles_argument, split_names
 
@@ -15,7 +17,7 @@ from .common import add_artifacts_argument, add_cycles_argument, split_names
 def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     parser = sub.add_parser(
         "study",
-        help="studies across configurations (vehicles, adp-values)",
+        help="studies across configurations (vehicles, adp-values, string-stability)",
         description="Studies that run the controllers across configurations.",
     )
     actions = parser.add_subparsers(dest="study", required=True, metavar="STUDY")
@@ -62,6 +64,77 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
     adp_values.add_argument("--out", metavar="FILE.md", help="also write the table here")
     add_artifacts_argument(adp_values)
     adp_values.set_defaults(handler=_adp_values)
+    _add_string_stability(actions, common)
+
+
+def _add_string_stability(actions: argparse._SubParsersAction, common) -> None:
+    dip = strings.Dip()
+    parser = actions.add_parser(
+        "string-stability",
+        parents=[common],
+        help="a speed dip of the front vehicle along a column of hosts",
+        description="A column of --cars hosts, every one the same controller, behind a front "
+        "vehicle that cruises at --speed-mps for --settle-s, dips by --dip-kmh (raised "
+        "cosine: --down-s down, --hold-s held, --up-s up) and cruises again for "
+        "--recover-s. Host 1 follows the front vehicle, host i the host ahead of it. For "
+        "each car: the peak speed deviation from the cruise speed after the dip starts, and "
+        "the car-to-car gain |dv_i|/|dv_(i-1)|; a column is string stable when every gain "
+        "is at most 1. Prints the table; writes string_stability.md, .json and .png to "
+        "--out. The oracle is left out (it needs the car ahead's future). A learned policy "
+        "without a model for the settings is left out with one line; DP tables are solved "
+        "into --artifacts/dp when missing.",
+    )
+    parser.add_argument(
+        "--policy",
+        default=",".join(strings.STUDY_POLICIES),
+        metavar="NAMES",
+        help="comma-separated controllers (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--cars", type=int, default=strings.DEFAULT_CARS, help="hosts (default: %(default)s)"
+    )
+    parser.add_argument(
+        "--speed-mps",
+        type=float,
+        default=dip.speed_mps,
+        help="cruise speed in m/s (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--dip-kmh",
+        type=float,
+        default=round(3.6 * dip.dip_mps, 6),
+        help="depth of the front vehicle's dip in km/h (default: %(default)s)",
+    )
+    for name, default, what in (
+        ("settle-s", dip.settle_s, "cruise before the dip, for the hosts to settle"),
+        ("down-s", dip.down_s, "the fall"),
+        ("hold-s", dip.hold_s, "at the bottom"),
+        ("up-s", dip.up_s, "the rise back"),
+        ("recover-s", dip.recover_s, "cruise after the dip"),
+    ):
+        parser.add_argument(
+            f"--{name}", type=float, default=default, help=f"seconds: {what} (default: %(default)s)"
+        )
+    parser.add_argument(
+        "--initial-gap-m",
+        type=float,
+        default=strings.StudySetup().initial_gap_m,
+        help="every host's gap to the car ahead at the start (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--c-export",
+        metavar="DIR",
+        help="also run the column with the exported C step functions of this export folder "
+        "(e.g. generated; built with gcc, driven through ctypes) and compare",
+    )
+    parser.add_argument(
+        "--out",
+        default="results/string_stability",
+        metavar="DIR",
+        help="output folder (default: %(default)s)",
+    )
+    add_artifacts_argument(parser)
+    parser.set_defaults(handler=_string_stability)
 
 
 def _vehicles(args: argparse.Namespace) -> int:
@@ -98,4 +171,35 @@ def _adp_values(args: argparse.Namespace) -> int:
     if args.out:
         write_text_atomic(Path(args.out), text + "\n")
         print(f"wrote {args.out}")
+    return 0
+
+
+def _string_stability(args: argparse.Namespace) -> int:
+    config = load_config(args.config)
+    dip = strings.Dip(
+        speed_mps=args.speed_mps,
+        dip_mps=args.dip_kmh / 3.6,
+        settle_s=args.settle_s,
+        down_s=args.down_s,
+        hold_s=args.hold_s,
+        up_s=args.up_s,
+        recover_s=args.recover_s,
+    )
+    setup = strings.StudySetup(dip, args.cars, args.initial_gap_m)
+
+    def report(result) -> None:
+        runner = "" if result.runner == "python" else " (exported C)"
+        print(f"{result.policy}{runner}: overall gain {result.overall_gain:.3f}", flush=True)
+
+    outcome = strings.run_study(
+        split_names(args.policy),
+        setup,
+        config,
+        Path(args.artifacts),
+        Path(args.c_export) if args.c_export else None,
+        on_result=report,
+    )
+    paths = strings.write_study(outcome, Path(args.out))
+    print(paths["markdown"].read_text(encoding="utf-8"))
+    print(f"wrote {paths['markdown']}, {paths['json']} and {paths['figure']}")
     return 0

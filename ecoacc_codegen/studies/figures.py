@@ -1,4 +1,5 @@
-"""The vehicle study's figure: ratio and oracle share against the vehicle, per cycle."""
+"""The studies' figures: the vehicle study's (ratio and oracle share against the vehicle,
+per cycle) and the string-stability study's (each car's speed, the gains)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ from typing import TYPE_CHECKING
 from ..fileio import save_figure_atomic
 
 if TYPE_CHECKING:
+    from .string_stability import StudyOutcome
     from .vehicles import VehicleResult
 
 _STYLE = {"idm": "C7", "dp1": "C0", "dp2": "C1", "oracle": "k"}
@@ -72,3 +74,61 @@ def _motor_groups(results: Sequence[VehicleResult]) -> list[list[int]]:
         else:
             groups.append([i])
     return groups
+
+
+def string_stability_figure(outcome: StudyOutcome, path: Path) -> Path:
+    """One panel per controller (each car's speed from shortly before the dip; the exported
+    C column dotted over it where run) and one of the car-to-car gains."""
+    # deferred: matplotlib, loaded only to draw
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # deferred: after the backend is chosen
+    import numpy as np
+
+    dip = outcome.setup.dip
+    python = [r for r in outcome.results if r.runner == "python"]
+    in_c = {r.policy: r for r in outcome.results if r.runner == "c"}
+    panels = len(python) + 1
+    cols = min(panels, 3)
+    rows = -(-panels // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 3.8 * rows), squeeze=False)
+    flat = list(axes.ravel())
+    colours = plt.get_cmap("viridis")(np.linspace(0.0, 0.9, outcome.setup.cars + 1))
+    for ax, result in zip(flat, python, strict=False):
+        t = np.asarray(result.time_s)
+        window = t >= dip.start_s - 30.0
+        for i, speed in enumerate(result.speed_mps):
+            label = "front" if i == 0 else f"car {i}"
+            ax.plot(t[window], 3.6 * np.asarray(speed)[window], color=colours[i], label=label)
+        if result.policy in in_c:
+            for speed in in_c[result.policy].speed_mps[1:]:
+                ax.plot(t[window], 3.6 * np.asarray(speed)[window], "k:", lw=0.9)
+            ax.plot([], [], "k:", lw=0.9, label="exported C")
+        verdict = "stable" if result.string_stable else "unstable"
+        ax.set_title(f"{result.policy}: overall gain {result.overall_gain:.2f} ({verdict})")
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel("speed [km/h]")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, ncol=2)
+    gains_ax = flat[len(python)]
+    for result in python:
+        cars = range(1, len(result.gains) + 1)
+        gains_ax.plot(cars, result.gains, "o-", label=result.policy)
+    gains_ax.axhline(1.0, color="r", lw=0.8, ls="--", label="gain 1")
+    gains_ax.set_xlabel("car i")
+    gains_ax.set_ylabel("|dv_i| / |dv_(i-1)|")
+    gains_ax.set_title("car-to-car gain of the peak speed deviation")
+    gains_ax.grid(alpha=0.3)
+    gains_ax.legend(fontsize=8)
+    for ax in flat[panels:]:
+        ax.set_visible(False)
+    fig.suptitle(
+        f"String stability: {outcome.setup.cars} hosts, a {3.6 * dip.dip_mps:.0f} km/h dip "
+        f"at {3.6 * dip.speed_mps:.0f} km/h"
+    )
+    fig.tight_layout()
+    try:
+        return save_figure_atomic(fig, path)
+    finally:
+        plt.close(fig)
