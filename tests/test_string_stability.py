@@ -53,7 +53,9 @@ def test_first_host_drives_the_simulators_run(models):
     config = config_from_mapping({"simulation": {"initial_speed_mps": 3.0, "initial_gap_m": 40.0}})
     t = np.arange(0.0, 120.0)
     cycle = DriveCycle("wave", t, 10.0 + 5.0 * np.sin(t / 9.0), "test")
-    column = simulate_column([_idm(config, models) for _ in range(3)], cycle, models, config, 40.0, 3.0)
+    column = simulate_column(
+        [_idm(config, models) for _ in range(3)], cycle, models, config, 40.0, 3.0
+    )
     alone = simulate(_idm(config, models), cycle, models, config).trajectory
     assert np.array_equal(column.speed_mps[1], alone["speed_mps"])
     assert np.array_equal(column.gap_m[0], alone["gap_m"])
