@@ -117,7 +117,8 @@ def test_gains_of_a_known_amplification():
     peaks = ss.peak_deviations_mps(t, speeds, drift, 40.0)
     np.testing.assert_allclose(ss.string_gains(peaks), 0.9, rtol=1e-9)
     assert ss.string_gains([0.0, 1.0]).tolist() == [np.inf]
-    assert ss.is_string_stable([1.0, 1.0, 0.5])
+    assert ss.is_string_stable([1.0, 1.0 + 1e-14, 0.5])  # equal peaks and their round-off
+    assert not ss.is_string_stable([0.9, 1.00001])
 
 
 def test_idm_column_result(models):

@@ -76,10 +76,12 @@ def _add_string_stability(actions: argparse._SubParsersAction, common) -> None:
         description="A column of --cars hosts, every one the same controller, behind a front "
         "vehicle that cruises at --speed-mps for --settle-s, dips by --dip-kmh (raised "
         "cosine: --down-s down, --hold-s held, --up-s up) and cruises again for "
-        "--recover-s. Host 1 follows the front vehicle, host i the host ahead of it. For "
-        "each car: the peak speed deviation from the cruise speed after the dip starts, and "
-        "the car-to-car gain |dv_i|/|dv_(i-1)|; a column is string stable when every gain "
-        "is at most 1. Prints the table; writes string_stability.md, .json and .png to "
+        "--recover-s. Host 1 follows the front vehicle, host i the host ahead of it. Every "
+        "column is driven with the dip and without it; a car's deviation is the difference "
+        "(for a settled column: from the cruise speed; a host still settling is measured by "
+        "what the dip changed). For each car: the peak deviation from the dip's start on, "
+        "and the car-to-car gain |dv_i|/|dv_(i-1)|; a column is string stable when every "
+        "gain is at most 1. Prints the table; writes string_stability.json and .png to "
         "--out. The oracle is left out (it needs the car ahead's future). A learned policy "
         "without a model for the settings is left out with one line; DP tables are solved "
         "into --artifacts/dp when missing.",
@@ -200,6 +202,6 @@ def _string_stability(args: argparse.Namespace) -> int:
         on_result=report,
     )
     paths = strings.write_study(outcome, Path(args.out))
-    print(paths["markdown"].read_text(encoding="utf-8"))
-    print(f"wrote {paths['markdown']}, {paths['json']} and {paths['figure']}")
+    print(strings.summary(outcome))
+    print(f"wrote {paths['json']} and {paths['figure']}")
     return 0

@@ -26,7 +26,7 @@ import numpy as np
 from ..config import Config
 from ..cycles import DriveCycle
 from ..errors import ConfigError, EcoAccError
-from ..fileio import write_json_atomic, write_text_atomic
+from ..fileio import write_json_atomic
 from ..model import Models, build_models
 from ..policies import PolicyContext, PolicyKind, check_policy_names, make_policy, names_of
 from ..policies.registry import REGISTRY
@@ -46,6 +46,9 @@ STUDY_POLICIES = names_of(
 DEFAULT_CARS = 5
 #: Settle check: the hosts' largest speed deviation over this last stretch before the dip.
 SETTLE_CHECK_S = 60.0
+#: A gain this close above 1 is round-off of equal peaks (the DP controllers' speeds lie on
+#: a grid, so two cars can dip by exactly as much), not growth.
+ROUND_OFF = 1e-9
 
 
 @dataclass(frozen=True)
@@ -56,7 +59,7 @@ class Dip:
 
     speed_mps: float = 20.0
     dip_mps: float = 10.0 / 3.6
-    settle_s: float = 300.0
+    settle_s: float = 1800.0
     down_s: float = 10.0
     hold_s: float = 10.0
     up_s: float = 10.0
@@ -132,8 +135,8 @@ def string_gains(peaks_mps: Sequence[float]) -> np.ndarray:
 
 
 def is_string_stable(gains: Sequence[float]) -> bool:
-    """Every car-to-car gain is at most 1."""
-    return bool(np.all(np.asarray(gains) <= 1.0))
+    """Every car-to-car gain is at most 1 (within :data:`ROUND_OFF`)."""
+    return bool(np.all(np.asarray(gains) <= 1.0 + ROUND_OFF))
 
 
 @dataclass
@@ -391,11 +394,8 @@ def describe(outcome: StudyOutcome) -> str:
     )
 
 
-def write_study(outcome: StudyOutcome, out_dir: Path) -> dict[str, Path]:
-    """``string_stability.md``, ``.json`` and ``.png`` in ``out_dir``."""
-    from .figures import string_stability_figure
-
-    out_dir = Path(out_dir)
+def summary(outcome: StudyOutcome) -> str:
+    """The set-up, the table, the notes and the C agreement as Markdown."""
     notes = "\n".join(f"- {n}" for n in outcome.notes)
     agree = "\n".join(
         f"- {a['policy']}: exported C against Python, largest speed difference "
@@ -403,18 +403,16 @@ def write_study(outcome: StudyOutcome, out_dir: Path) -> dict[str, Path]:
         f"{a['max_gain_difference']:.2e}"
         for a in outcome.agreement
     )
-    text = "\n\n".join(
-        part
-        for part in (
-            "# String stability",
-            describe(outcome),
-            markdown_table(outcome),
-            notes,
-            agree,
-            "![speed of each car and the gains](string_stability.png)",
-        )
-        if part
-    )
+    parts = (describe(outcome), markdown_table(outcome), notes, agree)
+    return "\n\n".join(part for part in parts if part)
+
+
+def write_study(outcome: StudyOutcome, out_dir: Path) -> dict[str, Path]:
+    """``string_stability.json`` (the figures and each car's speed trace) and
+    ``string_stability.png`` in ``out_dir``."""
+    from .figures import string_stability_figure
+
+    out_dir = Path(out_dir)
     data = {
         "setup": {"cars": outcome.setup.cars, "initial_gap_m": outcome.setup.initial_gap_m}
         | {"dip": asdict(outcome.setup.dip)},
@@ -423,7 +421,6 @@ def write_study(outcome: StudyOutcome, out_dir: Path) -> dict[str, Path]:
         "notes": outcome.notes,
     }
     return {
-        "markdown": write_text_atomic(out_dir / "string_stability.md", text + "\n"),
         "json": write_json_atomic(out_dir / "string_stability.json", data),
         "figure": string_stability_figure(outcome, out_dir / "string_stability.png"),
     }
