@@ -127,7 +127,8 @@ def _add_string_stability(actions: argparse._SubParsersAction, common) -> None:
         "--c-export",
         metavar="DIR",
         help="also run the column with the exported C step functions of this export folder "
-        "(e.g. generated; built with gcc, driven through ctypes) and compare",
+        "(e.g. generated; built with gcc, driven through ctypes) and compare; DP-I and DP-II "
+        "also in Python on the table as that export codes it (what the C computes)",
     )
     parser.add_argument(
         "--out",
@@ -190,7 +191,7 @@ def _string_stability(args: argparse.Namespace) -> int:
     setup = strings.StudySetup(dip, args.cars, args.initial_gap_m)
 
     def report(result) -> None:
-        runner = "" if result.runner == "python" else " (exported C)"
+        runner = {"python": "", "c": " (exported C)"}.get(result.runner, " (exported table)")
         print(f"{result.policy}{runner}: overall gain {result.overall_gain:.3f}", flush=True)
 
     outcome = strings.run_study(

@@ -31,7 +31,7 @@ from ..model import Models, build_models
 from ..policies import PolicyContext, PolicyKind, check_policy_names, make_policy, names_of
 from ..policies.registry import REGISTRY
 from ..simulation.column import ColumnRun, simulate_column
-from ..simulation.policy import Policy
+from ..simulation.policy import MotorBrake, Observation, Policy
 
 _log = logging.getLogger(__name__)
 
@@ -144,7 +144,9 @@ class ColumnResult:
     """One controller's column: the per-car figures and the speed traces."""
 
     policy: str
-    runner: str  # "python" or "c" (the exported step function through ctypes)
+    #: "python"; "c": the exported step function through ctypes; "python-coded": the DP
+    #: controller in Python on the table as the export codes it
+    runner: str
     peaks_mps: list[float]  # car 0 (the front vehicle) first
     gains: list[float]  # car 1 / car 0 first
     overall_gain: float  # car N / car 0
@@ -241,6 +243,69 @@ def python_hosts(
     return [make_policy(name, context) for _ in range(cars)]
 
 
+class _ReferencePolicy:
+    """A :class:`~..export.reference.ReferenceStep` as a simulator policy."""
+
+    def __init__(self, name: str, reference) -> None:
+        self.name, self.reference = name, reference
+
+    def reset(self) -> None:
+        self.reference.reset()
+
+    def act(self, obs: Observation) -> MotorBrake:
+        from ..export.reference import StepInput  # deferred with the export
+
+        out = self.reference.step(StepInput(obs.gap_m, obs.speed_mps, obs.front_speed_mps))
+        return MotorBrake(out.motor_force_N, out.brake_force_N)
+
+
+def coded_table_hosts(
+    name: str,
+    cars: int,
+    config: Config,
+    models: Models,
+    cycle: DriveCycle,
+    artifacts: Path,
+    generated: Path,
+) -> list[Policy]:
+    """``cars`` DP-Forward controllers (``dp1``, ``dp2``) reading their table as the export
+    in ``generated`` codes it, behind the C step's input and output checks (the golden
+    data's reference, :func:`..export.golden.write_golden`)."""
+    import json
+
+    from ..dp.expected import expected_value_table
+    from ..dp.policies import FORWARD_POLICIES
+    from ..dp.table import ensure_value_table, training_cycles
+    from ..export.lut import DEFAULT_BARRIER_CELLS, build_table_export
+    from ..export.reference import ReferenceStep
+
+    manifest = json.loads((Path(generated) / "manifest.json").read_text(encoding="utf-8"))
+    train = training_cycles(config, cycle.name)
+    table = ensure_value_table(config, models, train, artifacts / "dp", progress=False)
+    info = manifest["value_table"]
+    if info["source_hash"] != table.content_hash:
+        raise EcoAccError(
+            f"{generated}: its DP table {info['source_hash'][:12]} is not this config's "
+            f"{table.content_hash[:12]}"
+        )
+    grid = tuple(manifest["table_grid"]) if manifest.get("table_grid") else None
+    cells = tuple(info.get("barrier_cells", DEFAULT_BARRIER_CELLS))
+    source = table if name == "dp2" else expected_value_table(table, config)
+    export = build_table_export(source, manifest["table_dtype"], grid, cells)
+    return [
+        _ReferencePolicy(
+            name,
+            ReferenceStep(
+                export.attach(FORWARD_POLICIES[name](table, models, config)),
+                models,
+                config,
+                name == "dp2",
+            ),
+        )
+        for _ in range(cars)
+    ]
+
+
 def exported_hosts(name: str, cars: int, generated: Path) -> list[Policy]:
     """``cars`` instances of the exported C step function (each its own state)."""
     from ..export.cbinding import ExportedC  # deferred: builds the shared library
@@ -318,7 +383,7 @@ def run_study(
         if on_result is not None:
             on_result(result)
     if exported is not None:
-        _run_exported(outcome, kept, setup, config, models, exported, on_result)
+        _run_exported(outcome, kept, setup, config, models, artifacts, exported, on_result)
     return outcome
 
 
@@ -328,6 +393,7 @@ def _run_exported(
     setup: StudySetup,
     config: Config,
     models: Models,
+    artifacts: Path,
     exported: Path,
     on_result: Callable[[ColumnResult], None] | None,
 ) -> None:
@@ -338,9 +404,16 @@ def _run_exported(
         if name not in in_c:
             outcome.notes.append(f"{name}: no exported C step function in {exported}")
             continue
-        hosts = exported_hosts(name, setup.cars, exported)
-        result = measure(hosts, setup, config, models, "c")
         python = next(r for r in outcome.results if r.policy == name)
+        if name in names_of(PolicyKind.TABLE_LOOKAHEAD):
+            hosts = coded_table_hosts(
+                name, setup.cars, config, models, setup.dip.cycle(), artifacts, exported
+            )
+            python = measure(hosts, setup, config, models, "python-coded")
+            outcome.results.append(python)
+            if on_result is not None:
+                on_result(python)
+        result = measure(exported_hosts(name, setup.cars, exported), setup, config, models, "c")
         outcome.results.append(result)
         outcome.agreement.append(agreement(python, result))
         if on_result is not None:
@@ -348,10 +421,12 @@ def _run_exported(
 
 
 def agreement(python: ColumnResult, c: ColumnResult) -> dict[str, Any]:
-    """How far the exported C column is from the Python one."""
+    """How far the exported C column is from the Python one (for DP-I and DP-II: the one
+    on the table as exported)."""
     dv = np.abs(np.asarray(python.speed_mps) - np.asarray(c.speed_mps))
     return {
         "policy": python.policy,
+        "against": python.runner,
         "max_speed_difference_mps": float(np.max(dv)),
         "max_gain_difference": float(np.max(np.abs(np.subtract(python.gains, c.gains)))),
         "same_verdict": python.string_stable == c.string_stable,
@@ -369,7 +444,9 @@ def markdown_table(outcome: StudyOutcome) -> str:
     head += ["settled [km/h]", "gaps at dip [m]", "min gap [m]"]
     lines = ["| " + " | ".join(head) + " |", "| " + " | ".join(["---"] * len(head)) + " |"]
     for r in outcome.results:
-        label = r.policy if r.runner == "python" else f"{r.policy} (C)"
+        label = {"python": r.policy, "c": f"{r.policy} (C)"}.get(
+            r.runner, f"{r.policy} (exported table)"
+        )
         cells = [f"{3.6 * p:.2f}" for p in r.peaks_mps]
         cells += [f"{g:.3f}" for g in r.gains]
         cells += [f"{r.overall_gain:.3f}", "yes" if r.string_stable else "no"]
@@ -394,11 +471,14 @@ def describe(outcome: StudyOutcome) -> str:
     )
 
 
+_AGAINST = {"python": "Python", "python-coded": "Python on the exported table"}
+
+
 def summary(outcome: StudyOutcome) -> str:
     """The set-up, the table, the notes and the C agreement as Markdown."""
     notes = "\n".join(f"- {n}" for n in outcome.notes)
     agree = "\n".join(
-        f"- {a['policy']}: exported C against Python, largest speed difference "
+        f"- {a['policy']}: exported C against {_AGAINST[a['against']]}, largest speed difference "
         f"{a['max_speed_difference_mps']:.2e} m/s, largest gain difference "
         f"{a['max_gain_difference']:.2e}"
         for a in outcome.agreement
