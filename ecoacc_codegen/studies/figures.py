@@ -112,9 +112,13 @@ def string_stability_figure(outcome: StudyOutcome, path: Path) -> Path:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, ncol=2)
     gains_ax = flat[len(python)]
-    for result in python:
+    for k, result in enumerate(python):
         cars = range(1, len(result.gains) + 1)
-        gains_ax.plot(cars, result.gains, "o-", label=result.policy)
+        gains_ax.plot(cars, result.gains, "o-", color=f"C{k}", label=result.policy)
+        c = in_c.get(result.policy)
+        if c is not None and not np.allclose(c.gains, result.gains, rtol=0.0, atol=1e-6):
+            gains_ax.plot(cars, c.gains, "s--", color=f"C{k}", label=f"{result.policy} (C)")
+        gains_ax.set_xticks(list(cars))
     gains_ax.axhline(1.0, color="r", lw=0.8, ls="--", label="gain 1")
     gains_ax.set_xlabel("car i")
     gains_ax.set_ylabel("|dv_i| / |dv_(i-1)|")
