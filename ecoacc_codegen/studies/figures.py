@@ -7,6 +7,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import numpy as np
+
 from ..fileio import save_figure_atomic
 
 if TYPE_CHECKING:
@@ -84,7 +86,6 @@ def string_stability_figure(outcome: StudyOutcome, path: Path) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt  # deferred: after the backend is chosen
-    import numpy as np
 
     dip = outcome.setup.dip
     python = [r for r in outcome.results if r.runner == "python"]

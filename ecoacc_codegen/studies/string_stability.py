@@ -14,6 +14,7 @@ column that is the trajectory of the host ahead, which no one knows in advance.
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 from collections.abc import Callable, Sequence
@@ -26,12 +27,14 @@ import numpy as np
 from ..config import Config
 from ..cycles import DriveCycle
 from ..errors import ConfigError, EcoAccError
+from ..export.reference import ReferenceStep, StepInput
 from ..fileio import write_json_atomic
 from ..model import Models, build_models
 from ..policies import PolicyContext, PolicyKind, check_policy_names, make_policy, names_of
 from ..policies.registry import REGISTRY
 from ..simulation.column import ColumnRun, simulate_column
 from ..simulation.policy import MotorBrake, Observation, Policy
+from .figures import string_stability_figure
 
 _log = logging.getLogger(__name__)
 
@@ -244,7 +247,8 @@ def python_hosts(
 
 
 class _ReferencePolicy:
-    """A :class:`~..export.reference.ReferenceStep` as a simulator policy."""
+    """A :class:`~..export.reference.ReferenceStep` (a Python policy behind the C step's
+    input and output checks) as a simulator policy."""
 
     def __init__(self, name: str, reference) -> None:
         self.name, self.reference = name, reference
@@ -253,8 +257,6 @@ class _ReferencePolicy:
         self.reference.reset()
 
     def act(self, obs: Observation) -> MotorBrake:
-        from ..export.reference import StepInput  # deferred with the export
-
         out = self.reference.step(StepInput(obs.gap_m, obs.speed_mps, obs.front_speed_mps))
         return MotorBrake(out.motor_force_N, out.brake_force_N)
 
@@ -271,13 +273,11 @@ def coded_table_hosts(
     """``cars`` DP-Forward controllers (``dp1``, ``dp2``) reading their table as the export
     in ``generated`` codes it, behind the C step's input and output checks (the golden
     data's reference, :func:`..export.golden.write_golden`)."""
-    import json
-
+    # deferred: numba (dp, and the export's table coding on it)
     from ..dp.expected import expected_value_table
     from ..dp.policies import FORWARD_POLICIES
     from ..dp.table import ensure_value_table, training_cycles
     from ..export.lut import DEFAULT_BARRIER_CELLS, build_table_export
-    from ..export.reference import ReferenceStep
 
     manifest = json.loads((Path(generated) / "manifest.json").read_text(encoding="utf-8"))
     train = training_cycles(config, cycle.name)
@@ -308,7 +308,8 @@ def coded_table_hosts(
 
 def exported_hosts(name: str, cars: int, generated: Path) -> list[Policy]:
     """``cars`` instances of the exported C step function (each its own state)."""
-    from ..export.cbinding import ExportedC  # deferred: builds the shared library
+    # deferred: casadi, jinja2, cantools and numba behind the export's components
+    from ..export.cbinding import ExportedC
     from ..export.fmu_check import CPolicy
 
     exported = ExportedC(generated)
@@ -397,7 +398,8 @@ def _run_exported(
     exported: Path,
     on_result: Callable[[ColumnResult], None] | None,
 ) -> None:
-    from ..export.cbinding import ExportedC  # deferred: builds the shared library
+    # deferred: casadi, jinja2, cantools and numba behind the export's components
+    from ..export.cbinding import ExportedC
 
     in_c = set(ExportedC(exported).policies)
     for name in names:
@@ -490,8 +492,6 @@ def summary(outcome: StudyOutcome) -> str:
 def write_study(outcome: StudyOutcome, out_dir: Path) -> dict[str, Path]:
     """``string_stability.json`` (the figures and each car's speed trace) and
     ``string_stability.png`` in ``out_dir``."""
-    from .figures import string_stability_figure
-
     out_dir = Path(out_dir)
     data = {
         "setup": {"cars": outcome.setup.cars, "initial_gap_m": outcome.setup.initial_gap_m}
