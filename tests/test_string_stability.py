@@ -116,7 +116,7 @@ def test_gains_of_a_known_amplification():
     speeds = drift - 2.0 * 0.9 ** np.arange(5)[:, None] * bump[None, :]
     peaks = ss.peak_deviations_mps(t, speeds, drift, 40.0)
     np.testing.assert_allclose(ss.string_gains(peaks), 0.9, rtol=1e-9)
-    assert ss.string_gains([0.0, 1.0]).tolist() == [np.inf]
+    assert ss.string_gains([1.0, 0.0, 0.0, 1.0]).tolist() == [0.0, 0.0, np.inf]
     assert ss.is_string_stable([1.0, 1.0 + 1e-14, 0.5])  # equal peaks and their round-off
     assert not ss.is_string_stable([0.9, 1.00001])
 
@@ -176,3 +176,45 @@ def test_exported_c_column_agrees_with_python(models, tmp_path):
     assert [r.runner for r in outcome.results] == ["python", "c"]
     assert agree["max_speed_difference_mps"] < 1e-3
     assert agree["same_verdict"]
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--cars", "0"], "--cars must be at least 1"),
+        (["--dip-kmh", "100", "--speed-mps", "20"], "dip"),
+        (["--policy", "oracle"], "unknown policy 'oracle'"),
+    ],
+)
+def test_cli_rejects_bad_input_in_one_line(args, message, tmp_path, capsys):
+    argv = ["study", "string-stability", *args, "--out", str(tmp_path), "-q"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and "\n" not in err
+    assert not (tmp_path / "string_stability.json").exists()
+
+
+@pytest.mark.slow
+def test_dp_columns_on_a_coarse_table(tmp_path):
+    config = config_from_mapping(
+        {
+            "dp": {
+                "gap_step_m": 40.0,
+                "speed_step_mps": 2.0,
+                "discount": 0.99,
+                "tolerance_J": 50.0,
+                "evaluation_sweeps": 15,
+            }
+        }
+    )
+    setup = ss.StudySetup(_short_dip(), cars=3, initial_gap_m=60.0)
+    outcome = ss.run_study(["dp1", "dp2"], setup, config, tmp_path)
+    assert [r.policy for r in outcome.results] == ["dp1", "dp2"]
+    for result in outcome.results:
+        assert result.collisions == [0, 0, 0]
+        assert result.peaks_mps[0] > 0.0 and len(result.gains) == 3
+        assert result.string_stable == all(g <= 1.0 for g in result.gains)
+    # the shipped export codes the default table, not this one: one clear error
+    models = build_models(config)
+    with pytest.raises(EcoAccError, match="is not this config's"):
+        ss.coded_table_hosts("dp1", 3, config, models, setup.dip.cycle(), tmp_path, GENERATED)

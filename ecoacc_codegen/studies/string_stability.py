@@ -130,11 +130,12 @@ def peak_deviations_mps(
 
 
 def string_gains(peaks_mps: Sequence[float]) -> np.ndarray:
-    """Car-to-car gains ``peak_i / peak_(i-1)`` (one fewer than cars; inf after a 0 peak)."""
+    """Car-to-car gains ``peak_i / peak_(i-1)`` (one fewer than cars); after a 0 peak the
+    gain is 0 if this car's peak is 0 too (nothing passed on), else inf."""
     p = np.asarray(peaks_mps, dtype=float)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        gains = np.where(p[:-1] > 0.0, p[1:] / np.where(p[:-1] > 0.0, p[:-1], 1.0), np.inf)
-    return gains
+    ahead, own = p[:-1], p[1:]
+    safe = np.where(ahead > 0.0, ahead, 1.0)
+    return np.where(ahead > 0.0, own / safe, np.where(own > 0.0, np.inf, 0.0))
 
 
 def is_string_stable(gains: Sequence[float]) -> bool:
@@ -181,7 +182,7 @@ def column_result(
         runner=runner,
         peaks_mps=peaks.tolist(),
         gains=gains.tolist(),
-        overall_gain=float(peaks[-1] / peaks[0]),
+        overall_gain=float(string_gains([peaks[0], peaks[-1]])[0]),
         string_stable=is_string_stable(gains),
         min_speed_mps=np.min(run.speed_mps[:, window], axis=1).tolist(),
         settle_deviation_mps=np.max(
