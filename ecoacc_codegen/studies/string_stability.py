@@ -160,6 +160,7 @@ class ColumnResult:
     speed_at_dip_mps: list[float]  # hosts
     gap_at_dip_m: list[float]  # hosts
     min_gap_m: list[float]  # hosts, whole run
+    min_gap_from_dip_m: list[float]  # hosts, from the dip's start on
     max_gap_m: list[float]  # hosts, whole run
     collisions: list[int]  # hosts: samples with gap <= 0
     energy_kWh: list[float]  # hosts, whole run
@@ -191,6 +192,7 @@ def column_result(
         speed_at_dip_mps=run.speed_mps[1:, min(at_dip, t.size - 1)].tolist(),
         gap_at_dip_m=run.gap_m[:, min(at_dip, t.size - 1)].tolist(),
         min_gap_m=np.min(run.gap_m, axis=1).tolist(),
+        min_gap_from_dip_m=np.min(run.gap_m[:, window], axis=1).tolist(),
         max_gap_m=np.max(run.gap_m, axis=1).tolist(),
         collisions=run.collision_samples().tolist(),
         energy_kWh=(run.plant_energy_J / 3.6e6).tolist(),
@@ -444,7 +446,7 @@ def markdown_table(outcome: StudyOutcome) -> str:
     cars = outcome.setup.cars
     head = ["controller", *(f"car {i}" for i in range(cars + 1))]
     head += [*(f"{i}/{i - 1}" for i in range(1, cars + 1)), f"{cars}/0", "stable"]
-    head += ["settled [km/h]", "gaps at dip [m]", "min gap [m]"]
+    head += ["settled [km/h]", "gaps at dip [m]", "min gap after [m]"]
     lines = ["| " + " | ".join(head) + " |", "| " + " | ".join(["---"] * len(head)) + " |"]
     for r in outcome.results:
         label = {"python": r.policy, "c": f"{r.policy} (C)"}.get(
@@ -455,7 +457,7 @@ def markdown_table(outcome: StudyOutcome) -> str:
         cells += [f"{r.overall_gain:.3f}", "yes" if r.string_stable else "no"]
         cells.append(f"{3.6 * max(r.settle_deviation_mps):.2f}")
         cells.append(f"{min(r.gap_at_dip_m):.0f}-{max(r.gap_at_dip_m):.0f}")
-        cells.append(f"{min(r.min_gap_m):.1f}")
+        cells.append(f"{min(r.min_gap_from_dip_m):.1f}")
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -470,7 +472,8 @@ def describe(outcome: StudyOutcome) -> str:
         f"{3.6 * d.dip_mps:.1f} km/h (raised cosine: {d.down_s:g} s down, {d.hold_s:g} s "
         f"held, {d.up_s:g} s up), {d.recover_s:g} s after. Car i: peak |dv| [km/h] from the "
         "dip on against the same column without the dip; i/i-1: the gains; settled: the "
-        "hosts' largest |v - cruise| [km/h] over the minute before the dip"
+        "hosts' largest |v - cruise| [km/h] over the minute before the dip; min gap after: "
+        "the smallest gap from the dip on"
     )
 
 
