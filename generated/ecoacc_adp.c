@@ -223,6 +223,9 @@ void ecoacc_adp_step(ecoacc_adp_state_t *state, const ecoacc_input_t *input,
     }
     if (!(cost < ECOACC_INFEASIBLE_J)) {
         output->status |= ECOACC_STATUS_NO_FEASIBLE;
+        if (ecoacc_on_far_side(m.gap_m, m.speed_mps) != 0) {
+            best[0] = ecoacc_regain_next_mps(m.speed_mps, m.front_speed_mps);
+        }
     }
     ecoacc_command_for_speed(m.speed_mps, best[0], output);
     ecoacc_limit_output(m.speed_mps, output);

@@ -80,6 +80,20 @@ void ecoacc_command_for_speed(double speed_mps, double next_speed_mps, ecoacc_ou
                              output);
 }
 
+int ecoacc_on_far_side(double gap_m, double speed_mps)
+{
+    return gap_m > 0.5 * (ecoacc_gap_margin_m(speed_mps) + ECOACC_GAP_MAX_M);
+}
+
+double ecoacc_regain_next_mps(double speed_mps, double front_speed_mps)
+{
+    if (speed_mps >= front_speed_mps) {
+        return speed_mps;
+    }
+    return fmin(fmin(front_speed_mps, speed_mps + ECOACC_REGAIN_ACCEL_MPS2 * ECOACC_TIME_STEP_S),
+                ECOACC_SPEED_MAX_MPS);
+}
+
 void ecoacc_fallback_command(const ecoacc_input_t *input, ecoacc_output_t *output)
 {
     double speed_mps = input->speed_mps;
@@ -139,22 +153,40 @@ void ecoacc_limit_output(double speed_mps, ecoacc_output_t *output)
 /* Tolerance of the force and speed limits (the Python model's, for the same decisions). */
 static const double FEASIBILITY_SLACK = 1e-9;
 
+/* The net force of a move (0 standing still: no force, nothing charged). */
+static double move_force_N(double speed_mps, double next_speed_mps)
+{
+    if (speed_mps <= 0.0 && next_speed_mps <= 0.0) {
+        return 0.0;
+    }
+    return ecoacc_net_force_for_speed_N(speed_mps, next_speed_mps);
+}
+
+/* Whether a move's force and next speed keep the car's own limits. */
+static int within_car_limits(double next_speed_mps, double mean_mps, double force_N)
+{
+    return force_N <= ecoacc_motor_force_max_N(mean_mps) + FEASIBILITY_SLACK
+           && force_N >= ecoacc_motor_force_min_N(mean_mps) - ECOACC_BRAKE_FORCE_MAX_N
+                             - FEASIBILITY_SLACK
+           && next_speed_mps >= 0.0 && next_speed_mps <= ECOACC_SPEED_MAX_MPS + FEASIBILITY_SLACK;
+}
+
+int ecoacc_car_move_feasible(double speed_mps, double next_speed_mps)
+{
+    return within_car_limits(next_speed_mps, 0.5 * (speed_mps + next_speed_mps),
+                             move_force_N(speed_mps, next_speed_mps));
+}
+
 ecoacc_move_t ecoacc_step_cost(double speed_mps, double next_speed_mps)
 {
     ecoacc_move_t move;
     const double v = speed_mps;
     const double v_next = next_speed_mps;
     const double mean_mps = 0.5 * (v + v_next);
-    double force = ecoacc_net_force_for_speed_N(v, v_next);
+    const double force = move_force_N(v, v_next);
     double motor;
     double brake;
-    if (v <= 0.0 && v_next <= 0.0) {
-        force = 0.0; /* standing still: no force, nothing charged */
-    }
-    move.feasible = force <= ecoacc_motor_force_max_N(mean_mps) + FEASIBILITY_SLACK
-                    && force >= ecoacc_motor_force_min_N(mean_mps) - ECOACC_BRAKE_FORCE_MAX_N
-                                    - FEASIBILITY_SLACK
-                    && v_next >= 0.0 && v_next <= ECOACC_SPEED_MAX_MPS + FEASIBILITY_SLACK;
+    move.feasible = within_car_limits(v_next, mean_mps, force);
     ecoacc_optimal_split(mean_mps, force, &motor, &brake);
     move.cost_J = move.feasible ? ecoacc_motor_power_W(mean_mps, motor) * ECOACC_TIME_STEP_S
                                 : ECOACC_INFEASIBLE_J;

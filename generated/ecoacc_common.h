@@ -20,6 +20,10 @@ extern "C" {
 /* Deceleration of the fallback command when the inputs cannot be trusted, m/s^2. */
 #define ECOACC_FALLBACK_DECEL_MPS2 2.0
 
+/* Acceleration towards the front car's speed when no candidate keeps every limit on the far
+ * side of the gap window, m/s^2 (dp/moves.py, regain_next_speed_mps). */
+#define ECOACC_REGAIN_ACCEL_MPS2 1.0
+
 typedef struct {
     double gap_m;
     double speed_mps;
@@ -46,6 +50,18 @@ void ecoacc_trend_init(ecoacc_trend_t *trend);
 int ecoacc_begin_trend_step(ecoacc_trend_t *trend, const ecoacc_input_t *input,
                             ecoacc_measurement_t *m, double *front_change_mps,
                             ecoacc_output_t *output);
+
+/*
+ * Whether a state lies in the far half of its gap window, between the safety margin and
+ * the largest gap: there a limit passed is a goal, never a reason to brake.
+ */
+int ecoacc_on_far_side(double gap_m, double speed_mps);
+
+/*
+ * The far side's next speed when no candidate keeps every limit: hold the speed, or speed
+ * up towards the front car's at ECOACC_REGAIN_ACCEL_MPS2.
+ */
+double ecoacc_regain_next_mps(double speed_mps, double front_speed_mps);
 
 /* The fallback: decelerate at ECOACC_FALLBACK_DECEL_MPS2 (split optimally), rest at 0 N. */
 void ecoacc_fallback_command(const ecoacc_input_t *input, ecoacc_output_t *output);
@@ -83,6 +99,9 @@ typedef struct {
 } ecoacc_move_t;
 
 ecoacc_move_t ecoacc_step_cost(double speed_mps, double next_speed_mps);
+
+/* Whether a move keeps the car's own force and speed limits (the comfort limits aside). */
+int ecoacc_car_move_feasible(double speed_mps, double next_speed_mps);
 
 /* Collision (inside the safety margin) or farther than the largest gap. */
 int ecoacc_gap_infeasible(double gap_m, double speed_mps);

@@ -40,6 +40,26 @@ static double fine_mps(double centre_mps, int32_t i)
     return fmin(fmax(c, 0.0), ECOACC_SPEED_MAX_MPS);
 }
 
+/*
+ * The next speed when no candidate keeps every limit (dp/moves.py, fallback_next_speed_mps):
+ * on the far side of the gap window hold or regain speed, never brake for the gap; on the
+ * near side the slowest candidate the car's own limits allow, beyond the comfort limits.
+ */
+static double fallback_mps(const ecoacc_measurement_t *m)
+{
+    int32_t i;
+    if (ecoacc_on_far_side(m->gap_m, m->speed_mps) != 0) {
+        return ecoacc_regain_next_mps(m->speed_mps, m->front_speed_mps);
+    }
+    for (i = 0; i < N_CANDIDATES; ++i) {
+        const double next_mps = candidate_mps(m->speed_mps, i);
+        if (ecoacc_car_move_feasible(m->speed_mps, next_mps) != 0) {
+            return next_mps;
+        }
+    }
+    return candidate_mps(m->speed_mps, 0);
+}
+
 void ecoacc_dp1_init(ecoacc_dp1_state_t *state)
 {
     state->steps = 0u;
@@ -72,7 +92,6 @@ void ecoacc_dp1_step(ecoacc_dp1_state_t *state, const ecoacc_input_t *input,
     double best_q = INFINITY;
     double chosen_mps;
     int32_t best = -1;
-    int32_t slowest_feasible = -1;
     int32_t i;
     output->status = ECOACC_STATUS_OK;
     state->steps++;
@@ -86,9 +105,6 @@ void ecoacc_dp1_step(ecoacc_dp1_state_t *state, const ecoacc_input_t *input,
         if (feasible == 0) {
             continue;
         }
-        if (slowest_feasible < 0) {
-            slowest_feasible = i;
-        }
         if (q < best_q) {
             best_q = q;
             best = i;
@@ -96,7 +112,7 @@ void ecoacc_dp1_step(ecoacc_dp1_state_t *state, const ecoacc_input_t *input,
     }
     if (best < 0 || !(best_q < INFEASIBLE_THRESHOLD_J)) {
         output->status |= ECOACC_STATUS_NO_FEASIBLE;
-        chosen_mps = candidate_mps(m.speed_mps, slowest_feasible >= 0 ? slowest_feasible : 0);
+        chosen_mps = fallback_mps(&m);
     } else {
         /* the first cheapest of the fine grid, which holds the coarse best itself */
         const double centre_mps = candidate_mps(m.speed_mps, best);

@@ -16,7 +16,7 @@
 #define ECOACC_STATUS_OK             0x00u
 #define ECOACC_STATUS_INPUT_INVALID  0x01u /* invalid flag or non-finite input: fallback command */
 #define ECOACC_STATUS_INPUT_CLAMPED  0x02u /* an input outside its range was clamped */
-#define ECOACC_STATUS_NO_FEASIBLE    0x04u /* no candidate keeps the state feasible: hardest brake */
+#define ECOACC_STATUS_NO_FEASIBLE    0x04u /* no candidate keeps every limit: hardest brake when too close, hold or regain speed when too far */
 #define ECOACC_STATUS_OUTPUT_LIMITED 0x08u /* the raw command was limited to the actuators */
 #define ECOACC_STATUS_MODEL_ERROR    0x10u /* a network returned a non-finite value */
 
