@@ -17,7 +17,7 @@ import pytest
 from ecoacc_codegen.adp.controller import AdpForwardPolicy
 from ecoacc_codegen.adp.kernel import move_cost, network, pack_model, pack_network
 from ecoacc_codegen.adp.onnx_model import OnnxValueFunction
-from ecoacc_codegen.config import Config
+from ecoacc_codegen.config import Config, load_config
 from ecoacc_codegen.dp.moves import INFEASIBLE_COST_J, step_cost
 from ecoacc_codegen.model import build_models
 from ecoacc_codegen.resources import shipped_adp_models_dir
@@ -51,7 +51,11 @@ def policy(value_fn, models, config):
     return AdpForwardPolicy(value_fn, models, config)
 
 
-def test_moves_are_the_numpy_models_bits(models, config):
+@pytest.mark.parametrize("profile", [None, "builtin:road"], ids=["paper", "road"])
+def test_moves_are_the_numpy_models_bits(models, config, profile):
+    """The same bits and feasibility, the road profile's comfort limits included."""
+    if profile is not None:
+        config = config.replace(constraints=load_config(profile).constraints)
     rng = np.random.default_rng(3)
     v = np.concatenate([rng.uniform(0.0, 40.0, 4000), np.zeros(200), np.full(200, 40.0)])
     v_next = np.clip(v + rng.uniform(-5.0, 4.0, v.size), -0.5, 40.5)

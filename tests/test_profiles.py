@@ -293,3 +293,20 @@ def test_the_exported_steps_keep_the_comfort_limits_as_python_does(tmp_path, con
         np.testing.assert_allclose(got[:, :2], want[:, :2], rtol=1e-9, atol=1e-6)
         flagged = (want[:, 2].astype(int) & int(Status.NO_FEASIBLE)) != 0
         assert flagged.any() and not flagged.all()  # the safety paths ran, not only them
+
+
+@pytest.mark.parametrize("road", [True, False], ids=["road", "paper"])
+def test_the_rl_environment_passes_every_action_through_the_layer(road):
+    """A full brake at 25 m/s, 100 m behind a front car at 25 m/s: on the road profile the
+    jerk limit lets the speed fall by 2.5 m/s in the first step; the paper's lets it brake."""
+    from ecoacc_codegen.rl.env import EcoAccEnv
+
+    env = EcoAccEnv(ROAD if road else Config(), cycles=["hwfet"], action_kind="continuous")
+    env.reset(seed=0, options={"exploring_start": False, "trip": False})
+    env._k, env._speed, env._gap = 300, 25.0, 100.0  # cruising (HWFET at 300 s: ~25 m/s)
+    env.step(np.array([-1.0, 1.0], dtype=np.float32))  # full regeneration and friction brake
+    drop_mps = 25.0 - env.speed_mps
+    if road:
+        assert drop_mps == pytest.approx(2.5, abs=1e-6)
+    else:
+        assert drop_mps > 5.0

@@ -23,6 +23,7 @@ from ..config import Config
 from ..dp.moves import INFEASIBLE_COST_J
 from ..model import Models
 from ..model.expressions import SPEED_EPS_MPS, static_road_load_N
+from ..simulation.comfort import LIMIT_TOLERANCE_MPS2, accel_limit_mps2, decel_limit_mps2
 
 # --- the model's parameters, by index ------------------------------------------------------
 P_MASS_KG = 0
@@ -41,7 +42,11 @@ P_GAP_MAX_M = 17
 P_SAFETY_FRONT_DECEL = 18
 P_SAFETY_HOST_DECEL = 19
 P_GAP_WEIGHT_J_PER_M = 20  # gap weight (W/m) times the step
-N_PARAMS = 21
+P_ACCEL_MAX_MPS2 = 21  # the comfort limits (inf: none), simulation/comfort.py
+P_DECEL_MAX_MPS2 = 22
+P_DECEL_MAX_LOW_SPEED_MPS2 = 23
+P_LOW_SPEED_MPS = 24
+N_PARAMS = 25
 
 # --- the network's layer table: (kind, inputs, outputs, weight offset, bias offset) -------
 GEMM, SIGMOID, TANH, RELU = 0, 1, 2, 3
@@ -112,6 +117,10 @@ def pack_model(models: Models, config: Config) -> np.ndarray:
     p[P_SAFETY_FRONT_DECEL] = config.adp.safety_front_decel_mps2
     p[P_SAFETY_HOST_DECEL] = config.adp.safety_host_decel_mps2
     p[P_GAP_WEIGHT_J_PER_M] = config.dp.gap_weight_W_per_m * config.simulation.time_step_s
+    p[P_ACCEL_MAX_MPS2] = accel_limit_mps2(c)
+    p[P_DECEL_MAX_MPS2] = float(decel_limit_mps2(c, c.low_speed_mps))
+    p[P_DECEL_MAX_LOW_SPEED_MPS2] = float(decel_limit_mps2(c, 0.0))
+    p[P_LOW_SPEED_MPS] = c.low_speed_mps
     return p
 
 
@@ -133,11 +142,15 @@ def move_cost(v: float, v_next: float, p: np.ndarray) -> tuple[float, float, boo
         force = 0.0
     force_min = -_force_max_N(v_mean, p)
     low = force_min - p[P_BRAKE_MAX_N]
+    accel = (v_next - v) / dt
+    decel_max = p[P_DECEL_MAX_LOW_SPEED_MPS2] if v < p[P_LOW_SPEED_MPS] else p[P_DECEL_MAX_MPS2]
     feasible = (
         force <= _force_max_N(v_mean, p) + 1e-9
         and force >= low - 1e-9
         and v_next >= 0.0
         and v_next <= p[P_SPEED_MAX_MPS] + 1e-9
+        and accel <= p[P_ACCEL_MAX_MPS2] + LIMIT_TOLERANCE_MPS2
+        and -accel <= decel_max + LIMIT_TOLERANCE_MPS2
     )
     c = p[P_POWER_C : P_POWER_C + 6]
     if force >= 0.0:

@@ -97,7 +97,7 @@ class ReferenceStep:
             if self.resets_on_invalid:
                 self.policy.reset()
             if isinstance(self.policy, ComfortLimitedPolicy):
-                self.policy.limiter.reset()
+                self.policy.forget_speed()
             fm, fb, limited = fallback(self.models, self.config, x)
             return StepOutput(fm, fb, status | limited)
         gap, v, vf = measured

@@ -44,6 +44,7 @@ from ..config import Config, RlConfig
 from ..cycles import DriveCycle, load_cycle
 from ..dp.moves import gap_margin_m
 from ..model import Models, build_models
+from ..simulation.comfort import CommandLayer, has_command_layer
 from ..simulation.policy import MotorBrake, NetForce, Observation
 from ..simulation.simulator import front_profile, front_speeds, to_motor_brake
 from ..simulation.trip import trip_done
@@ -144,6 +145,12 @@ class EcoAccEnv(gym.Env):
             self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
         else:
             self.action_space = gym.spaces.Discrete(len(self.decoder.levels_N))
+        # the profile's comfort limits and safety check on every action (None: the paper's)
+        dt = self.config.simulation.time_step_s
+        constraints = self.config.constraints
+        self.layer = (
+            CommandLayer(self.models, constraints, dt) if has_command_layer(constraints) else None
+        )
         self._cycle = self.cycles[0]
         self._front = self._cycle  # the front car's profile this episode (parked after it)
         self._k = 0
@@ -206,6 +213,8 @@ class EcoAccEnv(gym.Env):
         )
         self._front = front_profile(self._cycle, self.config, "trip" if self._trip else "paper")
         self._previous_front = float(self._cycle.speed_mps[max(self._k - 1, 0)])
+        if self.layer is not None:
+            self.layer.reset()
         return self._observation(), {"cycle": self._cycle.name}
 
     def _exploring_start(self) -> None:
@@ -229,6 +238,8 @@ class EcoAccEnv(gym.Env):
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         cfg, dt = self.config, self.config.simulation.time_step_s
         command = self.decoder.decode(action)
+        if self.layer is not None:
+            command = self.layer.apply(self.measurement(), command, False)[0]
         motor, brake = to_motor_brake(self.models, command, self._speed, dt)
         result = step_vehicle(
             self.models, self._speed, motor, brake, dt, cfg.constraints.speed_max_mps

@@ -175,54 +175,45 @@ class ComfortLimiter:
         return max(low, 0.0), high
 
 
-class ComfortLimitedPolicy:
-    """Any controller's commands through the profile's command layer.
+class CommandLayer:
+    """The profile's command layer for one vehicle (its braking-jerk state included).
 
     1. The safety check caps the next speed at :func:`safe_next_speed_mps` (flagged).
     2. The comfort limits keep it within :meth:`ComfortLimiter.bounds`, except where the step
-       is flagged (by the safety check or by the controller itself, ``last_step_infeasible``)
-       or :func:`needs_hard_brake` finds that comfort braking would not do: then it brakes as
+       is flagged (by the safety check or by the controller itself) or
+       :func:`needs_hard_brake` finds that comfort braking would not do: then it brakes as
        asked, flagged.
-
-    Other attributes are the wrapped controller's.
     """
 
-    def __init__(self, policy: Policy, models: Models, constraints: ConstraintsConfig, dt_s: float):
-        self.policy, self.models, self.constraints = policy, models, constraints
+    def __init__(self, models: Models, constraints: ConstraintsConfig, dt_s: float):
+        self.models, self.constraints = models, constraints
         self.limiter = ComfortLimiter(constraints, dt_s)
         self.comfort = has_comfort_limits(constraints)
-        self.name = policy.name
-        self.last_step_infeasible = False
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self.policy, name)
 
     def reset(self) -> None:
-        self.policy.reset()
         self.limiter.reset()
-        self.last_step_infeasible = False
 
-    def act(self, obs: Observation) -> Action:
+    def apply(self, obs: Observation, action: Action, flagged: bool) -> tuple[Action, bool]:
+        """(the command the layer lets through, whether the step is flagged); call once per
+        step with the controller's command and its own flag."""
         v = max(obs.speed_mps, 0.0)
         self.limiter.observe(v)
-        action = self.policy.act(obs)
-        flagged = bool(getattr(self.policy, "last_step_infeasible", False))
-        self.last_step_infeasible = flagged
         force = action.force_N if isinstance(action, NetForce) else None
         if isinstance(action, MotorBrake):
             force = action.motor_force_N - action.brake_force_N
         if force is None or not math.isfinite(force):
-            return action  # the simulator rejects it and counts the violation
+            return action, flagged  # the simulator rejects it and counts the violation
         dt = self.limiter.dt_s
         wanted = max(float(ex.mean_speed_step(v, force, self.models.vehicle, dt, ex.NUMPY)), 0.0)
-        limited = self._limited(obs, v, wanted, flagged)
+        limited, flagged = self._limited(obs, v, wanted, flagged)
         if limited is None:
-            return action
-        return command_for_speed(self.models, v, limited, dt)
+            return action, flagged
+        return command_for_speed(self.models, v, limited, dt), flagged
 
-    def _limited(self, obs: Observation, v: float, wanted: float, flagged: bool) -> float | None:
-        """The next speed the layer allows in place of ``wanted`` (None: ``wanted`` stands);
-        sets ``last_step_infeasible`` where the safety check acts or comfort gives way."""
+    def _limited(
+        self, obs: Observation, v: float, wanted: float, flagged: bool
+    ) -> tuple[float | None, bool]:
+        """(the next speed in place of ``wanted``, None where it stands; the flag)."""
         dt = self.limiter.dt_s
         safe = safe_next_speed_mps(self.constraints, obs.gap_m, v, obs.front_speed_mps, dt)
         capped = wanted > safe
@@ -237,8 +228,36 @@ class ComfortLimitedPolicy:
             inside = low - LIMIT_TOLERANCE_MPS2 <= next_mps <= high + LIMIT_TOLERANCE_MPS2
             if not (hard or inside):
                 next_mps, capped = min(max(next_mps, low), high), True
-        self.last_step_infeasible = flagged
-        return next_mps if capped else None
+        return (next_mps if capped else None), flagged
+
+
+class ComfortLimitedPolicy:
+    """Any controller's commands through the profile's :class:`CommandLayer`; a flagged step
+    sets ``last_step_infeasible``. Other attributes are the wrapped controller's."""
+
+    def __init__(self, policy: Policy, models: Models, constraints: ConstraintsConfig, dt_s: float):
+        self.policy = policy
+        self.layer = CommandLayer(models, constraints, dt_s)
+        self.name = policy.name
+        self.last_step_infeasible = False
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.policy, name)
+
+    def reset(self) -> None:
+        self.policy.reset()
+        self.layer.reset()
+        self.last_step_infeasible = False
+
+    def forget_speed(self) -> None:
+        """Restart the braking-jerk state (after an input the step could not use)."""
+        self.layer.reset()
+
+    def act(self, obs: Observation) -> Action:
+        action = self.policy.act(obs)
+        flagged = bool(getattr(self.policy, "last_step_infeasible", False))
+        action, self.last_step_infeasible = self.layer.apply(obs, action, flagged)
+        return action
 
 
 def with_comfort_limits(
