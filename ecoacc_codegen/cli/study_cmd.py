@@ -1,21 +1,29 @@
-"""``ecoacc study vehicles`` (the controllers on a family of cars) and ``ecoacc study
-adp-values`` (ADP-Forward with the network and with the DP tables as cost-to-go)."""
+"""``ecoacc study vehicles`` (the controllers on a family of cars), ``ecoacc study
+gap-window`` (the controllers against the largest gap) and ``ecoacc study adp-values``
+(ADP-Forward with the network and with the DP tables as cost-to-go)."""
 
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from ..config import load_config
 from ..fileio import write_text_atomic
 from ..studies.vehicles import DEFAULT_VEHICLES, run_study, vehicle_from_file, write_study
-from .common import add_artifacts_argument, add_cycles_argument, split_names
+from .common import (
+    add_artifacts_argument,
+    add_cycles_argument,
+    add_executor_arguments,
+    executor_options,
+    split_names,
+)
 
 
 def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     parser = sub.add_parser(
         "study",
-        help="studies across configurations (vehicles, adp-values)",
+        help="studies across configurations (vehicles, gap-window, adp-values)",
         description="Studies that run the controllers across configurations.",
     )
     actions = parser.add_subparsers(dest="study", required=True, metavar="STUDY")
@@ -46,6 +54,7 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
     )
     add_artifacts_argument(vehicles)
     vehicles.set_defaults(handler=_vehicles)
+    _add_gap_window(actions, common)
     adp_values = actions.add_parser(
         "adp-values",
         parents=[common],
@@ -62,6 +71,84 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
     adp_values.add_argument("--out", metavar="FILE.md", help="also write the table here")
     add_artifacts_argument(adp_values)
     adp_values.set_defaults(handler=_adp_values)
+
+
+def _add_gap_window(actions: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    from ..studies.gap_window import (  # the module is light: no numba, torch
+        DEFAULT_GAPS_M,
+        DP_GAP_CELLS,
+        ORACLE_GAP_CELLS,
+    )
+
+    gaps = ",".join(f"{g:g}" for g in DEFAULT_GAPS_M)
+    parser = actions.add_parser(
+        "gap-window",
+        parents=[common],
+        help="what a longer sensor range is worth: the controllers against the largest gap",
+        description="For each largest gap (--gaps, [constraints] gap_max_m on top of "
+        "--config): find or solve the DP table of that window and drive front, idm, dp1, dp2 "
+        "and the oracle (the bound of the same window) on the cycles; report km/kWh in %% of "
+        "the front vehicle and the oracle share. The grids follow the window: DP gap step = "
+        f"largest gap / {DP_GAP_CELLS}, oracle gap step = largest gap / {ORACLE_GAP_CELLS}, "
+        "each at least 1 m and at most the config's; the tables use [dp] solver = "
+        "'accelerated', evaluation_sweeps = 20 unless --config-solver. ADP, DQN and DDPG are "
+        "left out (each window would need its own trained model). Writes gap_window.md, "
+        "gap_window.json, gap_window.png and one JSON per window (reused while its inputs "
+        "are unchanged); a window's table and cycles are executor tasks.",
+    )
+    parser.add_argument(
+        "--gaps",
+        default=gaps,
+        metavar="METRES",
+        help="comma-separated largest gaps [m], each at least the initial gap "
+        "([simulation] initial_gap_m) (default: %(default)s)",
+    )
+    add_cycles_argument(parser)
+    parser.add_argument(
+        "--protocol", choices=("trip", "paper"), default="trip", help="(default: %(default)s)"
+    )
+    parser.add_argument(
+        "--config-solver",
+        action="store_true",
+        help="solve the tables with the config's [dp] solver and evaluation_sweeps "
+        "(default: accelerated, 20 sweeps)",
+    )
+    parser.add_argument(
+        "--out", default="results/gap_window", metavar="DIR", help="(default: %(default)s)"
+    )
+    add_artifacts_argument(parser)
+    add_executor_arguments(parser)
+    parser.set_defaults(handler=_gap_window)
+
+
+def _gap_window(args: argparse.Namespace) -> int:
+    from ..studies.gap_window import (
+        StudyOptions,
+        check_gaps,
+        parse_gaps,
+        run_study,
+        summary_line,
+        write_study,
+    )
+
+    base = load_config(args.config)
+    gaps = check_gaps(parse_gaps(args.gaps), base)  # refused before any work
+    options = StudyOptions(
+        tuple(split_names(args.cycle)),
+        args.protocol,
+        fast_dp=not args.config_solver,
+        executor=executor_options(args),
+    )
+    out = Path(args.out)
+
+    def report(result, reused: bool) -> None:
+        print(summary_line(result) + (" (reused)" if reused else ""), file=sys.stderr, flush=True)
+
+    results = run_study(base, gaps, options, out, Path(args.artifacts), on_window=report)
+    paths = write_study(results, options, base.source, out)
+    print(paths["markdown"].read_text(encoding="utf-8"))
+    print(f"wrote {paths['markdown']}, {paths['json']} and {paths['figure']}")
+    return 0
 
 
 def _vehicles(args: argparse.Namespace) -> int:

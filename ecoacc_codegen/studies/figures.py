@@ -1,4 +1,5 @@
-"""The vehicle study's figure: ratio and oracle share against the vehicle, per cycle."""
+"""The studies' figures: the vehicle study's (ratio and oracle share against the vehicle)
+and the gap-window study's (ratio against the largest gap), per cycle."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ from typing import TYPE_CHECKING
 from ..fileio import save_figure_atomic
 
 if TYPE_CHECKING:
+    from .gap_window import WindowResult
     from .vehicles import VehicleResult
 
 _STYLE = {"idm": "C7", "dp1": "C0", "dp2": "C1", "oracle": "k"}
@@ -72,3 +74,43 @@ def _motor_groups(results: Sequence[VehicleResult]) -> list[list[int]]:
         else:
             groups.append([i])
     return groups
+
+
+def gap_window_figure(
+    results: Sequence[WindowResult],
+    policies: Sequence[str],
+    protocol: str,
+    radar_range_m: tuple[float, float],
+    path: Path,
+) -> Path:
+    """Per cycle: km/kWh in % of the front vehicle against the largest gap (log axis), one
+    line per policy, the radar range shaded."""
+    # deferred: matplotlib, loaded only to draw
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # deferred: after the backend is chosen
+
+    cycles = list(dict.fromkeys(r["cycle"] for r in results[0].rows))
+    gaps = [r.gap_max_m for r in results]
+    fig, axes = plt.subplots(1, len(cycles), figsize=(5.0 * len(cycles), 4.2), squeeze=False)
+    for ax, cycle in zip(axes[0], cycles, strict=True):
+        ax.axvspan(*radar_range_m, color="0.9", label="radar range")
+        for policy in policies:
+            ratio = [r.row(policy, cycle)["ratio_vs_front_pct"] for r in results]
+            ax.plot(gaps, ratio, "o-", color=_STYLE.get(policy), label=policy)
+        ax.axhline(100.0, color="0.5", lw=0.8)
+        ax.set_xscale("log")
+        ax.set_xticks(gaps, [f"{g:g}" for g in gaps], rotation=45, fontsize=8)
+        ax.minorticks_off()
+        ax.set_title(f"{cycle} ({protocol} protocol)")
+        ax.set_xlabel("largest gap [m]")
+        ax.set_ylabel("km/kWh [% of front vehicle]")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle("What a longer sensor range is worth: the ratio against the largest gap")
+    fig.tight_layout()
+    try:
+        return save_figure_atomic(fig, path)
+    finally:
+        plt.close(fig)

@@ -10,26 +10,22 @@ protocol): above the front vehicle and IDM, an oracle share of at least
 
 from __future__ import annotations
 
-import json
 import logging
-import tomllib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..config import Config, config_from_mapping, config_to_toml, load_config
+from ..config import Config, config_to_toml, load_config
 from ..fileio import write_json_atomic, write_text_atomic
 from ..model import build_models
-from ..policies import PolicyKind, evaluate, names_of
+from ..policies import evaluate
 from ..provenance import digest, toolkit_hash
+from .common import CONTROLLERS, STUDY_POLICIES, as_mapping, read_cached, study_rows, with_overrides
 from .figures import vehicle_study_figure
 
 _log = logging.getLogger(__name__)
 
-#: Policies of the study: the references, the baseline and the controllers under test.
-STUDY_POLICIES = ("front", "idm", "dp1", "dp2", "oracle")
-CONTROLLERS = names_of(PolicyKind.TABLE_LOOKAHEAD)
 MIN_ORACLE_SHARE = 0.45
 PROTOCOLS = ("trip", "paper")
 MC_AC59 = {
@@ -47,10 +43,7 @@ class Vehicle:
 
     def config(self, base: Config) -> Config:
         """``base`` with the overrides applied (``base`` keeps everything else)."""
-        merged = _as_mapping(base)
-        for section, values in self.overrides.items():
-            merged.setdefault(section, {}).update(values)
-        return config_from_mapping(merged, source=f"vehicle {self.name}")
+        return with_overrides(base, self.overrides, f"vehicle {self.name}")
 
 
 #: The study's cars: the paper's MC_AC75 car at six masses and the MC_AC59 car.
@@ -67,8 +60,8 @@ DEFAULT_VEHICLES = (
 def vehicle_from_file(path: str) -> Vehicle:
     """A vehicle file (any subset of the config keys, ``builtin:NAME`` too) as a Vehicle."""
     config = load_config(path)
-    default = _as_mapping(Config())
-    own = _as_mapping(config)
+    default = as_mapping(Config())
+    own = as_mapping(config)
     overrides = {
         section: {k: v for k, v in values.items() if default[section].get(k) != v}
         for section, values in own.items()
@@ -114,15 +107,12 @@ def run_vehicle(
         progress=progress,
         artifacts_dir=artifacts_dir,
     )
-    keys = ("policy", "cycle", "protocol", "km_per_kWh", "ratio_vs_front_pct")
-    keys += ("oracle_gain_share", "max_gap_m", "min_gap_m", "collisions", "gap_violations")
-    keys += ("trip_completed",)
     return VehicleResult(
         vehicle=vehicle.name,
         mass_kg=config.vehicle.mass_kg,
         motor=Path(config.motor.efficiency_map.removeprefix("builtin:")).stem,
         peak_accel_mps2=models.controller.fit.force_bar_N / config.vehicle.mass_kg,
-        rows=[{k: row.get(k) for k in keys} for row in result.rows],
+        rows=study_rows(result.rows),
     )
 
 
@@ -159,12 +149,8 @@ def run_study(
 
 
 def _read_cached(path: Path, key: str) -> VehicleResult | None:
-    if not path.is_file():
-        return None
-    data = json.loads(path.read_text(encoding="utf-8"))
-    if data.pop("key", None) != key:
-        return None
-    return VehicleResult(**data)
+    data = read_cached(path, key)
+    return None if data is None else VehicleResult(**data)
 
 
 @dataclass(frozen=True)
@@ -267,7 +253,3 @@ def write_study(results: Sequence[VehicleResult], out_dir: Path) -> dict[str, Pa
         ),
     }
     return paths
-
-
-def _as_mapping(config: Config) -> dict[str, dict[str, Any]]:
-    return tomllib.loads(config_to_toml(config))
