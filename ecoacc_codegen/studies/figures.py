@@ -84,7 +84,7 @@ def gap_window_figure(
     path: Path,
 ) -> Path:
     """Per cycle: km/kWh in % of the front vehicle against the largest gap (log axis), one
-    line per policy, the radar range shaded."""
+    line per policy (no point where the trip was not completed), the radar range shaded."""
     # deferred: matplotlib, loaded only to draw
     import matplotlib
 
@@ -98,6 +98,7 @@ def gap_window_figure(
         ax.axvspan(*radar_range_m, color="0.9", label="radar range")
         for policy in policies:
             ratio = [r.row(policy, cycle)["ratio_vs_front_pct"] for r in results]
+            ratio = [float("nan") if x is None else x for x in ratio]  # trip not completed
             ax.plot(gaps, ratio, "o-", color=_STYLE.get(policy), label=policy)
         ax.axhline(100.0, color="0.5", lw=0.8)
         ax.set_xscale("log")

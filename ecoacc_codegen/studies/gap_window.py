@@ -16,6 +16,7 @@ trained model, and the shipped ones are trained for the 2000 m window only.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,12 +24,14 @@ from typing import Any
 
 from ..config import Config, config_to_toml
 from ..cycles import load_cycle
+from ..dp.table import training_cycles
 from ..errors import ConfigError
 from ..executor import LOCAL, ExecutorOptions
 from ..fileio import write_json_atomic, write_text_atomic
+from ..model import build_models
 from ..policies import PolicyKind, names_of
 from ..provenance import digest, toolkit_hash
-from ..sweep import EvalJob, evaluate_jobs
+from ..sweep import EvalJob, evaluate_jobs, folders, table_key
 from .common import CONTROLLERS, STUDY_POLICIES, read_cached, study_rows, with_overrides
 from .figures import gap_window_figure
 
@@ -114,6 +117,7 @@ class WindowResult:
     dp_gap_step_m: float
     oracle_gap_step_m: float
     dp_solver: str
+    dp_feasible_share: float | None  # of the DP table's states
     rows: list[dict[str, Any]] = field(default_factory=list)
 
     def row(self, policy: str, cycle: str) -> dict[str, Any]:
@@ -151,8 +155,19 @@ def run_window(
         dp_gap_step_m=config.dp.gap_step_m,
         oracle_gap_step_m=config.oracle.gap_step_m,
         dp_solver=f"{config.dp.solver}, evaluation_sweeps = {config.dp.evaluation_sweeps}",
+        dp_feasible_share=feasible_share(config, artifacts_dir),
         rows=study_rows(rows),
     )
+
+
+def feasible_share(config: Config, artifacts_dir: Path) -> float | None:
+    """The share of the window's DP table states that are feasible (None: no table file)."""
+    stem = table_key(config, build_models(config), training_cycles(config))
+    path = folders(artifacts_dir)["dp"] / f"{stem}.json"
+    if not path.is_file():
+        return None
+    meta = json.loads(path.read_text(encoding="utf-8"))
+    return meta["feasible_states"] / meta["states"]
 
 
 def run_study(
@@ -183,14 +198,24 @@ def run_study(
     return results
 
 
+def ratio_text(row: dict[str, Any]) -> str:
+    """The ratio as ``112.0``; a run that did not complete its trip says so."""
+    ratio = row["ratio_vs_front_pct"]
+    if row.get("trip_completed") is False:
+        return "trip not completed" + (f" ({ratio:.1f})" if ratio is not None else "")
+    return "-" if ratio is None else f"{ratio:.1f}"
+
+
 def summary_line(result: WindowResult) -> str:
-    """``2000 m: dp2 hwfet 112.0 % ...``: the window's DP-II and oracle ratios per cycle."""
+    """``gap window 2000 m: dp2 hwfet 112.0 / ...``: the window's DP-II and oracle ratios."""
     cycles = list(dict.fromkeys(r["cycle"] for r in result.rows))
     parts = []
     for policy in ("dp2", "oracle"):
-        cells = [f"{c} {result.row(policy, c)['ratio_vs_front_pct']:.1f}" for c in cycles]
+        cells = [f"{c} {ratio_text(result.row(policy, c))}" for c in cycles]
         parts.append(f"{policy} " + " / ".join(cells))
-    return f"gap window {result.gap_max_m:g} m: " + "; ".join(parts) + " [% of front]"
+    share = result.dp_feasible_share
+    feasible = f"; DP table feasible at {100 * share:.1f} % of its states" if share else ""
+    return f"gap window {result.gap_max_m:g} m: " + "; ".join(parts) + f" [% of front]{feasible}"
 
 
 def cycles_of(results: Sequence[WindowResult]) -> list[str]:
@@ -200,7 +225,8 @@ def cycles_of(results: Sequence[WindowResult]) -> list[str]:
 def markdown_table(results: Sequence[WindowResult]) -> str:
     """Ratio % (oracle share) per window, policy and cycle, and the largest gap used."""
     cycles = cycles_of(results)
-    head = ["largest gap [m]", "DP / oracle gap step [m]", "policy", *cycles, "gap used [m]"]
+    head = ["largest gap [m]", "DP / oracle gap step [m]", "policy", *cycles]
+    head += ["largest gap driven [m]"]
     lines = ["| " + " | ".join(head) + " |", "| " + " | ".join(["---"] * len(head)) + " |"]
     for result in results:
         steps = f"{result.dp_gap_step_m:.3g} / {result.oracle_gap_step_m:.3g}"
@@ -210,10 +236,10 @@ def markdown_table(results: Sequence[WindowResult]) -> str:
                 row = result.row(policy, cycle)
                 share = row["oracle_gain_share"]
                 cells.append(
-                    f"{row['ratio_vs_front_pct']:.1f}"
+                    ratio_text(row)
                     + (f" ({share:.2f})" if share is not None and policy != "oracle" else "")
                 )
-            used = max(result.row(policy, c)["max_gap_m"] for c in cycles)
+            used = max(result.row(policy, c)["max_gap_m"] or 0.0 for c in cycles)
             lines.append(
                 f"| {result.gap_max_m:g} | {steps} | {policy} | "
                 + " | ".join(cells)
