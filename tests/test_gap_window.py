@@ -7,8 +7,8 @@ import json
 import math
 
 import pytest
-
 from coarse_config import COARSE
+
 from ecoacc_codegen.cli.main import main
 from ecoacc_codegen.config import Config, config_from_mapping, load_config
 from ecoacc_codegen.errors import ConfigError
@@ -26,26 +26,25 @@ POLICIES = ("front", "idm", "dp1", "dp2", "oracle")
 WINDOWS_M = (60.0, 120.0)
 
 
-@pytest.fixture
-def short_cycle(write_file):
-    """A 90 s cycle: up to 12 m/s, a slow-down to 4 m/s, up again, to rest."""
-    speeds = [min(t, 30) * 0.4 for t in range(31)]
-    speeds += [12.0 - 0.4 * t for t in range(1, 21)]
-    speeds += [4.0 + 0.4 * t for t in range(1, 21)]
-    speeds += [12.0 - 12.0 * t / 19 for t in range(1, 20)]
-    lines = ["time_s,speed_mps"] + [f"{t},{v:.4f}" for t, v in enumerate(speeds)]
-    return write_file("\n".join(lines) + "\n", "cycles/short.csv")
+CYCLE = "hwfet"
+
+
+@pytest.fixture(scope="module")
+def artifacts(tmp_path_factory):
+    """One artifacts folder for the module: the CLI test reuses the study test's tables."""
+    return tmp_path_factory.mktemp("artifacts")
 
 
 @pytest.fixture
-def coarse_file(write_file, short_cycle):
-    """COARSE as a TOML file, its DP table fitted to the short cycle alone."""
+def coarse_file(write_file):
+    """COARSE as a TOML file, its DP table fitted to HWFET alone."""
     lines = []
     for section, values in COARSE.items():
         lines.append(f"[{section}]")
         lines += [f"{k} = {v!r}" for k, v in values.items()]
-    text = "\n".join(lines).replace("[dp]", f'[dp]\ntrain_cycles = ["{short_cycle}"]')
-    return write_file(text + "\n", "coarse.toml")
+        if section == "dp":
+            lines.append(f'train_cycles = ["{CYCLE}"]')
+    return write_file("\n".join(lines) + "\n", "coarse.toml")
 
 
 def test_the_grids_follow_the_window_on_the_default_car():
@@ -76,49 +75,52 @@ def test_windows_are_parsed_sorted_and_unique():
         check_gaps([math.nan], Config())
 
 
-def test_the_study_bounds_every_controller_by_its_windows_oracle(
-    tmp_path, coarse_file, short_cycle
-):
+@pytest.mark.slow
+def test_the_study_bounds_every_controller_by_its_windows_oracle(tmp_path, coarse_file, artifacts):
     base = load_config(coarse_file)
-    options = StudyOptions(cycles=(str(short_cycle),))
+    options = StudyOptions(cycles=(CYCLE,))
     seen = []
     results = run_study(
         base,
         WINDOWS_M,
         options,
         tmp_path / "out",
-        tmp_path / "artifacts",
+        artifacts,
         progress=False,
         on_window=lambda r, reused: seen.append((r.gap_max_m, reused)),
     )
     assert seen == [(60.0, False), (120.0, False)]
     for result in results:
         assert sorted(r["policy"] for r in result.rows) == sorted(POLICIES)
-        oracle = result.row("oracle", "short")
+        assert 0.0 < result.dp_feasible_share < 1.0
+        oracle = result.row("oracle", CYCLE)
         for policy in ("idm", "dp1", "dp2"):
-            row = result.row(policy, "short")
+            row = result.row(policy, CYCLE)
             assert row["ratio_vs_front_pct"] <= oracle["ratio_vs_front_pct"] + 0.2, row
-            assert row["max_gap_m"] <= result.gap_max_m and row["gap_violations"] == 0, row
             assert row["collisions"] == 0 and row["trip_completed"] is True, row
+            if policy != "idm":  # IDM does not know the window
+                assert row["max_gap_m"] <= result.gap_max_m, row
+                assert row["gap_violations"] == 0, row
     paths = write_study(results, options, str(coarse_file), tmp_path / "out")
     data = json.loads(paths["json"].read_text())
     assert [w["gap_max_m"] for w in data["windows"]] == list(WINDOWS_M)
     assert data["left_out"] == list(LEARNED)
     assert "| 120 | 2 / 1.2 | dp2 |" in paths["markdown"].read_text()
     assert paths["figure"].read_bytes()[:4] == b"\x89PNG"
-    again = run_study(base, WINDOWS_M, options, tmp_path / "out", tmp_path / "artifacts", False)
+    again = run_study(base, WINDOWS_M, options, tmp_path / "out", artifacts, False)
     assert [r.rows for r in again] == [r.rows for r in results]  # read back, not rerun
 
 
+@pytest.mark.slow
 def test_the_cli_writes_the_json_and_refuses_bad_gaps_in_one_line(
-    tmp_path, capsys, coarse_file, short_cycle
+    tmp_path, capsys, coarse_file, artifacts
 ):
     out = tmp_path / "study"
-    argv = ["study", "gap-window", "--config", str(coarse_file), "--cycle", str(short_cycle)]
-    argv += ["--artifacts", str(tmp_path / "artifacts"), "--out", str(out)]
+    argv = ["study", "gap-window", "--config", str(coarse_file), "--cycle", CYCLE]
+    argv += ["--artifacts", str(artifacts), "--out", str(out)]
     assert main([*argv, "--gaps", "60"]) == 0
     captured = capsys.readouterr()
-    assert "gap window 60 m: dp2 short" in captured.err
+    assert f"gap window 60 m: dp2 {CYCLE}" in captured.err
     data = json.loads((out / "gap_window.json").read_text())
     assert {r["policy"] for r in data["windows"][0]["rows"]} == set(POLICIES)
     for bad in ("-50", "10,300", "abc"):
