@@ -9,6 +9,7 @@ import re
 import shutil
 import tomllib
 from pathlib import Path
+from typing import Any
 
 import pytest
 from coarse_config import TINY_ADP, TINY_DAGGER
@@ -320,3 +321,46 @@ def test_the_seed_study_of_the_runs_models_joins_the_headline(tiny_run, tmp_path
     assert main(["report", "--out", str(copy)]) == 0
     report = (copy / "report.md").read_text(encoding="utf-8")
     assert "No `ecoacc rl study` of this run's models" in report
+
+
+def _window(gap_m: float, ratios: dict[str, float | None]) -> Any:
+    """A gap-window study's window on US06: one row per policy (``None``: trip not completed)."""
+    from ecoacc_codegen.studies.gap_window import WindowResult
+
+    rows = [
+        {
+            "policy": policy,
+            "cycle": "us06",
+            "protocol": "trip",
+            "ratio_vs_front_pct": ratio,
+            "oracle_gain_share": None if ratio is None else (ratio - 100.0) / 20.0,
+            "max_gap_m": gap_m,
+            "trip_completed": ratio is not None,
+        }
+        for policy, ratio in ratios.items()
+    ]
+    return WindowResult(gap_m, gap_m / 60, gap_m / 100, "accelerated", 0.5, rows)
+
+
+@pytest.mark.slow
+def test_the_gap_window_study_joins_the_report_when_present(tiny_run, tmp_path: Path) -> None:
+    from ecoacc_codegen.studies.gap_window import StudyOptions, write_study
+
+    copy = tmp_path / "results"
+    shutil.copytree(tiny_run["out"], copy)
+    assert "## Gap window" not in (copy / "report.md").read_text(encoding="utf-8")
+    windows = [
+        _window(50.0, {"front": 100.0, "idm": 101.0, "dp1": None, "dp2": None, "oracle": 107.9}),
+        _window(300.0, {"front": 100.0, "idm": 101.3, "dp1": 107.8, "dp2": 108.2, "oracle": 114.4}),
+    ]
+    write_study(windows, StudyOptions(("us06",)), "defaults", copy / "gap_window")
+    assert main(["report", "--out", str(copy)]) == 0
+    report = (copy / "report.md").read_text(encoding="utf-8")
+    section = report.split("## Gap window: what a longer sensor range is worth")[1]
+    section = section.split("\n## ")[0]
+    assert "| 300 | dp2 | 108.2 (0.41) |" in section
+    assert "| 50 | dp1 | trip not completed |" in section and "| 50 | oracle | 107.9 |" in section
+    assert "Not in the study: adp, dqn, ddpg" in section
+    assert (copy / "gap_window_trip.png").read_bytes().startswith(b"\x89PNG")
+    sources = json.loads((copy / "report_sources.json").read_text(encoding="utf-8"))
+    assert check_sources(copy, sources) == []

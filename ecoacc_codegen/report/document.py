@@ -28,6 +28,9 @@ HEADLINE_FIGURE = "cycle_us06.png"
 #: What ``ecoacc rl study`` writes; the report reads it from the folder's subfolders.
 RL_STUDY_FILE = "rl_study.json"
 RL_STUDY_FIGURE = "rl_study.png"
+#: What ``ecoacc study gap-window`` writes; the report reads it from the folder's subfolders.
+GAP_WINDOW_FILE = "gap_window.json"
+GAP_WINDOW_FIGURE = "gap_window.png"
 
 
 class Report:
@@ -391,6 +394,54 @@ class Report:
         cells: list[Any] = [self.ledger.num(path, pointer("training", k), f) for k, f in keys]
         return [*teacher, *cells, str(metrics["training"].get("stopped_by", ""))]
 
+    def gap_window(self) -> str | None:
+        """The ``ecoacc study gap-window`` in a subfolder (the first, by name), if run:
+        ratio % (oracle share) per largest gap, policy and cycle, and its figure."""
+        found = sorted(self.folder.glob(f"*/{GAP_WINDOW_FILE}"))
+        if not found:
+            return None
+        path = found[0].relative_to(self.folder).as_posix()
+        study = self.ledger.load(path)
+        cycles = list(study["cycles"])
+        rows: list[list[Any]] = []
+        for i, window in enumerate(study["windows"]):
+            policies = dict.fromkeys(r["policy"] for r in window["rows"] if r["policy"] != "front")
+            for policy in policies:
+                cells = [self._gap_window_cell(path, i, window, policy, c) for c in cycles]
+                gap = self.ledger.num(path, pointer("windows", i, "gap_max_m"), ".0f")
+                rows.append([gap, policy, *cells])
+        headers = ["largest gap [m]", "policy", *cycles]
+        figure = f"gap_window_{study['protocol']}.png"
+        shutil.copyfile(found[0].parent / GAP_WINDOW_FIGURE, self.folder / figure)
+        left_out = ", ".join(study.get("left_out", [])) or "none"
+        return "\n\n".join(
+            [
+                f"`{path}` ({study['protocol']} protocol, config {study['config_source']}): "
+                "the DP table and the oracle of each largest gap (`[constraints] gap_max_m`), "
+                "their grids scaled to it; ratio to the front vehicle [%] (oracle share). "
+                f"Not in the study: {left_out} (each window needs its own trained model).",
+                self.ledger.table(headers, rows),
+                f"![ratio against the largest gap, {study['protocol']} protocol]({figure})",
+            ]
+        )
+
+    def _gap_window_cell(
+        self, path: str, i: int, window: dict[str, Any], policy: str, cycle: str
+    ) -> Cell:
+        """Ratio (oracle share) of one run of window ``i``; a trip not completed says so."""
+        j = next(
+            k for k, r in enumerate(window["rows"]) if (r["policy"], r["cycle"]) == (policy, cycle)
+        )
+        row = window["rows"][j]
+        if row.get("trip_completed") is False:
+            return Cell("trip not completed")
+        parts = [(path, pointer("windows", i, "rows", j, "ratio_vs_front_pct"), ".1f")]
+        template = "{}"
+        if policy != "oracle" and row.get("oracle_gain_share") is not None:
+            parts.append((path, pointer("windows", i, "rows", j, "oracle_gain_share"), ".2f"))
+            template = "{} ({})"
+        return self.ledger.cells(template, parts)
+
     def footprint(self) -> str:
         if not (self.folder / "footprint.json").is_file():
             return "Not measured in this run (`ecoacc pipeline --no-footprint`)."
@@ -562,6 +613,9 @@ class Report:
         parts += ["## ADP value network", self.adp()]
         parts += ["## Reinforcement learning: episodic rewards", self.rl()]
         parts += ["## Reinforcement learning over seeds", self.rl_seeds()]
+        gap_window = self.gap_window()
+        if gap_window is not None:
+            parts += ["## Gap window: what a longer sensor range is worth", gap_window]
         parts += ["## Footprint of the exported C", self.footprint()]
         parts += ["## FMUs (co-simulation, FMI 3.0 and 2.0)", self.fmu()]
         parts += ["## HiL over virtual SocketCAN", self.hil()]
