@@ -87,7 +87,7 @@ def _add_gap_window(actions: argparse._SubParsersAction, common: argparse.Argume
         help="what a longer sensor range is worth: the controllers against the largest gap",
         description="For each largest gap (--gaps, [constraints] gap_max_m on top of "
         "--config): find or solve the DP table of that window and drive front, idm, dp1, dp2 "
-        "and the oracle (the bound of the same window) on the cycles; report km/kWh in %% of "
+        "and the oracle (the bound of the same window) on the cycles; report km/kWh in % of "
         "the front vehicle and the oracle share. The grids follow the window: DP gap step = "
         f"largest gap / {DP_GAP_CELLS}, oracle gap step = largest gap / {ORACLE_GAP_CELLS}, "
         "each at least 1 m and at most the config's; the tables use [dp] solver = "
@@ -144,7 +144,9 @@ def _gap_window(args: argparse.Namespace) -> int:
     def report(result, reused: bool) -> None:
         print(summary_line(result) + (" (reused)" if reused else ""), file=sys.stderr, flush=True)
 
-    results = run_study(base, gaps, options, out, Path(args.artifacts), on_window=report)
+    results = run_study(
+        base, gaps, options, out, Path(args.artifacts), not args.quiet, on_window=report
+    )
     paths = write_study(results, options, base.source, out)
     print(paths["markdown"].read_text(encoding="utf-8"))
     print(f"wrote {paths['markdown']}, {paths['json']} and {paths['figure']}")
