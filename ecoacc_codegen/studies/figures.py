@@ -1,5 +1,6 @@
 """The studies' figures: the vehicle study's (ratio and oracle share against the vehicle,
-per cycle) and the string-stability study's (each car's speed, the gains)."""
+per cycle), the gap-window study's (ratio against the largest gap, per cycle) and the
+string-stability study's (each car's speed, the gains)."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ import numpy as np
 from ..fileio import save_figure_atomic
 
 if TYPE_CHECKING:
+    from .gap_window import WindowResult
     from .string_stability import StudyOutcome
     from .vehicles import VehicleResult
 
@@ -132,6 +134,47 @@ def string_stability_figure(outcome: StudyOutcome, path: Path) -> Path:
         f"String stability: {outcome.setup.cars} hosts, a {3.6 * dip.dip_mps:.0f} km/h dip "
         f"at {3.6 * dip.speed_mps:.0f} km/h"
     )
+    fig.tight_layout()
+    try:
+        return save_figure_atomic(fig, path)
+    finally:
+        plt.close(fig)
+
+
+def gap_window_figure(
+    results: Sequence[WindowResult],
+    policies: Sequence[str],
+    protocol: str,
+    radar_range_m: tuple[float, float],
+    path: Path,
+) -> Path:
+    """Per cycle: km/kWh in % of the front vehicle against the largest gap (log axis), one
+    line per policy (no point where the trip was not completed), the radar range shaded."""
+    # deferred: matplotlib, loaded only to draw
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # deferred: after the backend is chosen
+
+    cycles = list(dict.fromkeys(r["cycle"] for r in results[0].rows))
+    gaps = [r.gap_max_m for r in results]
+    fig, axes = plt.subplots(1, len(cycles), figsize=(5.0 * len(cycles), 4.2), squeeze=False)
+    for ax, cycle in zip(axes[0], cycles, strict=True):
+        ax.axvspan(*radar_range_m, color="0.9", label="radar range")
+        for policy in policies:
+            ratio = [r.row(policy, cycle)["ratio_vs_front_pct"] for r in results]
+            ratio = [float("nan") if x is None else x for x in ratio]  # trip not completed
+            ax.plot(gaps, ratio, "o-", color=_STYLE.get(policy), label=policy)
+        ax.axhline(100.0, color="0.5", lw=0.8)
+        ax.set_xscale("log")
+        ax.set_xticks(gaps, [f"{g:g}" for g in gaps], rotation=45, fontsize=8)
+        ax.minorticks_off()
+        ax.set_title(f"{cycle} ({protocol} protocol)")
+        ax.set_xlabel("largest gap [m]")
+        ax.set_ylabel("km/kWh [% of front vehicle]")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle("What a longer sensor range is worth: the ratio against the largest gap")
     fig.tight_layout()
     try:
         return save_figure_atomic(fig, path)
