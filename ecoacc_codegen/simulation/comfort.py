@@ -32,6 +32,16 @@ from .policy import Action, MotorBrake, NetForce, Observation, Policy, command_f
 LIMIT_TOLERANCE_MPS2 = 1e-9
 
 
+#: The [constraints] keys of the comfort limits (0 switches each off).
+COMFORT_KEYS = (
+    "accel_max_mps2",
+    "decel_max_mps2",
+    "decel_max_low_speed_mps2",
+    "jerk_max_mps3",
+    "jerk_max_low_speed_mps3",
+)
+
+
 def accel_limit_mps2(constraints: ConstraintsConfig) -> float:
     """The largest comfort acceleration (inf: none)."""
     a = constraints.accel_max_mps2
@@ -95,16 +105,6 @@ def safe_next_speed_mps(
     return (math.sqrt(b * b + 4.0 * a * room_m) - b) / (2.0 * a)
 
 
-#: The [constraints] keys of the comfort limits (0 switches each off).
-COMFORT_KEYS = (
-    "accel_max_mps2",
-    "decel_max_mps2",
-    "decel_max_low_speed_mps2",
-    "jerk_max_mps3",
-    "jerk_max_low_speed_mps3",
-)
-
-
 def without_comfort(constraints: ConstraintsConfig) -> ConstraintsConfig:
     """The same constraints with the comfort limits off: what the car itself can do."""
     return dataclasses.replace(constraints, **dict.fromkeys(COMFORT_KEYS, 0.0))
@@ -124,16 +124,16 @@ def comfort_feasible(
 def needs_hard_brake(
     constraints: ConstraintsConfig, gap_m: float, speed_mps: float, front_speed_mps: float
 ) -> bool:
-    """The safety check behind braking beyond the comfort limits: the host closes in and
-    braking at the comfort deceleration would still enter the safety margin
-    ``d0 + t_h v`` with the front car holding its speed."""
+    """Whether comfort braking would not do: the host closes in and braking at the comfort
+    deceleration would still take the gap into the margin ``d0 + t_h v`` with the front car
+    holding its speed."""
     closing_mps = speed_mps - front_speed_mps
     if closing_mps <= 0.0:
         return False
     decel = float(decel_limit_mps2(constraints, speed_mps))
     if not math.isfinite(decel):
         return False
-    travel_m = closing_mps**2 / (2.0 * decel)  # the gap lost while the speeds equalise
+    travel_m = closing_mps * closing_mps / (2.0 * decel)  # the gap lost till the speeds match
     margin_m = constraints.standstill_gap_m + constraints.time_gap_s * front_speed_mps
     return gap_m - travel_m <= margin_m
 
