@@ -68,7 +68,8 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         "--solve-table",
         action="store_true",
         help="solve the network's DP table if missing, for the network's error along the "
-        "trajectories (about 17 minutes; without it that line is left out)",
+        "trajectories (the default table: about 1-2 minutes on 2 cores; without it that "
+        "line is left out)",
     )
     add_artifacts_argument(check)
     check.set_defaults(handler=_check)
