@@ -178,6 +178,8 @@ def _training_mode(value: str) -> str | None:
 
 TRAINING_MODES = ("all", "leave-one-out", "per-cycle")
 DP_SOLVERS = ("sweeps", "accelerated")
+#: How DP-II and ADP-Forward predict the front car's next speeds (dp/front_predictor.py).
+FRONT_PREDICTORS = ("linear", "hold", "damped", "regression")
 _TRAINING_HELP = (
     "all: train on train_cycles; leave-one-out: drop the evaluated one; per-cycle: the "
     "evaluated cycle alone"
@@ -226,6 +228,14 @@ class DpConfig:
     )
     forward2_refine_step_mps: float = _key(
         0.1, _positive, "DP-Forward II: fine grid, one coarse step either side of the best pair"
+    )
+    front_predictor: str = _key(
+        "linear",
+        lambda v: None if v in FRONT_PREDICTORS else f"must be one of {', '.join(FRONT_PREDICTORS)}",
+        "DP-II and ADP-Forward: the front car's next speeds; linear: extrapolated from the "
+        "last two samples (the paper's); hold: held; damped: the last change times a factor "
+        "per step ahead; regression: a least-squares combination of the last four changes "
+        "(both fitted on the training cycles; docs/studies/front_speed_prediction.md)",
     )
     full_throttle_moves: bool = _key(
         True,
@@ -595,6 +605,7 @@ def _builtin_config_path(spec: str) -> Path:
 HASH_NEUTRAL_DEFAULTS = {
     ("dp", "full_throttle_moves"): True,
     ("dp", "solver"): "sweeps",
+    ("dp", "front_predictor"): "linear",
     ("constraints", "accel_max_mps2"): 0.0,
     ("constraints", "decel_max_mps2"): 0.0,
     ("constraints", "decel_max_low_speed_mps2"): 0.0,

@@ -1,9 +1,9 @@
 """ADP-Forward (paper section V-B): N-step look-ahead with the value network as cost-to-go.
 
 The host chooses its next N speeds (continuous); each step is charged with the
-controller model, the front speed is extrapolated linearly from its last two
-samples, the network gives the cost-to-go after N steps, and the first speed
-is applied (receding horizon). The optimiser has a bounded, known cost: a
+controller model, the front speeds come from ``[dp] front_predictor`` (by default
+extrapolated linearly from the last two samples), the network gives the cost-to-go
+after N steps, and the first speed is applied (receding horizon). The optimiser has a bounded, known cost: a
 coarse-to-fine grid search. Level 0 tries ``search_points`` speed changes per
 step spanning every reachable change that keeps the speed within [0, max]
 (``points**N`` sequences); each of the next
@@ -24,10 +24,12 @@ step" at every step and tailgate.
 from __future__ import annotations
 
 import itertools
+from collections.abc import Sequence
 
 import numpy as np
 
 from ..config import Config
+from ..dp.front_predictor import front_predictor, remember
 from ..dp.moves import (
     INFEASIBLE_COST_J,
     gap_infeasible,
@@ -47,7 +49,12 @@ class AdpForwardPolicy:
     name = "adp"
 
     def __init__(
-        self, value_fn: OnnxValueFunction, models: Models, config: Config, compiled: bool = True
+        self,
+        value_fn: OnnxValueFunction,
+        models: Models,
+        config: Config,
+        compiled: bool = True,
+        train_cycles: Sequence[str] | None = None,
     ) -> None:
         self.value_fn, self.models, self.config = value_fn, models, config
         self.dt = config.simulation.time_step_s
@@ -60,7 +67,10 @@ class AdpForwardPolicy:
         f_bar = models.controller.fit.force_bar_N
         self.max_down_mps = (veh.brake_force_max_N + f_bar) / veh.mass_kg * self.dt
         self.max_up_mps = f_bar / veh.mass_kg * self.dt
-        self.previous_front_mps: float | None = None
+        # the fitted front predictors are fitted on the network's training cycles
+        train = config.dp.train_cycles if train_cycles is None else train_cycles
+        self.predictor = front_predictor(config, train, self.steps)
+        self.front_history_mps: list[float] = []
         self.last_step_infeasible = False  # no feasible sequence at the last act
         self._discount_pow = np.array([self.discount**k for k in range(self.steps + 1)])
         # the exported network takes the compiled path (adp/kernel.py) unless told otherwise;
@@ -78,14 +88,13 @@ class AdpForwardPolicy:
         return self.points**self.steps + (self.levels - 1) * (3**self.steps - 1)
 
     def reset(self) -> None:
-        self.previous_front_mps = None
+        self.front_history_mps = []
 
     def act(self, obs: Observation) -> Action:
         v = float(np.clip(obs.speed_mps, 0.0, self.speed_max))
         vf = float(np.clip(obs.front_speed_mps, 0.0, self.speed_max))
-        previous = vf if self.previous_front_mps is None else self.previous_front_mps
-        self.previous_front_mps = vf
-        front = np.clip(vf + (vf - previous) * np.arange(self.steps + 1), 0.0, self.speed_max)
+        self.front_history_mps = remember(self.front_history_mps, vf, self.predictor)
+        front = self.predictor.predict(self.front_history_mps, self.speed_max)
         gap_m = float(obs.gap_m)
         chosen = float(self.optimise(gap_m, v, front)[0])
         constraints = self.config.constraints

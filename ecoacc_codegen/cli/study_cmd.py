@@ -1,5 +1,6 @@
-"""``ecoacc study vehicles`` (the controllers on a family of cars) and ``ecoacc study
-adp-values`` (ADP-Forward with the network and with the DP tables as cost-to-go)."""
+"""``ecoacc study vehicles`` (the controllers on a family of cars), ``ecoacc study
+adp-values`` (ADP-Forward with the network and with the DP tables as cost-to-go) and
+``ecoacc study prediction`` (the front-speed predictors, and where the saving goes)."""
 
 from __future__ import annotations
 
@@ -10,12 +11,13 @@ from ..config import load_config
 from ..fileio import write_text_atomic
 from ..studies.vehicles import DEFAULT_VEHICLES, run_study, vehicle_from_file, write_study
 from .common import add_artifacts_argument, add_cycles_argument, split_names
+from .dp_cmd import add_training_arguments, config_with_training
 
 
 def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     parser = sub.add_parser(
         "study",
-        help="studies across configurations (vehicles, adp-values)",
+        help="studies across configurations (vehicles, adp-values, prediction)",
         description="Studies that run the controllers across configurations.",
     )
     actions = parser.add_subparsers(dest="study", required=True, metavar="STUDY")
@@ -62,6 +64,48 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
     adp_values.add_argument("--out", metavar="FILE.md", help="also write the table here")
     add_artifacts_argument(adp_values)
     adp_values.set_defaults(handler=_adp_values)
+    _add_prediction_parser(actions, common)
+
+
+def _add_prediction_parser(actions: argparse._SubParsersAction, common) -> None:
+    prediction = actions.add_parser(
+        "prediction",
+        parents=[common],
+        help="front-speed predictors: their error, and DP-II with each in closed loop",
+        description="The error of each [dp] front_predictor (linear, hold, damped, "
+        "regression) and of the DP chain's conditional mean, 1 and 2 steps ahead (RMSE and "
+        "bias, m/s), on each training cycle: fitted on all training cycles and without the "
+        "cycle. --closed-loop adds front, DP-I, DP-II with the named predictors and the "
+        "oracle on the cycles: the oracle share, the mean gap, the time at either edge of "
+        "the gap window and the energy per km (traction, regeneration, friction brake). "
+        "Prints Markdown tables, writes prediction.json and prediction.md.",
+    )
+    prediction.add_argument(
+        "--cycle",
+        metavar="NAMES",
+        help="comma-separated cycles (default: dp.train_cycles)",
+    )
+    prediction.add_argument(
+        "--closed-loop",
+        metavar="PREDICTORS",
+        help="also drive DP-II with each of these comma-separated predictors (e.g. "
+        "linear,damped,regression), beside front, DP-I and the oracle",
+    )
+    prediction.add_argument(
+        "--protocol", choices=("trip", "paper"), default="trip", help="(default: %(default)s)"
+    )
+    prediction.add_argument(
+        "--no-oracle", action="store_true", help="closed loop without the oracle (no share)"
+    )
+    prediction.add_argument(
+        "--out",
+        default="results/prediction",
+        metavar="DIR",
+        help="output folder (default: %(default)s)",
+    )
+    add_artifacts_argument(prediction)
+    add_training_arguments(prediction)
+    prediction.set_defaults(handler=_prediction)
 
 
 def _vehicles(args: argparse.Namespace) -> int:
@@ -98,4 +142,23 @@ def _adp_values(args: argparse.Namespace) -> int:
     if args.out:
         write_text_atomic(Path(args.out), text + "\n")
         print(f"wrote {args.out}")
+    return 0
+
+
+def _prediction(args: argparse.Namespace) -> int:
+    # deferred: numba (dp), loaded only for the command
+    from ..studies.prediction import run_prediction_study, write_prediction_study
+
+    config = config_with_training(args)
+    study = run_prediction_study(
+        config,
+        split_names(args.cycle) if args.cycle else None,
+        split_names(args.closed_loop) if args.closed_loop else (),
+        args.protocol,
+        Path(args.artifacts),
+        with_oracle=not args.no_oracle,
+    )
+    paths = write_prediction_study(study, Path(args.out))
+    print(paths["markdown"].read_text(encoding="utf-8"))
+    print(f"wrote {paths['json']} and {paths['markdown']}")
     return 0

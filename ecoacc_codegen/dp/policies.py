@@ -16,7 +16,8 @@ full fine grid costs 6-20 times as much for the same closed-loop efficiency.
   table's own front-speed chain, tabulated beforehand (:mod:`.expected`): one lookup
   per candidate.
 - DP-II: ``min C(v, v+) + gamma C(v+, v++) + gamma^2 V(d++, v++, v_f++)`` with the
-  front speed extrapolated linearly from its last two samples; receding horizon.
+  front speeds of the next two steps from ``[dp] front_predictor`` (:mod:`.front_predictor`;
+  by default extrapolated linearly from the last two samples); receding horizon.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from ..config import Config
 from ..model import Models
 from ..simulation.policy import Action, Observation, command_for_speed
 from .expected import ExpectedValueTable, expected_value_table
+from .front_predictor import front_predictor, remember
 from .grid import interp_trilinear
 from .moves import (
     INFEASIBLE_COST_J,
@@ -146,7 +148,8 @@ class DpForward1Policy(_TableLookAhead):
 
 
 class DpForward2Policy(_TableLookAhead):
-    """Two-step look-ahead, front speed extrapolated linearly; the first move is applied."""
+    """Two-step look-ahead, the front speeds predicted (``[dp] front_predictor``, fitted on
+    the table's training cycles); the first move is applied."""
 
     name = "dp2"
 
@@ -155,21 +158,17 @@ class DpForward2Policy(_TableLookAhead):
         super().__init__(
             table, models, config, dp.forward2_speed_step_mps, dp.forward2_refine_step_mps
         )
-        self.previous_front_mps: float | None = None
+        self.predictor = front_predictor(config, table.chain.cycles, horizon_steps=2)
+        self.front_history_mps: list[float] = []
 
     def reset(self) -> None:
-        self.previous_front_mps = None
+        self.front_history_mps = []
 
     def act(self, obs: Observation) -> Action:
         d, v, vf = self.measured(obs, self.speed_max)
-        previous = vf if self.previous_front_mps is None else self.previous_front_mps
-        self.previous_front_mps = vf
-        trend = vf - previous
-        front = (
-            vf,
-            float(np.clip(vf + trend, 0.0, self.speed_max)),
-            float(np.clip(vf + 2.0 * trend, 0.0, self.speed_max)),
-        )
+        self.front_history_mps = remember(self.front_history_mps, vf, self.predictor)
+        vf0, vf1, vf2 = self.predictor.predict(self.front_history_mps, self.speed_max)
+        front = (float(vf0), float(vf1), float(vf2))
         first = self.candidates(v)  # (n1,)
         second = self.candidates(first)  # (n1, n2)
         q = self.pair_costs(d, v, front, first, second)[0]

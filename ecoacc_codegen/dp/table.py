@@ -151,6 +151,7 @@ FORWARD_ONLY_KEYS = (
     "forward_refine_step_mps",
     "forward2_speed_step_mps",
     "forward2_refine_step_mps",
+    "front_predictor",
 )
 
 

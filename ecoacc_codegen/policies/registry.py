@@ -109,7 +109,7 @@ def _adp(ctx: PolicyContext) -> Policy:
 
     train = training_cycles(ctx.config, ctx.cycle.name)
     value_fn = ensure_adp_model(ctx.config, ctx.models, train, ctx.artifacts_dir, ctx.progress)
-    return AdpForwardPolicy(value_fn, ctx.models, ctx.config)
+    return AdpForwardPolicy(value_fn, ctx.models, ctx.config, train_cycles=train)
 
 
 def _rl(algo: str) -> PolicyFactory:

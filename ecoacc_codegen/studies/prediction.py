@@ -1,0 +1,258 @@
+"""How well the look-ahead controllers predict the front car, and where the saving goes.
+
+Two parts (docs/studies/front_speed_prediction.md):
+
+- the error of each front-speed predictor 1 and 2 steps ahead (RMSE and bias, m/s) on
+  every training cycle, fitted on all training cycles ("in sample") and without the
+  cycle ("left out"): the predictors of ``[dp] front_predictor``
+  (:mod:`~ecoacc_codegen.dp.front_predictor`) and the DP table's chain's conditional
+  mean ``E[v_f+ | v_f]`` (2 steps: the chain applied twice);
+- with ``closed_loop``: the oracle beside DP-I and DP-II (DP-II with each predictor
+  asked for) under one protocol: the share of the oracle's saving, the mean gap, the
+  time at either edge of the gap window and the energy per km split into traction,
+  regeneration and friction braking.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..config import FRONT_PREDICTORS, Config
+from ..cycles import load_cycle
+from ..dp.front_predictor import (
+    FITTED_PREDICTORS,
+    FrontSpeedPredictor,
+    fit_predictor,
+    hold_predictor,
+    linear_predictor,
+    training_pairs,
+)
+from ..dp.markov import FrontSpeedChain, fit_front_speed_chain
+from ..dp.table import table_grids
+from ..errors import EcoAccError
+from ..fileio import write_json_atomic, write_text_atomic
+from ..model import build_models
+from ..policies import evaluate, result_row
+from ..simulation.simulator import SimResult
+from ..tables import Column, markdown_table
+
+HORIZON_STEPS = 2
+CHAIN = "chain mean"
+J_PER_WH = 3600.0
+
+PREDICTION_COLUMNS = (
+    Column("cycle", "cycle"),
+    Column("fit", "fit"),
+    Column("predictor", "predictor"),
+    Column("rmse_1_mps", "RMSE 1 step [m/s]", ".3f"),
+    Column("bias_1_mps", "bias 1 step [m/s]", "+.3f"),
+    Column("rmse_2_mps", "RMSE 2 steps [m/s]", ".3f"),
+    Column("bias_2_mps", "bias 2 steps [m/s]", "+.3f"),
+)
+CLOSED_LOOP_COLUMNS = (
+    Column("policy", "policy"),
+    Column("cycle", "cycle"),
+    Column("ratio_vs_front_pct", "ratio [%]", ".2f"),
+    Column("oracle_gain_share", "oracle share", ".2f"),
+    Column("mean_gap_m", "mean gap [m]", ".1f"),
+    Column("far_edge_share", "at largest gap", ".2f"),
+    Column("near_edge_share", "at smallest gap", ".2f"),
+    Column("traction_Wh_per_km", "traction [Wh/km]", ".1f"),
+    Column("regen_Wh_per_km", "regen [Wh/km]", ".1f"),
+    Column("friction_Wh_per_km", "friction brake [Wh/km]", ".1f"),
+    Column("rms_accel_mps2", "RMS accel [m/s2]", ".3f"),
+)
+
+
+def front_speeds(config: Config, names: Sequence[str]) -> dict[str, np.ndarray]:
+    """Each cycle's front speeds at the control step."""
+    dt = config.simulation.time_step_s
+    return {name: load_cycle(name).resample(dt).speed_mps for name in names}
+
+
+def predictors_for(
+    config: Config, speeds: dict[str, np.ndarray], train: Sequence[str]
+) -> dict[str, FrontSpeedPredictor]:
+    """Every ``front_predictor`` kind for :data:`HORIZON_STEPS`, fitted on ``train``."""
+    out = {"linear": linear_predictor(HORIZON_STEPS), "hold": hold_predictor(HORIZON_STEPS)}
+    for kind in FITTED_PREDICTORS:
+        traces = [speeds[n] for n in train]
+        out[kind] = fit_predictor(kind, traces, HORIZON_STEPS, tuple(train))
+    return {kind: out[kind] for kind in FRONT_PREDICTORS}
+
+
+def predictor_paths(predictor: FrontSpeedPredictor, speed_mps: np.ndarray, speed_max_mps: float):
+    """(predicted (n, H), actual (n, H)) at every sample with a horizon ahead, the history
+    padded with the first sample as the controllers pad it."""
+    p = predictor.differences
+    padded = np.concatenate([np.full(p, speed_mps[0]), speed_mps])
+    features, deltas = training_pairs([padded], p, predictor.horizon_steps)
+    now = padded[p : padded.size - predictor.horizon_steps]
+    predicted = np.clip(now[:, None] + features @ predictor.coefficients.T, 0.0, speed_max_mps)
+    return predicted, now[:, None] + deltas
+
+
+def chain_paths(chain: FrontSpeedChain, speed_mps: np.ndarray):
+    """(the chain's conditional mean 1 and 2 steps ahead (n, 2), actual (n, 2))."""
+    points = chain.axis.points
+    mean1 = chain.matrix @ points
+    mean2 = chain.matrix @ mean1
+    now = speed_mps[:-HORIZON_STEPS]
+    predicted = np.stack([np.interp(now, points, mean1), np.interp(now, points, mean2)], axis=1)
+    actual = np.stack([speed_mps[1:-1], speed_mps[2:]], axis=1)
+    return predicted, actual
+
+
+def error_row(cycle: str, fit: str, predictor: str, predicted: np.ndarray, actual: np.ndarray):
+    """RMSE and bias (predicted minus actual) per step ahead."""
+    error = predicted - actual
+    row: dict[str, Any] = {"cycle": cycle, "fit": fit, "predictor": predictor}
+    for h in range(error.shape[1]):
+        row[f"rmse_{h + 1}_mps"] = float(np.sqrt(np.mean(error[:, h] ** 2)))
+        row[f"bias_{h + 1}_mps"] = float(np.mean(error[:, h]))
+    return row
+
+
+def prediction_errors(config: Config, cycles: Sequence[str] | None = None) -> list[dict]:
+    """The error rows of every predictor on every cycle, in sample and left out."""
+    train = tuple(config.dp.train_cycles)
+    cycles = tuple(cycles or train)
+    speeds = front_speeds(config, sorted(set(train) | set(cycles)))
+    _, axis = table_grids(config)
+    dt, vmax = config.simulation.time_step_s, config.constraints.speed_max_mps
+    rows = []
+    for cycle in cycles:
+        left_out = tuple(n for n in train if n != cycle)
+        fits = [("in sample", train)] + ([("left out", left_out)] if left_out else [])
+        for fit, names in fits:
+            for kind, predictor in predictors_for(config, speeds, names).items():
+                predicted, actual = predictor_paths(predictor, speeds[cycle], vmax)
+                rows.append(error_row(cycle, fit, kind, predicted, actual))
+            chain = fit_front_speed_chain([load_cycle(n) for n in names], axis, dt)
+            rows.append(error_row(cycle, fit, CHAIN, *chain_paths(chain, speeds[cycle])))
+    return rows
+
+
+def coefficient_rows(config: Config) -> list[dict[str, Any]]:
+    """The fitted coefficients on all training cycles (rows: steps ahead)."""
+    train = tuple(config.dp.train_cycles)
+    speeds = front_speeds(config, train)
+    out = []
+    for kind, predictor in predictors_for(config, speeds, train).items():
+        out.append({"predictor": kind, "coefficients": predictor.coefficients.tolist()})
+    return out
+
+
+def trajectory_figures(run: SimResult, config: Config) -> dict[str, float]:
+    """Where a run spends its gap and its energy (per km of the host's distance)."""
+    traj, c = run.trajectory, config.constraints
+    gap, speed = traj["gap_m"][:-1], traj["speed_mps"][:-1]
+    edge_m = config.dp.gap_step_m
+    km = max(float(traj["distance_m"][-1]) / 1000.0, 1e-9)
+    energy = traj["plant_energy_J"] / J_PER_WH
+    friction = traj["brake_force_N"] * traj["step_distance_m"] / J_PER_WH
+    accel = np.diff(traj["speed_mps"]) / config.simulation.time_step_s
+    return {
+        "mean_gap_m": float(np.mean(gap)),
+        "far_edge_share": float(np.mean(gap >= c.gap_max_m - edge_m)),
+        "near_edge_share": float(np.mean(gap <= c.standstill_gap_m + c.time_gap_s * speed + edge_m)),
+        "traction_Wh_per_km": float(np.sum(np.maximum(energy, 0.0))) / km,
+        "regen_Wh_per_km": float(np.sum(np.minimum(energy, 0.0))) / km,
+        "friction_Wh_per_km": float(np.sum(friction)) / km,
+        "rms_accel_mps2": float(np.sqrt(np.mean(accel**2))) if accel.size else 0.0,
+    }
+
+
+def closed_loop(
+    config: Config,
+    cycles: Sequence[str],
+    protocol: str,
+    predictors: Sequence[str],
+    artifacts_dir: Path,
+    with_oracle: bool = True,
+) -> list[dict[str, Any]]:
+    """Front, DP-I, DP-II with each predictor and the oracle on each cycle: the figures."""
+    models = build_models(config)
+    base = ["front", "dp1"] + (["oracle"] if with_oracle else [])
+    reference = evaluate(base, cycles, [protocol], config, models, False, artifacts_dir, False)
+    runs: dict[tuple[str, str], SimResult] = {(r.policy, r.cycle): r for r in reference.runs}
+    for kind in predictors:
+        variant = config.replace(dp=dataclasses.replace(config.dp, front_predictor=kind))
+        run = evaluate(["dp2"], cycles, [protocol], variant, models, False, artifacts_dir, False)
+        for r in run.runs:
+            runs[(f"dp2 {kind}", r.cycle)] = r
+    rows = []
+    for (label, cycle), run in runs.items():
+        front, oracle = runs[("front", cycle)], runs.get(("oracle", cycle))
+        row = result_row(run, front, oracle)
+        row["policy"] = label
+        row.update(trajectory_figures(run, config))
+        rows.append(row)
+    order = {"front": 0, "dp1": 1, "oracle": 9}
+    return sorted(rows, key=lambda r: (r["cycle"], order.get(r["policy"], 5), r["policy"]))
+
+
+def check_predictor_names(names: Sequence[str]) -> None:
+    for name in names:
+        if name not in FRONT_PREDICTORS:
+            raise EcoAccError(
+                f"unknown front predictor '{name}' (known: {', '.join(FRONT_PREDICTORS)})"
+            )
+
+
+def markdown_report(study: dict[str, Any]) -> str:
+    """The study's tables as Markdown."""
+    parts = [
+        f"Front-speed prediction error ({study['config']}; fitted on "
+        f"{', '.join(study['train_cycles'])}):",
+        "",
+        markdown_table(study["prediction"], PREDICTION_COLUMNS),
+    ]
+    if study.get("closed_loop"):
+        parts += [
+            "",
+            f"Closed loop ({study['protocol']} protocol, training: {study['training']}):",
+            "",
+            markdown_table(study["closed_loop"], CLOSED_LOOP_COLUMNS),
+        ]
+    return "\n".join(parts)
+
+
+def run_prediction_study(
+    config: Config,
+    cycles: Sequence[str] | None = None,
+    closed_loop_predictors: Sequence[str] = (),
+    protocol: str = "trip",
+    artifacts_dir: Path = Path("artifacts"),
+    with_oracle: bool = True,
+) -> dict[str, Any]:
+    """Both parts of the study as one JSON-ready dict (the closed loop only if asked for)."""
+    check_predictor_names(closed_loop_predictors)
+    cycles = list(cycles or config.dp.train_cycles)
+    study: dict[str, Any] = {
+        "config": config.source,
+        "train_cycles": list(config.dp.train_cycles),
+        "training": config.dp.training,
+        "protocol": protocol,
+        "horizon_steps": HORIZON_STEPS,
+        "prediction": prediction_errors(config, cycles),
+        "coefficients": coefficient_rows(config),
+    }
+    if closed_loop_predictors:
+        study["closed_loop"] = closed_loop(
+            config, cycles, protocol, closed_loop_predictors, artifacts_dir, with_oracle
+        )
+    return study
+
+
+def write_prediction_study(study: dict[str, Any], out: Path) -> dict[str, Path]:
+    """``prediction.json`` and ``prediction.md`` in ``out``."""
+    paths = {"json": out / "prediction.json", "markdown": out / "prediction.md"}
+    write_json_atomic(paths["json"], study)
+    write_text_atomic(paths["markdown"], markdown_report(study) + "\n")
+    return paths

@@ -1,0 +1,164 @@
+"""The front-speed predictors of the look-ahead controllers and ``ecoacc study prediction``."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+from coarse_config import COARSE
+
+from ecoacc_codegen.cli.main import main
+from ecoacc_codegen.config import HASH_NEUTRAL_DEFAULTS, config_from_mapping, hashed_fields
+from ecoacc_codegen.cycles import load_cycle
+from ecoacc_codegen.dp import table as dp_table
+from ecoacc_codegen.dp.front_predictor import (
+    fit_predictor,
+    front_predictor,
+    linear_predictor,
+    recent_differences,
+)
+from ecoacc_codegen.dp.moves import INFEASIBLE_THRESHOLD_J
+from ecoacc_codegen.dp.policies import DpForward2Policy
+from ecoacc_codegen.errors import ConfigError
+from ecoacc_codegen.model import build_models
+from ecoacc_codegen.simulation.policy import command_for_speed
+from ecoacc_codegen.simulation.simulator import simulate
+
+
+def _ar_trace(coefficients: list[float], n: int = 20000, seed: int = 3) -> np.ndarray:
+    """Speeds whose changes follow ``d_t = sum_j a_j d_(t-1-j) + noise``."""
+    rng = np.random.default_rng(seed)
+    d = np.zeros(n)
+    for t in range(len(coefficients), n):
+        past = d[t - len(coefficients) : t][::-1]
+        d[t] = float(np.dot(coefficients, past)) + rng.normal(0.0, 0.3)
+    return 20.0 + np.cumsum(d)
+
+
+def test_damped_fit_recovers_the_factor_of_an_ar1_trace():
+    phi = 0.6  # d_t = phi d_(t-1) + e: v(t+1)-v(t) = phi d, v(t+2)-v(t) = (phi + phi^2) d
+    predictor = fit_predictor("damped", [_ar_trace([phi])], horizon_steps=2)
+    assert predictor.coefficients.shape == (2, 1)
+    np.testing.assert_allclose(predictor.coefficients[:, 0], [phi, phi + phi**2], atol=0.02)
+
+
+def test_regression_fit_recovers_an_ar2_trace():
+    a1, a2 = 0.5, 0.3
+    predictor = fit_predictor("regression", [_ar_trace([a1, a2])], horizon_steps=2)
+    # one step: a1, a2, 0, 0; two steps: d(t+1) + d(t+2) = (a1 + a1^2 + a2) d_t + a1 a2 d_(t-1)
+    expected = [[a1, a2, 0.0, 0.0], [a1 + a1**2 + a2, a1 * a2 + a2, 0.0, 0.0]]
+    np.testing.assert_allclose(predictor.coefficients, expected, atol=0.03)
+
+
+def test_fit_is_exact_on_a_noise_free_trend():
+    v = 5.0 + 0.5 * np.arange(50.0)  # constant acceleration: the linear rule is exact
+    np.testing.assert_allclose(fit_predictor("damped", [v], 2).coefficients, [[1.0], [2.0]])
+
+
+def test_history_pads_with_the_first_sample_and_predictions_are_clipped():
+    np.testing.assert_array_equal(recent_differences([3.0], 2), [0.0, 0.0])
+    np.testing.assert_array_equal(recent_differences([1.0, 3.0, 4.0], 3), [1.0, 2.0, 0.0])
+    linear = linear_predictor(2)
+    np.testing.assert_array_equal(linear.predict([10.0, 12.0], 13.0), [12.0, 13.0, 13.0])
+    np.testing.assert_array_equal(linear.predict([2.0, 1.0], 40.0), [1.0, 0.0, 0.0])
+
+
+def test_predictor_key_is_checked_and_hash_neutral():
+    assert HASH_NEUTRAL_DEFAULTS[("dp", "front_predictor")] == "linear"
+    coarse = config_from_mapping(COARSE)
+    assert "front_predictor" not in hashed_fields("dp", coarse.dp)
+    with pytest.raises(ConfigError, match="front_predictor"):
+        config_from_mapping({"dp": {"front_predictor": "psychic"}})
+    damped = config_from_mapping({**COARSE, "dp": {**COARSE["dp"], "front_predictor": "damped"}})
+    models = build_models(coarse)
+    chain = dp_table.training_chain(coarse, ["hwfet"])
+    assert dp_table.inputs_hash(damped, models, chain) == dp_table.inputs_hash(
+        coarse, models, chain
+    )
+
+
+def test_fitted_predictor_honours_the_training_set():
+    config = config_from_mapping({"dp": {"front_predictor": "regression"}})
+    both = front_predictor(config, ("hwfet", "us06"), 2)
+    one = front_predictor(config, ("hwfet",), 2)
+    assert both.train_cycles == ("hwfet", "us06") and one.train_cycles == ("hwfet",)
+    assert not np.array_equal(both.coefficients, one.coefficients)
+
+
+class _TodaysDp2(DpForward2Policy):
+    """DP-II's act as it was written before the predictors (the front speed's trend)."""
+
+    def reset(self) -> None:
+        self.previous_front_mps = None
+
+    def act(self, obs):
+        d, v, vf = self.measured(obs, self.speed_max)
+        previous = vf if self.previous_front_mps is None else self.previous_front_mps
+        self.previous_front_mps = vf
+        trend = vf - previous
+        front = (
+            vf,
+            float(np.clip(vf + trend, 0.0, self.speed_max)),
+            float(np.clip(vf + 2.0 * trend, 0.0, self.speed_max)),
+        )
+        first = self.candidates(v)
+        second = self.candidates(first)
+        q = self.pair_costs(d, v, front, first, second)[0]
+        best_q = np.min(q, axis=1)
+        if not np.min(best_q) < INFEASIBLE_THRESHOLD_J:
+            chosen = self.fallback(d, v, vf)
+        else:
+            best_first = int(np.argmin(best_q))
+            chosen = float(first[best_first])
+            best_second = float(second[best_first, np.argmin(q[best_first])])
+            fine_first = self.refined(chosen)
+            fine_second = np.broadcast_to(
+                self.refined(best_second), (fine_first.size, self.fine_offsets.size)
+            )
+            fine_q = self.pair_costs(d, v, front, fine_first, fine_second)[0]
+            chosen = float(fine_first[np.argmin(np.min(fine_q, axis=1))])
+        return command_for_speed(self.models, v, chosen, self.dt)
+
+
+def test_default_predictor_gives_todays_dp2_commands(tmp_path):
+    config = config_from_mapping({**COARSE, "constraints": {"standstill_gap_m": 2.0}})
+    models = build_models(config)
+    table = dp_table.ensure_value_table(config, models, ["hwfet"], tmp_path, progress=False)
+    new, old = DpForward2Policy(table, models, config), _TodaysDp2(table, models, config)
+    cycle = load_cycle("us06").resample(1.0)
+    runs = [simulate(p, cycle, models, config, "trip") for p in (new, old)]
+    for key in ("motor_force_N", "brake_force_N", "gap_m"):
+        np.testing.assert_array_equal(runs[0].trajectory[key], runs[1].trajectory[key])
+    # the look-ahead is driven by the front speeds: another predictor drives otherwise
+    hold = config.replace(dp=dataclasses.replace(config.dp, front_predictor="hold"))
+    other = simulate(DpForward2Policy(table, models, hold), cycle, models, hold, "trip")
+    assert not np.array_equal(other.trajectory["motor_force_N"], runs[0].trajectory["motor_force_N"])
+
+
+def test_study_prediction_writes_its_json(tmp_path, write_file, capsys):
+    config = write_file(
+        "\n".join(
+            [
+                "[dp]",
+                *(f"{k} = {v}" for k, v in COARSE["dp"].items()),
+                "[oracle]",
+                *(f"{k} = {v}" for k, v in COARSE["oracle"].items()),
+            ]
+        )
+    )
+    out = tmp_path / "study"
+    args = ["study", "prediction", "--config", str(config), "--out", str(out)]
+    args += ["--closed-loop", "linear,damped", "--no-oracle", "--cycle", "hwfet"]
+    args += ["--artifacts", str(tmp_path / "artifacts"), "--train-cycles", "hwfet,us06"]
+    assert main(args) == 0
+    study = json.loads((out / "prediction.json").read_text(encoding="utf-8"))
+    fits = {(r["fit"], r["predictor"]) for r in study["prediction"]}
+    assert ("left out", "regression") in fits and ("in sample", "chain mean") in fits
+    linear = [r for r in study["prediction"] if r["predictor"] == "linear"]
+    assert all(r["rmse_2_mps"] > r["rmse_1_mps"] > 0 for r in linear)
+    policies = {r["policy"] for r in study["closed_loop"]}
+    assert policies == {"front", "dp1", "dp2 linear", "dp2 damped"}
+    assert all(0.0 <= r["far_edge_share"] <= 1.0 for r in study["closed_loop"])
+    assert "RMSE 1 step" in capsys.readouterr().out
