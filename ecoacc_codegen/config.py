@@ -186,6 +186,10 @@ _TRAINING_HELP = (
 )
 
 
+def _front_predictor(value: str) -> str | None:
+    return None if value in FRONT_PREDICTORS else f"must be one of {', '.join(FRONT_PREDICTORS)}"
+
+
 @dataclass(frozen=True)
 class DpConfig:
     """DP-Backward value table V(d, v, v_f) and the DP-Forward controllers (paper section V-A)."""
@@ -231,7 +235,9 @@ class DpConfig:
     )
     front_predictor: str = _key(
         "linear",
-        lambda v: None if v in FRONT_PREDICTORS else f"must be one of {', '.join(FRONT_PREDICTORS)}",
+        lambda v: (
+            None if v in FRONT_PREDICTORS else f"must be one of {', '.join(FRONT_PREDICTORS)}"
+        ),
         "DP-II and ADP-Forward: the front car's next speeds; linear: extrapolated from the "
         "last two samples (the paper's); hold: held; damped: the last change times a factor "
         "per step ahead; regression: a least-squares combination of the last four changes "

@@ -134,7 +134,9 @@ def test_default_predictor_gives_todays_dp2_commands(tmp_path):
     # the look-ahead is driven by the front speeds: another predictor drives otherwise
     hold = config.replace(dp=dataclasses.replace(config.dp, front_predictor="hold"))
     other = simulate(DpForward2Policy(table, models, hold), cycle, models, hold, "trip")
-    assert not np.array_equal(other.trajectory["motor_force_N"], runs[0].trajectory["motor_force_N"])
+    assert not np.array_equal(
+        other.trajectory["motor_force_N"], runs[0].trajectory["motor_force_N"]
+    )
 
 
 def test_study_prediction_writes_its_json(tmp_path, write_file, capsys):

@@ -3,8 +3,8 @@
 The host chooses its next N speeds (continuous); each step is charged with the
 controller model, the front speeds come from ``[dp] front_predictor`` (by default
 extrapolated linearly from the last two samples), the network gives the cost-to-go
-after N steps, and the first speed is applied (receding horizon). The optimiser has a bounded, known cost: a
-coarse-to-fine grid search. Level 0 tries ``search_points`` speed changes per
+after N steps, and the first speed is applied (receding horizon). The optimiser has a
+bounded, known cost: a coarse-to-fine grid search. Level 0 tries ``search_points`` speed changes per
 step spanning every reachable change that keeps the speed within [0, max]
 (``points**N`` sequences); each of the next
 ``search_levels - 1`` levels halves the cell and tries the best speed and half a

@@ -89,7 +89,8 @@ def _add_prediction_parser(actions: argparse._SubParsersAction, common) -> None:
         "--closed-loop",
         metavar="PREDICTORS",
         help="also drive DP-II with each of these comma-separated predictors (e.g. "
-        "linear,damped,regression), beside front, DP-I and the oracle",
+        "linear,damped,regression; preview: the front car's true next two speeds, a bound "
+        "that no car can drive), beside front, DP-I and the oracle",
     )
     prediction.add_argument(
         "--protocol", choices=("trip", "paper"), default="trip", help="(default: %(default)s)"

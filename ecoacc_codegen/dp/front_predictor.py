@@ -1,4 +1,6 @@
-"""The front car's next speeds as the look-ahead controllers predict them (``[dp] front_predictor``).
+"""The front car's next speeds as the look-ahead controllers predict them.
+
+``[dp] front_predictor`` chooses the kind.
 
 Every predictor here is linear in the front speed's last differences:
 

@@ -166,9 +166,7 @@ class DpForward2Policy(_TableLookAhead):
 
     def act(self, obs: Observation) -> Action:
         d, v, vf = self.measured(obs, self.speed_max)
-        self.front_history_mps = remember(self.front_history_mps, vf, self.predictor)
-        vf0, vf1, vf2 = self.predictor.predict(self.front_history_mps, self.speed_max)
-        front = (float(vf0), float(vf1), float(vf2))
+        front = self.front_path(obs, vf)
         first = self.candidates(v)  # (n1,)
         second = self.candidates(first)  # (n1, n2)
         q = self.pair_costs(d, v, front, first, second)[0]
@@ -187,6 +185,13 @@ class DpForward2Policy(_TableLookAhead):
             fine_q = self.pair_costs(d, v, front, fine_first, fine_second)[0]
             chosen = float(fine_first[np.argmin(np.min(fine_q, axis=1))])
         return command_for_speed(self.models, v, chosen, self.dt)
+
+    def front_path(self, obs: Observation, vf: float) -> tuple[float, float, float]:
+        """The front speed now and its prediction 1 and 2 steps ahead (``vf``: measured,
+        clipped); remembers ``vf``."""
+        self.front_history_mps = remember(self.front_history_mps, vf, self.predictor)
+        vf0, vf1, vf2 = self.predictor.predict(self.front_history_mps, self.speed_max)
+        return float(vf0), float(vf1), float(vf2)
 
     def pair_costs(
         self,

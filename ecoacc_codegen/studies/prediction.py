@@ -8,9 +8,10 @@ Two parts (docs/studies/front_speed_prediction.md):
   (:mod:`~ecoacc_codegen.dp.front_predictor`) and the DP table's chain's conditional
   mean ``E[v_f+ | v_f]`` (2 steps: the chain applied twice);
 - with ``closed_loop``: the oracle beside DP-I and DP-II (DP-II with each predictor
-  asked for) under one protocol: the share of the oracle's saving, the mean gap, the
-  time at either edge of the gap window and the energy per km split into traction,
-  regeneration and friction braking.
+  asked for, and with ``preview``: the front car's true next two speeds, the bound on
+  what any predictor can give DP-II) under one protocol: the share of the oracle's
+  saving, the mean gap, the time at either edge of the gap window and the energy per km
+  split into traction, regeneration and friction braking.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from ..config import FRONT_PREDICTORS, Config
-from ..cycles import load_cycle
+from ..cycles import DriveCycle, load_cycle
 from ..dp.front_predictor import (
     FITTED_PREDICTORS,
     FrontSpeedPredictor,
@@ -33,12 +34,15 @@ from ..dp.front_predictor import (
     training_pairs,
 )
 from ..dp.markov import FrontSpeedChain, fit_front_speed_chain
-from ..dp.table import table_grids
+from ..dp.policies import DpForward2Policy
+from ..dp.table import ValueTable, ensure_value_table, table_grids, training_cycles
 from ..errors import EcoAccError
 from ..fileio import write_json_atomic, write_text_atomic
-from ..model import build_models
+from ..model import Models, build_models
 from ..policies import evaluate, result_row
-from ..simulation.simulator import SimResult
+from ..simulation.comfort import with_comfort_limits
+from ..simulation.policy import Observation
+from ..simulation.simulator import SimResult, front_profile, front_speeds, simulate
 from ..tables import Column, markdown_table
 
 HORIZON_STEPS = 2
@@ -69,7 +73,7 @@ CLOSED_LOOP_COLUMNS = (
 )
 
 
-def front_speeds(config: Config, names: Sequence[str]) -> dict[str, np.ndarray]:
+def cycle_front_speeds(config: Config, names: Sequence[str]) -> dict[str, np.ndarray]:
     """Each cycle's front speeds at the control step."""
     dt = config.simulation.time_step_s
     return {name: load_cycle(name).resample(dt).speed_mps for name in names}
@@ -122,7 +126,7 @@ def prediction_errors(config: Config, cycles: Sequence[str] | None = None) -> li
     """The error rows of every predictor on every cycle, in sample and left out."""
     train = tuple(config.dp.train_cycles)
     cycles = tuple(cycles or train)
-    speeds = front_speeds(config, sorted(set(train) | set(cycles)))
+    speeds = cycle_front_speeds(config, sorted(set(train) | set(cycles)))
     _, axis = table_grids(config)
     dt, vmax = config.simulation.time_step_s, config.constraints.speed_max_mps
     rows = []
@@ -141,31 +145,72 @@ def prediction_errors(config: Config, cycles: Sequence[str] | None = None) -> li
 def coefficient_rows(config: Config) -> list[dict[str, Any]]:
     """The fitted coefficients on all training cycles (rows: steps ahead)."""
     train = tuple(config.dp.train_cycles)
-    speeds = front_speeds(config, train)
+    speeds = cycle_front_speeds(config, train)
     out = []
     for kind, predictor in predictors_for(config, speeds, train).items():
         out.append({"predictor": kind, "coefficients": predictor.coefficients.tolist()})
     return out
 
 
-def trajectory_figures(run: SimResult, config: Config) -> dict[str, float]:
+def trajectory_figures(run: SimResult, config: Config) -> dict[str, float | None]:
     """Where a run spends its gap and its energy (per km of the host's distance)."""
     traj, c = run.trajectory, config.constraints
     gap, speed = traj["gap_m"][:-1], traj["speed_mps"][:-1]
     edge_m = config.dp.gap_step_m
+    smallest_m = c.standstill_gap_m + c.time_gap_s * speed
     km = max(float(traj["distance_m"][-1]) / 1000.0, 1e-9)
     energy = traj["plant_energy_J"] / J_PER_WH
     friction = traj["brake_force_N"] * traj["step_distance_m"] / J_PER_WH
     accel = np.diff(traj["speed_mps"]) / config.simulation.time_step_s
-    return {
+    gap_figures: dict[str, float | None] = {
         "mean_gap_m": float(np.mean(gap)),
         "far_edge_share": float(np.mean(gap >= c.gap_max_m - edge_m)),
-        "near_edge_share": float(np.mean(gap <= c.standstill_gap_m + c.time_gap_s * speed + edge_m)),
+        "near_edge_share": float(np.mean(gap <= smallest_m + edge_m)),
+    }
+    if not np.all(np.isfinite(gap)):  # the front car's own run: no gap
+        gap_figures = dict.fromkeys(gap_figures)
+    return {
+        **gap_figures,
         "traction_Wh_per_km": float(np.sum(np.maximum(energy, 0.0))) / km,
         "regen_Wh_per_km": float(np.sum(np.minimum(energy, 0.0))) / km,
         "friction_Wh_per_km": float(np.sum(friction)) / km,
         "rms_accel_mps2": float(np.sqrt(np.mean(accel**2))) if accel.size else 0.0,
     }
+
+
+#: ``closed_loop``'s name for DP-II with the front car's true next speeds (not deployable).
+PREVIEW = "preview"
+
+
+class PreviewDp2(DpForward2Policy):
+    """DP-II that reads the front car's next two speeds from its profile: what a perfect
+    predictor would give (a bound on any predictor, not a controller)."""
+
+    def __init__(self, table: ValueTable, models: Models, config: Config, profile: DriveCycle):
+        super().__init__(table, models, config)
+        self.profile = profile
+
+    def front_path(self, obs: Observation, vf: float) -> tuple[float, float, float]:
+        dt = self.dt
+        k = round((obs.time_s - float(self.profile.time_s[0])) / dt)
+        ahead = [front_speeds(self.profile, k + h)[0] for h in (1, 2)]
+        return vf, *(float(np.clip(s, 0.0, self.speed_max)) for s in ahead)
+
+
+def preview_runs(
+    config: Config, models: Models, cycles: Sequence[str], protocol: str, artifacts_dir: Path
+) -> list[SimResult]:
+    """DP-II with :class:`PreviewDp2` on each cycle, held to the comfort limits."""
+    runs = []
+    dt = config.simulation.time_step_s
+    for name in cycles:
+        cycle = load_cycle(name)
+        train = training_cycles(config, cycle.name)
+        table = ensure_value_table(config, models, train, artifacts_dir / "dp", progress=False)
+        policy = PreviewDp2(table, models, config, front_profile(cycle, config, protocol))
+        limited = with_comfort_limits(policy, models, config.constraints, dt)
+        runs.append(simulate(limited, cycle, models, config, protocol))
+    return runs
 
 
 def closed_loop(
@@ -182,6 +227,10 @@ def closed_loop(
     reference = evaluate(base, cycles, [protocol], config, models, False, artifacts_dir, False)
     runs: dict[tuple[str, str], SimResult] = {(r.policy, r.cycle): r for r in reference.runs}
     for kind in predictors:
+        if kind == PREVIEW:
+            for r in preview_runs(config, models, cycles, protocol, artifacts_dir):
+                runs[(f"dp2 {PREVIEW}", r.cycle)] = r
+            continue
         variant = config.replace(dp=dataclasses.replace(config.dp, front_predictor=kind))
         run = evaluate(["dp2"], cycles, [protocol], variant, models, False, artifacts_dir, False)
         for r in run.runs:
@@ -199,9 +248,10 @@ def closed_loop(
 
 def check_predictor_names(names: Sequence[str]) -> None:
     for name in names:
-        if name not in FRONT_PREDICTORS:
+        if name not in (*FRONT_PREDICTORS, PREVIEW):
             raise EcoAccError(
-                f"unknown front predictor '{name}' (known: {', '.join(FRONT_PREDICTORS)})"
+                f"unknown front predictor '{name}' "
+                f"(known: {', '.join(FRONT_PREDICTORS)}, {PREVIEW})"
             )
 
 
