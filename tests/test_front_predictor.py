@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from coarse_config import COARSE
 
+from ecoacc_codegen.cli.export_cmd import main as export_main
 from ecoacc_codegen.cli.main import main
 from ecoacc_codegen.config import HASH_NEUTRAL_DEFAULTS, config_from_mapping, hashed_fields
 from ecoacc_codegen.cycles import load_cycle
@@ -23,7 +24,7 @@ from ecoacc_codegen.dp.moves import INFEASIBLE_THRESHOLD_J
 from ecoacc_codegen.dp.policies import DpForward2Policy
 from ecoacc_codegen.errors import ConfigError
 from ecoacc_codegen.model import build_models
-from ecoacc_codegen.simulation.policy import command_for_speed
+from ecoacc_codegen.simulation.policy import Observation, command_for_speed
 from ecoacc_codegen.simulation.simulator import simulate
 
 
@@ -164,3 +165,45 @@ def test_study_prediction_writes_its_json(tmp_path, write_file, capsys):
     assert policies == {"front", "dp1", "dp2 linear", "dp2 damped"}
     assert all(0.0 <= r["far_edge_share"] <= 1.0 for r in study["closed_loop"])
     assert "RMSE 1 step" in capsys.readouterr().out
+
+
+def test_export_refuses_a_predictor_the_c_lacks(tmp_path, write_file, capsys):
+    dp = "".join(f"{k} = {v}\n" for k, v in COARSE["dp"].items())
+    config = write_file(f'[dp]\n{dp}front_predictor = "damped"\n')
+    args = ["--config", str(config), "--artifacts", str(tmp_path / "art")]
+    args += ["--out", str(tmp_path / "out"), "--no-closed-loop", "--policy", "dp1,dp2"]
+    assert export_main(args) == 2
+    errors = [x for x in capsys.readouterr().err.splitlines() if x.startswith("ecoacc-export")]
+    assert len(errors) == 1 and "front_predictor = 'damped'" in errors[0], errors
+    assert not (tmp_path / "out").exists()
+
+
+class _FlatValue:
+    """A cost-to-go of 0 everywhere, feasible: enough to drive ADP-Forward's search."""
+
+    def __init__(self) -> None:
+        self.metadata = {"discount": "0.99"}
+
+    def __call__(self, gap_m, speed_mps, front_mps):
+        return np.zeros(np.shape(gap_m)), np.ones(np.shape(gap_m))
+
+
+@pytest.mark.parametrize("kind", ["linear", "hold", "regression"])
+def test_adp_forward_looks_ahead_with_the_configured_predictor(kind, monkeypatch):
+    from ecoacc_codegen.adp.controller import AdpForwardPolicy
+
+    config = config_from_mapping({"dp": {"front_predictor": kind}})
+    policy = AdpForwardPolicy(_FlatValue(), build_models(config), config, compiled=False)
+    seen = []
+    monkeypatch.setattr(policy, "optimise", lambda g, v, front: seen.append(front) or [v])
+    policy.reset()
+    for k, vf in enumerate([10.0, 11.0, 12.5, 13.0, 13.0]):
+        policy.act(Observation(float(k), 50.0, 10.0, vf))
+    expected = front_predictor(config, config.dp.train_cycles, 2).predict(
+        [10.0, 11.0, 12.5, 13.0, 13.0], 40.0
+    )
+    np.testing.assert_array_equal(seen[-1], expected)
+    if kind == "linear":  # today's rule: vf + (vf - previous) * (0, 1, 2)
+        np.testing.assert_array_equal(seen[2], 12.5 + 1.5 * np.arange(3))
+    if kind == "hold":
+        np.testing.assert_array_equal(seen[2], [12.5, 12.5, 12.5])

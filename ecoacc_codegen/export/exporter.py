@@ -13,7 +13,7 @@ import json
 import logging
 import shutil
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -94,6 +94,7 @@ def export_policies(
     """Render every requested component and replace ``out_dir`` with the result
     (``progress``: a line per step; default: this module's log at INFO)."""
     progress = progress or _log.info
+    check_front_predictor(config, request.policies)
     models = build_models(config)
     env = environment()
     components: list[Component] = [core_component(env, models, config)]
@@ -174,6 +175,21 @@ def export_policies(
     manifest = _manifest(components, config, request, table_info, expected_info, skipped)
     _write_folder(out_dir, components, manifest)
     return ExportResult(out_dir, manifest)
+
+
+#: The step functions that predict the front speed; their C extrapolates it linearly.
+PREDICTING_POLICIES = ("dp2", "adp")
+
+
+def check_front_predictor(config: Config, policies: Sequence[str]) -> None:
+    """Refuse to export a predicting policy whose ``[dp] front_predictor`` the C lacks."""
+    kind = config.dp.front_predictor
+    asked = [p for p in policies if p in PREDICTING_POLICIES]
+    if asked and kind != "linear":
+        raise EcoAccError(
+            f"{', '.join(asked)}: the exported C extrapolates the front speed linearly; "
+            f"[dp] front_predictor = '{kind}' is Python only (export with 'linear')"
+        )
 
 
 def _expected_table_report(
