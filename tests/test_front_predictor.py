@@ -163,7 +163,11 @@ def test_study_prediction_writes_its_json(tmp_path, write_file, capsys):
     assert all(r["rmse_2_mps"] > r["rmse_1_mps"] > 0 for r in linear)
     policies = {r["policy"] for r in study["closed_loop"]}
     assert policies == {"front", "dp1", "dp2 linear", "dp2 damped"}
-    assert all(0.0 <= r["far_edge_share"] <= 1.0 for r in study["closed_loop"])
+    for row in study["closed_loop"]:
+        if row["policy"] == "front":  # its own run: no gap
+            assert row["mean_gap_m"] is None and row["traction_Wh_per_km"] > 0
+        else:
+            assert 0.0 <= row["far_edge_share"] <= 1.0 and row["mean_gap_m"] > 0
     assert "RMSE 1 step" in capsys.readouterr().out
 
 
