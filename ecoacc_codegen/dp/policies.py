@@ -22,6 +22,8 @@ full fine grid costs 6-20 times as much for the same closed-loop efficiency.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from ..config import Config
@@ -149,16 +151,23 @@ class DpForward1Policy(_TableLookAhead):
 
 class DpForward2Policy(_TableLookAhead):
     """Two-step look-ahead, the front speeds predicted (``[dp] front_predictor``, fitted on
-    the table's training cycles); the first move is applied."""
+    ``train_cycles``, by default the table's by name); the first move is applied."""
 
     name = "dp2"
 
-    def __init__(self, table: ValueTable, models: Models, config: Config) -> None:
+    def __init__(
+        self,
+        table: ValueTable,
+        models: Models,
+        config: Config,
+        train_cycles: Sequence[str] | None = None,
+    ) -> None:
         dp = config.dp
         super().__init__(
             table, models, config, dp.forward2_speed_step_mps, dp.forward2_refine_step_mps
         )
-        self.predictor = front_predictor(config, table.chain.cycles, horizon_steps=2)
+        train = table.chain.cycles if train_cycles is None else train_cycles
+        self.predictor = front_predictor(config, train, horizon_steps=2)
         self.front_history_mps: list[float] = []
 
     def reset(self) -> None:

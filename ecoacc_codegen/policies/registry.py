@@ -77,20 +77,28 @@ def _idm(ctx: PolicyContext) -> Policy:
     return IdmPolicy(ctx.config.idm, ctx.models, ctx.config.simulation.time_step_s)
 
 
-def _value_table(ctx: PolicyContext):  # deferred: dp loads numba's compiled kernels
-    from ..dp.table import ensure_value_table, training_cycles
+def _training_cycles(ctx: PolicyContext) -> tuple[str, ...]:
+    from ..dp.table import training_cycles  # deferred: dp loads numba's compiled kernels
 
-    train = training_cycles(ctx.config, ctx.cycle.name)
+    return training_cycles(ctx.config, ctx.cycle.name)
+
+
+def _value_table(ctx: PolicyContext):  # deferred: dp loads numba's compiled kernels
+    from ..dp.table import ensure_value_table
+
     return ensure_value_table(
-        ctx.config, ctx.models, train, ctx.artifacts_dir / "dp", progress=ctx.progress
+        ctx.config, ctx.models, _training_cycles(ctx), ctx.artifacts_dir / "dp", ctx.progress
     )
 
 
 def _forward(name: str) -> PolicyFactory:
     def factory(ctx: PolicyContext) -> Policy:
-        from ..dp.policies import FORWARD_POLICIES  # deferred: numba
+        from ..dp.policies import FORWARD_POLICIES, DpForward2Policy  # deferred: numba
 
-        return FORWARD_POLICIES[name](_value_table(ctx), ctx.models, ctx.config)
+        table = _value_table(ctx)
+        if name == DpForward2Policy.name:  # its front predictor is fitted on the same set
+            return DpForward2Policy(table, ctx.models, ctx.config, _training_cycles(ctx))
+        return FORWARD_POLICIES[name](table, ctx.models, ctx.config)
 
     return factory
 
