@@ -1,7 +1,8 @@
 """``ecoacc study vehicles`` (the controllers on a family of cars), ``ecoacc study
 gap-window`` (the controllers against the largest gap), ``ecoacc study adp-values``
-(ADP-Forward with the network and with the DP tables as cost-to-go) and ``ecoacc study
-string-stability`` (a speed dip along a column of hosts)."""
+(ADP-Forward with the network and with the DP tables as cost-to-go), ``ecoacc study
+string-stability`` (a speed dip along a column of hosts) and ``ecoacc study prediction``
+(the front-speed predictors, and where the saving goes)."""
 
 from __future__ import annotations
 
@@ -20,12 +21,14 @@ from .common import (
     executor_options,
     split_names,
 )
+from .dp_cmd import add_training_arguments, config_with_training
 
 
 def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     parser = sub.add_parser(
         "study",
-        help="studies across configurations (vehicles, gap-window, adp-values, string-stability)",
+        help="studies across configurations (vehicles, gap-window, adp-values, "
+        "string-stability, prediction)",
         description="Studies that run the controllers across configurations.",
     )
     actions = parser.add_subparsers(dest="study", required=True, metavar="STUDY")
@@ -74,6 +77,7 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
     add_artifacts_argument(adp_values)
     adp_values.set_defaults(handler=_adp_values)
     _add_string_stability(actions, common)
+    _add_prediction_parser(actions, common)
 
 
 def _add_string_stability(actions: argparse._SubParsersAction, common) -> None:
@@ -229,6 +233,48 @@ def _gap_window(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_prediction_parser(actions: argparse._SubParsersAction, common) -> None:
+    prediction = actions.add_parser(
+        "prediction",
+        parents=[common],
+        help="front-speed predictors: their error, and DP-II with each in closed loop",
+        description="The error of each [dp] front_predictor (linear, hold, damped, "
+        "regression) and of the DP chain's conditional mean, 1 and 2 steps ahead (RMSE and "
+        "bias, m/s), on each training cycle: fitted on all training cycles and without the "
+        "cycle. --closed-loop adds front, DP-I, DP-II with the named predictors and the "
+        "oracle on the cycles: the oracle share, the mean gap, the time at either edge of "
+        "the gap window and the energy per km (traction, regeneration, friction brake). "
+        "Prints Markdown tables, writes prediction.json and prediction.md.",
+    )
+    prediction.add_argument(
+        "--cycle",
+        metavar="NAMES",
+        help="comma-separated cycles (default: dp.train_cycles)",
+    )
+    prediction.add_argument(
+        "--closed-loop",
+        metavar="PREDICTORS",
+        help="also drive DP-II with each of these comma-separated predictors (e.g. "
+        "linear,damped,regression; preview: the front car's true next two speeds, a bound "
+        "that no car can drive), beside front, DP-I and the oracle",
+    )
+    prediction.add_argument(
+        "--protocol", choices=("trip", "paper"), default="trip", help="(default: %(default)s)"
+    )
+    prediction.add_argument(
+        "--no-oracle", action="store_true", help="closed loop without the oracle (no share)"
+    )
+    prediction.add_argument(
+        "--out",
+        default="results/prediction",
+        metavar="DIR",
+        help="output folder (default: %(default)s)",
+    )
+    add_artifacts_argument(prediction)
+    add_training_arguments(prediction)
+    prediction.set_defaults(handler=_prediction)
+
+
 def _vehicles(args: argparse.Namespace) -> int:
     base = load_config(args.config)
     family = (
@@ -294,4 +340,22 @@ def _string_stability(args: argparse.Namespace) -> int:
     paths = strings.write_study(outcome, Path(args.out))
     print(strings.summary(outcome))
     print(f"wrote {paths['json']} and {paths['figure']}")
+
+
+def _prediction(args: argparse.Namespace) -> int:
+    # deferred: numba (dp), loaded only for the command
+    from ..studies.prediction import run_prediction_study, write_prediction_study
+
+    config = config_with_training(args)
+    study = run_prediction_study(
+        config,
+        split_names(args.cycle) if args.cycle else None,
+        split_names(args.closed_loop) if args.closed_loop else (),
+        args.protocol,
+        Path(args.artifacts),
+        with_oracle=not args.no_oracle,
+    )
+    paths = write_prediction_study(study, Path(args.out))
+    print(paths["markdown"].read_text(encoding="utf-8"))
+    print(f"wrote {paths['json']} and {paths['markdown']}")
     return 0
