@@ -770,8 +770,13 @@ def _with_base(
         raise ConfigError(f"{source}: '{BASE_KEY}' must name a config file or builtin:NAME")
     if depth >= MAX_BASE_DEPTH:
         raise ConfigError(f"{source}: more than {MAX_BASE_DEPTH} nested '{BASE_KEY}' files")
-    path = _config_path(base, base_dir)
-    parent = _with_base(_read_toml(path), str(path), path.resolve().parent, depth + 1)
+    try:
+        path = _config_path(base, base_dir)
+        parent = _with_base(_read_toml(path), str(path), path.resolve().parent, depth + 1)
+    except ConfigError as exc:
+        if depth > 0:
+            raise
+        raise ConfigError(f"{source}: {BASE_KEY} = {base!r}: {exc}") from None
     merged = {name: dict(values) for name, values in parent.items()}
     for name, values in raw.items():
         if isinstance(values, Mapping) and isinstance(merged.get(name), Mapping):
