@@ -17,6 +17,7 @@ from pathlib import Path
 
 from ..errors import EcoAccError
 from ..resources import build_cache_dir
+from ..step_api import StepSignal, step_inputs, step_outputs
 from .components import export_prefix, step_policies
 from .footprint import CFLAGS
 
@@ -25,21 +26,18 @@ from .footprint import CFLAGS
 STATE_BYTES = 256
 
 
-class CInput(ctypes.Structure):
-    _fields_ = [
-        ("gap_m", ctypes.c_double),
-        ("speed_mps", ctypes.c_double),
-        ("front_speed_mps", ctypes.c_double),
-        ("valid", ctypes.c_uint8),
-    ]
+#: the ctypes type of each C type of step_api.STEP_SIGNALS
+CTYPES = {"double": ctypes.c_double, "uint8_t": ctypes.c_uint8, "uint32_t": ctypes.c_uint32}
 
 
-class COutput(ctypes.Structure):
-    _fields_ = [
-        ("motor_force_N", ctypes.c_double),
-        ("brake_force_N", ctypes.c_double),
-        ("status", ctypes.c_uint32),
-    ]
+def step_structure(name: str, signals: tuple[StepSignal, ...]) -> type[ctypes.Structure]:
+    """A ctypes struct with the signals as fields, in order (ecoacc_input_t / _output_t)."""
+    fields = [(s.name, CTYPES[s.c_type]) for s in signals]
+    return type(name, (ctypes.Structure,), {"_fields_": fields})
+
+
+CInput = step_structure("CInput", step_inputs())
+COutput = step_structure("COutput", step_outputs())
 
 
 def build_shared_library(generated: Path, cc: str = "gcc") -> Path:

@@ -20,7 +20,7 @@ import jinja2
 import numpy as np
 from cantools.database.can.c_source import generate
 
-from .. import activations
+from .. import activations, step_api
 from ..can import e2e
 from ..can.layout import CanLayout
 from ..config import Config, ConstraintsConfig
@@ -160,6 +160,7 @@ def core_component(env: jinja2.Environment, models: Models, config: Config) -> C
             {"macro": f"ECOACC_STATUS_{bit.name}", "value": f"0x{int(bit):02x}u", "doc": doc}
             for bit, doc in STEP_STATUS_DOCS.items()
         ],
+        **step_struct_context(),
     }
     files = {
         name: render_planned(env, f"{name}.j2", context)
@@ -172,6 +173,22 @@ def core_component(env: jinja2.Environment, models: Models, config: Config) -> C
         )
     }
     return Component("core", Role.CORE, files, source, fit_hash)
+
+
+def step_struct_context() -> dict[str, Any]:
+    """The fields of ecoacc_input_t / ecoacc_output_t (step_api.STEP_SIGNALS), their comments
+    aligned two columns after the longest declaration of both structs."""
+    signals = step_api.STEP_SIGNALS
+    fields = {
+        direction: [
+            {"declaration": s.c_declaration, "doc": s.doc}
+            for s in signals
+            if s.direction == direction
+        ]
+        for direction in ("input", "output")
+    }
+    width = max(len(s.c_declaration) for s in signals) + 2
+    return {"step_fields": fields, "step_field_width": width}
 
 
 def model_c_functions(models: Models, config: Config) -> list[CFunction]:

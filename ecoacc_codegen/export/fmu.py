@@ -41,7 +41,7 @@ from importlib import resources
 from pathlib import Path
 from xml.sax.saxutils import escape
 
-from .. import __version__
+from .. import __version__, step_api
 from ..errors import EcoAccError
 from .components import step_policies
 from .footprint import CFLAGS
@@ -113,26 +113,40 @@ class FmuVariable:
         return repr(self.start)
 
 
-#: the inputs and outputs of ecoacc_input_t / ecoacc_output_t; before the first doStep the
-#: inputs are invalid (valid = false: the fallback) and the outputs hold no command (0 N)
-VARIABLES = (
-    FmuVariable("gap_m", 1, "GAP", "input", "real", "m", "distance to the front vehicle", 0.0),
-    FmuVariable("speed_mps", 2, "SPEED", "input", "real", "m/s", "host speed", 0.0),
-    FmuVariable("front_speed_mps", 3, "FRONT_SPEED", "input", "real", "m/s", "front speed", 0.0),
-    FmuVariable(
-        "valid", 4, "VALID", "input", "boolean", None,
-        "true: the measurements are fresh and trusted; false gives the fallback command", False,
-    ),
-    FmuVariable(
-        "motor_force_N", 5, "MOTOR_FORCE", "output", "real", "N",
-        "motor wheel force (< 0: regeneration), held from one doStep to the next", 0.0,
-    ),
-    FmuVariable(
-        "brake_force_N", 6, "BRAKE_FORCE", "output", "real", "N",
-        "friction brake force (>= 0), held from one doStep to the next", 0.0,
-    ),
-    FmuVariable("status", 7, "STATUS", "output", "status", None, "status bits", 0),
-)  # fmt: skip
+#: the FMU kind of each C type of step_api.STEP_SIGNALS
+FMU_KINDS = {"double": "real", "uint8_t": "boolean", "uint32_t": "status"}
+#: FMU descriptions that differ from the C field's comment (the status one is built from
+#: the export's status bits)
+FMU_DESCRIPTIONS = {
+    "speed_mps": "host speed",
+    "front_speed_mps": "front speed",
+    "valid": "true: the measurements are fresh and trusted; false gives the fallback command",
+    "motor_force_N": "motor wheel force (< 0: regeneration), held from one doStep to the next",
+    "brake_force_N": "friction brake force (>= 0), held from one doStep to the next",
+    "status": "status bits",
+}
+
+
+def step_variables() -> tuple[FmuVariable, ...]:
+    """The FMU's variables: the fields of ecoacc_input_t / ecoacc_output_t
+    (step_api.STEP_SIGNALS), value references 1, 2, ... in their order. Before the first
+    doStep the inputs are invalid (valid = false: the fallback) and the outputs hold no
+    command (0 N)."""
+    return tuple(_variable(vr, s) for vr, s in enumerate(step_api.STEP_SIGNALS, start=1))
+
+
+def _variable(vr: int, signal: step_api.StepSignal) -> FmuVariable:
+    kind = FMU_KINDS[signal.c_type]
+    start = {"real": 0.0, "boolean": False, "status": 0}[kind]
+    # the C comment without its unit and range: "distance to the front vehicle, m (> 0)"
+    description = FMU_DESCRIPTIONS.get(signal.name, signal.doc.split(",")[0])
+    macro = (signal.name.rsplit("_", 1)[0] if signal.unit else signal.name).upper()
+    return FmuVariable(
+        signal.name, vr, macro, signal.direction, kind, signal.unit, description, start
+    )
+
+
+VARIABLES = step_variables()
 UNITS = (
     ("m", (("m", 1),)),
     ("m/s", (("m", 1), ("s", -1))),
@@ -288,9 +302,8 @@ def _context(
     status_description = f"{export.prefix.upper()}_STATUS_* bits of the last step ({bits_text})"
     variables = [
         replace(v, description=_xml(status_description if v.kind == "status" else v.description))
-        for v in VARIABLES
+        for v in step_variables()
     ]
-    start = {v.name: v.start for v in VARIABLES}
     return {
         "banner": banner(f"the {export.prefix}_{policy} step function (FMU wrapper)"),
         "prefix": export.prefix,
@@ -304,12 +317,7 @@ def _context(
         "step_size_s": repr(export.time_step_s),
         "step_refused_bit": f"0x{STEP_REFUSED_BIT:X}u",
         "status_texts": status_texts,
-        "start": {
-            "gap_m": repr(float(start["gap_m"])),
-            "speed_mps": repr(float(start["speed_mps"])),
-            "front_speed_mps": repr(float(start["front_speed_mps"])),
-            "valid_c": "1u" if start["valid"] else "0u",
-        },
+        "start": {v.name: _c_start(v) for v in variables if v.causality == "input"},
         "variables": variables,
         "units": [{"name": _xml(name), "base": base} for name, base in UNITS],
         "log_categories": [(name, _xml(text)) for name, text in LOG_CATEGORIES],
@@ -410,6 +418,11 @@ def _write_zip(path: Path, entries: dict[str, bytes], executable: set[str]) -> N
         tmp.replace(path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def _c_start(v: FmuVariable) -> str:
+    """An input's start value as C (a double, or 0u / 1u)."""
+    return repr(float(v.start)) if v.kind == "real" else ("1u" if v.start else "0u")
 
 
 def _xml(text: str) -> str:

@@ -33,6 +33,8 @@ class CoreContext(TypedDict):
     regain_accel_mps2: str
     infeasible_J: str
     status_bits: list[dict[str, str]]  # macro, value, doc
+    step_fields: dict[str, list[dict[str, str]]]  # input/output: declaration, doc
+    step_field_width: int  # the column of the fields' comments
     comfort: dict[str, Any] | None  # the comfort limits (None: the profile has none)
 
 
