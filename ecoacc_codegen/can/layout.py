@@ -17,14 +17,12 @@ from pathlib import Path
 
 import cantools
 
+from .. import step_api
 from ..errors import EcoAccError
 from ..resources import dbc_path
-from ..step_api import Status
+from ..step_api import COMMAND_MESSAGE, PLAN_MESSAGE, STATE_MESSAGE, Status, StepSignal
 from .e2e import P01_COUNTER_MODULO, P01Config, config_from_dbc, protect
 
-STATE_MESSAGE = "EcoAccState"
-COMMAND_MESSAGE = "EcoAccCommand"
-PLAN_MESSAGE = "EcoAccCommandPlan"
 #: ECU status bit (beside the step function's ECOACC_STATUS_* bits): in fallback
 ECU_STATUS_FALLBACK = int(Status.FALLBACK)
 
@@ -86,31 +84,42 @@ class CanLayout:
     def sha256(self) -> str:
         return hashlib.sha256(self.path.read_bytes()).hexdigest()
 
+    # -- the step's signals (step_api.STEP_SIGNALS) ----------------------------------------
+    def signals(self, message) -> tuple[StepSignal, ...]:
+        """The step signals this message carries, in the table's order."""
+        return tuple(s for s in step_api.STEP_SIGNALS if s.can_message == message.name)
+
+    def _encode_signals(self, message, values) -> dict[str, int]:
+        """Raw values of the step signals: real ones rounded and clamped, integers masked."""
+        raw = {}
+        for s in self.signals(message):
+            value = getattr(values, s.name)
+            if s.is_real:
+                raw[s.can_signal] = raw_value(message, s.can_signal, value)
+            else:
+                raw[s.can_signal] = int(value) & raw_range(message, s.can_signal)[1]
+        return raw
+
+    def _decode_signals(self, message, raw) -> dict[str, float | int]:
+        return {
+            s.name: (
+                physical(message, s.can_signal, raw[s.can_signal])
+                if s.is_real
+                else int(raw[s.can_signal])
+            )
+            for s in self.signals(message)
+        }
+
     # -- state: plant -> ECU ------------------------------------------------------------
     def encode_state(self, s: StateValues) -> bytes:
-        raw = {
-            "Crc": 0,
-            "AliveCounter": s.counter % P01_COUNTER_MODULO,
-            "Valid": int(s.valid) & 1,
-            "Gap": raw_value(self.state, "Gap", s.gap_m),
-            "HostSpeed": raw_value(self.state, "HostSpeed", s.speed_mps),
-            "FrontSpeed": raw_value(self.state, "FrontSpeed", s.front_speed_mps),
-        }
-        return protect(
-            self.e2e[STATE_MESSAGE],
-            self.state.encode(raw, scaling=False),
-            s.counter % P01_COUNTER_MODULO,
-        )
+        counter = s.counter % P01_COUNTER_MODULO
+        raw = {"Crc": 0, "AliveCounter": counter, **self._encode_signals(self.state, s)}
+        return protect(self.e2e[STATE_MESSAGE], self.state.encode(raw, scaling=False), counter)
 
     def decode_state(self, data: bytes) -> StateValues:
         raw = self.state.decode(data, scaling=False)
-        return StateValues(
-            physical(self.state, "Gap", raw["Gap"]),
-            physical(self.state, "HostSpeed", raw["HostSpeed"]),
-            physical(self.state, "FrontSpeed", raw["FrontSpeed"]),
-            int(raw["Valid"]),
-            int(raw["AliveCounter"]),
-        )
+        values = self._decode_signals(self.state, raw)
+        return StateValues(**values, counter=int(raw["AliveCounter"]))  # type: ignore[arg-type]
 
     def quantise_state(self, s: StateValues) -> StateValues:
         """What the ECU decodes from this state (the SIL applies the same rounding)."""
@@ -118,34 +127,31 @@ class CanLayout:
 
     # -- command: ECU -> plant ----------------------------------------------------------
     def encode_command(self, c: CommandValues) -> bytes:
+        counter = c.counter % P01_COUNTER_MODULO
         raw = {
             "Crc": 0,
-            "AliveCounter": c.counter % P01_COUNTER_MODULO,
-            "Status": int(c.status) & 0xFF,
-            "MotorForce": raw_value(self.command, "MotorForce", c.motor_force_N),
-            "BrakeForce": raw_value(self.command, "BrakeForce", c.brake_force_N),
+            "AliveCounter": counter,
+            **self._encode_signals(self.command, c),
             "StateCounter": c.state_counter % P01_COUNTER_MODULO,
         }
-        return protect(
-            self.e2e[COMMAND_MESSAGE],
-            self.command.encode(raw, scaling=False),
-            c.counter % P01_COUNTER_MODULO,
-        )
+        return protect(self.e2e[COMMAND_MESSAGE], self.command.encode(raw, scaling=False), counter)
 
     def decode_command(self, data: bytes) -> CommandValues:
         raw = self.command.decode(data, scaling=False)
         return CommandValues(
-            physical(self.command, "MotorForce", raw["MotorForce"]),
-            physical(self.command, "BrakeForce", raw["BrakeForce"]),
-            int(raw["Status"]),
-            int(raw["AliveCounter"]),
-            int(raw["StateCounter"]),
+            **self._decode_signals(self.command, raw),  # type: ignore[arg-type]
+            counter=int(raw["AliveCounter"]),
+            state_counter=int(raw["StateCounter"]),
         )
 
     def quantise_command(self, c: CommandValues) -> CommandValues:
         return self.decode_command(self.encode_command(c))
 
     # -- command plan: ECU -> plant ------------------------------------------------------
+    def plan_signals(self) -> tuple[StepSignal, ...]:
+        """The outputs each plan slot k carries as ``<can_signal>k``: the real commands."""
+        return tuple(s for s in self.signals(self.command) if s.is_real)
+
     def encode_plan(self, p: PlanValues) -> bytes:
         modulo = P01_COUNTER_MODULO
         raw = {
@@ -153,9 +159,9 @@ class CanLayout:
             "AliveCounter": p.counter % modulo,
             "StateCounter": p.state_counter % modulo,
         }
-        for k, (motor, brake) in enumerate(p.commands, start=1):
-            raw[f"MotorForce{k}"] = raw_value(self.plan, f"MotorForce{k}", motor)
-            raw[f"BrakeForce{k}"] = raw_value(self.plan, f"BrakeForce{k}", brake)
+        for k, command in enumerate(p.commands, start=1):
+            for s, value in zip(self.plan_signals(), command, strict=True):
+                raw[f"{s.can_signal}{k}"] = raw_value(self.plan, f"{s.can_signal}{k}", value)
         return protect(
             self.e2e[PLAN_MESSAGE], self.plan.encode(raw, scaling=False), p.counter % modulo
         )
@@ -163,11 +169,11 @@ class CanLayout:
     def decode_plan(self, data: bytes) -> PlanValues:
         raw = self.plan.decode(data, scaling=False)
         commands = tuple(
-            (
-                physical(self.plan, f"MotorForce{k}", raw[f"MotorForce{k}"]),
-                physical(self.plan, f"BrakeForce{k}", raw[f"BrakeForce{k}"]),
+            tuple(
+                physical(self.plan, f"{s.can_signal}{k}", raw[f"{s.can_signal}{k}"])
+                for s in self.plan_signals()
             )
-            for k in (1, 2)
+            for k in range(1, step_api.PLAN_STEPS + 1)
         )
         return PlanValues(commands, int(raw["AliveCounter"]), int(raw["StateCounter"]))  # type: ignore[arg-type]
 

@@ -604,24 +604,15 @@ def hil_component(env: jinja2.Environment, dbc_path: Path, policies: list[str]) 
     header, source, _, _ = generate(
         layout.db, "ecoacc_can", "ecoacc_can.h", "ecoacc_can.c", "fuzz.c", use_round=True
     )
-    ranges = {s.name: (s.minimum, s.maximum) for s in layout.command.signals}
-    plan_ranges = {s.name: (s.minimum, s.maximum) for s in layout.plan.signals}
-    slots = sum(name.startswith("MotorForce") for name in plan_ranges)
-    if slots != PLAN_STEPS:
-        raise EcoAccError(f"{dbc_path}: the plan frame has {slots} commands, not {PLAN_STEPS}")
+    fields, range_macros = ecu_signal_context(layout, dbc_path)
     banner_text = banner(f"hil/ecoacc.dbc ({layout.sha256[:12]})")
     context = {
         "banner": banner_text,
         "policies": policies,
         "state_id": f"0x{layout.state.frame_id:03X}",
         "command_id": f"0x{layout.command.frame_id:03X}",
-        "motor_min": c_double(ranges["MotorForce"][0]),
-        "motor_max": c_double(ranges["MotorForce"][1]),
-        "brake_max": c_double(ranges["BrakeForce"][1]),
         "plan_id": f"0x{layout.plan.frame_id:03X}",
-        "plan_motor_min": c_double(plan_ranges["MotorForce1"][0]),
-        "plan_motor_max": c_double(plan_ranges["MotorForce1"][1]),
-        "plan_brake_max": c_double(plan_ranges["BrakeForce1"][1]),
+        "range_macros": range_macros,
         "plan_steps": PLAN_STEPS,
         "status_fallback": f"0x{int(Status.FALLBACK):02X}u",
         "e2e": e2e_context(layout),
@@ -633,7 +624,9 @@ def hil_component(env: jinja2.Environment, dbc_path: Path, policies: list[str]) 
         "ecoacc_e2e.c": render_planned(env, "ecoacc_e2e.c.j2", context),
         "ecu/ecu_config.h": render_planned(env, "ecu_config.h.j2", context),
         "ecu/ecu_rx.h": render_planned(env, "ecu_rx.h.j2", {"banner": banner_text}),
-        "ecu/ecu_rx.c": render_planned(env, "ecu_rx.c.j2", {"banner": banner_text}),
+        "ecu/ecu_rx.c": render_planned(
+            env, "ecu_rx.c.j2", {"banner": banner_text, "plan_steps": PLAN_STEPS, **fields}
+        ),
         "ecu/ecu_main.c": render_planned(env, "ecu_main.c.j2", {"banner": banner_text}),
     }
     details = {
@@ -652,11 +645,72 @@ def hil_component(env: jinja2.Environment, dbc_path: Path, policies: list[str]) 
     )
 
 
+def can_symbol(name: str) -> str:
+    """cantools' C name of a DBC message or signal: EcoAccCommandPlan -> eco_acc_command_plan."""
+    return re.sub(r"(?<!^)(?=[A-Z])", "_", name).lower()
+
+
+def ecu_signal_context(
+    layout: CanLayout, dbc_path: Path
+) -> tuple[dict[str, Any], list[tuple[str, str]]]:
+    """How the ECU maps the step's signals (step_api.STEP_SIGNALS) to the DBC's: the state
+    fields it decodes, the command fields it packs (real ones clamped to the signal's range,
+    integers masked to its width), the plan's fields; and the range macros of ecu_config.h."""
+    macros: list[tuple[str, str]] = []
+    state = [_ecu_field(layout.state, s) for s in layout.signals(layout.state)]
+    command = [
+        _ecu_field(layout.command, s, "ECU_", macros) for s in layout.signals(layout.command)
+    ]
+    plan = []
+    for s in layout.plan_signals():
+        slots = [g for g in layout.plan.signals if re.fullmatch(rf"{s.can_signal}\d+", g.name)]
+        if len(slots) != PLAN_STEPS:
+            raise EcoAccError(
+                f"{dbc_path}: the plan frame has {len(slots)} {s.can_signal} slots, "
+                f"not {PLAN_STEPS}"
+            )
+        plan.append(_ecu_field(layout.plan, s, "ECU_PLAN_", macros, slot="1"))
+    return {
+        "state_fields": state,
+        "command_fields": command,
+        "plan_fields": plan,
+        "bridged_fields": [s.name for s in layout.signals(layout.state) if s.is_real],
+    }, macros
+
+
+def _ecu_field(
+    message,
+    signal: step_api.StepSignal,
+    macro_prefix: str = "",
+    macros: list[tuple[str, str]] | None = None,
+    slot: str = "",
+) -> dict[str, Any]:
+    """One step field and its CAN signal for the ECU's C; a real command's range bounds are
+    macros ``<prefix><SIGNAL>_MIN_<unit>`` (appended to ``macros``), or 0.0 for a zero one."""
+    dbc_signal = message.get_signal_by_name(signal.can_signal + slot)
+    field = {"field": signal.name, "member": can_symbol(signal.can_signal), "real": signal.is_real}
+    if macros is None:
+        return field
+    if not signal.is_real:
+        field["mask"] = f"0x{(1 << dbc_signal.length) - 1:X}u"
+        field["c_type"] = f"uint{max(8, 1 << (dbc_signal.length - 1).bit_length())}_t"
+        return field
+    unit = signal.name.rsplit("_", 1)[1]
+    for key, bound, value in (
+        ("low", "MIN", dbc_signal.minimum),
+        ("high", "MAX", dbc_signal.maximum),
+    ):
+        if value == 0:
+            field[key] = "0.0"
+            continue
+        name = f"{macro_prefix}{can_symbol(signal.can_signal).upper()}_{bound}_{unit}"
+        macros.append((name, c_double(value)))
+        field[key] = name
+    return field
+
+
 def e2e_context(layout) -> dict[str, Any]:
     """E2E Profile 1's constants (ecoacc_codegen/can/e2e.py) and each message's DBC config."""
-
-    def symbol(name: str) -> str:  # EcoAccCommandPlan -> eco_acc_command_plan
-        return re.sub(r"(?<!^)(?=[A-Z])", "_", name).lower()
 
     return {
         "poly": e2e.CRC8_POLY,
@@ -674,8 +728,8 @@ def e2e_context(layout) -> dict[str, Any]:
         "messages": [
             {
                 "name": name,
-                "symbol": symbol(name),
-                "macro": symbol(name).upper(),
+                "symbol": can_symbol(name),
+                "macro": can_symbol(name).upper(),
                 "frame_id": layout.db.get_message_by_name(name).frame_id,
                 "data_id": f"0x{config.data_id:04X}",
                 "mode": config.data_id_mode.name,

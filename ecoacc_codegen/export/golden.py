@@ -28,7 +28,7 @@ from ..simulation.policy import IdmPolicy
 from ..simulation.simulator import simulate
 from .lut import TableExport, build_table_export
 from .onnx_c import load_network
-from .reference import ReferenceStep, as_inputs
+from .reference import ReferenceStep, as_inputs, output_values
 
 SEED = 20261212
 DEFAULT_OUT = Path("tests") / "golden"
@@ -105,7 +105,7 @@ def policy_vectors(reference, rows: np.ndarray) -> dict[str, Any]:
     outputs = [reference.step(x) for x in as_inputs(rows)]
     return {
         "inputs": [[_json_float(v) for v in r] for r in rows.tolist()],
-        "outputs": [[o.motor_force_N, o.brake_force_N, o.status] for o in outputs],
+        "outputs": [output_values(o) for o in outputs],
     }
 
 

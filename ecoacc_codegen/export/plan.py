@@ -160,12 +160,7 @@ class CanContext(TypedDict):
     state_id: str
     command_id: str
     plan_id: str
-    motor_min: str
-    motor_max: str
-    brake_max: str
-    plan_motor_min: str
-    plan_motor_max: str
-    plan_brake_max: str
+    range_macros: list[tuple[str, str]]  # the command signals' ranges: (macro, value)
     plan_steps: int
     status_fallback: str
     e2e: dict[str, Any]  # E2E Profile 1's constants and each message's DBC configuration
@@ -173,6 +168,15 @@ class CanContext(TypedDict):
 
 class BannerContext(TypedDict):
     banner: str
+
+
+class EcuRxContext(TypedDict):
+    banner: str
+    state_fields: list[dict[str, Any]]  # step input <- state signal: field, member, real
+    command_fields: list[dict[str, Any]]  # step output -> command signal, with its bounds
+    plan_fields: list[dict[str, Any]]  # the real outputs each plan slot carries
+    bridged_fields: list[str]  # the real inputs interpolated over lost frames
+    plan_steps: int
 
 
 class FuzzStepContext(TypedDict):
@@ -272,7 +276,7 @@ EXPORT_PLAN: tuple[PlanEntry, ...] = (
     PlanEntry("ecoacc_e2e.c.j2", ("ecoacc_e2e.c",), CanContext, "E2E protection"),
     PlanEntry("ecu_config.h.j2", ("ecu/ecu_config.h",), CanContext, "the ECU's generated part"),
     PlanEntry("ecu_rx.h.j2", ("ecu/ecu_rx.h",), BannerContext, "the ECU's receive path"),
-    PlanEntry("ecu_rx.c.j2", ("ecu/ecu_rx.c",), BannerContext, "the ECU's receive path"),
+    PlanEntry("ecu_rx.c.j2", ("ecu/ecu_rx.c",), EcuRxContext, "the ECU's receive path"),
     PlanEntry("ecu_main.c.j2", ("ecu/ecu_main.c",), BannerContext, "the ECU program (plain C)"),
     PlanEntry("fuzz_step.c.j2", ("fuzz/fuzz_*.c",), FuzzStepContext, "a step function's fuzzer"),
     PlanEntry("fuzz_net.c.j2", ("fuzz/fuzz_net_*.c",), FuzzNetContext, "a network's fuzzer"),

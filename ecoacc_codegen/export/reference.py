@@ -18,11 +18,13 @@ from ..model import Models
 from ..simulation.comfort import ComfortLimitedPolicy, with_comfort_limits
 from ..simulation.policy import NetForce, Observation, Policy
 from ..simulation.simulator import to_motor_brake
-from ..step_api import FALLBACK_DECEL_MPS2, Status
+from ..step_api import FALLBACK_DECEL_MPS2, Status, step_inputs, step_outputs
 
 
 @dataclass(frozen=True)
 class StepInput:
+    """ecoacc_input_t: the fields of step_api.step_inputs(), in order."""
+
     gap_m: float
     speed_mps: float
     front_speed_mps: float
@@ -31,6 +33,8 @@ class StepInput:
 
 @dataclass(frozen=True)
 class StepOutput:
+    """ecoacc_output_t: the fields of step_api.step_outputs(), in order."""
+
     motor_force_N: float
     brake_force_N: float
     status: int
@@ -112,4 +116,14 @@ class ReferenceStep:
 
 
 def as_inputs(rows: np.ndarray) -> list[StepInput]:
-    return [StepInput(float(r[0]), float(r[1]), float(r[2]), int(r[3])) for r in rows]
+    """One StepInput per row of input values (the order of step_api.step_inputs())."""
+    signals = step_inputs()
+    return [
+        StepInput(*(float(v) if s.is_real else int(v) for s, v in zip(signals, r, strict=True)))
+        for r in rows
+    ]
+
+
+def output_values(y: StepOutput) -> list[float | int]:
+    """The output's values in the order of step_api.step_outputs()."""
+    return [getattr(y, s.name) for s in step_outputs()]
