@@ -41,7 +41,7 @@ def _struct_fields(header: str, struct: str) -> list[tuple[str, str, str]]:
     body = re.search(r"typedef struct \{\n([^}]*)\n\} " + struct + ";", header)
     assert body, struct
     line = re.compile(r"^\s+(\w+) (\w+);\s+/\* (.*) \*/$")
-    return [line.match(row).groups() for row in body.group(1).splitlines()]  # type: ignore[union-attr]
+    return [line.match(row).groups() for row in body.group(1).splitlines()]
 
 
 def _render_types_header() -> str:
@@ -59,7 +59,7 @@ def test_every_binding_follows_the_table():
     assert _struct_fields(header, "ecoacc_output_t") == _table(step_outputs())
     # the template renders the shipped structs byte for byte (the comments' column included)
     structs = re.compile(r"typedef struct \{.*?\} ecoacc_output_t;\n", re.DOTALL)
-    assert structs.search(_render_types_header()).group(0) == structs.search(header).group(0)  # type: ignore[union-attr]
+    assert structs.search(_render_types_header()).group(0) == structs.search(header).group(0)
 
     for struct, signals in ((cbinding.CInput, step_inputs()), (cbinding.COutput, step_outputs())):
         assert struct._fields_ == [(s.name, cbinding.CTYPES[s.c_type]) for s in signals]
@@ -98,7 +98,7 @@ def test_the_dbc_carries_the_table_signals():
 
 def test_the_ecu_c_and_the_reference_records_follow_the_table():
     config = (GENERATED / "ecu" / "ecu_config.h").read_text()
-    policies = re.findall(r"X\((\w+)\)", re.search(r"#define ECU_POLICIES\(X\) (.*)", config)[1])  # type: ignore[index]
+    policies = re.findall(r"X\((\w+)\)", re.search(r"#define ECU_POLICIES\(X\) (.*)", config)[1])
     hil = hil_component(environment(), dbc_path(), policies)
     for name in ("ecu/ecu_rx.c", "ecu/ecu_config.h"):
         assert hil.files[name].text == (GENERATED / name).read_text(), name
