@@ -12,6 +12,7 @@ from pathlib import Path
 
 from ..config import load_config
 from ..fileio import write_text_atomic
+from ..studies import gap_window as windows
 from ..studies import string_stability as strings
 from ..studies.vehicles import DEFAULT_VEHICLES, run_study, vehicle_from_file, write_study
 from .common import (
@@ -154,13 +155,7 @@ def _add_string_stability(actions: argparse._SubParsersAction, common) -> None:
 
 
 def _add_gap_window(actions: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
-    from ..studies.gap_window import (  # the module is light: no numba, torch
-        DEFAULT_GAPS_M,
-        DP_GAP_CELLS,
-        ORACLE_GAP_CELLS,
-    )
-
-    gaps = ",".join(f"{g:g}" for g in DEFAULT_GAPS_M)
+    gaps = ",".join(f"{g:g}" for g in windows.DEFAULT_GAPS_M)
     parser = actions.add_parser(
         "gap-window",
         parents=[common],
@@ -169,7 +164,8 @@ def _add_gap_window(actions: argparse._SubParsersAction, common: argparse.Argume
         "--config): find or solve the DP table of that window and drive front, idm, dp1, dp2 "
         "and the oracle (the bound of the same window) on the cycles; report km/kWh in % of "
         "the front vehicle and the oracle share. The grids follow the window: DP gap step = "
-        f"largest gap / {DP_GAP_CELLS}, oracle gap step = largest gap / {ORACLE_GAP_CELLS}, "
+        f"largest gap / {windows.DP_GAP_CELLS}, oracle gap step = largest gap / "
+        f"{windows.ORACLE_GAP_CELLS}, "
         "each at least 1 m and at most the config's; the tables use [dp] solver = "
         "'accelerated', evaluation_sweeps = 20 unless --config-solver. ADP, DQN and DDPG are "
         "left out (each window would need its own trained model). Writes gap_window.md, "
@@ -202,18 +198,9 @@ def _add_gap_window(actions: argparse._SubParsersAction, common: argparse.Argume
 
 
 def _gap_window(args: argparse.Namespace) -> int:
-    from ..studies.gap_window import (
-        StudyOptions,
-        check_gaps,
-        parse_gaps,
-        run_study,
-        summary_line,
-        write_study,
-    )
-
     base = load_config(args.config)
-    gaps = check_gaps(parse_gaps(args.gaps), base)  # refused before any work
-    options = StudyOptions(
+    gaps = windows.check_gaps(windows.parse_gaps(args.gaps), base)  # refused before any work
+    options = windows.StudyOptions(
         tuple(split_names(args.cycle)),
         args.protocol,
         fast_dp=not args.config_solver,
@@ -222,12 +209,16 @@ def _gap_window(args: argparse.Namespace) -> int:
     out = Path(args.out)
 
     def report(result, reused: bool) -> None:
-        print(summary_line(result) + (" (reused)" if reused else ""), file=sys.stderr, flush=True)
+        print(
+            windows.summary_line(result) + (" (reused)" if reused else ""),
+            file=sys.stderr,
+            flush=True,
+        )
 
-    results = run_study(
+    results = windows.run_study(
         base, gaps, options, out, Path(args.artifacts), not args.quiet, on_window=report
     )
-    paths = write_study(results, options, base.source, out)
+    paths = windows.write_study(results, options, base.source, out)
     print(paths["markdown"].read_text(encoding="utf-8"))
     print(f"wrote {paths['markdown']}, {paths['json']} and {paths['figure']}")
     return 0
