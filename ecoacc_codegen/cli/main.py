@@ -19,6 +19,7 @@ from . import (
     pipeline_cmd,
     report_cmd,
     rl_cmd,
+    scenario_cmd,
     study_cmd,
 )
 from .common import add_verbosity_arguments, log_level, setup_logging
@@ -35,6 +36,7 @@ SUBCOMMANDS = (
     pipeline_cmd,
     report_cmd,
     study_cmd,
+    scenario_cmd,
 )
 
 

@@ -1,0 +1,1 @@
+"""Scenarios a real ACC must survive: cut-ins, cut-outs, braking, dropouts, noise and delays."""
