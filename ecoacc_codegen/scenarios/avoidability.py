@@ -19,6 +19,8 @@ import numpy as np
 #: EU 2022/1426 Annex III: relative speed [km/h] -> smallest avoidable cut-in TTC [s].
 EU_CUT_IN_RELATIVE_SPEED_KMH = (10.0, 20.0, 30.0, 40.0, 50.0, 60.0)
 EU_CUT_IN_TTC_S = (0.48, 0.71, 0.94, 1.18, 1.41, 1.64)
+#: Slack on the table's end (a speed given in m/s carries rounding), km/h.
+KMH_TOLERANCE = 1e-9
 #: Samples of the braking check's time grid.
 BRAKE_CHECK_SAMPLES = 4001
 
@@ -27,12 +29,12 @@ def smallest_avoidable_ttc_s(relative_speed_mps: float) -> float | None:
     """The EU table's smallest avoidable TTC at a relative speed (None: above 60 km/h)."""
     kmh = 3.6 * relative_speed_mps
     speeds, ttcs = EU_CUT_IN_RELATIVE_SPEED_KMH, EU_CUT_IN_TTC_S
-    if kmh > speeds[-1]:
+    if kmh > speeds[-1] + KMH_TOLERANCE:
         return None
     if kmh < speeds[0]:
         slope = (ttcs[1] - ttcs[0]) / (speeds[1] - speeds[0])
         return max(ttcs[0] - slope * (speeds[0] - kmh), 0.0)
-    return float(np.interp(kmh, speeds, ttcs))
+    return float(np.interp(min(kmh, speeds[-1]), speeds, ttcs))
 
 
 def cut_in_avoidable(gap_m: float, host_speed_mps: float, car_speed_mps: float) -> bool | None:
