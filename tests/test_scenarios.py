@@ -334,3 +334,18 @@ def test_a_bad_scenario_file_fails_the_command_with_one_line(capsys, write_file)
     path = write_file("cycle = 'hwfet'\nfoo = 1\n", "bad.toml")
     assert main(["scenario", "run", str(path)]) == 2
     assert "unknown key 'foo'" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_the_exported_c_runs_beside_python_and_takes_the_validity_flag(tmp_path, capsys):
+    from pathlib import Path
+
+    generated = Path(__file__).resolve().parents[1] / "generated"
+    pick = next(p for p in shipped_scenarios() if p.stem == "dropout_high_long")
+    argv = ["scenario", "run", str(pick), "--policy", "dqn", "--c-export", str(generated)]
+    assert main([*argv, "--json", "-q", "--artifacts", str(tmp_path / "artifacts")]) == 0
+    rows = {r["runner"]: r for r in json.loads(capsys.readouterr().out)}
+    assert set(rows) == {"python", "c"}
+    assert rows["c"]["time_without_target_s"] == pytest.approx(10.0)
+    # told the target is not valid, the C runs its fallback deceleration (docs/export.md)
+    assert rows["c"]["max_decel_mps2"] > 1.5 > rows["python"]["max_decel_mps2"]

@@ -164,7 +164,7 @@ def run_scenario(
         m_gap, m_vf, valid = measurement.measure(gap, vf, truly_valid)
         _log(log, t, gap, v, vf, m_gap, m_vf, valid, x)
         if front is not None and gap <= 0.0:
-            collision_at = (t, v - vf)
+            collision_at = (t, _closing_before_mps(log, v - vf))
             break
         if k == n - 1:
             break
@@ -239,6 +239,13 @@ def _apply(
     car = FrontCar(host_x_m + gap, speed, "constant" if event.then == "constant" else "trace")
     car.offset_mps = speed - trace_now
     return car, cut_in_avoidable(gap, host_v_mps, speed)
+
+
+def _closing_before_mps(log: dict[str, list[Any]], closing_now_mps: float) -> float:
+    """The closing speed at the last sample before the contact (the contact lies between)."""
+    if len(log["gap_m"]) < 2 or not math.isfinite(log["gap_m"][-2]):
+        return closing_now_mps
+    return log["speed_mps"][-2] - log["front_speed_mps"][-2]
 
 
 def hardest_decel_mps2(models: Models, speed_mps: float) -> float:

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..config import Config
+from ..config import Config, config_hash
 from ..errors import EcoAccError
 from ..fileio import write_json_atomic
 from ..model import Models, build_models
@@ -126,7 +126,7 @@ def run_suite(
                     f"{name}: left out, no model for these settings "
                     f"(train one: {REGISTRY[name].artefact.train_command})"
                 )
-    c_policies = _c_policies(kept, c_export, outcome) if c_export is not None else {}
+    c_policies = _c_policies(kept, c_export, config, outcome) if c_export is not None else {}
     controllers = _Controllers(config, models, Path(artifacts))
     for scenario in scenarios:
         for name in kept:
@@ -141,13 +141,21 @@ def run_suite(
     return outcome
 
 
-def _c_policies(names: Sequence[str], c_export: Path, outcome: SuiteOutcome) -> dict[str, Any]:
+def _c_policies(
+    names: Sequence[str], c_export: Path, config: Config, outcome: SuiteOutcome
+) -> dict[str, Any]:
     # deferred: casadi, jinja2, cantools and numba behind the export's components
     from ..export.cbinding import ExportedC
 
     if not (Path(c_export) / "manifest.json").is_file():
         raise EcoAccError(f"{c_export}: no export here (no manifest.json; run ecoacc-export)")
     exported = ExportedC(Path(c_export))
+    made_for = exported.manifest.get("config", {})
+    if made_for.get("sha256") != config_hash(config):
+        outcome.notes.append(
+            f"{c_export} was exported for another config ({made_for.get('name', '?')}): its C "
+            "rows run that config's controllers on this config's plant"
+        )
     found = {}
     for name in names:
         if name in exported.policies:
