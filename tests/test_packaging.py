@@ -62,6 +62,7 @@ def test_the_wheel_carries_templates_dbc_data_licence_and_types(wheel):
         "data/cycles/hwfet.csv",
         "data/motors/mc_ac59_limits.csv",
         "data/vehicles/mc_ac59_1300kg.toml",
+        "data/scenarios/brake_mid_stop_2_5.toml",
         "data/README.md",
         "hil/uml_xstate_shim.c",
     ):

@@ -19,6 +19,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from ..config import Config
+from ..cycles import DriveCycle
 from ..model import Models
 from ..simulation.metrics import (
     CLOSING_MIN_SPEED_MPS,
@@ -29,7 +30,7 @@ from ..simulation.metrics import (
 )
 from ..simulation.policy import Action, Observation, Policy, command_for_speed, net_force_bounds_N
 from ..simulation.simulator import to_motor_brake
-from ..simulation.vehicle_step import step_vehicle_substeps
+from ..simulation.vehicle_step import StepResult, step_vehicle_substeps
 from .avoidability import brake_avoidable, combine_verdicts, cut_in_avoidable
 from .spec import GRID_TOLERANCE_S, Event, Scenario
 
@@ -146,7 +147,6 @@ def run_scenario(
     verdicts: list[bool | None] = []
     log: dict[str, list[Any]] = {key: [] for key in _LOG_KEYS}
     was_valid, collision_at = True, None
-    aware = hasattr(policy, "act_measured")
     policy.reset()
     n = trace.time_s.size
     for k in range(n):
@@ -168,23 +168,14 @@ def run_scenario(
             break
         if k == n - 1:
             break
-        obs = Observation(t, m_gap, v, m_vf)
         if valid and not was_valid and hasattr(policy, "forget_speed"):
             policy.forget_speed()  # the command layer's jerk state skipped the lost steps
-        if aware:
-            command: Action | None = policy.act_measured(obs, valid)
-        else:
-            command = policy.act(obs) if valid else None
         was_valid = valid
-        flagged = command is not None and bool(getattr(policy, "last_step_infeasible", False))
-        actions.append((command, flagged))
+        actions.append(_command(policy, Observation(t, m_gap, v, m_vf), valid))
         applied, flagged = actions[0]
         if applied is None:  # target lost (or the actuator's first steps): hold the speed
             applied = command_for_speed(models, v, v, dt)
-        motor, brake = to_motor_brake(models, applied, v, dt)
-        step = step_vehicle_substeps(
-            models, v, motor, brake, dt, config.constraints.speed_max_mps, sim.plant_substeps
-        )
+        step = _plant_step(models, config, applied, v)
         for key, value in (
             ("flagged", flagged),
             ("limited", step.limited),
@@ -201,12 +192,38 @@ def run_scenario(
     return ScenarioRun(scenario.name, policy.name, runner, trajectory, metrics)
 
 
+def _command(policy: Any, obs: Observation, valid: bool) -> tuple[Action | None, bool]:
+    """(the controller's command, whether it flagged the step); None: a controller without
+    a validity flag is not asked while the target is not valid."""
+    if hasattr(policy, "act_measured"):
+        command: Action | None = policy.act_measured(obs, valid)
+    else:
+        command = policy.act(obs) if valid else None
+    flagged = command is not None and bool(getattr(policy, "last_step_infeasible", False))
+    return command, flagged
+
+
+def _plant_step(models: Models, config: Config, command: Action, v_mps: float) -> StepResult:
+    """The host's plant over one control step under ``command``."""
+    sim = config.simulation
+    motor, brake = to_motor_brake(models, command, v_mps, sim.time_step_s)
+    return step_vehicle_substeps(
+        models,
+        v_mps,
+        motor,
+        brake,
+        sim.time_step_s,
+        config.constraints.speed_max_mps,
+        sim.plant_substeps,
+    )
+
+
 def _apply(
     event: Event,
     front: FrontCar | None,
     host_x_m: float,
     host_v_mps: float,
-    trace,
+    trace: DriveCycle,
     k: int,
     models: Models,
 ) -> tuple[FrontCar | None, bool | None]:
@@ -254,7 +271,17 @@ def hardest_decel_mps2(models: Models, speed_mps: float) -> float:
     return -low_N / models.vehicle.mass_kg
 
 
-def _log(log, t, gap, v, vf, m_gap, m_vf, valid, x) -> None:
+def _log(
+    log: dict[str, list[Any]],
+    t: float,
+    gap: float,
+    v: float,
+    vf: float,
+    m_gap: float,
+    m_vf: float,
+    valid: bool,
+    x: float,
+) -> None:
     for key, value in (
         ("time_s", t),
         ("gap_m", gap),
