@@ -29,9 +29,9 @@ sys.path.insert(0, str(ROOT))
 from ecoacc_codegen.config import Config  # noqa: E402
 from ecoacc_codegen.export.cformat import c_float  # noqa: E402
 from ecoacc_codegen.export.components import network_component, sigmoid_constants  # noqa: E402
-from ecoacc_codegen.export.golden import find_onnx  # noqa: E402
 from ecoacc_codegen.export.onnx_c import CNetwork, load_network  # noqa: E402
 from ecoacc_codegen.export.render import environment, render  # noqa: E402
+from ecoacc_codegen.verify.golden import find_onnx  # noqa: E402
 
 CALLS = 200
 CFLAGS = ["-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Werror", "-ffp-contract=off"]

@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/c_step.py [--generated generated] [--json FILE]
 
 Builds generated/ with gcc -O2 -ffp-contract=off (the export's flags) and measures, with
-``ecoacc_codegen.export.footprint``, every step function over the golden input vectors
+``ecoacc_codegen.verify.footprint``, every step function over the golden input vectors
 (tests/golden/: a closed-loop stretch, random states, bad inputs) and every network over
 its golden inputs: instructions per call (callgrind, one dump per call: max and mean),
 ROM (text + rodata of the objects it links), RAM (static data + the caller's state) and
@@ -27,9 +27,9 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from c_inference import CALLS, build, inclusive_instructions, synthetic_actor  # noqa: E402
 
 from ecoacc_codegen.config import Config  # noqa: E402
-from ecoacc_codegen.export.footprint import footprint_report, format_footprint  # noqa: E402
-from ecoacc_codegen.export.golden import find_onnx  # noqa: E402
 from ecoacc_codegen.export.onnx_c import load_network  # noqa: E402
+from ecoacc_codegen.verify.footprint import footprint_report, format_footprint  # noqa: E402
+from ecoacc_codegen.verify.golden import find_onnx  # noqa: E402
 
 GOLDEN = ROOT / "tests" / "golden"
 TARGETS = {"step_instructions_max": 2e6, "dp1_instructions_max": 50e3, "stack_bytes": 4096}

@@ -5,7 +5,7 @@
 Builds the export twice with its own flags at -O2: for x86-64, counted with callgrind (as
 ``benchmarks/c_step.py`` does), and for the PowerPC 750 of the MicroAutoBox II class
 (``powerpc-linux-gnu-gcc -mcpu=750``, static), counted under qemu-ppc with every executed
-instruction logged (``ecoacc_codegen.export.footprint.ppc750_instructions``). Both run the
+instruction logged (``ecoacc_codegen.verify.footprint.ppc750_instructions``). Both run the
 same ``--vectors`` golden input vectors (evenly spaced over tests/golden: the closed-loop
 stretch, random states and bad inputs), so the ratio PowerPC / x86-64 is per vector. Prints
 per entry the max and mean on each target, the ratio of the means, and the PowerPC time of
@@ -30,7 +30,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from c_step import GOLDEN, golden_rows  # noqa: E402
 
-from ecoacc_codegen.export.footprint import (  # noqa: E402
+from ecoacc_codegen.verify.footprint import (  # noqa: E402
     measure_footprint,
     ppc750_instructions,
     ppc750_microseconds,

@@ -36,7 +36,6 @@ from ecoacc_codegen.config import load_config  # noqa: E402
 from ecoacc_codegen.dp.expected import expected_value_table  # noqa: E402
 from ecoacc_codegen.dp.moves import INFEASIBLE_THRESHOLD_J  # noqa: E402
 from ecoacc_codegen.dp.table import ensure_value_table, training_cycles  # noqa: E402
-from ecoacc_codegen.export.coding import coding_changes, float64_km_per_kwh  # noqa: E402
 from ecoacc_codegen.export.lut import (  # noqa: E402
     DEFAULT_BARRIER_CELLS,
     STORAGE_TYPES,
@@ -44,6 +43,7 @@ from ecoacc_codegen.export.lut import (  # noqa: E402
     build_table_export,
 )
 from ecoacc_codegen.model import build_models  # noqa: E402
+from ecoacc_codegen.verify.coding import coding_changes, float64_km_per_kwh  # noqa: E402
 
 
 def _pair(text: str, kind=float) -> tuple:

@@ -29,11 +29,9 @@ from .dp.table import ensure_value_table, training_cycles, value_table_path
 from .errors import EcoAccError
 from .executor import LOCAL, ExecutorOptions
 from .export.components import step_policies
-from .export.exporter import ExportRequest, export_policies
+from .export.exporter import ExportRequest
 from .export.fmu import build_fmus
-from .export.fmu_check import fmu_closed_loop
 from .export.folder import DEFAULT_EXPORT_FOLDER, check_export_folder, default_export_folder
-from .export.footprint import footprint_inputs, footprint_report, format_footprint
 from .fileio import write_atomic, write_json_atomic, write_text_atomic
 from .hil.batch import HilBatch, hil_unavailable, result_name, run_hil_batch
 from .model import build_models
@@ -43,6 +41,9 @@ from .report import STATE_FILE, write_report
 from .simulation.simulator import EvalProtocol
 from .sweep import Needs, evaluate_sweep, folders, run_phases
 from .tables import EVALUATION_COLUMNS, text_table
+from .verify.checks import export_checked
+from .verify.fmu_check import fmu_closed_loop
+from .verify.footprint import footprint_inputs, footprint_report, format_footprint
 
 _log = logging.getLogger(__name__)
 
@@ -275,7 +276,7 @@ def _export(config: Config, options: PipelineOptions, policies: Sequence[str]) -
     request = ExportRequest(
         policies=tuple(p for p in exported_names() if p in policies), force=options.force
     )
-    result = export_policies(config, options.artifacts, options.generated, request)
+    result = export_checked(config, options.artifacts, options.generated, request)
     for name, why in sorted(result.manifest["skipped"].items()):
         _log.info(f"      {name}: not exported, {why}")
 

@@ -13,6 +13,7 @@ from coarse_config import COARSE
 from ecoacc_codegen.cli.export_cmd import main as export_main
 from ecoacc_codegen.config import config_from_mapping
 from ecoacc_codegen.export import exporter
+from ecoacc_codegen.verify.checks import export_checked
 
 CALLER = """#include <stdio.h>
 #include "{a}_dp1.h"
@@ -62,9 +63,7 @@ def exports(tmp_path_factory) -> dict[str, Path]:
             table_grid=None,
             prefix=prefix,
         )
-        exporter.export_policies(
-            config, root / "artifacts", root / prefix, request, progress=lambda _: None
-        )
+        export_checked(config, root / "artifacts", root / prefix, request, progress=lambda _: None)
         out[prefix] = root / prefix
     return out
 

@@ -27,10 +27,10 @@ from onnx import numpy_helper
 
 from ecoacc_codegen.config import load_config
 from ecoacc_codegen.export.components import network_component, step_policies
-from ecoacc_codegen.export.footprint import measure_footprint, traced_instructions_per_call
-from ecoacc_codegen.export.golden import find_onnx
 from ecoacc_codegen.export.onnx_c import load_network
 from ecoacc_codegen.export.render import environment
+from ecoacc_codegen.verify.footprint import measure_footprint, traced_instructions_per_call
+from ecoacc_codegen.verify.golden import find_onnx
 
 FUZZ_SECONDS = int(os.environ.get("ECOACC_FUZZ_SECONDS", "10"))
 RX_FUZZ_SECONDS = int(os.environ.get("ECOACC_FUZZ_RX_SECONDS", "30"))

@@ -18,9 +18,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from ecoacc_codegen.config import Config
-from ecoacc_codegen.export.cbinding import ExportedC
 from ecoacc_codegen.model import build_models
 from ecoacc_codegen.step_api import Status
+from ecoacc_codegen.verify.cbinding import ExportedC
 
 CONFIG = Config()
 MODELS = build_models(CONFIG)

@@ -42,6 +42,7 @@ from ecoacc_codegen.export.lut import UINT16_INFEASIBLE, build_table_export
 from ecoacc_codegen.export.onnx_c import load_network, reference_forward
 from ecoacc_codegen.model import build_models
 from ecoacc_codegen.pipeline import PipelineOptions, export_folder
+from ecoacc_codegen.verify.checks import export_checked
 
 COMPILERS = {"gcc": "gcc", "clang": "clang", "ppc": "powerpc-linux-gnu-gcc"}
 POLICY_TOLERANCE_N = 1e-6  # the same decision, computed in C instead of numpy
@@ -158,7 +159,7 @@ def _export(config, artifacts: Path, out: Path, **kwargs):
     request = exporter.ExportRequest(
         policies=kwargs.pop("policies", ("dp1", "dp2")), closed_loop=False, explicit=True, **kwargs
     )
-    return exporter.export_policies(config, artifacts, out, request, progress=lambda _: None)
+    return export_checked(config, artifacts, out, request, progress=lambda _: None)
 
 
 def _files(folder: Path) -> list[Path]:
@@ -370,12 +371,12 @@ def test_bad_requests_fail_with_one_line(tmp_path, capsys, argv, message, write_
 def test_rl_step_functions_follow_the_python_policies(tmp_path, coarse_config):
     """DQN and DDPG exported from tiny training runs: C step = Python policy + C checks."""
     _require("gcc")
-    from ecoacc_codegen.export.golden import policy_inputs, policy_vectors
-    from ecoacc_codegen.export.reference import ReferenceStep
     from ecoacc_codegen.model import build_models
     from ecoacc_codegen.rl.artifact import train_rl_model
     from ecoacc_codegen.rl.onnx_export import OnnxForcePolicyModel
     from ecoacc_codegen.rl.policy import RlPolicy
+    from ecoacc_codegen.verify.golden import policy_inputs, policy_vectors
+    from ecoacc_codegen.verify.reference import ReferenceStep
 
     tiny = {
         "episodes": 3,
@@ -484,8 +485,8 @@ def test_the_coding_takes_the_smallest_candidate_within_tolerance(
     none, the closest one and a warning."""
     from ecoacc_codegen.dp.expected import expected_value_table
     from ecoacc_codegen.dp.table import ensure_value_table, training_cycles
-    from ecoacc_codegen.export import coding
     from ecoacc_codegen.model import build_models
+    from ecoacc_codegen.verify import coding
 
     models = build_models(coarse_config)
     table = ensure_value_table(
@@ -530,7 +531,7 @@ def test_the_candidates_within_the_budget_on_the_default_grid():
     from types import SimpleNamespace
 
     from ecoacc_codegen.dp.grid import UniformAxis
-    from ecoacc_codegen.export import coding
+    from ecoacc_codegen.verify import coding
 
     gap, speed = UniformAxis.spanning(0.0, 2000.0, 10.0), UniformAxis.spanning(0.0, 40.0, 1.0)
     g = gap.points[:, None, None]

@@ -30,7 +30,6 @@ from fmpy.validation import validate_fmu  # noqa: E402
 from ecoacc_codegen.config import Config, config_from_mapping  # noqa: E402
 from ecoacc_codegen.errors import EcoAccError  # noqa: E402
 from ecoacc_codegen.export import exporter  # noqa: E402
-from ecoacc_codegen.export.cbinding import ExportedC  # noqa: E402
 from ecoacc_codegen.export.fmu import (  # noqa: E402
     BINARY_CFLAGS,
     BINARY_LDFLAGS,
@@ -38,13 +37,15 @@ from ecoacc_codegen.export.fmu import (  # noqa: E402
     build_fmus,
     fmi_headers_dir,
 )
-from ecoacc_codegen.export.fmu_check import (  # noqa: E402
+from ecoacc_codegen.model import build_models  # noqa: E402
+from ecoacc_codegen.step_api import Status  # noqa: E402
+from ecoacc_codegen.verify.cbinding import ExportedC  # noqa: E402
+from ecoacc_codegen.verify.checks import export_checked  # noqa: E402
+from ecoacc_codegen.verify.fmu_check import (  # noqa: E402
     FmuInstance,
     bits,
     fmu_closed_loop,
 )
-from ecoacc_codegen.model import build_models  # noqa: E402
-from ecoacc_codegen.step_api import Status  # noqa: E402
 
 CYCLES = ("hwfet", "us06", "wltc3b")
 VERSIONS = ("3.0", "2.0")
@@ -59,7 +60,7 @@ def _export(config: Config, policies: tuple[str, ...], root: Path) -> Path:
         policies=policies, closed_loop=False, table_grid=None, explicit=True
     )
     out = root / "generated"
-    exporter.export_policies(config, root / "artifacts", out, request, progress=lambda _: None)
+    export_checked(config, root / "artifacts", out, request, progress=lambda _: None)
     return out
 
 

@@ -218,7 +218,7 @@ class CProtectState(ctypes.Structure):
 def c_e2e():
     if not have("gcc"):
         pytest.skip("gcc not installed: run scripts/setup.sh")
-    from ecoacc_codegen.export.cbinding import ExportedC
+    from ecoacc_codegen.verify.cbinding import ExportedC
 
     lib = ExportedC(GENERATED).lib
     lib.ecoacc_crc8_sae_j1850.restype = ctypes.c_uint8
@@ -590,11 +590,11 @@ def test_dbc_resolution_does_not_change_the_decisions_measurably(policy):
         pytest.skip("gcc not installed: run scripts/setup.sh")
     from ecoacc_codegen.config import Config
     from ecoacc_codegen.cycles import load_cycle
-    from ecoacc_codegen.export.cbinding import ExportedC
     from ecoacc_codegen.hil.link import SilPolicy
     from ecoacc_codegen.model import build_models
     from ecoacc_codegen.simulation.policy import MotorBrake
     from ecoacc_codegen.simulation.simulator import simulate
+    from ecoacc_codegen.verify.cbinding import ExportedC
 
     class Unquantised:
         name = policy

@@ -275,14 +275,15 @@ def test_the_exported_steps_keep_the_comfort_limits_as_python_does(tmp_path, con
     from c_harness import build, command_lines, have, run_harness, step_outputs
 
     from ecoacc_codegen.export import exporter
-    from ecoacc_codegen.export.golden import write_golden
+    from ecoacc_codegen.verify.checks import export_checked
+    from ecoacc_codegen.verify.golden import write_golden
 
     if not have("gcc"):
         pytest.skip("gcc not installed: run scripts/setup.sh")
     config = _road_coarse(**constraints)
     request = exporter.ExportRequest(policies=("dp1", "dp2"), closed_loop=False, explicit=True)
     out, art = tmp_path / "out", tmp_path / "art"
-    exporter.export_policies(config, art, out, request, progress=lambda _: None)
+    export_checked(config, art, out, request, progress=lambda _: None)
     write_golden(out, tmp_path / "golden", config, art)
     binary = build(out, tmp_path / "build", "gcc")
     for name in ("dp1", "dp2"):

@@ -16,17 +16,18 @@ import pytest
 from ecoacc_codegen import step_api
 from ecoacc_codegen.can import layout as can_layout
 from ecoacc_codegen.can.layout import CanLayout, CommandValues, StateValues
-from ecoacc_codegen.export import cbinding, fmu
+from ecoacc_codegen.export import fmu
 from ecoacc_codegen.export.components import (
     ecu_signal_context,
     hil_component,
     step_struct_context,
 )
-from ecoacc_codegen.export.reference import StepInput, StepOutput, as_inputs, output_values
 from ecoacc_codegen.export.render import environment
 from ecoacc_codegen.resources import dbc_path
 from ecoacc_codegen.simulation.policy import Observation
 from ecoacc_codegen.step_api import STEP_SIGNALS, StepSignal, step_inputs, step_outputs
+from ecoacc_codegen.verify import cbinding
+from ecoacc_codegen.verify.reference import StepInput, StepOutput, as_inputs, output_values
 
 GENERATED = Path(__file__).resolve().parents[1] / "generated"
 #: the DBC's protection and bookkeeping signals, beside the step's

@@ -15,13 +15,13 @@ from ..export.exporter import (
     DEFAULT_TABLE_DTYPE,
     POLICIES,
     ExportRequest,
-    export_policies,
 )
 from ..export.folder import default_export_folder
-from ..export.footprint import footprint_inputs, format_footprint, measure_footprint
 from ..export.lut import DEFAULT_BARRIER_CELLS, STORAGE_TYPES
 from ..export.prefix import check_prefix
 from ..fileio import write_json_atomic
+from ..verify.checks import export_checked
+from ..verify.footprint import footprint_inputs, format_footprint, measure_footprint
 from .common import (
     DEFAULT_ARTIFACTS,
     add_verbosity_arguments,
@@ -183,10 +183,10 @@ def _run(args: argparse.Namespace) -> int:
         force=args.force,
     )
     out = Path(args.out) if args.out else default_export_folder(config)
-    result = export_policies(config, Path(args.artifacts), out, request)
+    result = export_checked(config, Path(args.artifacts), out, request)
     _print_summary(result.manifest, result.out_dir)
     if args.golden:
-        from ..export.golden import write_golden  # deferred: torch, onnxruntime
+        from ..verify.golden import write_golden  # deferred: torch, onnxruntime
 
         for path in write_golden(result.out_dir, Path(args.golden), config, Path(args.artifacts)):
             print(f"wrote {path}")

@@ -6,7 +6,8 @@ export leaves the previous output as it was. Identical inputs give
 byte-identical files (no timestamps, no absolute paths, sorted JSON). The
 manifest records the configuration; a folder that holds another
 configuration's export (or files that are no export) is replaced only with
-``force`` (:mod:`.folder`).
+``force`` (:mod:`.folder`). What the manifest measures (the table coding's closed loop,
+the footprint) comes from the checking layer above, :data:`ExportChecks`.
 """
 
 from __future__ import annotations
@@ -29,8 +30,6 @@ from ..errors import EcoAccError
 from ..model import Models, build_models
 from ..policies import PolicyKind, exported_names, names_of
 from ..resources import dbc_path
-from .closed_loop import table_closed_loop_change
-from .coding import choose_coding
 from .components import (
     Component,
     Role,
@@ -43,7 +42,6 @@ from .components import (
     table_component,
 )
 from .folder import check_export_folder, config_record
-from .footprint import target_footprints
 from .lut import TableExport, build_table_export, check_grid_request, table_errors
 from .onnx_c import load_network
 from .plan import check_output_name, render_planned
@@ -61,7 +59,7 @@ EXPECTED_DESCRIPTION = (
 )
 TABLE_POLICIES = names_of(PolicyKind.TABLE_LOOKAHEAD)
 DEFAULT_TABLE_DTYPE = "uint16"
-#: The default table grid: chosen per export by the closed loop (see :mod:`.coding`).
+#: The default table grid: chosen per export by the closed loop (:mod:`..verify.coding`).
 AUTO_GRID = "auto"
 
 
@@ -72,7 +70,7 @@ class ExportRequest:
     policies: tuple[str, ...] = POLICIES
     table_dtype: str = DEFAULT_TABLE_DTYPE
     #: (gap step m, speed step m/s[, front step m/s]); None: as solved; AUTO_GRID: the
-    #: smallest candidate coding that keeps the closed loop within tolerance (.coding)
+    #: smallest candidate coding that keeps the closed loop within tolerance (verify.coding)
     table_grid: tuple[float, ...] | str | None = AUTO_GRID
     closed_loop: bool = True  # measure the table's closed-loop cost (DP-I, three cycles)
     explicit: bool = False  # policies were named: a missing artefact is an error, not a skip
@@ -82,6 +80,21 @@ class ExportRequest:
     prefix: str = DEFAULT_PREFIX
     #: replace a folder that holds another configuration's export (or no export)
     force: bool = False
+
+
+@dataclass(frozen=True)
+class ExportChecks:
+    """The measurements an export records in its manifest. They run the generated code or
+    the closed loop, so the checking layer above supplies them (``verify.EXPORT_CHECKS``)."""
+
+    #: the table coding for AUTO_GRID: (table, expected, models, config, storage, progress) ->
+    #: a coding with ``grid``, ``value_export``, ``expected_export`` and ``report()``
+    choose_coding: Callable[..., Any]
+    #: (kind, table, export, models, config) -> per cycle, km/kWh on the float64 and on the
+    #: exported table
+    closed_loop_change: Callable[..., dict[str, dict[str, Any]]]
+    #: a written export folder -> its footprint per target
+    footprints: Callable[[Path], dict[str, Any]]
 
 
 @dataclass
@@ -96,9 +109,12 @@ def export_policies(
     out_dir: Path,
     request: ExportRequest,
     progress: Callable[[str], None] | None = None,
+    *,
+    checks: ExportChecks,
 ) -> ExportResult:
     """Render every requested component and replace ``out_dir`` with the result
-    (``progress``: a line per step; default: this module's log at INFO)."""
+    (``progress``: a line per step; default: this module's log at INFO; ``checks``: what
+    measures the coding, closed loop and footprint)."""
     progress = progress or _log.info
     check_front_predictor(config, request.policies)
     replaced = check_export_folder(out_dir, config, request.force)
@@ -120,20 +136,22 @@ def export_policies(
             _log.warning("no closed-loop measurement (--no-closed-loop): table exported as solved")
             grid = None
         if grid == AUTO_GRID:
-            coding = choose_coding(table, expected, models, config, request.table_dtype, progress)
+            coding = checks.choose_coding(
+                table, expected, models, config, request.table_dtype, progress
+            )
             grid, export = coding.grid, coding.value_export
             expected_export = coding.expected_export
         else:
             export = build_table_export(table, request.table_dtype, grid)
             expected_export = build_table_export(expected, request.table_dtype, grid)
         progress(f"value table {table.content_hash[:12]}: {_describe(export)}")
-        table_info = _table_report(table, export, grid, models, config, request, progress)
+        table_info = _table_report(table, export, grid, models, config, request, checks, progress)
         if coding is not None:
             table_info["coding"] = coding.report()
         components.append(table_component(env, export))
         if "dp1" in request.policies:
             expected_info = _expected_table_report(
-                table, expected, expected_export, grid, models, config, request, progress
+                table, expected, expected_export, grid, models, config, request, checks, progress
             )
             components.append(
                 table_component(env, expected_export, EXPECTED_TABLE, EXPECTED_DESCRIPTION)
@@ -182,7 +200,7 @@ def export_policies(
     components.append(_readme_component(env, components, config))  # lists the final names
     _check_plan(components[-2:])
     manifest = _manifest(components, config, request, table_info, expected_info, skipped)
-    _write_folder(out_dir, components, manifest)
+    _write_folder(out_dir, components, manifest, checks.footprints)
     return ExportResult(out_dir, manifest)
 
 
@@ -202,13 +220,15 @@ def check_front_predictor(config: Config, policies: Sequence[str]) -> None:
 
 
 def _expected_table_report(
-    table, expected, export, grid, models, config, request, progress
+    table, expected, export, grid, models, config, request, checks, progress
 ) -> dict[str, Any]:
     """What ``_table_report`` says of V, for DP-I's expected cost-to-go table."""
     progress(f"DP-I expected cost-to-go {expected.content_hash[:12]}: {_describe(export)}")
     info = _table_info(expected, export, grid) | {"value_table_hash": table.content_hash}
     if request.closed_loop:
-        info["closed_loop_dp1"] = _closed_loop("dp1", table, export, models, config, progress)
+        info["closed_loop_dp1"] = _closed_loop(
+            checks, "dp1", table, export, models, config, progress
+        )
     return info
 
 
@@ -231,8 +251,8 @@ def _describe(export: TableExport) -> str:
     return f"{export.storage} ({export.layout}), {points} points, {export.rom_bytes} bytes ROM"
 
 
-def _closed_loop(kind, table, export, models, config, progress) -> dict[str, Any]:
-    change = table_closed_loop_change(kind, table, export, models, config)
+def _closed_loop(checks, kind, table, export, models, config, progress) -> dict[str, Any]:
+    change = checks.closed_loop_change(kind, table, export, models, config)
     for cycle, row in change.items():
         progress(
             f"  {kind} on {cycle}: {row['float64_km_per_kWh']:.4f} -> "
@@ -254,10 +274,12 @@ def resolve_grid(grid, config: Config) -> tuple[float, ...] | str | None:
     return grid
 
 
-def _table_report(table, export, grid, models, config, request, progress) -> dict[str, Any]:
+def _table_report(table, export, grid, models, config, request, checks, progress) -> dict[str, Any]:
     info = _table_info(table, export, grid)
     if request.closed_loop and "dp2" in request.policies:
-        info["closed_loop_dp2"] = _closed_loop("dp2", table, export, models, config, progress)
+        info["closed_loop_dp2"] = _closed_loop(
+            checks, "dp2", table, export, models, config, progress
+        )
     return info
 
 
@@ -440,8 +462,14 @@ def _json(data: dict[str, Any]) -> str:
     return json.dumps(data, indent=2, sort_keys=True) + "\n"
 
 
-def _write_folder(out_dir: Path, components: list[Component], manifest: dict[str, Any]) -> None:
-    """Write everything into a temporary sibling, then swap it in (old output kept on failure)."""
+def _write_folder(
+    out_dir: Path,
+    components: list[Component],
+    manifest: dict[str, Any],
+    footprints: Callable[[Path], dict[str, Any]],
+) -> None:
+    """Write everything into a temporary sibling, measure its ``footprints`` into the
+    manifest, then swap it in (old output kept on failure)."""
     out_dir = Path(out_dir)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
@@ -452,7 +480,7 @@ def _write_folder(out_dir: Path, components: list[Component], manifest: dict[str
                 (tmp / name).parent.mkdir(parents=True, exist_ok=True)
                 (tmp / name).write_text(rendered.text, encoding="utf-8")
         (tmp / "manifest.json").write_text(_json(manifest), encoding="utf-8")
-        manifest["footprint"] = target_footprints(tmp)
+        manifest["footprint"] = footprints(tmp)
         (tmp / "manifest.json").write_text(_json(manifest), encoding="utf-8")
         old = out_dir.with_name(f".{out_dir.name}.old")
         if old.exists():

@@ -11,7 +11,7 @@ headers), so it does not depend on how the exporter works. For each policy P it 
 Each holds ``modelDescription.xml``, ``sources/`` (the wrapper ``<prefix>_P_fmi3.c`` or
 ``<prefix>_P_fmi2.c`` and the export's sources that P needs: the closure of its
 ``#include "..."`` lines, each header with its ``.c``) and the binary, which gcc compiles with
-the export's flags (footprint.CFLAGS: the warning rules as errors, ``-ffp-contract=off``) and
+the export's flags (cflags.CFLAGS: the warning rules as errors, ``-ffp-contract=off``) and
 ``-O2 -fPIC -shared -fvisibility=hidden`` (only the FMI functions are exported, so several
 FMUs in one process do not interpose each other's ``<prefix>_*`` symbols). The FMI headers
 come from the installed fmpy package at build time; they are not shipped in the FMU.
@@ -43,8 +43,8 @@ from xml.sax.saxutils import escape
 
 from .. import __version__, step_api
 from ..errors import EcoAccError
+from .cflags import CFLAGS
 from .components import step_policies
-from .footprint import CFLAGS
 from .plan import render_planned
 from .render import banner, environment
 

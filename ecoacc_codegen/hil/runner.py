@@ -39,11 +39,11 @@ from ..can.layout import CanLayout
 from ..config import Config, HilConfig
 from ..cycles import load_cycle
 from ..errors import EcoAccError
-from ..export.cbinding import ExportedC
 from ..model import build_models
 from ..policies import result_row
 from ..resources import build_cache_dir
 from ..simulation.simulator import SimResult, simulate, simulate_front
+from ..verify.cbinding import ExportedC
 from .link import BusPolicy, FaultPlan, LinkStats, SilPolicy
 
 ECU_READY_TIMEOUT_S = 10.0

@@ -27,13 +27,13 @@ import numpy as np
 from ..config import Config
 from ..cycles import DriveCycle
 from ..errors import ConfigError, EcoAccError
-from ..export.reference import ReferenceStep, StepInput
 from ..fileio import write_json_atomic
 from ..model import Models, build_models
 from ..policies import PolicyContext, PolicyKind, check_policy_names, make_policy, names_of
 from ..policies.registry import REGISTRY
 from ..simulation.column import ColumnRun, simulate_column
 from ..simulation.policy import MotorBrake, Observation, Policy
+from ..verify.reference import ReferenceStep, StepInput
 from .figures import string_stability_figure
 
 _log = logging.getLogger(__name__)
@@ -250,7 +250,7 @@ def python_hosts(
 
 
 class _ReferencePolicy:
-    """A :class:`~..export.reference.ReferenceStep` (a Python policy behind the C step's
+    """A :class:`~..verify.reference.ReferenceStep` (a Python policy behind the C step's
     input and output checks) as a simulator policy."""
 
     def __init__(self, name: str, reference) -> None:
@@ -275,7 +275,7 @@ def coded_table_hosts(
 ) -> list[Policy]:
     """``cars`` DP-Forward controllers (``dp1``, ``dp2``) reading their table as the export
     in ``generated`` codes it, behind the C step's input and output checks (the golden
-    data's reference, :func:`..export.golden.write_golden`)."""
+    data's reference, :func:`..verify.golden.write_golden`)."""
     # deferred: numba (dp, and the export's table coding on it)
     from ..dp.expected import expected_value_table
     from ..dp.policies import FORWARD_POLICIES
@@ -312,8 +312,8 @@ def coded_table_hosts(
 def exported_hosts(name: str, cars: int, generated: Path) -> list[Policy]:
     """``cars`` instances of the exported C step function (each its own state)."""
     # deferred: casadi, jinja2, cantools and numba behind the export's components
-    from ..export.cbinding import ExportedC
-    from ..export.fmu_check import CPolicy
+    from ..verify.cbinding import ExportedC
+    from ..verify.fmu_check import CPolicy
 
     exported = ExportedC(generated)
     return [CPolicy(name, exported.step_function(name)) for _ in range(cars)]
@@ -402,7 +402,7 @@ def _run_exported(
     on_result: Callable[[ColumnResult], None] | None,
 ) -> None:
     # deferred: casadi, jinja2, cantools and numba behind the export's components
-    from ..export.cbinding import ExportedC
+    from ..verify.cbinding import ExportedC
 
     in_c = set(ExportedC(exported).policies)
     for name in names:

@@ -1,6 +1,6 @@
 """Golden data for the exported C: seeded inputs per component and the Python references.
 
-``python -m ecoacc_codegen.export.golden [--generated DIR] [--out DIR]`` writes
+``python -m ecoacc_codegen.verify.golden [--generated DIR] [--out DIR]`` writes
 ``<component>.json`` files: the inputs the tests feed to the compiled harness
 and the outputs the toolkit's Python side gives for them (onnxruntime for the
 networks, the Python controllers behind the C step's input/output checks for
@@ -20,14 +20,14 @@ from ..cycles import load_cycle
 from ..dp.expected import expected_value_table
 from ..dp.policies import FORWARD_POLICIES
 from ..dp.table import ensure_value_table, training_cycles
+from ..export.lut import TableExport, build_table_export
+from ..export.onnx_c import load_network
 from ..fileio import write_json_atomic
 from ..model import Models, build_models
 from ..policies import PolicyKind, names_of
 from ..resources import shipped_adp_models_dir, shipped_rl_models_dir
 from ..simulation.policy import IdmPolicy
 from ..simulation.simulator import simulate
-from .lut import TableExport, build_table_export
-from .onnx_c import load_network
 from .reference import ReferenceStep, as_inputs, output_values
 
 SEED = 20261212

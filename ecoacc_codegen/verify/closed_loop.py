@@ -9,9 +9,9 @@ from ..config import Config
 from ..cycles import load_cycle
 from ..dp.policies import FORWARD_POLICIES
 from ..dp.table import ValueTable
+from ..export.lut import TableExport
 from ..model import Models
 from ..simulation.simulator import simulate
-from .lut import TableExport
 
 CYCLES = ("hwfet", "us06", "wltc3b")
 

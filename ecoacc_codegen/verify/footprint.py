@@ -37,12 +37,12 @@ from typing import Any
 import numpy as np
 
 from ..errors import EcoAccError
+from ..export.cflags import CFLAGS
+from ..export.components import export_prefix, step_policies
+from ..export.onnx_c import load_network
 from ..model import build_models
-from .components import export_prefix, step_policies
 from .golden import SEED, find_onnx, policy_inputs
-from .onnx_c import load_network
 
-CFLAGS = ("-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Werror", "-ffp-contract=off")
 #: PowerPC 750GL of a MicroAutoBox II; the time estimate assumes this many instructions per
 #: cycle (a 2-issue in-order core: about 1 on such branchy floating-point code)
 PPC750_CLOCK_HZ = 900e6

@@ -16,10 +16,10 @@ import subprocess
 from pathlib import Path
 
 from ..errors import EcoAccError
+from ..export.cflags import CFLAGS
+from ..export.components import export_prefix, step_policies
 from ..resources import build_cache_dir
 from ..step_api import StepSignal, step_inputs, step_outputs
-from .components import export_prefix, step_policies
-from .footprint import CFLAGS
 
 #: bytes reserved for a policy's state struct: the exported ones are 4 to 16 bytes (see
 #: ecoacc-export --report), so this leaves room for any future one

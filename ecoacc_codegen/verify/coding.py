@@ -20,9 +20,9 @@ from typing import Any
 from ..config import Config
 from ..dp.expected import ExpectedValueTable
 from ..dp.table import ValueTable
+from ..export.lut import DEFAULT_BARRIER_CELLS, TableExport, build_table_export
 from ..model import Models
 from .closed_loop import CYCLES, closed_loop_km_per_kwh
-from .lut import DEFAULT_BARRIER_CELLS, TableExport, build_table_export
 
 _log = logging.getLogger(__name__)
 

@@ -1,0 +1,1 @@
+"""Checks of the exported C: footprint, golden data, closed loops, FMUs, and running it."""
