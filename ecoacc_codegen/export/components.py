@@ -30,6 +30,7 @@ from ..dp.table import ValueTable
 from ..errors import EcoAccError
 from ..model import Models
 from ..model import expressions as ex
+from ..policies import PolicySpec, StepExport
 from ..simulation.comfort import (
     accel_limit_mps2,
     decel_limit_mps2,
@@ -311,6 +312,19 @@ def table_component(
     return Component(name, Role.TABLE, files, source, export.source_hash, details)
 
 
+def _step_export(spec: PolicySpec) -> StepExport:
+    if spec.export is None:
+        raise EcoAccError(f"internal: '{spec.name}' has no C step function (PolicySpec.export)")
+    return spec.export
+
+
+def _own_state(step_export: StepExport) -> list[str]:
+    """The step function's own state fields: the front-speed trend, or only a step count."""
+    if step_export.steps_state_doc is None:
+        return [TREND_STATE_FIELD]
+    return [f"uint32_t steps; /* {step_export.steps_state_doc} */"]
+
+
 def _candidate_deltas(policy: DpForward1Policy | DpForward2Policy) -> tuple[float, float, int]:
     """(first, step, n) of the candidate speed changes, checked to reproduce numpy's arange."""
     deltas = policy.deltas
@@ -323,46 +337,34 @@ def _candidate_deltas(policy: DpForward1Policy | DpForward2Policy) -> tuple[floa
 
 def dp_policy_component(
     env: jinja2.Environment,
-    kind: str,
+    spec: PolicySpec,
     table: ValueTable,
     export: TableExport,
     models: Models,
     config: Config,
     table_name: str = "value_table",
 ) -> Component:
-    """DP-Forward I or II as a step function over its exported table (``export``: V for
-    DP-II, DP-I's expected cost-to-go for DP-I; ``table_name`` its component)."""
+    """A DP-Forward policy as a step function over the exported table it reads
+    (``export``: V or DP-I's expected cost-to-go, as ``spec.export.table`` says;
+    ``table_name`` its component)."""
+    kind, step_export = spec.name, _step_export(spec)
     cls = FORWARD_POLICIES[kind]
     policy = export.attach(cls(table, models, config))
     first, step, n = _candidate_deltas(policy)
     prefix = f"ecoacc_{kind}"
-    description = (
-        "DP-Forward I: one-step look-ahead, expected cost-to-go under the front-speed chain"
-        if kind == "dp1"
-        else "DP-Forward II: two-step look-ahead, front speed extrapolated linearly"
-    )
     fine = policy.fine_offsets
-    work = (
-        f"{n} + {fine.size} candidate speeds, one lookup of the expected cost-to-go each"
-        if kind == "dp1"
-        else f"{n} x {n} + {fine.size} x {fine.size} candidate speed pairs, one table lookup each"
-    )
+    work = step_export.work_per_step.format(n=n, fine=fine.size)
     context = {
         "banner": banner(f"DP value table {table.content_hash[:12]}"),
         "header_name": f"{prefix}.h",
         "source_name": f"{prefix}.c",
-        "description": description,
+        "description": step_export.description,
         "python_class": cls.__name__,
         "guard": f"{prefix.upper()}_H",
         "prefix": prefix,
         "kind": kind,
         "work_per_step": work,
-        "state_fields": state_fields(
-            ["uint32_t steps; /* steps since init (DP-I keeps no other state) */"]
-            if kind == "dp1"
-            else [TREND_STATE_FIELD],
-            config.constraints,
-        ),
+        "state_fields": state_fields(_own_state(step_export), config.constraints),
         "comfort": comfort_context(config.constraints),
         "table_header": f"ecoacc_{table_name}.h",
         "table_prefix": f"ecoacc_{table_name}",
@@ -508,28 +510,24 @@ def _constant_doc(net: CNetwork, name: str, values: np.ndarray) -> str:
 
 
 def rl_policy_component(
-    env: jinja2.Environment, algo: str, net: CNetwork, constraints: ConstraintsConfig
+    env: jinja2.Environment, spec: PolicySpec, net: CNetwork, constraints: ConstraintsConfig
 ) -> Component:
-    """The DQN or DDPG step function around its exported network."""
+    """An RL agent's step function (DQN, DDPG, ...) around its exported policy network."""
+    algo, step_export = spec.name, _step_export(spec)
     prefix = f"ecoacc_{algo}"
     net_prefix = f"ecoacc_net_{c_identifier(net.name)}"
     ranges = json.loads(net.metadata["input_ranges"])
     names = ("gap_m", "speed_mps", "front_speed_mps", "front_speed_change_mps")
-    description = (
-        "DDPG policy: the actor's (F_m, F_b), limited to the actuators"
-        if algo == "ddpg"
-        else "DQN policy: the greedy net force level, split optimally into (F_m, F_b)"
-    )
     context = {
         "banner": banner(f"ONNX model of {algo} ({net.model_hash[:12]})"),
         "header_name": f"{prefix}.h",
         "source_name": f"{prefix}.c",
-        "description": description,
+        "description": step_export.description,
         "guard": f"{prefix.upper()}_H",
         "prefix": prefix,
         "kind": algo,
         "work_per_step": f"one network inference ({net.macs} multiply-accumulates)",
-        "state_fields": state_fields([TREND_STATE_FIELD], constraints),
+        "state_fields": state_fields(_own_state(step_export), constraints),
         "comfort": comfort_context(constraints),
         "net_header": f"{net_prefix}.h",
         "net_prefix": net_prefix,
@@ -552,28 +550,34 @@ def rl_policy_component(
 
 
 def adp_policy_component(
-    env: jinja2.Environment, net: CNetwork, value_fn: Any, models: Models, config: Config
+    env: jinja2.Environment,
+    spec: PolicySpec,
+    net: CNetwork,
+    value_fn: Any,
+    models: Models,
+    config: Config,
 ) -> Component:
     """ADP-Forward as a step function around the exported value network."""
     # deferred: torch, onnxruntime (adp)
     from ..adp.controller import AdpForwardPolicy
 
+    step_export = _step_export(spec)
     policy = AdpForwardPolicy(value_fn, models, config)
-    prefix = "ecoacc_adp"
+    prefix = f"ecoacc_{spec.name}"
     net_prefix = f"ecoacc_net_{c_identifier(net.name)}"
     adp = config.adp
     context = {
         "banner": banner(f"ONNX model of the ADP value network ({net.model_hash[:12]})"),
         "header_name": f"{prefix}.h",
         "source_name": f"{prefix}.c",
-        "description": "ADP-Forward: N-step look-ahead with the value network as cost-to-go",
+        "description": step_export.description,
         "guard": f"{prefix.upper()}_H",
         "prefix": prefix,
         "work_per_step": (
             f"{policy.sequences_per_step} look-ahead sequences, one network inference "
             f"({net.macs} multiply-accumulates) each"
         ),
-        "state_fields": state_fields([TREND_STATE_FIELD], config.constraints),
+        "state_fields": state_fields(_own_state(step_export), config.constraints),
         "comfort": comfort_context(config.constraints),
         "net_header": f"{net_prefix}.h",
         "net_prefix": net_prefix,
@@ -592,10 +596,12 @@ def adp_policy_component(
     }
     files = {
         f"{prefix}.h": render_planned(env, "ecoacc_policy.h.j2", pick(context, StepHeaderContext)),
-        f"{prefix}.c": render_planned(env, "ecoacc_adp.c.j2", pick(context, AdpContext)),
+        f"{prefix}.c": render_planned(env, f"{prefix}.c.j2", pick(context, AdpContext)),
     }
     details = {"network": f"net_{net.name}", "sequences_per_step": policy.sequences_per_step}
-    return Component("adp", Role.STEP_FUNCTION, files, f"net_{net.name}", net.model_hash, details)
+    return Component(
+        spec.name, Role.STEP_FUNCTION, files, f"net_{net.name}", net.model_hash, details
+    )
 
 
 def hil_component(env: jinja2.Environment, dbc_path: Path, policies: list[str]) -> Component:

@@ -28,7 +28,7 @@ from ..dp.expected import expected_value_table
 from ..dp.table import ValueTable, ensure_value_table, training_cycles
 from ..errors import EcoAccError
 from ..model import Models, build_models
-from ..policies import PolicyKind, exported_names, names_of
+from ..policies import ExportTable, PolicyKind, PolicySpec, exported_names, exported_specs
 from ..resources import dbc_path
 from .components import (
     Component,
@@ -57,7 +57,6 @@ EXPECTED_DESCRIPTION = (
     "DP-I's expected cost-to-go E(g, v+, v_f) = sum_l P(v_f,l | v_f) V(g + v_f,l dt/2, v+, "
     "v_f,l), g = gap + v_f dt/2 - host travel, J"
 )
-TABLE_POLICIES = names_of(PolicyKind.TABLE_LOOKAHEAD)
 DEFAULT_TABLE_DTYPE = "uint16"
 #: The default table grid: chosen per export by the closed loop (:mod:`..verify.coding`).
 AUTO_GRID = "auto"
@@ -127,7 +126,8 @@ def export_policies(
     table_info: dict[str, Any] | None = None
     expected_info: dict[str, Any] | None = None
     networks = []
-    if any(p in TABLE_POLICIES for p in request.policies):
+    table_specs = _requested(PolicyKind.TABLE_LOOKAHEAD, request)
+    if table_specs:
         grid = resolve_grid(request.table_grid, config)  # checked before minutes of solving
         table = _table(config, models, artifacts_dir)
         expected = expected_value_table(table, config)
@@ -145,41 +145,46 @@ def export_policies(
             export = build_table_export(table, request.table_dtype, grid)
             expected_export = build_table_export(expected, request.table_dtype, grid)
         progress(f"value table {table.content_hash[:12]}: {_describe(export)}")
-        table_info = _table_report(table, export, grid, models, config, request, checks, progress)
+        measured = table_specs if request.closed_loop else ()
+        reading_value = _reading(measured, ExportTable.VALUE)
+        table_info = _table_info(table, export, grid)
+        table_info |= _closed_loops(checks, reading_value, table, export, models, config, progress)
         if coding is not None:
             table_info["coding"] = coding.report()
         components.append(table_component(env, export))
-        if "dp1" in request.policies:
-            expected_info = _expected_table_report(
-                table, expected, expected_export, grid, models, config, request, checks, progress
+        if _reading(table_specs, ExportTable.EXPECTED):
+            expected_info = _expected_table_report(table, expected, expected_export, grid, progress)
+            reading_expected = _reading(measured, ExportTable.EXPECTED)
+            expected_info |= _closed_loops(
+                checks, reading_expected, table, expected_export, models, config, progress
             )
-            components.append(
-                table_component(env, expected_export, EXPECTED_TABLE, EXPECTED_DESCRIPTION)
-            )
-            components.append(
-                dp_policy_component(
-                    env, "dp1", table, expected_export, models, config, EXPECTED_TABLE
-                )
-            )
-        if "dp2" in request.policies:
-            components.append(dp_policy_component(env, "dp2", table, export, models, config))
-    for name in names_of(PolicyKind.VALUE_NETWORK):
-        if name not in request.policies:
-            continue
-        found = _adp_network(env, models, config, artifacts_dir, request.explicit)
+        #: each table a step function may read: (coded table, component, its description)
+        coded = {
+            ExportTable.VALUE: (export, "value_table", None),
+            ExportTable.EXPECTED: (expected_export, EXPECTED_TABLE, EXPECTED_DESCRIPTION),
+        }
+        emitted = {ExportTable.VALUE}
+        for spec in table_specs:
+            read, name, description = coded[spec.export.table]
+            if spec.export.table not in emitted:  # a table's component before its first reader
+                emitted.add(spec.export.table)
+                components.append(table_component(env, read, name, description))
+            components.append(dp_policy_component(env, spec, table, read, models, config, name))
+    for spec in _requested(PolicyKind.VALUE_NETWORK, request):
+        found = _adp_network(env, spec, models, config, artifacts_dir, request.explicit)
         if isinstance(found, str):
-            skipped[name] = found
+            skipped[spec.name] = found
             continue
         from ..adp.onnx_model import OnnxValueFunction  # deferred: onnxruntime
 
         component, net, path = found
         components.append(component)
-        components.append(adp_policy_component(env, net, OnnxValueFunction(path), models, config))
+        value_fn = OnnxValueFunction(path)
+        components.append(adp_policy_component(env, spec, net, value_fn, models, config))
         networks.append(net)
-    for algo in names_of(PolicyKind.POLICY_NETWORK):
-        if algo not in request.policies:
-            continue
-        found = _rl_network(env, algo, config, artifacts_dir)
+    for spec in _requested(PolicyKind.POLICY_NETWORK, request):
+        algo = spec.name
+        found = _rl_network(env, spec, config, artifacts_dir)
         if found is None:
             why = f"no trained {algo} model for the config (run 'ecoacc rl train --algo {algo}')"
             if request.explicit:
@@ -188,7 +193,7 @@ def export_policies(
             continue
         net_component, net = found
         components.append(net_component)
-        components.append(rl_policy_component(env, algo, net, config.constraints))
+        components.append(rl_policy_component(env, spec, net, config.constraints))
         networks.append(net)
     step_functions = [c.name for c in components if c.role == Role.STEP_FUNCTION]
     if request.dbc is not None and step_functions:
@@ -204,14 +209,21 @@ def export_policies(
     return ExportResult(out_dir, manifest)
 
 
-#: The step functions that predict the front speed; their C extrapolates it linearly.
-PREDICTING_POLICIES = ("dp2", "adp")
+def _requested(kind: PolicyKind, request: ExportRequest) -> tuple[PolicySpec, ...]:
+    """The requested policies of ``kind`` with a C step function, in the registry's order."""
+    return tuple(spec for spec in exported_specs(kind) if spec.name in request.policies)
+
+
+def _reading(specs: Sequence[PolicySpec], table: ExportTable) -> tuple[PolicySpec, ...]:
+    """The table look-ahead ``specs`` whose step function reads ``table``."""
+    return tuple(spec for spec in specs if spec.export.table == table)
 
 
 def check_front_predictor(config: Config, policies: Sequence[str]) -> None:
     """Refuse to export a predicting policy whose ``[dp] front_predictor`` the C lacks."""
     kind = config.dp.front_predictor
-    asked = [p for p in policies if p in PREDICTING_POLICIES]
+    predicting = [s.name for s in exported_specs(*PolicyKind) if s.export.predicts_front]
+    asked = [p for p in policies if p in predicting]
     if asked and kind != "linear":
         raise EcoAccError(
             f"{', '.join(asked)}: the exported C extrapolates the front speed linearly; "
@@ -219,17 +231,10 @@ def check_front_predictor(config: Config, policies: Sequence[str]) -> None:
         )
 
 
-def _expected_table_report(
-    table, expected, export, grid, models, config, request, checks, progress
-) -> dict[str, Any]:
-    """What ``_table_report`` says of V, for DP-I's expected cost-to-go table."""
+def _expected_table_report(table, expected, export, grid, progress) -> dict[str, Any]:
+    """What the value table's report says of V, for DP-I's expected cost-to-go table."""
     progress(f"DP-I expected cost-to-go {expected.content_hash[:12]}: {_describe(export)}")
-    info = _table_info(expected, export, grid) | {"value_table_hash": table.content_hash}
-    if request.closed_loop:
-        info["closed_loop_dp1"] = _closed_loop(
-            checks, "dp1", table, export, models, config, progress
-        )
-    return info
+    return _table_info(expected, export, grid) | {"value_table_hash": table.content_hash}
 
 
 def _table_info(values, export: TableExport, grid) -> dict[str, Any]:
@@ -274,16 +279,20 @@ def resolve_grid(grid, config: Config) -> tuple[float, ...] | str | None:
     return grid
 
 
-def _table_report(table, export, grid, models, config, request, checks, progress) -> dict[str, Any]:
-    info = _table_info(table, export, grid)
-    if request.closed_loop and "dp2" in request.policies:
-        info["closed_loop_dp2"] = _closed_loop(
-            checks, "dp2", table, export, models, config, progress
+def _closed_loops(checks, specs, table, export, models, config, progress) -> dict[str, Any]:
+    """``closed_loop_<name>``: each of ``specs`` (table look-ahead) on its coded table
+    ``export``, against the float64 one."""
+    return {
+        f"closed_loop_{spec.name}": _closed_loop(
+            checks, spec.name, table, export, models, config, progress
         )
-    return info
+        for spec in specs
+    }
 
 
-def _adp_network(env, models: Models, config: Config, artifacts_dir: Path, explicit: bool):
+def _adp_network(
+    env, spec: PolicySpec, models: Models, config: Config, artifacts_dir: Path, explicit: bool
+):
     """(component, network, path), or why there is none (an error if ADP was named)."""
     # deferred: torch, onnxruntime (adp)
     from ..adp.artifact import adp_table_key, find_adp_model
@@ -295,10 +304,9 @@ def _adp_network(env, models: Models, config: Config, artifacts_dir: Path, expli
         if explicit:
             raise EcoAccError(why)
         return why
-    net = load_network(path, "adp_value")
+    net = load_network(path, f"{spec.name}_value")
     _check_table_key(path, net.metadata, key)
-    description = "ADP value network: cost-to-go J and feasibility logit at (gap, v, v_f)"
-    return network_component(env, net, path, description), net, path
+    return network_component(env, net, path, spec.export.network_description), net, path
 
 
 def _check_table_key(path: Path, metadata: dict[str, str], table_key: str) -> None:
@@ -310,25 +318,21 @@ def _check_table_key(path: Path, metadata: dict[str, str], table_key: str) -> No
         )
 
 
-def _rl_network(env, algo: str, config: Config, artifacts_dir: Path):
+def _rl_network(env, spec: PolicySpec, config: Config, artifacts_dir: Path):
     # deferred: torch, SB3 (rl)
     from ..rl.artifact import find_rl_model
 
+    algo = spec.name
     path = find_rl_model(algo, tuple(config.rl.train_cycles), config, artifacts_dir / "rl")
     if path is None:
         return None
     net = load_network(path, algo)
     if net.n_inputs != 4:
         raise EcoAccError(f"{path}: expected 4 observations, the model takes {net.n_inputs}")
-    want_outputs = 2 if algo == "ddpg" else 1
+    want_outputs = spec.export.network_outputs
     if net.n_outputs != want_outputs:
         raise EcoAccError(f"{path}: expected {want_outputs} outputs, got {net.n_outputs}")
-    description = (
-        "DDPG actor: (F_m, F_b) in N from the observation"
-        if algo == "ddpg"
-        else "DQN: greedy net wheel force level in N from the observation"
-    )
-    return network_component(env, net, path, description), net
+    return network_component(env, net, path, spec.export.network_description), net
 
 
 def _build_component(env, components, step_policies, networks, table_info) -> Component:

@@ -59,6 +59,31 @@ class Artefact:
     train_command: str  # what a user runs to train it
 
 
+class ExportTable(StrEnum):
+    """The exported table a table look-ahead step function reads."""
+
+    VALUE = "value"  # the value table V
+    EXPECTED = "expected"  # DP-I's expected cost-to-go E over the front-speed chain
+
+
+@dataclass(frozen=True)
+class StepExport:
+    """How ``ecoacc-export`` writes a policy's C step function. The policy's kind picks the
+    builder (export.exporter.STEP_BUILDERS); these are what differ within a kind."""
+
+    description: str  # the step function's one-line summary (its C header)
+    #: table look-ahead: the work per step, formatted with ``n`` (candidate speed changes)
+    #: and ``fine`` (the fine candidates around the best)
+    work_per_step: str = ""
+    table: ExportTable = ExportTable.VALUE  # table look-ahead: the table it reads
+    #: None: the state keeps the front-speed trend; else the doc of its one field, a step count
+    steps_state_doc: str | None = None
+    #: the C extrapolates the front speed linearly (needs ``[dp] front_predictor = 'linear'``)
+    predicts_front: bool = False
+    network_description: str = ""  # network kinds: the exported network's description
+    network_outputs: int = 1  # policy network: its outputs (one force level, or (F_m, F_b))
+
+
 @dataclass(frozen=True)
 class PolicySpec:
     name: str
@@ -67,7 +92,12 @@ class PolicySpec:
     description: str  # ``ecoacc evaluate --help``
     build: PolicyFactory | None  # None: the reference, run by ``simulate_front``
     artefact: Artefact | None = None  # learned policies only
-    exported: bool = False  # has a C step function (``ecoacc-export``)
+    export: StepExport | None = None  # its C step function (``ecoacc-export``); None: none
+
+    @property
+    def exported(self) -> bool:
+        """Whether ``ecoacc-export`` writes a C step function for it."""
+        return self.export is not None
 
 
 # --- factories -----------------------------------------------------------------------
@@ -209,7 +239,13 @@ REGISTRY: dict[str, PolicySpec] = {
             PolicyKind.TABLE_LOOKAHEAD,
             "DP-Forward I: one-step look-ahead on the DP value table ([dp])",
             _forward("dp1"),
-            exported=True,
+            export=StepExport(
+                "DP-Forward I: one-step look-ahead, expected cost-to-go under the front-speed "
+                "chain",
+                "{n} + {fine} candidate speeds, one lookup of the expected cost-to-go each",
+                ExportTable.EXPECTED,
+                steps_state_doc="steps since init (DP-I keeps no other state)",
+            ),
         ),
         PolicySpec(
             "dp2",
@@ -217,7 +253,11 @@ REGISTRY: dict[str, PolicySpec] = {
             PolicyKind.TABLE_LOOKAHEAD,
             "DP-Forward II: two-step look-ahead, front speed extrapolated",
             _forward("dp2"),
-            exported=True,
+            export=StepExport(
+                "DP-Forward II: two-step look-ahead, front speed extrapolated linearly",
+                "{n} x {n} + {fine} x {fine} candidate speed pairs, one table lookup each",
+                predicts_front=True,
+            ),
         ),
         PolicySpec(
             "adp",
@@ -226,7 +266,12 @@ REGISTRY: dict[str, PolicySpec] = {
             "ADP-Forward: N-step look-ahead on the value network ([adp])",
             _adp,
             Artefact(_adp_training_sets, _adp_find, _adp_train, "ecoacc adp train"),
-            exported=True,
+            export=StepExport(
+                "ADP-Forward: N-step look-ahead with the value network as cost-to-go",
+                predicts_front=True,
+                network_description="ADP value network: cost-to-go J and feasibility logit at "
+                "(gap, v, v_f)",
+            ),
         ),
         PolicySpec(
             "dqn",
@@ -235,7 +280,10 @@ REGISTRY: dict[str, PolicySpec] = {
             "DQN: Q-network over net-force levels, exported ONNX ([rl])",
             _rl("dqn"),
             _rl_artefact("dqn"),
-            exported=True,
+            export=StepExport(
+                "DQN policy: the greedy net force level, split optimally into (F_m, F_b)",
+                network_description="DQN: greedy net wheel force level in N from the observation",
+            ),
         ),
         PolicySpec(
             "ddpg",
@@ -244,7 +292,11 @@ REGISTRY: dict[str, PolicySpec] = {
             "DDPG: deterministic actor for (F_m, F_b), ONNX ([rl])",
             _rl("ddpg"),
             _rl_artefact("ddpg"),
-            exported=True,
+            export=StepExport(
+                "DDPG policy: the actor's (F_m, F_b), limited to the actuators",
+                network_description="DDPG actor: (F_m, F_b) in N from the observation",
+                network_outputs=2,
+            ),
         ),
         PolicySpec(
             ORACLE,
@@ -265,6 +317,11 @@ def policy_names() -> list[str]:
 def names_of(*kinds: PolicyKind) -> tuple[str, ...]:
     """The policies of these kinds, in the registry's order."""
     return tuple(name for name, spec in REGISTRY.items() if spec.kind in kinds)
+
+
+def exported_specs(*kinds: PolicyKind) -> tuple[PolicySpec, ...]:
+    """The policies of these kinds with a C step function, in the registry's order."""
+    return tuple(spec for spec in REGISTRY.values() if spec.exported and spec.kind in kinds)
 
 
 def learned_names() -> tuple[str, ...]:
