@@ -34,7 +34,7 @@ from ecoacc_codegen.cli.main import main as cli_main
 from ecoacc_codegen.config import Config, config_from_mapping, load_config
 from ecoacc_codegen.dp.table import ensure_value_table, training_cycles
 from ecoacc_codegen.errors import EcoAccError
-from ecoacc_codegen.export import exporter
+from ecoacc_codegen.export import exporter, lut
 from ecoacc_codegen.export.cformat import c_double, c_float
 from ecoacc_codegen.export.components import step_policies
 from ecoacc_codegen.export.folder import check_export_folder, config_record, default_export_folder
@@ -523,6 +523,54 @@ def test_the_coding_takes_the_smallest_candidate_within_tolerance(
     assert (chosen.value_export.axes[0].n, chosen.value_export.barrier_cells) == (fine, (3, 8))
     assert [c["largest_change_pct"] for c in chosen.report()["candidates"]] == [0.5, 0.4, 0.3, 0.6]
     assert "no table coding" in caplog.text
+
+
+def test_the_golden_data_reads_the_table_the_export_coded(coarse_config, tmp_path):
+    """A coding with other soft-barrier widths than the default: the golden table vectors
+    and DP-I's are those of the coded tables the export holds (its manifest's record)."""
+    from ecoacc_codegen.dp.expected import expected_value_table
+    from ecoacc_codegen.verify import coding, golden
+    from ecoacc_codegen.verify.checks import EXPORT_CHECKS
+
+    grid, cells = (120.0, 4.0, 4.0), (2, 10)
+
+    def chosen(table, expected, _models, _config, storage, _progress):
+        value = build_table_export(table, storage, grid, cells)
+        return coding.Coding(grid, value, build_table_export(expected, storage, grid, cells), True)
+
+    checks = replace(
+        EXPORT_CHECKS,
+        choose_coding=chosen,
+        closed_loop_change=lambda *_: {},
+        footprints=lambda _folder: {},
+    )
+    request = exporter.ExportRequest(policies=("dp1",), explicit=True, dbc=None)
+    art, out = tmp_path / "art", tmp_path / "out"
+    result = exporter.export_policies(coarse_config, art, out, request, checks=checks)
+    assert result.manifest["value_table"]["barrier_cells"] == list(cells)
+    golden.write_golden(out, tmp_path / "golden", coarse_config, art)
+
+    models = build_models(coarse_config)
+    table = ensure_value_table(coarse_config, models, training_cycles(coarse_config), art / "dp")
+    vectors = {}
+    for barrier in (cells, lut.DEFAULT_BARRIER_CELLS):
+        rng = np.random.default_rng(golden.SEED)
+        golden.policy_inputs(models, coarse_config, rng)
+        vectors[barrier] = golden.table_vectors(
+            build_table_export(table, "uint16", grid, barrier), rng
+        )
+    assert vectors[cells] != vectors[lut.DEFAULT_BARRIER_CELLS]  # the widths matter here
+    written = json.loads((tmp_path / "golden" / "table.json").read_text())
+    assert written == json.loads(json.dumps(vectors[cells]))
+    expected = build_table_export(expected_value_table(table, coarse_config), "uint16", grid, cells)
+    assert (
+        golden.recorded_table_export(
+            expected_value_table(table, coarse_config),
+            result.manifest,
+            result.manifest["dp1_expected_table"],
+        ).codes.tobytes()
+        == expected.codes.tobytes()
+    )
 
 
 def test_the_candidates_within_the_budget_on_the_default_grid():

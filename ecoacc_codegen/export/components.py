@@ -320,7 +320,7 @@ def _step_export(spec: PolicySpec) -> StepExport:
 
 def _own_state(step_export: StepExport) -> list[str]:
     """The step function's own state fields: the front-speed trend, or only a step count."""
-    if step_export.steps_state_doc is None:
+    if step_export.keeps_front_trend:
         return [TREND_STATE_FIELD]
     return [f"uint32_t steps; /* {step_export.steps_state_doc} */"]
 

@@ -83,6 +83,11 @@ class StepExport:
     network_description: str = ""  # network kinds: the exported network's description
     network_outputs: int = 1  # policy network: its outputs (one force level, or (F_m, F_b))
 
+    @property
+    def keeps_front_trend(self) -> bool:
+        """Its state holds the front-speed trend (restarted at an invalid input)."""
+        return self.steps_state_doc is None
+
 
 @dataclass(frozen=True)
 class PolicySpec:

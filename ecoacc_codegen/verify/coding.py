@@ -22,6 +22,7 @@ from ..dp.expected import ExpectedValueTable
 from ..dp.table import ValueTable
 from ..export.lut import DEFAULT_BARRIER_CELLS, TableExport, build_table_export
 from ..model import Models
+from ..policies import ExportTable, PolicyKind, exported_specs
 from .closed_loop import CYCLES, closed_loop_km_per_kwh
 
 _log = logging.getLogger(__name__)
@@ -154,9 +155,11 @@ def _candidates(
 def float64_km_per_kwh(
     table: ValueTable, models: Models, config: Config
 ) -> dict[str, dict[str, float]]:
-    """km/kWh of DP-I and DP-II per cycle on the float64 tables (paper protocol)."""
+    """km/kWh of each table look-ahead policy (DP-I, DP-II) per cycle on the float64 tables
+    (paper protocol)."""
     return {
-        kind: closed_loop_km_per_kwh(kind, table, None, models, config) for kind in ("dp1", "dp2")
+        spec.name: closed_loop_km_per_kwh(spec.name, table, None, models, config)
+        for spec in exported_specs(PolicyKind.TABLE_LOOKAHEAD)
     }
 
 
@@ -168,12 +171,14 @@ def coding_changes(
     config: Config,
     baseline: dict[str, dict[str, float]],
 ) -> dict[str, dict[str, float]]:
-    """km/kWh change, %, of DP-I on ``coded_expected`` and DP-II on ``value`` per cycle against
+    """km/kWh change, %, of each table look-ahead policy on the coded table it reads (DP-I on
+    ``coded_expected``, DP-II on ``value``) per cycle against
     ``baseline`` (:func:`float64_km_per_kwh`)."""
-    exports = {"dp1": coded_expected, "dp2": value}
+    coded = {ExportTable.VALUE: value, ExportTable.EXPECTED: coded_expected}
     out = {}
-    for kind, export in exports.items():
-        got = closed_loop_km_per_kwh(kind, table, export, models, config)
+    for spec in exported_specs(PolicyKind.TABLE_LOOKAHEAD):
+        kind = spec.name
+        got = closed_loop_km_per_kwh(kind, table, coded[spec.export.table], models, config)
         out[kind] = {c: 100.0 * (got[c] / baseline[kind][c] - 1.0) for c in got}
     return out
 

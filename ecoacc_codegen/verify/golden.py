@@ -19,12 +19,12 @@ from ..config import Config
 from ..cycles import load_cycle
 from ..dp.expected import expected_value_table
 from ..dp.policies import FORWARD_POLICIES
-from ..dp.table import ensure_value_table, training_cycles
-from ..export.lut import TableExport, build_table_export
+from ..dp.table import ValueTable, ensure_value_table, training_cycles
+from ..export.lut import DEFAULT_BARRIER_CELLS, TableExport, build_table_export
 from ..export.onnx_c import load_network
 from ..fileio import write_json_atomic
 from ..model import Models, build_models
-from ..policies import PolicyKind, names_of
+from ..policies import ExportTable, PolicyKind, exported_specs
 from ..resources import shipped_adp_models_dir, shipped_rl_models_dir
 from ..simulation.policy import IdmPolicy
 from ..simulation.simulator import simulate
@@ -140,32 +140,56 @@ def write_golden(manifest_dir: Path, out_dir: Path, config: Config, artifacts: P
     rows = policy_inputs(models, config, rng)
     if table_info:
         table = ensure_value_table(config, models, training_cycles(config), artifacts / "dp")
-        grid = manifest.get("table_grid")
-        grid = tuple(grid) if grid else None
-        export = build_table_export(table, manifest["table_dtype"], grid)
+        export = recorded_table_export(table, manifest, table_info)
         written.append(_write(out_dir / "table.json", table_vectors(export, rng)))
-        expected = build_table_export(expected_value_table(table, config), export.storage, grid)
-        for kind, looked_up in (("dp1", expected), ("dp2", export)):
-            if kind in manifest["components"]:
-                policy = looked_up.attach(FORWARD_POLICIES[kind](table, models, config))
-                ref = ReferenceStep(policy, models, config, kind == "dp2")
-                written.append(_write(out_dir / f"{kind}.json", policy_vectors(ref, rows)))
-    if "adp" in manifest["components"]:
-        written.append(_adp_golden(manifest, config, models, artifacts, rows, out_dir))
+        written += _table_policy_golden(manifest, config, models, table, export, rows, out_dir)
+    for spec in exported_specs(PolicyKind.VALUE_NETWORK):
+        if spec.name in manifest["components"]:
+            written.append(_adp_golden(spec, manifest, config, models, artifacts, rows, out_dir))
     written += _network_golden(manifest, config, artifacts, rng, out_dir)
     written += _rl_policy_golden(manifest, config, models, artifacts, rows, out_dir)
     return written
 
 
-def _adp_golden(manifest, config, models, artifacts, rows, out_dir) -> Path:
+def recorded_table_export(
+    table: ValueTable, manifest: dict[str, Any], info: dict[str, Any]
+) -> TableExport:
+    """The table export ``info`` (a table's record in ``manifest``) describes: its storage
+    and grid, and in the split layout its soft-barrier widths, as the exporter coded it."""
+    grid = manifest.get("table_grid")
+    cells = info.get("barrier_cells")
+    barrier_cells = tuple(cells) if cells else DEFAULT_BARRIER_CELLS
+    return build_table_export(table, info["storage"], tuple(grid) if grid else None, barrier_cells)
+
+
+def _table_policy_golden(manifest, config, models, table, export, rows, out_dir) -> list[Path]:
+    """The table look-ahead policies' vectors, each on the coded table it reads."""
+    specs = [
+        s for s in exported_specs(PolicyKind.TABLE_LOOKAHEAD) if s.name in manifest["components"]
+    ]
+    coded = {ExportTable.VALUE: export}
+    if any(s.export.table == ExportTable.EXPECTED for s in specs):
+        expected = expected_value_table(table, config)
+        info = manifest["dp1_expected_table"]
+        coded[ExportTable.EXPECTED] = recorded_table_export(expected, manifest, info)
+    written = []
+    for spec in specs:
+        policy = coded[spec.export.table].attach(FORWARD_POLICIES[spec.name](table, models, config))
+        ref = ReferenceStep(policy, models, config, spec.export.keeps_front_trend)
+        written.append(_write(out_dir / f"{spec.name}.json", policy_vectors(ref, rows)))
+    return written
+
+
+def _adp_golden(spec, manifest, config, models, artifacts, rows, out_dir) -> Path:
     # deferred: the ADP modules pull torch and onnxruntime
     from ..adp.controller import AdpForwardPolicy
     from ..adp.onnx_model import OnnxValueFunction
 
-    source = manifest["components"]["net_adp_value"]["source"]
+    source = manifest["components"][f"net_{spec.name}_value"]["source"]
     value_fn = OnnxValueFunction(find_onnx(source, config, artifacts))
-    ref = ReferenceStep(AdpForwardPolicy(value_fn, models, config), models, config, True)
-    return _write(out_dir / "adp.json", policy_vectors(ref, rows))
+    policy = AdpForwardPolicy(value_fn, models, config)
+    ref = ReferenceStep(policy, models, config, spec.export.keeps_front_trend)
+    return _write(out_dir / f"{spec.name}.json", policy_vectors(ref, rows))
 
 
 def _network_golden(manifest, config, artifacts, rng, out_dir) -> list[Path]:
@@ -189,12 +213,13 @@ def _rl_policy_golden(manifest, config, models, artifacts, rows, out_dir) -> lis
     from ..rl.policy import RlPolicy
 
     written = []
-    for algo in names_of(PolicyKind.POLICY_NETWORK):
+    for spec in exported_specs(PolicyKind.POLICY_NETWORK):
+        algo = spec.name
         if algo not in manifest["components"]:
             continue
         source = manifest["components"][f"net_{algo}"]["source"]
         policy = RlPolicy(OnnxForcePolicyModel(find_onnx(source, config, artifacts)))
-        ref = ReferenceStep(policy, models, config, resets_on_invalid=True)
+        ref = ReferenceStep(policy, models, config, spec.export.keeps_front_trend)
         written.append(_write(out_dir / f"{algo}.json", policy_vectors(ref, rows)))
     return written
 
