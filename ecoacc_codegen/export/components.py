@@ -313,6 +313,7 @@ def table_component(
 
 
 def _step_export(spec: PolicySpec) -> StepExport:
+    """The spec's step-function declaration (the registry's ``export``)."""
     if spec.export is None:
         raise EcoAccError(f"internal: '{spec.name}' has no C step function (PolicySpec.export)")
     return spec.export

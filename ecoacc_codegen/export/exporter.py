@@ -84,7 +84,7 @@ class ExportRequest:
 @dataclass(frozen=True)
 class ExportChecks:
     """The measurements an export records in its manifest. They run the generated code or
-    the closed loop, so the checking layer above supplies them (``verify.EXPORT_CHECKS``)."""
+    the closed loop, so the checking layer above supplies them (``verify.checks.EXPORT_CHECKS``)."""
 
     #: the table coding for AUTO_GRID: (table, expected, models, config, storage, progress) ->
     #: a coding with ``grid``, ``value_export``, ``expected_export`` and ``report()``

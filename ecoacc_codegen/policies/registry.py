@@ -69,7 +69,8 @@ class ExportTable(StrEnum):
 @dataclass(frozen=True)
 class StepExport:
     """How ``ecoacc-export`` writes a policy's C step function. The policy's kind picks the
-    builder (export.exporter.STEP_BUILDERS); these are what differ within a kind."""
+    builder (``export.exporter``: table look-ahead, value network, policy network); these
+    are what differ within a kind."""
 
     description: str  # the step function's one-line summary (its C header)
     #: table look-ahead: the work per step, formatted with ``n`` (candidate speed changes)

@@ -1,10 +1,10 @@
 """Golden data for the exported C: seeded inputs per component and the Python references.
 
-``python -m ecoacc_codegen.verify.golden [--generated DIR] [--out DIR]`` writes
-``<component>.json`` files: the inputs the tests feed to the compiled harness
-and the outputs the toolkit's Python side gives for them (onnxruntime for the
-networks, the Python controllers behind the C step's input/output checks for
-the policies). Regenerating them is a deliberate change: commit it with a reason.
+:func:`write_golden` (``ecoacc-export --golden DIR``) writes ``<component>.json`` files:
+the inputs the tests feed to the compiled harness and the outputs the toolkit's Python
+side gives for them (onnxruntime for the networks, the Python controllers behind the C
+step's input/output checks for the policies). Regenerating them is a deliberate change:
+commit it with a reason.
 """
 
 from __future__ import annotations
