@@ -34,7 +34,7 @@ from ecoacc_codegen.cli.main import main as cli_main
 from ecoacc_codegen.config import Config, config_from_mapping, load_config
 from ecoacc_codegen.dp.table import ensure_value_table, training_cycles
 from ecoacc_codegen.errors import EcoAccError
-from ecoacc_codegen.export import exporter
+from ecoacc_codegen.export import exporter, lut
 from ecoacc_codegen.export.cformat import c_double, c_float
 from ecoacc_codegen.export.components import step_policies
 from ecoacc_codegen.export.folder import check_export_folder, config_record, default_export_folder
@@ -42,6 +42,7 @@ from ecoacc_codegen.export.lut import UINT16_INFEASIBLE, build_table_export
 from ecoacc_codegen.export.onnx_c import load_network, reference_forward
 from ecoacc_codegen.model import build_models
 from ecoacc_codegen.pipeline import PipelineOptions, export_folder
+from ecoacc_codegen.verify.checks import export_checked
 
 COMPILERS = {"gcc": "gcc", "clang": "clang", "ppc": "powerpc-linux-gnu-gcc"}
 POLICY_TOLERANCE_N = 1e-6  # the same decision, computed in C instead of numpy
@@ -158,7 +159,7 @@ def _export(config, artifacts: Path, out: Path, **kwargs):
     request = exporter.ExportRequest(
         policies=kwargs.pop("policies", ("dp1", "dp2")), closed_loop=False, explicit=True, **kwargs
     )
-    return exporter.export_policies(config, artifacts, out, request, progress=lambda _: None)
+    return export_checked(config, artifacts, out, request, progress=lambda _: None)
 
 
 def _files(folder: Path) -> list[Path]:
@@ -370,12 +371,12 @@ def test_bad_requests_fail_with_one_line(tmp_path, capsys, argv, message, write_
 def test_rl_step_functions_follow_the_python_policies(tmp_path, coarse_config):
     """DQN and DDPG exported from tiny training runs: C step = Python policy + C checks."""
     _require("gcc")
-    from ecoacc_codegen.export.golden import policy_inputs, policy_vectors
-    from ecoacc_codegen.export.reference import ReferenceStep
     from ecoacc_codegen.model import build_models
     from ecoacc_codegen.rl.artifact import train_rl_model
     from ecoacc_codegen.rl.onnx_export import OnnxForcePolicyModel
     from ecoacc_codegen.rl.policy import RlPolicy
+    from ecoacc_codegen.verify.golden import policy_inputs, policy_vectors
+    from ecoacc_codegen.verify.reference import ReferenceStep
 
     tiny = {
         "episodes": 3,
@@ -484,8 +485,8 @@ def test_the_coding_takes_the_smallest_candidate_within_tolerance(
     none, the closest one and a warning."""
     from ecoacc_codegen.dp.expected import expected_value_table
     from ecoacc_codegen.dp.table import ensure_value_table, training_cycles
-    from ecoacc_codegen.export import coding
     from ecoacc_codegen.model import build_models
+    from ecoacc_codegen.verify import coding
 
     models = build_models(coarse_config)
     table = ensure_value_table(
@@ -524,13 +525,61 @@ def test_the_coding_takes_the_smallest_candidate_within_tolerance(
     assert "no table coding" in caplog.text
 
 
+def test_the_golden_data_reads_the_table_the_export_coded(coarse_config, tmp_path):
+    """A coding with other soft-barrier widths than the default: the golden table vectors
+    and DP-I's are those of the coded tables the export holds (its manifest's record)."""
+    from ecoacc_codegen.dp.expected import expected_value_table
+    from ecoacc_codegen.verify import coding, golden
+    from ecoacc_codegen.verify.checks import EXPORT_CHECKS
+
+    grid, cells = (120.0, 4.0, 4.0), (2, 10)
+
+    def chosen(table, expected, _models, _config, storage, _progress):
+        value = build_table_export(table, storage, grid, cells)
+        return coding.Coding(grid, value, build_table_export(expected, storage, grid, cells), True)
+
+    checks = replace(
+        EXPORT_CHECKS,
+        choose_coding=chosen,
+        closed_loop_change=lambda *_: {},
+        footprints=lambda _folder: {},
+    )
+    request = exporter.ExportRequest(policies=("dp1",), explicit=True, dbc=None)
+    art, out = tmp_path / "art", tmp_path / "out"
+    result = exporter.export_policies(coarse_config, art, out, request, checks=checks)
+    assert result.manifest["value_table"]["barrier_cells"] == list(cells)
+    golden.write_golden(out, tmp_path / "golden", coarse_config, art)
+
+    models = build_models(coarse_config)
+    table = ensure_value_table(coarse_config, models, training_cycles(coarse_config), art / "dp")
+    vectors = {}
+    for barrier in (cells, lut.DEFAULT_BARRIER_CELLS):
+        rng = np.random.default_rng(golden.SEED)
+        golden.policy_inputs(models, coarse_config, rng)
+        vectors[barrier] = golden.table_vectors(
+            build_table_export(table, "uint16", grid, barrier), rng
+        )
+    assert vectors[cells] != vectors[lut.DEFAULT_BARRIER_CELLS]  # the widths matter here
+    written = json.loads((tmp_path / "golden" / "table.json").read_text())
+    assert written == json.loads(json.dumps(vectors[cells]))
+    expected = build_table_export(expected_value_table(table, coarse_config), "uint16", grid, cells)
+    assert (
+        golden.recorded_table_export(
+            expected_value_table(table, coarse_config),
+            result.manifest,
+            result.manifest["dp1_expected_table"],
+        ).codes.tobytes()
+        == expected.codes.tobytes()
+    )
+
+
 def test_the_candidates_within_the_budget_on_the_default_grid():
     """On the default solved grid (10 m x 1 x 1, 0..2000 m, 0..40 m/s) three grids fit
     65,536 bytes per table, each with every soft-barrier width, smallest ROM first."""
     from types import SimpleNamespace
 
     from ecoacc_codegen.dp.grid import UniformAxis
-    from ecoacc_codegen.export import coding
+    from ecoacc_codegen.verify import coding
 
     gap, speed = UniformAxis.spanning(0.0, 2000.0, 10.0), UniformAxis.spanning(0.0, 40.0, 1.0)
     g = gap.points[:, None, None]
