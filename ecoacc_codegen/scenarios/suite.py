@@ -145,7 +145,7 @@ def _c_policies(
     names: Sequence[str], c_export: Path, config: Config, outcome: SuiteOutcome
 ) -> dict[str, Any]:
     # deferred: casadi, jinja2, cantools and numba behind the export's components
-    from ..export.cbinding import ExportedC
+    from ..verify.cbinding import ExportedC
 
     if not (Path(c_export) / "manifest.json").is_file():
         raise EcoAccError(f"{c_export}: no export here (no manifest.json; run ecoacc-export)")
