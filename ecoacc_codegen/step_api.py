@@ -58,7 +58,7 @@ STEP_SIGNALS = (
         STATE_MESSAGE, "FrontSpeed",
     ),
     StepSignal(
-        "valid", "input", "uint8_t", None, "1: the measurements are fresh and trusted",
+        "valid", "input", "uint8_t", None, "1: a target is measured (0: none, speed held)",
         STATE_MESSAGE, "Valid",
     ),
     StepSignal(
@@ -102,7 +102,8 @@ class Status(IntFlag):
 #: What each step-function status bit means (the comment in ``ecoacc_types.h``).
 STEP_STATUS_DOCS = {
     Status.OK: "",
-    Status.INPUT_INVALID: "invalid flag or non-finite input: fallback command",
+    Status.INPUT_INVALID: "invalid flag or non-finite target: speed held; non-finite "
+    "speed: fallback",
     Status.INPUT_CLAMPED: "an input outside its range was clamped",
     Status.NO_FEASIBLE: "no candidate keeps every limit: hardest brake when too close, "
     "hold or regain speed when too far",

@@ -52,7 +52,7 @@ int ecoacc_begin_trend_step(ecoacc_trend_t *trend, const ecoacc_input_t *input,
     output->status = ECOACC_STATUS_OK;
     if (!ecoacc_sanitise_input(input, m, &output->status)) {
         trend->has_previous = 0u; /* the trend restarts with the next valid sample */
-        ecoacc_fallback_command(input, output);
+        ecoacc_target_lost_command(input, output);
         return 0;
     }
     previous = trend->has_previous != 0u ? trend->previous_front_mps : m->front_speed_mps;
@@ -92,6 +92,18 @@ double ecoacc_regain_next_mps(double speed_mps, double front_speed_mps)
     }
     return fmin(fmin(front_speed_mps, speed_mps + ECOACC_REGAIN_ACCEL_MPS2 * ECOACC_TIME_STEP_S),
                 ECOACC_SPEED_MAX_MPS);
+}
+
+void ecoacc_target_lost_command(const ecoacc_input_t *input, ecoacc_output_t *output)
+{
+    double speed_mps = input->speed_mps;
+    if (!is_finite(speed_mps)) {
+        ecoacc_fallback_command(input, output);
+        return;
+    }
+    speed_mps = fmin(fmax(speed_mps, 0.0), ECOACC_SPEED_MAX_MPS);
+    ecoacc_command_for_speed(speed_mps, speed_mps, output);
+    ecoacc_limit_output(speed_mps, output);
 }
 
 void ecoacc_fallback_command(const ecoacc_input_t *input, ecoacc_output_t *output)

@@ -43,8 +43,8 @@ void ecoacc_trend_init(ecoacc_trend_t *trend);
 
 /*
  * The start of a step of a trend-keeping policy: clears the output status and sanitises
- * the input. When the input cannot be used it writes the fallback command, restarts the
- * trend and returns 0. Otherwise it returns 1 with the measurement and the front speed's
+ * the input. When the input cannot be used it writes ecoacc_target_lost_command's command,
+ * restarts the trend and returns 0. Otherwise it returns 1 with the measurement and the front speed's
  * change since the last valid step (0 on the first one).
  */
 int ecoacc_begin_trend_step(ecoacc_trend_t *trend, const ecoacc_input_t *input,
@@ -62,6 +62,13 @@ int ecoacc_on_far_side(double gap_m, double speed_mps);
  * up towards the front car's at ECOACC_REGAIN_ACCEL_MPS2.
  */
 double ecoacc_regain_next_mps(double speed_mps, double front_speed_mps);
+
+/*
+ * An input without a usable target (the valid flag 0, or a non-finite gap or front speed):
+ * hold the host's measured speed (no braking for a target that is gone; within every comfort
+ * limit); with a non-finite own speed, the fallback.
+ */
+void ecoacc_target_lost_command(const ecoacc_input_t *input, ecoacc_output_t *output);
 
 /* The fallback: decelerate at ECOACC_FALLBACK_DECEL_MPS2 (split optimally), rest at 0 N. */
 void ecoacc_fallback_command(const ecoacc_input_t *input, ecoacc_output_t *output);

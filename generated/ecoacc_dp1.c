@@ -96,7 +96,7 @@ void ecoacc_dp1_step(ecoacc_dp1_state_t *state, const ecoacc_input_t *input,
     output->status = ECOACC_STATUS_OK;
     state->steps++;
     if (!ecoacc_sanitise_input(input, &m, &output->status)) {
-        ecoacc_fallback_command(input, output);
+        ecoacc_target_lost_command(input, output);
         return;
     }
     for (i = 0; i < N_CANDIDATES; ++i) {

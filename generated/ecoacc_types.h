@@ -14,7 +14,7 @@
 
 /* Status bits (OR-ed): 0 is a normal step. */
 #define ECOACC_STATUS_OK             0x00u
-#define ECOACC_STATUS_INPUT_INVALID  0x01u /* invalid flag or non-finite input: fallback command */
+#define ECOACC_STATUS_INPUT_INVALID  0x01u /* invalid flag or non-finite target: speed held; non-finite speed: fallback */
 #define ECOACC_STATUS_INPUT_CLAMPED  0x02u /* an input outside its range was clamped */
 #define ECOACC_STATUS_NO_FEASIBLE    0x04u /* no candidate keeps every limit: hardest brake when too close, hold or regain speed when too far */
 #define ECOACC_STATUS_OUTPUT_LIMITED 0x08u /* the raw command was limited to the actuators */
@@ -28,7 +28,7 @@ typedef struct {
     double gap_m;            /* distance to the front vehicle, m (> 0) */
     double speed_mps;        /* host speed, m/s (>= 0) */
     double front_speed_mps;  /* front vehicle speed, m/s (>= 0) */
-    uint8_t valid;           /* 1: the measurements are fresh and trusted */
+    uint8_t valid;           /* 1: a target is measured (0: none, speed held) */
 } ecoacc_input_t;
 
 typedef struct {

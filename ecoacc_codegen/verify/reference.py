@@ -16,7 +16,7 @@ import numpy as np
 from ..config import Config
 from ..model import Models
 from ..simulation.comfort import ComfortLimitedPolicy, with_comfort_limits
-from ..simulation.policy import NetForce, Observation, Policy
+from ..simulation.policy import NetForce, Observation, Policy, command_for_speed
 from ..simulation.simulator import to_motor_brake
 from ..step_api import FALLBACK_DECEL_MPS2, Status, step_inputs, step_outputs
 
@@ -66,6 +66,17 @@ def limit_output(
     return motor, brake, int(Status.OUTPUT_LIMITED) if changed else 0
 
 
+def target_lost(models: Models, config: Config, x: StepInput) -> tuple[float, float, int]:
+    """ecoacc_target_lost_command: no usable target, the host's own speed held (the
+    fallback where that speed is not finite)."""
+    if not math.isfinite(x.speed_mps):
+        return fallback(models, config, x)
+    v = min(max(x.speed_mps, 0.0), config.constraints.speed_max_mps)
+    dt = config.simulation.time_step_s
+    fm, fb = to_motor_brake(models, command_for_speed(models, v, v, dt), v, dt)
+    return limit_output(models, v, fm, fb)
+
+
 def fallback(models: Models, config: Config, x: StepInput) -> tuple[float, float, int]:
     v = x.speed_mps if math.isfinite(x.speed_mps) else 0.0
     v = min(max(v, 0.0), config.constraints.speed_max_mps)
@@ -102,7 +113,7 @@ class ReferenceStep:
                 self.policy.reset()
             if isinstance(self.policy, ComfortLimitedPolicy):
                 self.policy.forget_speed()
-            fm, fb, limited = fallback(self.models, self.config, x)
+            fm, fb, limited = target_lost(self.models, self.config, x)
             return StepOutput(fm, fb, status | limited)
         gap, v, vf = measured
         action = self.policy.act(Observation(0.0, gap, v, vf))
