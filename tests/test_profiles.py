@@ -311,3 +311,24 @@ def test_the_rl_environment_passes_every_action_through_the_layer(road):
         assert drop_mps == pytest.approx(2.5, abs=1e-6)
     else:
         assert drop_mps > 5.0
+
+
+@pytest.mark.parametrize("policy", ["dp1", "dp2", "adp", "dqn", "ddpg"])
+def test_a_step_without_a_target_holds_the_speed(policy, models):
+    """The golden data (the C matches it bit for bit): an input with the valid flag 0 and a
+    measured own speed gives the command that holds that speed, flagged INPUT_INVALID."""
+    from c_harness import golden
+
+    from ecoacc_codegen.model import expressions as ex
+
+    data = golden(policy)
+    rows = [
+        (x, y)
+        for x, y in zip(data["inputs"], data["outputs"], strict=True)
+        if x[3] == 0 and isinstance(x[1], float) and 0.0 < x[1] < 40.0
+    ]
+    assert rows, "the golden inputs hold a step without a target"
+    for (_gap, speed, _front, _valid), (motor, brake, status) in rows:
+        reached = ex.mean_speed_step(speed, motor - brake, models.vehicle, 1.0, ex.NUMPY)
+        assert float(reached) == pytest.approx(speed, abs=1e-6)
+        assert int(status) & int(Status.INPUT_INVALID)
