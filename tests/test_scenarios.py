@@ -347,5 +347,6 @@ def test_the_exported_c_runs_beside_python_and_takes_the_validity_flag(tmp_path,
     rows = {r["runner"]: r for r in json.loads(capsys.readouterr().out)}
     assert set(rows) == {"python", "c"}
     assert rows["c"]["time_without_target_s"] == pytest.approx(10.0)
-    # told the target is not valid, the C runs its fallback deceleration (docs/export.md)
-    assert rows["c"]["max_decel_mps2"] > 1.5 > rows["python"]["max_decel_mps2"]
+    # told the target is not valid, the C holds the speed as the runner does for Python: no
+    # braking at the 2 m/s² fallback (docs/export.md)
+    assert rows["c"]["max_decel_mps2"] < 1.5 and rows["python"]["max_decel_mps2"] < 1.5
