@@ -29,8 +29,7 @@ from ..simulation.metrics import (
     km_per_kwh,
 )
 from ..simulation.policy import Action, Observation, Policy, command_for_speed, net_force_bounds_N
-from ..simulation.simulator import to_motor_brake
-from ..simulation.vehicle_step import StepResult, step_vehicle_substeps
+from ..simulation.simulator import plant_step
 from .avoidability import brake_avoidable, combine_verdicts, cut_in_avoidable
 from .spec import GRID_TOLERANCE_S, Event, Scenario
 
@@ -175,7 +174,7 @@ def run_scenario(
         applied, flagged = actions[0]
         if applied is None:  # target lost (or the actuator's first steps): hold the speed
             applied = command_for_speed(models, v, v, dt)
-        step = _plant_step(models, config, applied, v)
+        step = plant_step(models, config, applied, v)
         for key, value in (
             ("flagged", flagged),
             ("limited", step.limited),
@@ -201,21 +200,6 @@ def _command(policy: Any, obs: Observation, valid: bool) -> tuple[Action | None,
         command = policy.act(obs) if valid else None
     flagged = command is not None and bool(getattr(policy, "last_step_infeasible", False))
     return command, flagged
-
-
-def _plant_step(models: Models, config: Config, command: Action, v_mps: float) -> StepResult:
-    """The host's plant over one control step under ``command``."""
-    sim = config.simulation
-    motor, brake = to_motor_brake(models, command, v_mps, sim.time_step_s)
-    return step_vehicle_substeps(
-        models,
-        v_mps,
-        motor,
-        brake,
-        sim.time_step_s,
-        config.constraints.speed_max_mps,
-        sim.plant_substeps,
-    )
 
 
 def _apply(

@@ -2,10 +2,9 @@
 
 Car 0 is the front vehicle and drives the trace exactly, as in
 :func:`.simulator.simulate`; host ``i`` (1..N) measures its gap to car ``i - 1``
-and that car's speed as its front speed. Every host has its own policy instance
-and is stepped by the simulator's :func:`.vehicle_step.step_vehicle_substeps`
-through the same :func:`.simulator.to_motor_brake`; all hosts observe the state
-at the start of a step, then all move (a synchronous update), so the first host
+and that car's speed as its front speed. Every host has its own policy instance and
+is stepped by the simulator's :func:`.simulator.plant_step`; all hosts observe the
+state at the start of a step, then all move (a synchronous update), so the first host
 of a column drives exactly the run :func:`.simulator.simulate` gives it.
 """
 
@@ -21,8 +20,7 @@ from ..cycles import DriveCycle
 from ..errors import EcoAccError
 from ..model import Models
 from .policy import Observation, Policy
-from .simulator import front_speeds, to_motor_brake
-from .vehicle_step import step_vehicle_substeps
+from .simulator import front_speeds, plant_step
 
 
 @dataclass
@@ -100,11 +98,7 @@ def simulate_column(
         speed[0, k + 1] = vf_next
         distance[0, k + 1] = distance[0, k] + 0.5 * (vf + vf_next) * dt
         for i, action in enumerate(actions, start=1):
-            v = float(speed[i, k])
-            fm, fb = to_motor_brake(models, action, v, dt)
-            step = step_vehicle_substeps(
-                models, v, fm, fb, dt, config.constraints.speed_max_mps, sim.plant_substeps
-            )
+            step = plant_step(models, config, action, float(speed[i, k]))
             speed[i, k + 1] = step.speed_next_mps
             distance[i, k + 1] = distance[i, k] + step.distance_m
             motor[i - 1, k], brake[i - 1, k] = step.motor_force_N, step.brake_force_N

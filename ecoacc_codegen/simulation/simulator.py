@@ -160,10 +160,7 @@ def _run(
         gap = gap0 + x_front - x
         _log_state(log, t, gap, v, vf, x, x_front)
         action = policy.act(Observation(t, gap, v, vf))
-        motor, brake = to_motor_brake(models, action, v, dt)
-        step = step_vehicle_substeps(
-            models, v, motor, brake, dt, config.constraints.speed_max_mps, sim.plant_substeps
-        )
+        step = plant_step(models, config, action, v)
         _log_step(log, step)
         log["flagged"].append(bool(getattr(policy, "last_step_infeasible", False)))
         v, x = step.speed_next_mps, x + step.distance_m
@@ -188,6 +185,22 @@ def front_speeds(trace: DriveCycle, k: int) -> tuple[float, float]:
     now = float(trace.speed_mps[k]) if k < n else 0.0
     nxt = float(trace.speed_mps[k + 1]) if k + 1 < n else 0.0
     return now, nxt
+
+
+def plant_step(models: Models, config: Config, action: Action, speed_mps: float) -> StepResult:
+    """The host's plant over one control step under ``action`` (at [simulation]
+    plant_substeps): the step every closed loop drives."""
+    sim = config.simulation
+    motor, brake = to_motor_brake(models, action, speed_mps, sim.time_step_s)
+    return step_vehicle_substeps(
+        models,
+        speed_mps,
+        motor,
+        brake,
+        sim.time_step_s,
+        config.constraints.speed_max_mps,
+        sim.plant_substeps,
+    )
 
 
 def to_motor_brake(models: Models, action: Action, v: float, dt: float) -> tuple[float, float]:
