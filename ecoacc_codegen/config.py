@@ -56,9 +56,15 @@ def _non_negative_int(value: int) -> str | None:
     return None if value >= 0 else "must be a whole number >= 0"
 
 
-def _key(default: Any, check: Check | None = None, doc: str = "") -> Any:
-    """A config key: its default, a value check and a one-line description."""
-    return field(default=default, metadata={"check": check, "doc": doc})
+def _key(
+    default: Any, check: Check | None = None, doc: str = "", hash_neutral: bool = False
+) -> Any:
+    """A config key: its default, a value check and a one-line description;
+    ``hash_neutral``: added after artefacts were keyed, left out of their hashes at its
+    default (:data:`HASH_NEUTRAL_DEFAULTS`)."""
+    return field(
+        default=default, metadata={"check": check, "doc": doc, "hash_neutral": hash_neutral}
+    )
 
 
 @dataclass(frozen=True)
@@ -101,47 +107,67 @@ class ConstraintsConfig:
     )
     time_gap_s: float = _key(0.0, _non_negative, "safety margin d >= d0 + t_h*v: t_h")
     accel_max_mps2: float = _key(
-        0.0, _non_negative, "comfort: largest acceleration (0 = the car's force limits only)"
+        0.0,
+        _non_negative,
+        "comfort: largest acceleration (0 = the car's force limits only)",
+        hash_neutral=True,
     )
     decel_max_mps2: float = _key(
         0.0,
         _non_negative,
         "comfort: largest deceleration in normal control at or above low_speed_mps "
         "(0 = the car's force limits only)",
+        hash_neutral=True,
     )
     decel_max_low_speed_mps2: float = _key(
-        0.0, _non_negative, "comfort: largest deceleration below low_speed_mps (0 = none)"
+        0.0,
+        _non_negative,
+        "comfort: largest deceleration below low_speed_mps (0 = none)",
+        hash_neutral=True,
     )
     jerk_max_mps3: float = _key(
         0.0,
         _non_negative,
         "comfort: largest braking jerk at or above high_speed_mps (0 = no jerk limit)",
+        hash_neutral=True,
     )
     jerk_max_low_speed_mps3: float = _key(
         0.0,
         _non_negative,
         "comfort: largest braking jerk at or below low_speed_mps, linear up to high_speed_mps",
+        hash_neutral=True,
     )
     low_speed_mps: float = _key(
-        5.0, _non_negative, "comfort: below this speed the low-speed limits apply"
+        5.0,
+        _non_negative,
+        "comfort: below this speed the low-speed limits apply",
+        hash_neutral=True,
     )
     high_speed_mps: float = _key(
-        20.0, _positive, "comfort: from this speed on the braking jerk limit is jerk_max_mps3"
+        20.0,
+        _positive,
+        "comfort: from this speed on the braking jerk limit is jerk_max_mps3",
+        hash_neutral=True,
     )
     safety_front_decel_mps2: float = _key(
         0.0,
         _non_negative,
         "safety check of every command: the front car may brake this hard at any moment "
         "(0 = no check, the paper)",
+        hash_neutral=True,
     )
     safety_host_decel_mps2: float = _key(
-        6.0, _positive, "safety check: the host then brakes this hard to stop behind it"
+        6.0,
+        _positive,
+        "safety check: the host then brakes this hard to stop behind it",
+        hash_neutral=True,
     )
     safety_reaction_s: float = _key(
         0.0,
         _non_negative,
         "safety check: ... reacting this long after the next control step (the measurement "
         "and actuator delays)",
+        hash_neutral=True,
     )
 
 
@@ -163,6 +189,7 @@ class SimulationConfig:
         _positive,
         "trip protocol: where a trace ends in motion, the front car then brakes to rest at this "
         "deceleration (2.5: the lead car of the ISO 22179 full-speed-range ACC stop test)",
+        hash_neutral=True,
     )
     plant_substeps: int = _key(
         1, _positive_int, "plant integration steps per control step (the HiL plant uses [hil])"
@@ -233,6 +260,7 @@ class DpConfig:
         "speeds solved apart exactly and the error along the front speed corrected every 10 "
         "evaluation sweeps, fastest with evaluation_sweeps = 20 (a different table within "
         "the tolerance; docs/experiments.md, DP solve time)",
+        hash_neutral=True,
     )
     train_cycles: tuple[str, ...] = _key(
         ("hwfet", "us06", "wltc3b"), _cycle_list, "cycles the front-speed Markov chain is fitted to"
@@ -259,6 +287,7 @@ class DpConfig:
         "last two samples (the paper's); hold: held; damped: the last change times a factor "
         "per step ahead; regression: a least-squares combination of the last four changes "
         "(both fitted on the training cycles; docs/studies/front_speed_prediction.md)",
+        hash_neutral=True,
     )
     full_throttle_moves: bool = _key(
         True,
@@ -266,6 +295,7 @@ class DpConfig:
         "DP moves to the fastest and slowest next speed the force limits allow, beside the grid "
         "speeds (false: grid speeds only, as before 0.2.0; a car slower than one speed step per "
         "step cannot speed up on the grid then)",
+        hash_neutral=True,
     )
 
 
@@ -623,23 +653,14 @@ def _builtin_config_path(spec: str) -> Path:
     raise ConfigError(f"{spec}: no such built-in config (known: {known})")
 
 
-#: Keys added after artefacts were keyed: at these values they are left out of every
-#: artefact hash (DP tables, ADP networks, RL models), so the existing keys stay valid.
+#: Keys added after artefacts were keyed (``_key(..., hash_neutral=True)``): at their
+#: defaults they are left out of every artefact hash (DP tables, ADP networks, RL models),
+#: so the existing keys stay valid.
 HASH_NEUTRAL_DEFAULTS = {
-    ("dp", "full_throttle_moves"): True,
-    ("dp", "solver"): "sweeps",
-    ("dp", "front_predictor"): "linear",
-    ("constraints", "accel_max_mps2"): 0.0,
-    ("constraints", "decel_max_mps2"): 0.0,
-    ("constraints", "decel_max_low_speed_mps2"): 0.0,
-    ("constraints", "jerk_max_mps3"): 0.0,
-    ("constraints", "jerk_max_low_speed_mps3"): 0.0,
-    ("constraints", "low_speed_mps"): 5.0,
-    ("constraints", "high_speed_mps"): 20.0,
-    ("constraints", "safety_front_decel_mps2"): 0.0,
-    ("constraints", "safety_host_decel_mps2"): 6.0,
-    ("constraints", "safety_reaction_s"): 0.0,
-    ("simulation", "trip_end_decel_mps2"): 2.5,
+    (name, f.name): f.default
+    for name, cls in SECTIONS.items()
+    for f in dataclasses.fields(cls)
+    if f.metadata.get("hash_neutral")
 }
 
 
