@@ -23,7 +23,7 @@ from ..config import Config
 from ..dp.moves import INFEASIBLE_COST_J
 from ..model import Models
 from ..model.expressions import SPEED_EPS_MPS, static_road_load_N
-from ..simulation.comfort import LIMIT_TOLERANCE_MPS2, accel_limit_mps2, decel_limit_mps2
+from ..simulation.comfort import LIMIT_TOLERANCE_MPS2, accel_limit_mps2, decel_limits_mps2
 
 # --- the model's parameters, by index ------------------------------------------------------
 P_MASS_KG = 0
@@ -118,8 +118,7 @@ def pack_model(models: Models, config: Config) -> np.ndarray:
     p[P_SAFETY_HOST_DECEL] = config.adp.safety_host_decel_mps2
     p[P_GAP_WEIGHT_J_PER_M] = config.dp.gap_weight_W_per_m * config.simulation.time_step_s
     p[P_ACCEL_MAX_MPS2] = accel_limit_mps2(c)
-    p[P_DECEL_MAX_MPS2] = float(decel_limit_mps2(c, c.low_speed_mps))
-    p[P_DECEL_MAX_LOW_SPEED_MPS2] = float(decel_limit_mps2(c, 0.0))
+    p[P_DECEL_MAX_MPS2], p[P_DECEL_MAX_LOW_SPEED_MPS2] = decel_limits_mps2(c)
     p[P_LOW_SPEED_MPS] = c.low_speed_mps
     return p
 

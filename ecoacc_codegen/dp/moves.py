@@ -19,7 +19,12 @@ import numpy as np
 from ..config import ConstraintsConfig
 from ..model import Models
 from ..model import expressions as ex
-from ..simulation.comfort import accel_limit_mps2, comfort_feasible, without_comfort
+from ..simulation.comfort import (
+    accel_limit_mps2,
+    comfort_feasible,
+    gap_margin_m,
+    without_comfort,
+)
 from .grid import UniformAxis
 
 #: The cost given to infeasible states and moves (J). Values at or above half of it are
@@ -158,11 +163,6 @@ def _bisect(feasible, inside: np.ndarray, outside: np.ndarray) -> np.ndarray:
         ok = feasible(mid)
         good, bad = np.where(ok, mid, good), np.where(ok, bad, mid)
     return good
-
-
-def gap_margin_m(constraints: ConstraintsConfig, speed_mps: np.ndarray) -> np.ndarray:
-    """The gap a state must exceed: ``d0 + t_h v`` (the paper's d > 0 when both are 0)."""
-    return constraints.standstill_gap_m + constraints.time_gap_s * np.asarray(speed_mps)
 
 
 def gap_infeasible(

@@ -33,7 +33,7 @@ from ..model import expressions as ex
 from ..policies import PolicySpec, StepExport
 from ..simulation.comfort import (
     accel_limit_mps2,
-    decel_limit_mps2,
+    decel_limits_mps2,
     has_comfort_limits,
     has_command_layer,
 )
@@ -102,16 +102,16 @@ def comfort_context(constraints: ConstraintsConfig) -> dict[str, Any] | None:
     def limit(value: float) -> str:
         return "INFINITY" if math.isinf(value) else c_double(value)
 
-    low_speed = constraints.low_speed_mps
+    decel_at_speed, decel_low_speed = decel_limits_mps2(constraints)
     return {
         "limits": has_comfort_limits(constraints),
         "accel_max_mps2": limit(accel_limit_mps2(constraints)),
-        "decel_max_mps2": limit(float(decel_limit_mps2(constraints, low_speed))),
-        "decel_max_low_speed_mps2": limit(float(decel_limit_mps2(constraints, 0.0))),
+        "decel_max_mps2": limit(decel_at_speed),
+        "decel_max_low_speed_mps2": limit(decel_low_speed),
         "jerk_limited": constraints.jerk_max_mps3 > 0.0,
         "jerk_max_mps3": c_double(constraints.jerk_max_mps3),
         "jerk_max_low_speed_mps3": c_double(constraints.jerk_max_low_speed_mps3),
-        "low_speed_mps": c_double(low_speed),
+        "low_speed_mps": c_double(constraints.low_speed_mps),
         "high_speed_mps": c_double(constraints.high_speed_mps),
         "safety": constraints.safety_front_decel_mps2 > 0.0,
         "safety_front_decel_mps2": c_double(constraints.safety_front_decel_mps2),

@@ -42,9 +42,8 @@ import numpy as np
 
 from ..config import Config, RlConfig
 from ..cycles import DriveCycle, load_cycle
-from ..dp.moves import gap_margin_m
 from ..model import Models, build_models
-from ..simulation.comfort import CommandLayer, has_command_layer
+from ..simulation.comfort import CommandLayer, gap_margin_m, has_command_layer
 from ..simulation.policy import MotorBrake, NetForce, Observation
 from ..simulation.simulator import front_profile, front_speeds, to_motor_brake
 from ..simulation.trip import trip_done

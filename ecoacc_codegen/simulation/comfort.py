@@ -42,18 +42,29 @@ COMFORT_KEYS = (
 )
 
 
+def gap_margin_m(constraints: ConstraintsConfig, speed_mps: np.ndarray) -> np.ndarray:
+    """The gap a state must exceed: ``d0 + t_h v`` (the paper's d > 0 when both are 0)."""
+    return constraints.standstill_gap_m + constraints.time_gap_s * np.asarray(speed_mps)
+
+
 def accel_limit_mps2(constraints: ConstraintsConfig) -> float:
     """The largest comfort acceleration (inf: none)."""
     a = constraints.accel_max_mps2
     return a if a > 0.0 else math.inf
 
 
-def decel_limit_mps2(constraints: ConstraintsConfig, speed_mps: np.ndarray) -> np.ndarray:
-    """The largest comfort deceleration at each speed (inf: none)."""
+def decel_limits_mps2(constraints: ConstraintsConfig) -> tuple[float, float]:
+    """The largest comfort deceleration (at or above ``low_speed_mps``, below it; inf: none)."""
     c = constraints
     high = c.decel_max_mps2 if c.decel_max_mps2 > 0.0 else math.inf
     low = c.decel_max_low_speed_mps2 if c.decel_max_low_speed_mps2 > 0.0 else high
-    return np.where(np.asarray(speed_mps, float) < c.low_speed_mps, low, high)
+    return high, low
+
+
+def decel_limit_mps2(constraints: ConstraintsConfig, speed_mps: np.ndarray) -> np.ndarray:
+    """The largest comfort deceleration at each speed (inf: none)."""
+    high, low = decel_limits_mps2(constraints)
+    return np.where(np.asarray(speed_mps, float) < constraints.low_speed_mps, low, high)
 
 
 def braking_jerk_limit_mps3(constraints: ConstraintsConfig, speed_mps: float) -> float:
@@ -98,7 +109,7 @@ def safe_next_speed_mps(
         gap_m
         + front_speed_mps * front_speed_mps / (2.0 * c.safety_front_decel_mps2)
         - 0.5 * speed_mps * dt_s
-        - c.standstill_gap_m
+        - float(gap_margin_m(c, 0.0))
     )
     if room_m <= 0.0:
         return 0.0
@@ -134,8 +145,7 @@ def needs_hard_brake(
     if not math.isfinite(decel):
         return False
     travel_m = closing_mps * closing_mps / (2.0 * decel)  # the gap lost till the speeds match
-    margin_m = constraints.standstill_gap_m + constraints.time_gap_s * front_speed_mps
-    return gap_m - travel_m <= margin_m
+    return gap_m - travel_m <= float(gap_margin_m(constraints, front_speed_mps))
 
 
 @dataclass
