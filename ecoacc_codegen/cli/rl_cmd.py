@@ -107,6 +107,13 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         "--episodes", type=int, metavar="N", help="training episodes (default: [rl] episodes)"
     )
     add_out_argument(study, str(Path("results") / "rl_study"))
+    study.add_argument(
+        "--summary",
+        metavar="FILE.json",
+        help="also put the statistics (no runs) into this seed summary, replacing its entry "
+        "of the same protocols; the report reads ecoacc_codegen/data/rl_seeds.json for the "
+        "README's rows over the seeds when no study folder is beside the results",
+    )
     add_artifacts_argument(study)
     add_executor_arguments(study)
     study.set_defaults(handler=_study)
@@ -161,7 +168,7 @@ def _train(args: argparse.Namespace) -> int:
 
 def _study(args: argparse.Namespace) -> int:
     # deferred: torch, SB3 (rl), loaded only for the command that runs
-    from ..studies.rl_seeds import StudyOptions, run_rl_study, write_rl_study
+    from ..studies.rl_seeds import StudyOptions, run_rl_study, write_rl_study, write_seed_summary
 
     algos = tuple(split_names(args.algo))
     for algo in algos:
@@ -178,6 +185,8 @@ def _study(args: argparse.Namespace) -> int:
     paths = write_rl_study(study, Path(args.out))
     print(paths["markdown"].read_text(encoding="utf-8"))
     print(f"wrote {paths['markdown']}, {paths['json']} and {paths['figure']}")
+    if args.summary:
+        print(f"updated {write_seed_summary(study, Path(args.summary))}")
     return 0
 
 

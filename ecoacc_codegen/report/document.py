@@ -15,6 +15,7 @@ from ..fileio import write_json_atomic, write_text_atomic
 from ..paper import paper_results_path
 from ..policies import REGISTRY, PolicyKind, names_of, policy_names
 from ..provenance import file_sha256
+from ..resources import data_dir
 from . import figures
 from .ledger import Cell, Ledger, pointer
 
@@ -28,6 +29,9 @@ HEADLINE_FIGURE = "cycle_us06.png"
 #: What ``ecoacc rl study`` writes; the report reads it from the folder's subfolders.
 RL_STUDY_FILE = "rl_study.json"
 RL_STUDY_FIGURE = "rl_study.png"
+#: ``ecoacc rl study --summary``'s committed file: the seed studies of the shipped models,
+#: read where no study folder of the run's models is beside the results.
+SEED_SUMMARY = "rl_seeds.json"
 #: What ``ecoacc study gap-window`` writes; the report reads it from the folder's subfolders.
 GAP_WINDOW_FILE = "gap_window.json"
 GAP_WINDOW_FIGURE = "gap_window.png"
@@ -105,35 +109,44 @@ class Report:
         cells: list[Any] = []
         label = ""
         for protocol, cycle in columns:
-            path = self.rl_studies.get(protocol)
-            i = self._summary_index(path, policy, cycle) if path else None
-            if i is None:
+            study = self.rl_studies.get(protocol)
+            i = self._summary_index(study, policy, cycle) if study else None
+            if study is None or i is None:
                 cells.append("")
                 continue
-            cells.append(self._mean_std(path, pointer("summary", i, "ratio_vs_front_pct"), ".1f"))
+            path, at = study
+            cells.append(self._mean_std(path, at + pointer("summary", i, "ratio_vs_front_pct")))
             label = f"*{policy} over the seeds: mean ± std*"  # how many: the seed section
         return [label, *cells] if label else []
 
-    def _summary_index(self, path: str, policy: str, cycle: str) -> int | None:
-        rows = self.ledger.load(path)["summary"]
+    def _summary_index(self, study: tuple[str, str], policy: str, cycle: str) -> int | None:
+        rows = self.ledger.get(study[0], study[1] + "/summary")
         return next(
             (i for i, r in enumerate(rows) if r["algo"] == policy and r["cycle"] == cycle), None
         )
 
-    def _rl_studies(self) -> dict[str, str]:
-        """Evaluation protocol -> the ``ecoacc rl study`` (all-cycles models) of this run's
-        models in a subfolder: its first seed's models are the ones evaluated here."""
+    def _rl_studies(self) -> dict[str, tuple[str, str]]:
+        """Evaluation protocol -> (file, JSON pointer) of the ``ecoacc rl study`` (all-cycles
+        models) of this run's models: a subfolder's ``rl_study.json``, else an entry of the
+        committed seed summary; its first seed's models are the ones evaluated here."""
         evaluated = {
             Path(p).stem for paths in self.state.get("artefacts", {}).values() for p in paths
         }
-        found: dict[str, str] = {}
-        for path in sorted(self.folder.glob(f"*/{RL_STUDY_FILE}")):
-            relative = path.relative_to(self.folder).as_posix()
-            study = self.ledger.load(relative)
-            first = [r.get("model") for r in study["runs"] if r["seed"] == study["seeds"][0]]
-            if study["protocol"] == "all-cycles" and first and set(first) <= evaluated:
-                found.setdefault(study["eval_protocol"], relative)
+        candidates = [(p.relative_to(self.folder).as_posix(), "") for p in self._study_files()]
+        summary = seed_summary_path()
+        if summary.is_file():
+            studies = self.ledger.load(summary)["studies"]
+            candidates += [(str(summary), pointer("studies", i)) for i in range(len(studies))]
+        found: dict[str, tuple[str, str]] = {}
+        for path, at in candidates:
+            study = self.ledger.get(path, at)
+            first = set(_first_seed_models(study))
+            if study["protocol"] == "all-cycles" and first and first <= evaluated:
+                found.setdefault(study["eval_protocol"], (path, at))
         return found
+
+    def _study_files(self) -> list[Path]:
+        return sorted(self.folder.glob(f"*/{RL_STUDY_FILE}"))
 
     def rows_in_order(self) -> list[str]:
         """The paper's rows: the evaluated policies and, as empty rows, the skipped ones."""
@@ -330,20 +343,18 @@ class Report:
                 f"`ecoacc rl study --algo dqn,ddpg --seeds 5 --out {self.folder}/rl_study_trip`)."
             )
         parts = []
-        for protocol, path in sorted(self.rl_studies.items()):
-            study = self.ledger.load(path)
+        for protocol, (path, at) in sorted(self.rl_studies.items()):
+            study = self.ledger.get(path, at)
             rows = []
             for i, row in enumerate(study["summary"]):
-                ratio, share = (
-                    pointer("summary", i, "ratio_vs_front_pct"),
-                    pointer("summary", i, "oracle_gain_share"),
-                )
+                ratio = at + pointer("summary", i, "ratio_vs_front_pct")
+                share = at + pointer("summary", i, "oracle_gain_share")
                 rows.append(
                     [
                         row["algo"],
                         row["cycle"],
-                        self.ledger.num(path, pointer("summary", i, "seeds"), "d"),
-                        self._mean_std(path, ratio, ".1f"),
+                        self.ledger.num(path, at + pointer("summary", i, "seeds"), "d"),
+                        self._mean_std(path, ratio),
                         self.ledger.cells(
                             "{} - {}",
                             [(path, f"{ratio}/min", ".1f"), (path, f"{ratio}/max", ".1f")],
@@ -352,30 +363,33 @@ class Report:
                         self.ledger.cells(
                             "{} of {}",
                             [
-                                (path, pointer("summary", i, "rl_beat_dagger"), "d"),
-                                (path, pointer("summary", i, "with_teacher"), "d"),
+                                (path, at + pointer("summary", i, "rl_beat_dagger"), "d"),
+                                (path, at + pointer("summary", i, "with_teacher"), "d"),
                             ],
                         ),
-                        self.ledger.num(path, pointer("summary", i, "collisions"), "d"),
+                        self.ledger.num(path, at + pointer("summary", i, "collisions"), "d"),
                     ]
                 )
             headers = ["algorithm", "cycle", "seeds", "ratio [%] mean ± std", "ratio min - max"]
             headers += ["oracle share mean ± std", "RL phase > its DAgger start", "collisions"]
-            figure = f"rl_seeds_{protocol}.png"
-            shutil.copyfile(self.folder / Path(path).parent / RL_STUDY_FIGURE, self.folder / figure)
             versions = "; ".join(
                 f"{v} (seeds {', '.join(map(str, seeds))})"
                 for v, seeds in study.get("toolkit_versions", {}).items()
             )
+            where = f"`{path}`" if not at else f"`{SEED_SUMMARY}`, the committed seed summary"
             parts += [
-                f"**{protocol} protocol** (`{path}`; models trained on all cycles, one per seed, "
+                f"**{protocol} protocol** ({where}; models trained on all cycles, one per seed, "
                 f"by toolkit {versions}):",
                 self.ledger.table(headers, rows),
-                f"![RL over seeds, {protocol} protocol]({figure})",
             ]
+            study_figure = self.folder / Path(path).parent / RL_STUDY_FIGURE
+            if not at and study_figure.is_file():
+                figure = f"rl_seeds_{protocol}.png"
+                shutil.copyfile(study_figure, self.folder / figure)
+                parts.append(f"![RL over seeds, {protocol} protocol]({figure})")
         return "\n\n".join(parts)
 
-    def _mean_std(self, path: str, stat: str, fmt: str) -> Cell:
+    def _mean_std(self, path: str, stat: str, fmt: str = ".1f") -> Cell:
         return self.ledger.cells(
             "{} ± {}", [(path, f"{stat}/mean", fmt), (path, f"{stat}/std", fmt)]
         )
@@ -621,6 +635,19 @@ class Report:
         parts += ["## HiL over virtual SocketCAN", self.hil()]
         parts += ["## Result files", self.sources()]
         return "\n\n".join(parts) + "\n"
+
+
+def seed_summary_path() -> Path:
+    """The committed seed summary (package data)."""
+    return data_dir() / SEED_SUMMARY
+
+
+def _first_seed_models(study: dict[str, Any]) -> list[str]:
+    """The model stems of a study's first seed: listed in a seed summary, else from its runs."""
+    if "first_seed_models" in study:
+        return list(study["first_seed_models"])
+    first = study["seeds"][0]
+    return [r["model"] for r in study.get("runs", []) if r["seed"] == first and r.get("model")]
 
 
 def _entry_order(name: str) -> tuple[int, str]:

@@ -1,19 +1,30 @@
-"""The README's results block, regenerated from a report folder (``ecoacc report --readme``)."""
+"""The README's results block, regenerated from a report folder (``ecoacc report --readme``).
+
+The block's sources go beside it into ``docs/results_files/`` (the headline's result files,
+the run's state without its machine's paths), so that the block can be rendered again from
+the repository alone (:func:`headline_from_sources`).
+"""
 
 from __future__ import annotations
 
 import shutil
 from pathlib import Path
+from typing import Any
 
 from ..errors import EcoAccError
-from ..fileio import write_text_atomic
-from .document import HEADLINE_FIGURE, Report
+from ..fileio import write_json_atomic, write_text_atomic
+from .document import HEADLINE_FIGURE, STATE_FILE, Report
 
 START, END = "<!-- results:start -->", "<!-- results:end -->"
+#: Where the README's block keeps its sources, relative to the README's folder.
+SOURCES_DIR = Path("docs") / "results_files"
+#: The result files the headline reads besides the package data (the paper, the seed summary).
+RESULTS_FILE = "results.json"
 
 
 def update_readme(folder: Path, readme: Path) -> None:
-    """Replace the block between the markers with the headline table and figure."""
+    """Replace the block between the markers with the headline table and figure, and write
+    the headline's sources to ``docs/results_files/`` beside the README."""
     text = readme.read_text(encoding="utf-8")
     if START not in text or END not in text:
         raise EcoAccError(f"{readme}: no '{START}' ... '{END}' block to fill")
@@ -21,6 +32,7 @@ def update_readme(folder: Path, readme: Path) -> None:
     docs.mkdir(exist_ok=True)
     figure = docs / f"results_{HEADLINE_FIGURE}"
     shutil.copyfile(folder / HEADLINE_FIGURE, figure)
+    write_headline_sources(folder, readme.parent / SOURCES_DIR)
     block = "\n".join(
         [
             START,
@@ -35,6 +47,38 @@ def update_readme(folder: Path, readme: Path) -> None:
     )
     head, rest = text.split(START, 1)
     write_text_atomic(readme, head + block + rest.split(END, 1)[1])
+
+
+def write_headline_sources(folder: Path, out: Path) -> None:
+    """``results.json`` and the state the headline reads (cycles, artefact names, what was
+    skipped) into ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(folder / RESULTS_FILE, out / RESULTS_FILE)
+    write_json_atomic(out / STATE_FILE, _portable_state(Report(folder).state))
+
+
+def _portable_state(state: dict[str, Any]) -> dict[str, Any]:
+    """The run's state without paths of its machine: artefacts by file name."""
+    keep = ("config_source", "cycles", "skipped", "toolkit_version")
+    portable = {k: state[k] for k in keep if k in state}
+    portable["artefacts"] = {
+        kind: [Path(p).name for p in paths] for kind, paths in state.get("artefacts", {}).items()
+    }
+    return portable
+
+
+def headline_from_sources(root: Path) -> str:
+    """The README's headline table rendered from the sources committed under ``root``."""
+    return Report(root / SOURCES_DIR).headline()
+
+
+def readme_headline(readme: Path) -> str:
+    """The headline table inside the README's results block."""
+    text = readme.read_text(encoding="utf-8")
+    if START not in text or END not in text:
+        raise EcoAccError(f"{readme}: no '{START}' ... '{END}' block")
+    block = text.split(START, 1)[1].split(END, 1)[0]
+    return "\n".join(line for line in block.splitlines() if line.startswith("|"))
 
 
 def write_results_page(folder: Path, page: Path) -> Path:

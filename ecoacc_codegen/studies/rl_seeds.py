@@ -270,6 +270,32 @@ def spread_figure(study: dict[str, Any], path: Path) -> Path:
     return path
 
 
+def seed_summary(study: dict[str, Any]) -> dict[str, Any]:
+    """The study without its runs: what the report needs to place it under a run's rows
+    (the first seed's model stems) and the statistics."""
+    first = study["seeds"][0]
+    slim = {k: study[k] for k in ("protocol", "eval_protocol", "algos", "seeds", "episodes")}
+    slim["first_seed_models"] = sorted({r["model"] for r in study["runs"] if r["seed"] == first})
+    slim["toolkit_versions"] = study.get("toolkit_versions", toolkit_versions(study["runs"]))
+    slim["summary"] = study["summary"]
+    return slim
+
+
+def write_seed_summary(study: dict[str, Any], path: Path) -> Path:
+    """Put the study's :func:`seed_summary` into the summary file ``path`` (a JSON object of
+    ``{"studies": [...]}``), replacing the entry of the same protocol and evaluation protocol."""
+    summary = seed_summary(study)
+    document: dict[str, Any] = {"studies": []}
+    if path.is_file():
+        document = json.loads(path.read_text(encoding="utf-8"))
+    same = (summary["protocol"], summary["eval_protocol"])
+    kept = [s for s in document["studies"] if (s["protocol"], s["eval_protocol"]) != same]
+    document["studies"] = sorted(
+        [*kept, summary], key=lambda s: (s["protocol"], s["eval_protocol"])
+    )
+    return write_json_atomic(path, document)
+
+
 def write_rl_study(study: dict[str, Any], out: Path) -> dict[str, Path]:
     """``rl_study.json``, ``rl_study.md`` (with the figure) and ``rl_study.png``."""
     paths = {"json": out / "rl_study.json", "markdown": out / "rl_study.md"}
