@@ -11,7 +11,14 @@ from pathlib import Path
 import pytest
 
 from ecoacc_codegen.report import document
-from ecoacc_codegen.report.docs_check import check_docs, check_page, check_readme
+from ecoacc_codegen.report.docs_check import (
+    blocks,
+    check_docs,
+    check_page,
+    check_readme,
+    headline_repeats,
+    headline_rows,
+)
 from ecoacc_codegen.report.readme import (
     SOURCES_DIR,
     headline_from_sources,
@@ -91,6 +98,30 @@ def test_report_readme_on_the_main_jobs_results_keeps_the_seed_rows(tmp_path: Pa
     update_readme(results, readme)
     assert readme_headline(readme) == readme_headline(ROOT / "README.md")
     assert "over the seeds" in readme_headline(readme)
+
+
+def test_a_page_restating_a_headline_row_fails(tmp_path: Path) -> None:
+    rows = headline_rows(ROOT)
+    assert rows["112.0 / 132.5 / 121.0"] == "dp2 (trip)"
+    page = tmp_path / "page.md"
+    page.write_text("DP-II drives 112.0 / 132.5 / 121.0 % on the three cycles.\n")
+    assert "restates the headline's dp2 (trip) row" in headline_repeats(page, rows)[0]
+    page.write_text("- 10 m x 1 m/s (default) DP-II 112.0 / 132.5 / 121.0 %, 5 m x 1 m/s ...\n")
+    assert headline_repeats(page, rows) == []  # a sweep's default point
+    source = "docs/results_files/results.json keys=ratio_vs_front_pct"
+    page.write_text(
+        f"<!-- generated: {source} -->\n112.0 / 132.5 / 121.0\n<!-- end generated -->\n"
+    )
+    assert headline_repeats(page, rows) == [] and check_page(page, ROOT) == []
+
+
+#: The pages that repeat the main job's, the manifest's or a study's figures.
+WITH_BLOCKS = ("README.md", "rl_seeds.md", "adp.md", "rl_protocols.md", "footprint.md")
+
+
+@pytest.mark.parametrize("page", WITH_BLOCKS)
+def test_the_pages_repeating_result_figures_hold_them_in_generated_blocks(page: str) -> None:
+    assert blocks(ROOT / page if page == "README.md" else ROOT / "docs" / "studies" / page)
 
 
 def _study(protocol: str, ratios: tuple[float, float]) -> dict:

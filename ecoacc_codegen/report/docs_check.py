@@ -9,7 +9,10 @@ A page marks a figure it repeats from a result file as a generated block::
 The sources are JSON files, relative to the repository root; ``keys=`` (optional) limits
 them to the values under those keys, ``scale=`` multiplies the values. Every number in the
 block must be one of the sources' values as printed (its decimals, its sign, thousands
-commas). The README's results block must equal the headline rendered from the committed
+commas). Outside a block, a page names no row of the main job's headline (a policy's three
+ratios under one protocol, ``112.0 / 132.5 / 121.0``) but links to it, except as the default
+point of a study's own sweep, marked ``(default)`` on its line. The README's results block
+must equal the headline rendered from the committed
 sources (:func:`~.readme.headline_from_sources`), and a README table number outside such a
 block fails: the README's tables have a source or a link to the page that has them.
 """
@@ -24,12 +27,20 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import EcoAccError
-from .ledger import NUMBER
-from .readme import END, START, headline_from_sources, readme_headline
+from .readme import (
+    END,
+    RESULTS_FILE,
+    SOURCES_DIR,
+    START,
+    headline_from_sources,
+    readme_headline,
+)
 
 BLOCK = re.compile(
     r"<!-- generated: (?P<spec>[^>]*?) -->\n(?P<body>.*?)<!-- end generated -->", re.S
 )
+#: A figure: not part of a name (``dp1``, ``x86-64``), possibly at the end of a sentence.
+FIGURE = re.compile(r"(?<![\w.\-])[-+]?\d(?:[\d,]*\d)?(?:\.\d+)?(?!\w|\.\d)")
 #: Inline code and link targets: names and paths, not figures.
 NOT_FIGURES = re.compile(r"`[^`]*`|\]\([^)]*\)")
 #: The headline table of docs/results.md (the report as a page).
@@ -72,7 +83,7 @@ def blocks(page: Path) -> list[Block]:
 
 def figures(text: str) -> list[str]:
     """The numbers of a text, inline code and link targets left out."""
-    return [m.group(0) for m in NUMBER.finditer(NOT_FIGURES.sub(" ", text))]
+    return [m.group(0) for m in FIGURE.finditer(NOT_FIGURES.sub(" ", text))]
 
 
 def leaves(document: Any, keys: frozenset[str], key: str = "") -> Iterator[float]:
@@ -153,11 +164,45 @@ def check_results_page(page: Path, root: Path) -> list[str]:
     ]
 
 
+def headline_rows(root: Path) -> dict[str, str]:
+    """``"a / b / c"`` (the three cycles' ratios, .1f) -> which headline row, from the
+    committed results."""
+    rows = json.loads((root / SOURCES_DIR / RESULTS_FILE).read_text(encoding="utf-8"))
+    ratios: dict[tuple[str, str], list[float]] = {}
+    for row in rows:  # in the run's cycle order
+        if row["policy"] != "front" and row.get("ratio_vs_front_pct") is not None:
+            ratios.setdefault((row["policy"], row["protocol"]), []).append(
+                row["ratio_vs_front_pct"]
+            )
+    return {
+        " / ".join(f"{v:.1f}" for v in values): f"{policy} ({protocol})"
+        for (policy, protocol), values in ratios.items()
+        if len(values) > 1
+    }
+
+
+def headline_repeats(page: Path, rows: dict[str, str]) -> list[str]:
+    """Lines outside generated blocks that restate a headline row (not a sweep's default)."""
+    text = BLOCK.sub(lambda m: "\n" * m.group(0).count("\n"), page.read_text(encoding="utf-8"))
+    problems = []
+    for number, line in enumerate(text.splitlines(), 1):
+        for triple, row in rows.items():
+            if triple in line and "(default)" not in line:
+                problems.append(
+                    f"{page}:{number}: restates the headline's {row} row ({triple}): link to "
+                    "README.md#results or put it in a generated block"
+                )
+    return problems
+
+
 def check_docs(root: Path) -> list[str]:
     """The README and every page under ``docs/``."""
     problems = check_readme(root / "README.md", root)
+    rows = headline_rows(root)
     for page in sorted((root / "docs").rglob("*.md")):
         problems += check_page(page, root)
+        if page != root / RESULTS_PAGE:
+            problems += headline_repeats(page, rows)
     if (root / RESULTS_PAGE).is_file():
         problems += check_results_page(root / RESULTS_PAGE, root)
     return problems
