@@ -98,7 +98,7 @@ def main() -> int:
     for name, macs, g, r in ratios:
         print(f"| `{name}` | {macs} | {g:.3f} | {r:.3f} | {g / r:.2f} |")
     print()
-    print("targets (issue 7): every step <= 2e6 instructions, DP-I <= 50e3, stack <= 4 KiB")
+    print("targets: every step <= 2e6 instructions, DP-I <= 50e3, stack <= 4 KiB")
     for fp in footprints:
         if fp.entry.endswith("_step"):
             limit = TARGETS["dp1_instructions_max"] if fp.name == "dp1" else 2e6

@@ -80,8 +80,14 @@ def test_rl_study_trains_each_seed_and_reports_the_spread(tmp_path, capsys):
     assert "±" in printed and "rl_study.png" in (out / "rl_study.md").read_text()
     # a second run finds every model: nothing is trained again
     stamps = {m: (artifacts / "rl" / m).stat().st_mtime_ns for m in models}
-    assert main(argv) == 0
+    summary = tmp_path / "rl_seeds.json"
+    assert main([*argv, "--summary", str(summary)]) == 0
     assert {m: (artifacts / "rl" / m).stat().st_mtime_ns for m in models} == stamps
+    (entry,) = json.loads(summary.read_text())["studies"]  # the statistics, not the runs
+    assert entry["summary"] == study["summary"] and "runs" not in entry
+    assert entry["first_seed_models"] == sorted(
+        r["model"] for r in study["runs"] if r["seed"] == 3 and r["cycle"] == "hwfet"
+    )
 
 
 def test_rl_study_rejects_bad_arguments(capsys):

@@ -339,7 +339,8 @@ class Report:
         """Per evaluation protocol: the statistics over the seeds and the spread figure."""
         if not self.rl_studies:
             return (
-                "No `ecoacc rl study` of this run's models in this folder (for example "
+                "No `ecoacc rl study` of this run's models in this folder or the seed summary "
+                "(for example "
                 f"`ecoacc rl study --algo dqn,ddpg --seeds 5 --out {self.folder}/rl_study_trip`)."
             )
         parts = []
