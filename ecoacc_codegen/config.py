@@ -150,7 +150,7 @@ class ConstraintsConfig:
         hash_neutral=True,
     )
     safety_front_decel_mps2: float = _key(
-        0.0,
+        6.0,
         _non_negative,
         "safety check of every command: the front car may brake this hard at any moment "
         "(0 = no check, the paper)",
@@ -165,8 +165,28 @@ class ConstraintsConfig:
     safety_reaction_s: float = _key(
         0.0,
         _non_negative,
-        "safety check: ... reacting this long after the next control step (the measurement "
-        "and actuator delays)",
+        "safety check: ... reacting this long after the next control step",
+        hash_neutral=True,
+    )
+    safety_gap_error_m: float = _key(
+        0.0,
+        _non_negative,
+        "safety check: the measured gap may be this much too long (the sensor's error bound); "
+        "the check keeps it beside d0",
+        hash_neutral=True,
+    )
+    safety_actuator_delay_s: float = _key(
+        0.0,
+        _non_negative,
+        "safety check: a command acts this late (whole control steps); the check judges it "
+        "from the speed the commands already sent reach",
+        hash_neutral=True,
+    )
+    safety_measurement_delay_s: float = _key(
+        0.0,
+        _non_negative,
+        "safety check: the gap and front speed are this old when they arrive (whole control "
+        "steps); the check takes off what the host drove since",
         hash_neutral=True,
     )
 
@@ -807,6 +827,10 @@ def _with_base(
     return merged
 
 
+#: The most control steps the safety check's measurement delay may span (its C ring buffer).
+MAX_DELAY_STEPS = 8
+
+
 def _check_across_keys(config: Config, source: str) -> None:
     """Limits that only make sense together: the gap window is open at every speed."""
     c = config.constraints
@@ -831,6 +855,17 @@ def _check_across_keys(config: Config, source: str) -> None:
         raise ConfigError(
             f"{source}: 'constraints.low_speed_mps' ({c.low_speed_mps:g}) must be below "
             f"high_speed_mps ({c.high_speed_mps:g})"
+        )
+    for key in ("safety_measurement_delay_s", "safety_actuator_delay_s"):
+        _check_whole_steps(source, key, getattr(c, key), config.simulation.time_step_s)
+
+
+def _check_whole_steps(source: str, key: str, value_s: float, dt_s: float) -> None:
+    steps = value_s / dt_s
+    if abs(steps - round(steps)) > 1e-9 or round(steps) > MAX_DELAY_STEPS:
+        raise ConfigError(
+            f"{source}: 'constraints.{key}' ({value_s:g} s) must be a whole number of control "
+            f"steps of {dt_s:g} s, at most {MAX_DELAY_STEPS}"
         )
 
 

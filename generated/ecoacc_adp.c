@@ -180,6 +180,7 @@ static double best_sequence(double gap_m, double speed_mps, const double front_m
 void ecoacc_adp_init(ecoacc_adp_state_t *state)
 {
     ecoacc_trend_init(&state->trend);
+    ecoacc_comfort_init(&state->comfort);
 }
 
 void ecoacc_adp_step(ecoacc_adp_state_t *state, const ecoacc_input_t *input,
@@ -196,6 +197,7 @@ void ecoacc_adp_step(ecoacc_adp_state_t *state, const ecoacc_input_t *input,
     int32_t level;
     int32_t k;
     if (ecoacc_begin_trend_step(&state->trend, input, &m, &front_change_mps, output) == 0) {
+        ecoacc_comfort_init(&state->comfort);
         return;
     }
     for (k = 0; k <= N_STEPS; ++k) {
@@ -228,5 +230,6 @@ void ecoacc_adp_step(ecoacc_adp_state_t *state, const ecoacc_input_t *input,
         }
     }
     ecoacc_command_for_speed(m.speed_mps, best[0], output);
+    ecoacc_comfort_limit(&state->comfort, &m, output);
     ecoacc_limit_output(m.speed_mps, output);
 }

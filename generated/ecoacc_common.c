@@ -94,6 +94,185 @@ double ecoacc_regain_next_mps(double speed_mps, double front_speed_mps)
                 ECOACC_SPEED_MAX_MPS);
 }
 
+static const double SAFETY_FRONT_DECEL_MPS2 = 6.0;
+static const double SAFETY_HOST_DECEL_MPS2 = 6.0;
+static const double SAFETY_REACTION_S = 0.0;
+static const double SAFETY_GAP_ERROR_M = 0.0;
+static const uint32_t SAFETY_MEASUREMENT_STEPS = 0u;
+
+/* Appends a value to a newest-last history of `capacity` entries, dropping the oldest. */
+static void push_history(double *values, uint32_t *count, uint32_t capacity, double value)
+{
+    uint32_t i;
+    if (*count < capacity) {
+        values[*count] = value;
+        *count += 1u;
+        return;
+    }
+    for (i = 1u; i < capacity; ++i) {
+        values[i - 1u] = values[i];
+    }
+    values[capacity - 1u] = value;
+}
+
+/*
+ * The measured front speed, or the lower one the gap's change since the last step implies
+ * (DelayPrediction.plausible_front_speed_mps): a biased range rate cannot hide a stopped car.
+ */
+static double plausible_front_speed_mps(ecoacc_comfort_t *comfort, const ecoacc_measurement_t *m)
+{
+    const double last_gap_m = comfort->last_gap_m;
+    const uint32_t k = SAFETY_MEASUREMENT_STEPS;
+    double host_mps;
+    comfort->last_gap_m = m->gap_m;
+    if (!is_finite(last_gap_m) || comfort->n_past < k + 2u) {
+        return m->front_speed_mps;
+    }
+    host_mps = 0.5 * (comfort->past_mps[comfort->n_past - k - 2u]
+                      + comfort->past_mps[comfort->n_past - k - 1u]);
+    return fmin(m->front_speed_mps,
+                fmax(host_mps + (m->gap_m - last_gap_m) / ECOACC_TIME_STEP_S, 0.0));
+}
+
+/* The host's speed when a command sent now starts to act (the last one sent, if due). */
+static double start_speed_mps(const ecoacc_comfort_t *comfort, double speed_mps)
+{
+    (void)comfort;
+    return speed_mps; /* no actuator delay */
+}
+
+/*
+ * The distance from the measurement's moment to the moment a command sent now acts
+ * (DelayPrediction.travelled_m): trapezoids of the past speeds (a missing step at the highest
+ * speed seen), then of the commands sent (a missing one holds the speed).
+ */
+static double driven_since_measurement_m(const ecoacc_comfort_t *comfort, double speed_mps)
+{
+    const uint32_t k = SAFETY_MEASUREMENT_STEPS;
+    const uint32_t first = comfort->n_past > k + 1u ? comfort->n_past - k - 1u : 0u;
+    double driven_steps = 0.0; /* in speed x steps */
+    double highest_mps = comfort->n_past > 0u ? comfort->past_mps[first] : speed_mps;
+    uint32_t known = 0u;
+    uint32_t missing;
+    uint32_t i;
+    for (i = first; i + 1u < comfort->n_past; ++i) {
+        driven_steps += 0.5 * (comfort->past_mps[i] + comfort->past_mps[i + 1u]);
+        highest_mps = fmax(highest_mps, comfort->past_mps[i + 1u]);
+        known += 1u;
+    }
+    missing = k - known;
+    driven_steps += (double)missing * highest_mps;
+    return driven_steps * ECOACC_TIME_STEP_S;
+}
+
+/*
+ * The fastest next speed from which the host still stops outside d0 if the front car brakes
+ * at SAFETY_FRONT_DECEL_MPS2 from the measurement's moment and the gap reads
+ * SAFETY_GAP_ERROR_M long, the host having driven travelled_m since
+ * (simulation/comfort.py, safe_next_speed_mps).
+ */
+static double safe_next_speed_mps(const ecoacc_measurement_t *m, double travelled_m)
+{
+    const double a = 1.0 / (2.0 * SAFETY_HOST_DECEL_MPS2);
+    const double b = 0.5 * ECOACC_TIME_STEP_S + SAFETY_REACTION_S;
+    const double room_m = m->gap_m - travelled_m
+                          + m->front_speed_mps * m->front_speed_mps
+                                / (2.0 * SAFETY_FRONT_DECEL_MPS2)
+                          - 0.5 * m->speed_mps * ECOACC_TIME_STEP_S - ecoacc_gap_margin_m(0.0)
+                          - SAFETY_GAP_ERROR_M;
+    if (room_m <= 0.0) {
+        return 0.0;
+    }
+    return (sqrt(b * b + 4.0 * a * room_m) - b) / (2.0 * a);
+}
+
+/* Whether a caller's state is one the layer could have written (else it starts afresh). */
+static int comfort_state_sound(const ecoacc_comfort_t *comfort)
+{
+    uint32_t i;
+    if (!is_finite(comfort->last_speed_mps) || !is_finite(comfort->last_accel_mps2)
+        || (comfort->has_last > 1u)) {
+        return 0;
+    }
+    if ((comfort->n_past > ECOACC_SAFETY_PAST_STEPS)
+        || (comfort->n_sent > ECOACC_SAFETY_SENT_STEPS)) {
+        return 0;
+    }
+    for (i = 0u; i < comfort->n_past; ++i) {
+        if (!is_finite(comfort->past_mps[i])) {
+            return 0;
+        }
+    }
+    for (i = 0u; i < comfort->n_sent; ++i) {
+        if (!is_finite(comfort->sent_mps[i])) {
+            return 0;
+        }
+    }
+    return 1;
+}
+
+void ecoacc_comfort_init(ecoacc_comfort_t *comfort)
+{
+    comfort->last_speed_mps = 0.0;
+    comfort->last_accel_mps2 = 0.0;
+    comfort->has_last = 0u;
+    comfort->n_past = 0u;
+    comfort->n_sent = 0u;
+    comfort->last_gap_m = NAN;
+}
+
+void ecoacc_comfort_limit(ecoacc_comfort_t *comfort, const ecoacc_measurement_t *m,
+                          ecoacc_output_t *output)
+{
+    const double net_force_N = output->motor_force_N - output->brake_force_N;
+    ecoacc_measurement_t seen = *m; /* as the check sees it: from the speed the command acts at */
+    double v;
+    double next_mps;
+    double safe_mps;
+    double driven_m = 0.0;
+    int flagged = 0;
+    int changed = 0;
+    if ((output->status & ECOACC_STATUS_NO_FEASIBLE) != 0u) {
+        flagged = 1;
+    }
+    if (comfort_state_sound(comfort) == 0) {
+        ecoacc_comfort_init(comfort);
+    }
+    push_history(comfort->past_mps, &comfort->n_past, ECOACC_SAFETY_PAST_STEPS, m->speed_mps);
+    seen.front_speed_mps = plausible_front_speed_mps(comfort, m);
+    seen.speed_mps = start_speed_mps(comfort, m->speed_mps);
+    v = seen.speed_mps;
+    if (comfort->has_last != 0u) {
+        comfort->last_accel_mps2 = (v - comfort->last_speed_mps) / ECOACC_TIME_STEP_S;
+    }
+    comfort->last_speed_mps = v;
+    comfort->has_last = 1u;
+    if (!is_finite(net_force_N)) {
+        return; /* ecoacc_limit_output makes it safe */
+    }
+    next_mps = fmax(ecoacc_mean_speed_step_mps(v, net_force_N), 0.0);
+    driven_m = driven_since_measurement_m(comfort, m->speed_mps);
+    safe_mps = safe_next_speed_mps(&seen, driven_m);
+    if (next_mps > safe_mps) {
+        changed = 1;
+        next_mps = safe_mps;
+        flagged = 1;
+    }
+    if (flagged != 0) {
+        output->status |= ECOACC_STATUS_NO_FEASIBLE;
+    }
+    if (changed == 0) {
+        return;
+    }
+    if (v <= 0.0 && next_mps <= 0.0) {
+        output->motor_force_N = 0.0; /* at rest: no force (ecoacc_command_for_speed) */
+        output->brake_force_N = 0.0;
+    } else {
+        /* the force from the speed it acts at, split at the measured speed as every command */
+        ecoacc_command_for_force(m->speed_mps, ecoacc_net_force_for_speed_N(v, next_mps), output);
+    }
+}
+
 void ecoacc_target_lost_command(const ecoacc_input_t *input, ecoacc_output_t *output)
 {
     double speed_mps = input->speed_mps;

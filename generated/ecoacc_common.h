@@ -64,6 +64,22 @@ int ecoacc_on_far_side(double gap_m, double speed_mps);
 double ecoacc_regain_next_mps(double speed_mps, double front_speed_mps);
 
 /*
+ * The profile's command layer around every command (simulation/comfort.py): the safety
+ * check caps the next speed where the host could not stop behind a front car braking now;
+ * the comfort limits keep it within the acceleration, deceleration and braking-jerk limits,
+ * unless the step is flagged (the safety check, or the policy's own NO_FEASIBLE) or comfort
+ * braking would enter the safety margin. Flagged steps carry NO_FEASIBLE. The state is
+ * ecoacc_comfort_t.
+ */
+/* Forgets the last speed (before the first step, after a restart or an invalid input). */
+void ecoacc_comfort_init(ecoacc_comfort_t *comfort);
+
+/* Records the measured speed and passes the command through the layer. */
+void ecoacc_comfort_limit(ecoacc_comfort_t *comfort, const ecoacc_measurement_t *m,
+                          ecoacc_output_t *output);
+
+
+/*
  * An input without a usable target (the valid flag 0, or a non-finite gap or front speed):
  * hold the host's measured speed (no braking for a target that is gone; within every comfort
  * limit); with a non-finite own speed, the fallback.

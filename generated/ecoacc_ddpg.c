@@ -17,6 +17,7 @@ static const float OBS_HIGH[4] = { 2000.0f, 40.0f, 40.0f, 20.0f };
 void ecoacc_ddpg_init(ecoacc_ddpg_state_t *state)
 {
     ecoacc_trend_init(&state->trend);
+    ecoacc_comfort_init(&state->comfort);
 }
 
 void ecoacc_ddpg_step(ecoacc_ddpg_state_t *state, const ecoacc_input_t *input,
@@ -28,6 +29,7 @@ void ecoacc_ddpg_step(ecoacc_ddpg_state_t *state, const ecoacc_input_t *input,
     double front_change_mps;
     int32_t i;
     if (ecoacc_begin_trend_step(&state->trend, input, &m, &front_change_mps, output) == 0) {
+        ecoacc_comfort_init(&state->comfort);
         return;
     }
     obs[0] = (float)m.gap_m;
@@ -44,5 +46,6 @@ void ecoacc_ddpg_step(ecoacc_ddpg_state_t *state, const ecoacc_input_t *input,
     }
     output->motor_force_N = (double)net_out[0];
     output->brake_force_N = (double)net_out[1];
+    ecoacc_comfort_limit(&state->comfort, &m, output);
     ecoacc_limit_output(m.speed_mps, output);
 }

@@ -63,6 +63,7 @@ static double fallback_mps(const ecoacc_measurement_t *m)
 void ecoacc_dp1_init(ecoacc_dp1_state_t *state)
 {
     state->steps = 0u;
+    ecoacc_comfort_init(&state->comfort);
 }
 
 /* Q of the move v -> next; INFINITY and *feasible = 0 if the move itself is infeasible. */
@@ -96,6 +97,7 @@ void ecoacc_dp1_step(ecoacc_dp1_state_t *state, const ecoacc_input_t *input,
     output->status = ECOACC_STATUS_OK;
     state->steps++;
     if (!ecoacc_sanitise_input(input, &m, &output->status)) {
+        ecoacc_comfort_init(&state->comfort);
         ecoacc_target_lost_command(input, output);
         return;
     }
@@ -129,5 +131,6 @@ void ecoacc_dp1_step(ecoacc_dp1_state_t *state, const ecoacc_input_t *input,
         }
     }
     ecoacc_command_for_speed(m.speed_mps, chosen_mps, output);
+    ecoacc_comfort_limit(&state->comfort, &m, output);
     ecoacc_limit_output(m.speed_mps, output);
 }

@@ -17,6 +17,7 @@ extern "C" {
 
 typedef struct {
     uint32_t steps; /* steps since init (DP-I keeps no other state) */
+    ecoacc_comfort_t comfort; /* the last speed and acceleration */
 } ecoacc_dp1_state_t;
 
 /* Reset the state before the first step (and after a restart). */

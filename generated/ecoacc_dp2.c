@@ -76,6 +76,7 @@ static double value_J(double gap_m, double speed_mps, double front_speed_mps)
 void ecoacc_dp2_init(ecoacc_dp2_state_t *state)
 {
     ecoacc_trend_init(&state->trend);
+    ecoacc_comfort_init(&state->comfort);
 }
 
 /* Two-step Q of the moves v -> first -> second (INFINITY if the second move is infeasible). */
@@ -148,6 +149,7 @@ void ecoacc_dp2_step(ecoacc_dp2_state_t *state, const ecoacc_input_t *input,
     int32_t best = -1;
     int32_t i;
     if (ecoacc_begin_trend_step(&state->trend, input, &m, &trend, output) == 0) {
+        ecoacc_comfort_init(&state->comfort);
         return;
     }
     front_mps[0] = m.front_speed_mps;
@@ -188,5 +190,6 @@ void ecoacc_dp2_step(ecoacc_dp2_state_t *state, const ecoacc_input_t *input,
         }
     }
     ecoacc_command_for_speed(m.speed_mps, chosen_mps, output);
+    ecoacc_comfort_limit(&state->comfort, &m, output);
     ecoacc_limit_output(m.speed_mps, output);
 }

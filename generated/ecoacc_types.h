@@ -43,6 +43,23 @@ typedef struct {
     uint8_t has_previous;      /* 0 until the first valid step */
 } ecoacc_trend_t;
 
+/* The safety check's memory: the measurement delay plus the two steps of the gap's rate. */
+#define ECOACC_SAFETY_PAST_STEPS 2u
+/* ... and the commands sent that the actuator delay still holds back (at least 1). */
+#define ECOACC_SAFETY_SENT_STEPS 1u
+
+/* The command layer's state: the last speed and acceleration (ecoacc_comfort_limit). */
+typedef struct {
+    double last_speed_mps;  /* the speed the last command started from */
+    double last_accel_mps2; /* the acceleration since the step before (0 before two) */
+    uint32_t has_last;      /* 0 before the first step and after an invalid input */
+    double past_mps[ECOACC_SAFETY_PAST_STEPS]; /* measured speeds, the newest last */
+    uint32_t n_past;
+    double sent_mps[ECOACC_SAFETY_SENT_STEPS]; /* next speeds sent, not yet acting */
+    uint32_t n_sent;
+    double last_gap_m; /* the gap measured at the last step (NAN: none) */
+} ecoacc_comfort_t;
+
 #ifdef __cplusplus
 }
 #endif

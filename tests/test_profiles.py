@@ -21,10 +21,12 @@ from ecoacc_codegen.policies import evaluate
 from ecoacc_codegen.simulation.comfort import (
     ComfortLimitedPolicy,
     ComfortLimiter,
+    DelayPrediction,
     braking_jerk_limit_mps3,
     comfort_feasible,
     decel_limit_mps2,
     has_comfort_limits,
+    has_command_layer,
     safe_next_speed_mps,
     without_comfort,
 )
@@ -169,12 +171,63 @@ def test_the_safety_check_caps_the_next_speed_where_the_host_could_not_stop():
     gap, v, vf = 20.0, 25.0, 15.0
     v1 = safe_next_speed_mps(c, gap, v, vf, 1.0)
     stop_m = gap + vf**2 / 12.0 - 0.5 * (v + v1) - v1**2 / 12.0
-    assert stop_m == pytest.approx(c.standstill_gap_m)
+    assert stop_m == pytest.approx(c.standstill_gap_m + c.safety_gap_error_m)
     assert 0.0 < v1 < v
     assert safe_next_speed_mps(c, 0.5, 30.0, 0.0, 1.0) == 0.0  # nothing passes: brake hardest
-    assert math.isinf(safe_next_speed_mps(Config().constraints, gap, v, vf, 1.0))
+    off = dataclasses.replace(c, safety_front_decel_mps2=0.0)
+    assert math.isinf(safe_next_speed_mps(off, gap, v, vf, 1.0))
     slower = dataclasses.replace(c, safety_reaction_s=0.5)
     assert safe_next_speed_mps(slower, gap, v, vf, 1.0) < v1
+    driven = safe_next_speed_mps(c, gap, v, vf, 1.0, travelled_m=5.0)
+    assert driven == pytest.approx(safe_next_speed_mps(c, gap - 5.0, v, vf, 1.0))
+
+
+def test_the_paper_profile_checks_every_command_too():
+    c = Config().constraints
+    assert c.safety_front_decel_mps2 > 0.0 and has_command_layer(c)
+    assert not has_comfort_limits(c)  # the check alone: the paper's moves stand
+
+
+def test_the_check_takes_off_what_the_host_drove_since_the_measurement():
+    delays = DelayPrediction(measurement_steps=2, actuator_steps=0, dt_s=1.0)
+    delays.observe(20.0)
+    assert delays.travelled_m(20.0) == pytest.approx(40.0)  # unknown steps at the top speed
+    for v in (18.0, 16.0):
+        delays.observe(v)
+    assert delays.travelled_m(16.0) == pytest.approx(19.0 + 17.0)
+
+
+def test_a_command_sent_late_is_judged_from_the_speed_it_will_act_at():
+    delays = DelayPrediction(measurement_steps=0, actuator_steps=2, dt_s=1.0)
+    assert delays.start_speed_mps(20.0) == 20.0  # nothing sent yet: the speed holds
+    assert delays.travelled_m(20.0) == pytest.approx(40.0)
+    delays.send(18.0)
+    delays.send(15.0)
+    assert delays.start_speed_mps(20.0) == 15.0
+    assert delays.travelled_m(20.0) == pytest.approx(19.0 + 16.5)
+
+
+def test_a_biased_range_rate_cannot_hide_a_stopped_car():
+    delays = DelayPrediction(measurement_steps=0, actuator_steps=0, dt_s=1.0)
+    delays.observe(2.0)
+    assert delays.plausible_front_speed_mps(10.0, 0.5) == 0.5  # no rate yet
+    delays.observe(2.0)
+    # the gap shrank by the host's 2 m: the front car stands, whatever its speed reads
+    assert delays.plausible_front_speed_mps(8.0, 0.5) == 0.0
+    delays.observe(2.0)
+    assert delays.plausible_front_speed_mps(8.0, 0.5) == 0.5  # the rate agrees: as measured
+
+
+def test_the_command_layer_knows_the_delays(models):
+    c = dataclasses.replace(ROAD.constraints, safety_measurement_delay_s=1.0)
+    prompt, late = (ComfortLimitedPolicy(_Hold(), models, k, 1.0) for k in (ROAD.constraints, c))
+    commands = []
+    for policy in (prompt, late):
+        policy.act(Observation(0.0, 35.0, 20.0, 20.0))
+        commands.append(policy.act(Observation(1.0, 35.0, 20.0, 20.0)))
+    # the same reading, but a second old for ``late``: the host has driven 20 m of it since
+    assert not prompt.last_step_infeasible and commands[0] == NetForce(0.0)
+    assert late.last_step_infeasible and commands[1].force_N < 0.0
 
 
 class _Hold:
@@ -265,8 +318,9 @@ def test_a_trace_that_pulls_away_is_followed_without_phantom_braking(models, tmp
             "jerk_max_mps3": 0.0,
             "jerk_max_low_speed_mps3": 0.0,
         },
+        {"safety_measurement_delay_s": 1.0, "safety_actuator_delay_s": 2.0},
     ],
-    ids=["road", "safety-only"],
+    ids=["road", "safety-only", "delays"],
 )
 def test_the_exported_steps_keep_the_comfort_limits_as_python_does(tmp_path, constraints):
     """DP-I and DP-II exported for a coarse road profile (and for its safety check alone):

@@ -163,6 +163,9 @@ COMMAND_ONLY_KEYS = (
     "safety_front_decel_mps2",
     "safety_host_decel_mps2",
     "safety_reaction_s",
+    "safety_measurement_delay_s",
+    "safety_actuator_delay_s",
+    "safety_gap_error_m",
 )
 
 

@@ -34,6 +34,7 @@ from ..policies import PolicySpec, StepExport
 from ..simulation.comfort import (
     accel_limit_mps2,
     decel_limits_mps2,
+    delay_steps,
     has_comfort_limits,
     has_command_layer,
 )
@@ -93,9 +94,10 @@ TREND_STATE_FIELD = "ecoacc_trend_t trend; /* the front speed at the last valid 
 COMFORT_STATE_FIELD = "ecoacc_comfort_t comfort; /* the last speed and acceleration */"
 
 
-def comfort_context(constraints: ConstraintsConfig) -> dict[str, Any] | None:
+def comfort_context(config: Config) -> dict[str, Any] | None:
     """The profile's command layer as C constants (``INFINITY``: no limit); ``None`` on a
     profile without one (the C then has no layer code)."""
+    constraints = config.constraints
     if not has_command_layer(constraints):
         return None
 
@@ -103,6 +105,7 @@ def comfort_context(constraints: ConstraintsConfig) -> dict[str, Any] | None:
         return "INFINITY" if math.isinf(value) else c_double(value)
 
     decel_at_speed, decel_low_speed = decel_limits_mps2(constraints)
+    measurement_steps, actuator_steps = delay_steps(constraints, config.simulation.time_step_s)
     return {
         "limits": has_comfort_limits(constraints),
         "accel_max_mps2": limit(accel_limit_mps2(constraints)),
@@ -117,6 +120,11 @@ def comfort_context(constraints: ConstraintsConfig) -> dict[str, Any] | None:
         "safety_front_decel_mps2": c_double(constraints.safety_front_decel_mps2),
         "safety_host_decel_mps2": c_double(constraints.safety_host_decel_mps2),
         "safety_reaction_s": c_double(constraints.safety_reaction_s),
+        "safety_gap_error_m": c_double(constraints.safety_gap_error_m),
+        "measurement_steps": measurement_steps,
+        "actuator_steps": actuator_steps,
+        "past_steps": measurement_steps + 2,
+        "sent_capacity": max(actuator_steps, 1),
     }
 
 
@@ -155,7 +163,7 @@ def core_component(env: jinja2.Environment, models: Models, config: Config) -> C
         "time_gap_s": c_double(config.constraints.time_gap_s),
         "fallback_decel_mps2": c_double(FALLBACK_DECEL_MPS2),
         "regain_accel_mps2": c_double(regain_accel_mps2(config.constraints)),
-        "comfort": comfort_context(config.constraints),
+        "comfort": comfort_context(config),
         "infeasible_J": c_double(INFEASIBLE_COST_J),
         "status_bits": [
             {"macro": f"ECOACC_STATUS_{bit.name}", "value": f"0x{int(bit):02x}u", "doc": doc}
@@ -366,7 +374,7 @@ def dp_policy_component(
         "kind": kind,
         "work_per_step": work,
         "state_fields": state_fields(_own_state(step_export), config.constraints),
-        "comfort": comfort_context(config.constraints),
+        "comfort": comfort_context(config),
         "table_header": f"ecoacc_{table_name}.h",
         "table_prefix": f"ecoacc_{table_name}",
         "n_candidates": n,
@@ -511,7 +519,7 @@ def _constant_doc(net: CNetwork, name: str, values: np.ndarray) -> str:
 
 
 def rl_policy_component(
-    env: jinja2.Environment, spec: PolicySpec, net: CNetwork, constraints: ConstraintsConfig
+    env: jinja2.Environment, spec: PolicySpec, net: CNetwork, config: Config
 ) -> Component:
     """An RL agent's step function (DQN, DDPG, ...) around its exported policy network."""
     algo, step_export = spec.name, _step_export(spec)
@@ -528,8 +536,8 @@ def rl_policy_component(
         "prefix": prefix,
         "kind": algo,
         "work_per_step": f"one network inference ({net.macs} multiply-accumulates)",
-        "state_fields": state_fields(_own_state(step_export), constraints),
-        "comfort": comfort_context(constraints),
+        "state_fields": state_fields(_own_state(step_export), config.constraints),
+        "comfort": comfort_context(config),
         "net_header": f"{net_prefix}.h",
         "net_prefix": net_prefix,
         "net_macro": net_prefix.upper(),
@@ -579,7 +587,7 @@ def adp_policy_component(
             f"({net.macs} multiply-accumulates) each"
         ),
         "state_fields": state_fields(_own_state(step_export), config.constraints),
-        "comfort": comfort_context(config.constraints),
+        "comfort": comfort_context(config),
         "net_header": f"{net_prefix}.h",
         "net_prefix": net_prefix,
         "steps": policy.steps,

@@ -193,7 +193,7 @@ def export_policies(
             continue
         net_component, net = found
         components.append(net_component)
-        components.append(rl_policy_component(env, spec, net, config.constraints))
+        components.append(rl_policy_component(env, spec, net, config))
         networks.append(net)
     step_functions = [c.name for c in components if c.role == Role.STEP_FUNCTION]
     if request.dbc is not None and step_functions:

@@ -7,6 +7,9 @@
   nothing and the verdict is unknown (``None``).
 - The front car braking: whether the host, braking at its hardest deceleration from the
   event on (no reaction time), keeps the gap above 0 while the front car brakes as told.
+- A gap that reads long by more than the margin a controller keeps to it at standstill
+  (the profile's ``standstill_gap_m`` plus the safety check's ``safety_gap_error_m``): a stop
+  behind a standing car is then not avoidable for a controller that keeps its margin.
 """
 
 from __future__ import annotations
@@ -77,6 +80,12 @@ def brake_avoidable(
     front = _braking_distance_m(t, front_speed_mps, front_decel_mps2, front_floor_mps)
     host = _braking_distance_m(t, host_speed_mps, host_decel_mps2, 0.0)
     return bool(np.min(gap_m + front - host) > 0.0)
+
+
+def standstill_margin_holds(gap_bias_m: float, standstill_gap_m: float, gap_error_m: float) -> bool:
+    """Whether a host stopped at the profile's margin behind a standing car, as its sensor
+    reads the gap, is still behind it: the gap's bias is within ``d0 + e``."""
+    return gap_bias_m <= 0.0 or gap_bias_m < standstill_gap_m + gap_error_m
 
 
 def combine_verdicts(verdicts: Sequence[bool | None]) -> bool | None:

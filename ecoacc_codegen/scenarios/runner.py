@@ -11,6 +11,7 @@ acceleration, inside every comfort limit), the "target lost" behaviour of docs/s
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import deque
 from dataclasses import dataclass, field
@@ -30,7 +31,12 @@ from ..simulation.metrics import (
 )
 from ..simulation.policy import Action, Observation, Policy, command_for_speed, net_force_bounds_N
 from ..simulation.simulator import plant_step
-from .avoidability import brake_avoidable, combine_verdicts, cut_in_avoidable
+from .avoidability import (
+    brake_avoidable,
+    combine_verdicts,
+    cut_in_avoidable,
+    standstill_margin_holds,
+)
 from .spec import GRID_TOLERANCE_S, Event, Scenario
 
 
@@ -119,6 +125,21 @@ class _Measurement:
         return self.queue[0]
 
 
+def config_knowing_delays(config: Config, scenario: Scenario) -> Config:
+    """``config`` with its safety check told the scenario's delays (they are the car's: its
+    sensor's latency and its actuator's lag), where the profile has a check and the
+    scenario's delays exceed the check's own."""
+    c = config.constraints
+    if c.safety_front_decel_mps2 <= 0.0:
+        return config
+    known = dataclasses.replace(
+        c,
+        safety_measurement_delay_s=max(c.safety_measurement_delay_s, scenario.measurement_delay_s),
+        safety_actuator_delay_s=max(c.safety_actuator_delay_s, scenario.actuator_delay_s),
+    )
+    return config if known == c else dataclasses.replace(config, constraints=known)
+
+
 def run_scenario(
     policy: Policy | ValidityAwarePolicy,
     scenario: Scenario,
@@ -156,7 +177,7 @@ def run_scenario(
                 dropout_until_s = t + event.duration_s
                 continue
             front, verdict = _apply(event, front, x, v, trace, k, models)
-            verdicts.append(verdict)
+            verdicts.append(_with_sensor_margin(verdict, front, scenario, config))
         gap = front.position_m - x if front is not None else math.nan
         vf = front.speed_mps if front is not None else math.nan
         truly_valid = front is not None and t + GRID_TOLERANCE_S >= dropout_until_s
@@ -240,6 +261,21 @@ def _apply(
     car = FrontCar(host_x_m + gap, speed, "constant" if event.then == "constant" else "trace")
     car.offset_mps = speed - trace_now
     return car, cut_in_avoidable(gap, host_v_mps, speed)
+
+
+def _with_sensor_margin(
+    verdict: bool | None, front: FrontCar | None, scenario: Scenario, config: Config
+) -> bool | None:
+    """An event's verdict, False where it leaves a standing car ahead and the gap reads long
+    by more than the margin the controllers keep (:func:`standstill_margin_holds`)."""
+    stops = front is not None and (
+        front.speed_mps <= 0.0 or (front.mode == "brake" and front.floor_mps <= 0.0)
+    )
+    c = config.constraints
+    bias_m = scenario.noise.gap_bias_m
+    if stops and not standstill_margin_holds(bias_m, c.standstill_gap_m, c.safety_gap_error_m):
+        return False
+    return verdict
 
 
 def _closing_before_mps(log: dict[str, list[Any]], closing_now_mps: float) -> float:

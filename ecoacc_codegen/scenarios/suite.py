@@ -24,7 +24,7 @@ from ..policies import (
 )
 from ..resources import data_dir
 from ..simulation.policy import MotorBrake, Observation, Policy
-from .runner import ScenarioRun, run_scenario
+from .runner import ScenarioRun, config_knowing_delays, run_scenario
 from .spec import Scenario, load_scenario
 
 _log = logging.getLogger(__name__)
@@ -92,10 +92,11 @@ class _Controllers:
         self.built: dict[tuple[str, str], Policy] = {}
 
     def get(self, name: str, scenario: Scenario) -> Policy:
-        key = (name, scenario.trace.name)
+        config = config_knowing_delays(self.config, scenario)
+        key = (name, scenario.trace.name, config.constraints)
         if key not in self.built:
             context = PolicyContext(
-                self.models, self.config, scenario.trace, "paper", self.artifacts, progress=False
+                self.models, config, scenario.trace, "paper", self.artifacts, progress=False
             )
             self.built[key] = make_policy(name, context)
         return self.built[key]

@@ -17,7 +17,9 @@ Accelerations are the mean over a control step, ``(v+ - v) / dt``.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -94,12 +96,15 @@ def safe_next_speed_mps(
     speed_mps: float,
     front_speed_mps: float,
     dt_s: float,
+    travelled_m: float = 0.0,
 ) -> float:
     """The fastest next speed ``v1`` from which the host still stops outside the safety
-    margin ``d0`` if the front car brakes at ``safety_front_decel_mps2`` now: with the host
-    reacting ``safety_reaction_s`` after the step, then braking at ``safety_host_decel_mps2``,
-    ``gap + vf^2 / 2a_f - (v + v1) dt / 2 - v1 t_r - v1^2 / 2a_h >= d0`` (inf: no check;
-    0: no next speed passes, brake hardest)."""
+    margin ``d0`` if the front car brakes at ``safety_front_decel_mps2`` from the moment the
+    gap and front speed were measured and the gap reads ``safety_gap_error_m`` long: with the
+    host having driven ``travelled_m`` since then (the delays), reacting ``safety_reaction_s``
+    after the step, then braking at ``safety_host_decel_mps2``,
+    ``gap - e - s + vf^2 / 2a_f - (v + v1) dt / 2 - v1 t_r - v1^2 / 2a_h >= d0`` (inf: no
+    check; 0: no next speed passes, brake hardest)."""
     c = constraints
     if c.safety_front_decel_mps2 <= 0.0:
         return math.inf
@@ -107,9 +112,11 @@ def safe_next_speed_mps(
     b = 0.5 * dt_s + c.safety_reaction_s
     room_m = (
         gap_m
+        - travelled_m
         + front_speed_mps * front_speed_mps / (2.0 * c.safety_front_decel_mps2)
         - 0.5 * speed_mps * dt_s
         - float(gap_margin_m(c, 0.0))
+        - c.safety_gap_error_m
     )
     if room_m <= 0.0:
         return 0.0
@@ -185,6 +192,77 @@ class ComfortLimiter:
         return max(low, 0.0), high
 
 
+def delay_steps(constraints: ConstraintsConfig, dt_s: float) -> tuple[int, int]:
+    """The safety check's (measurement, actuator) delays in control steps (none without
+    the check)."""
+    c = constraints
+    if c.safety_front_decel_mps2 <= 0.0:
+        return 0, 0
+    return (
+        round(c.safety_measurement_delay_s / dt_s),
+        round(c.safety_actuator_delay_s / dt_s),
+    )
+
+
+class DelayPrediction:
+    """What the delays hide from the safety check, from the host's own speeds.
+
+    The measurements are ``measurement_steps`` old: the host has driven the trapezoids of
+    its last speeds since. A command acts ``actuator_steps`` late: until then the host
+    follows the commands already sent, whose next speeds are kept here; the new command
+    starts from the last of them. Before enough speeds are known, a missing past step
+    counts at the highest speed seen and the commands not yet sent hold the speed.
+    """
+
+    def __init__(self, measurement_steps: int, actuator_steps: int, dt_s: float) -> None:
+        self.dt_s = dt_s
+        self.past_mps: deque[float] = deque(maxlen=measurement_steps + 2)
+        self.last_gap_m = math.nan
+        self.sent_mps: deque[float] = deque(maxlen=actuator_steps)
+        self.measurement_steps, self.actuator_steps = measurement_steps, actuator_steps
+
+    def reset(self) -> None:
+        self.past_mps.clear()
+        self.sent_mps.clear()
+        self.last_gap_m = math.nan
+
+    def observe(self, speed_mps: float) -> None:
+        """The speed at the start of this step (call once per step)."""
+        self.past_mps.append(speed_mps)
+
+    def plausible_front_speed_mps(self, gap_m: float, front_speed_mps: float) -> float:
+        """The measured front speed, or the lower one the gap's change since the last
+        measurement implies (the host's mean speed over that step plus the gap's rate): a
+        biased range rate cannot hide a front car that stopped. Call once per step."""
+        last_gap_m, self.last_gap_m = self.last_gap_m, gap_m
+        k = self.measurement_steps
+        if not math.isfinite(last_gap_m) or len(self.past_mps) < k + 2:
+            return front_speed_mps
+        host_mps = 0.5 * (self.past_mps[-k - 2] + self.past_mps[-k - 1])
+        implied_mps = max(host_mps + (gap_m - last_gap_m) / self.dt_s, 0.0)
+        return min(front_speed_mps, implied_mps)
+
+    def start_speed_mps(self, speed_mps: float) -> float:
+        """The host's speed when a command sent now starts to act."""
+        missing = self.actuator_steps - len(self.sent_mps)
+        return speed_mps if missing > 0 or not self.sent_mps else self.sent_mps[-1]
+
+    def travelled_m(self, speed_mps: float) -> float:
+        """The distance from the measurement's moment to the moment a command sent now acts."""
+        past = list(self.past_mps)[-self.measurement_steps - 1 :] or [speed_mps]
+        driven = sum(0.5 * (a + b) for a, b in itertools.pairwise(past))
+        driven += (self.measurement_steps - (len(past) - 1)) * max(past)
+        ahead = [speed_mps, *self.sent_mps]
+        ahead += [ahead[-1]] * (self.actuator_steps - len(self.sent_mps))
+        driven += sum(0.5 * (a + b) for a, b in itertools.pairwise(ahead))
+        return driven * self.dt_s
+
+    def send(self, next_speed_mps: float) -> None:
+        """The next speed the command sent now asks for."""
+        if self.actuator_steps > 0:
+            self.sent_mps.append(next_speed_mps)
+
+
 class CommandLayer:
     """The profile's command layer for one vehicle (its braking-jerk state included).
 
@@ -199,14 +277,28 @@ class CommandLayer:
         self.models, self.constraints = models, constraints
         self.limiter = ComfortLimiter(constraints, dt_s)
         self.comfort = has_comfort_limits(constraints)
+        self.delays = DelayPrediction(*delay_steps(constraints, dt_s), dt_s)
+        self.checks_safety = constraints.safety_front_decel_mps2 > 0.0
 
     def reset(self) -> None:
         self.limiter.reset()
+        self.delays.reset()
 
     def apply(self, obs: Observation, action: Action, flagged: bool) -> tuple[Action, bool]:
         """(the command the layer lets through, whether the step is flagged); call once per
-        step with the controller's command and its own flag."""
-        v = max(obs.speed_mps, 0.0)
+        step with the controller's command and its own flag. With an actuator delay the
+        command is judged from the speed at which it will act."""
+        v_now = max(obs.speed_mps, 0.0)
+        self.delays.observe(v_now)
+        seen = obs
+        if self.checks_safety:
+            seen = dataclasses.replace(
+                obs,
+                front_speed_mps=self.delays.plausible_front_speed_mps(
+                    obs.gap_m, obs.front_speed_mps
+                ),
+            )
+        v = self.delays.start_speed_mps(v_now)
         self.limiter.observe(v)
         force = action.force_N if isinstance(action, NetForce) else None
         if isinstance(action, MotorBrake):
@@ -215,17 +307,21 @@ class CommandLayer:
             return action, flagged  # the simulator rejects it and counts the violation
         dt = self.limiter.dt_s
         wanted = max(float(ex.mean_speed_step(v, force, self.models.vehicle, dt, ex.NUMPY)), 0.0)
-        limited, flagged = self._limited(obs, v, wanted, flagged)
+        travelled = self.delays.travelled_m(v_now)
+        limited, flagged = self._limited(seen, v, wanted, flagged, travelled)
+        self.delays.send(wanted if limited is None else limited)
         if limited is None:
             return action, flagged
         return command_for_speed(self.models, v, limited, dt), flagged
 
     def _limited(
-        self, obs: Observation, v: float, wanted: float, flagged: bool
+        self, obs: Observation, v: float, wanted: float, flagged: bool, travelled_m: float
     ) -> tuple[float | None, bool]:
         """(the next speed in place of ``wanted``, None where it stands; the flag)."""
         dt = self.limiter.dt_s
-        safe = safe_next_speed_mps(self.constraints, obs.gap_m, v, obs.front_speed_mps, dt)
+        safe = safe_next_speed_mps(
+            self.constraints, obs.gap_m, v, obs.front_speed_mps, dt, travelled_m
+        )
         capped = wanted > safe
         next_mps = safe if capped else wanted
         flagged = flagged or capped
