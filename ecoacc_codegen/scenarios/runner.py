@@ -1,12 +1,13 @@
 """The scenario runner: the plant driven truthfully, the controller fed what a sensor measures.
 
-Each control step the runner applies the events due, takes the true gap to the actual
-front car (collisions are judged on it), makes the measurement (bias, seeded Gaussian
-noise, the measurement delay, the target's validity), asks the controller, and applies
-the command after the actuator delay. A controller that takes a validity flag
-(:class:`ValidityAwarePolicy`, the exported C step) is told when the target is not valid;
-any other controller is not asked then: the runner holds the host's speed (zero
-acceleration, inside every comfort limit), the "target lost" behaviour of docs/scenarios.md.
+Each control step the runner has the scenario's :class:`.timeline.Timeline` apply the
+events due, take the true gap to the actual front car (collisions are judged on it) and
+make the measurement (bias, seeded Gaussian noise, the measurement delay, the target's
+validity), asks the controller, and applies the command after the actuator delay. A
+controller that takes a validity flag (:class:`ValidityAwarePolicy`, the exported C step)
+is told when the target is not valid; any other controller is not asked then: the runner
+holds the host's speed (zero acceleration, inside every comfort limit), the "target lost"
+behaviour of docs/scenarios.md.
 """
 
 from __future__ import annotations
@@ -19,7 +20,6 @@ from typing import Any, Protocol
 import numpy as np
 
 from ..config import Config
-from ..cycles import DriveCycle
 from ..model import Models
 from ..simulation.metrics import (
     CLOSING_MIN_SPEED_MPS,
@@ -28,10 +28,10 @@ from ..simulation.metrics import (
     comfort_metrics,
     km_per_kwh,
 )
-from ..simulation.policy import Action, Observation, Policy, command_for_speed, net_force_bounds_N
+from ..simulation.policy import Action, Observation, Policy, command_for_speed
 from ..simulation.simulator import plant_step
-from .avoidability import brake_avoidable, combine_verdicts, cut_in_avoidable
-from .spec import GRID_TOLERANCE_S, Event, Scenario
+from .spec import Scenario
+from .timeline import Timeline
 
 
 class ValidityAwarePolicy(Protocol):
@@ -42,31 +42,6 @@ class ValidityAwarePolicy(Protocol):
     def reset(self) -> None: ...
 
     def act_measured(self, obs: Observation, valid: bool) -> Action: ...
-
-
-@dataclass
-class FrontCar:
-    """The car ahead: its position (the host starts at 0) and how it drives."""
-
-    position_m: float
-    speed_mps: float
-    mode: str = "trace"  # "trace" (the trace plus offset), "constant" or "brake"
-    offset_mps: float = 0.0  # mode "trace": its speed is the trace's plus this
-    decel_mps2: float = 0.0  # mode "brake"
-    floor_mps: float = 0.0  # mode "brake": down to this speed, then held
-
-    def advance(self, trace_next_mps: float, dt_s: float) -> None:
-        """One control step: the new speed and the distance driven (exact for braking)."""
-        v = self.speed_mps
-        if self.mode == "brake":
-            nxt = max(v - self.decel_mps2 * dt_s, self.floor_mps)
-            t_brake = (v - nxt) / self.decel_mps2
-            self.position_m += 0.5 * (v + nxt) * t_brake + nxt * (dt_s - t_brake)
-        else:
-            nxt = self.speed_mps if self.mode == "constant" else trace_next_mps + self.offset_mps
-            nxt = max(nxt, 0.0)
-            self.position_m += 0.5 * (v + nxt) * dt_s
-        self.speed_mps = nxt
 
 
 @dataclass
@@ -96,29 +71,6 @@ _LOG_KEYS = (
 )
 
 
-class _Measurement:
-    """Bias, seeded noise and the measurement delay (whole steps)."""
-
-    def __init__(self, scenario: Scenario, delay_steps: int) -> None:
-        self.noise = scenario.noise
-        self.rng = np.random.default_rng(self.noise.seed)
-        self.queue: deque[tuple[float, float, bool]] = deque(maxlen=delay_steps + 1)
-        self.last = (math.nan, math.nan)
-
-    def measure(
-        self, gap_m: float, front_speed_mps: float, valid: bool
-    ) -> tuple[float, float, bool]:
-        """What the controller sees this step: (gap, front speed, valid); an invalid sample
-        repeats the last valid values."""
-        n = self.noise
-        e_gap, e_speed = self.rng.standard_normal(2)  # drawn every step: one stream per seed
-        if valid:
-            speed = front_speed_mps + n.front_speed_bias_mps + n.front_speed_std_mps * e_speed
-            self.last = (gap_m + n.gap_bias_m + n.gap_std_m * e_gap, max(speed, 0.0))
-        self.queue.append((*self.last, valid))
-        return self.queue[0]
-
-
 def run_scenario(
     policy: Policy | ValidityAwarePolicy,
     scenario: Scenario,
@@ -130,39 +82,26 @@ def run_scenario(
     the first collision)."""
     sim = config.simulation
     dt = sim.time_step_s
-    trace = scenario.trace.resample(dt)
-    meas_steps, act_steps = scenario.delay_steps(dt)
-    measurement = _Measurement(scenario, meas_steps)
+    _, act_steps = scenario.delay_steps(dt)
+    gap0 = sim.initial_gap_m if scenario.initial_gap_m is None else scenario.initial_gap_m
+    timeline = Timeline(scenario, models, dt, gap0)
+    trace = timeline.trace
     actions: deque[tuple[Action | None, bool]] = deque(
         [(None, False)] * act_steps, maxlen=act_steps + 1
     )
     v = scenario.initial_speed_mps
     v = float(trace.speed_mps[0]) if v is None else v
-    gap0 = sim.initial_gap_m if scenario.initial_gap_m is None else scenario.initial_gap_m
-    front: FrontCar | None = FrontCar(gap0, float(trace.speed_mps[0]))
     x = 0.0
-    dropout_until_s = -math.inf
-    pending = list(scenario.events)
-    verdicts: list[bool | None] = []
     log: dict[str, list[Any]] = {key: [] for key in _LOG_KEYS}
     was_valid, collision_at = True, None
     policy.reset()
-    n = trace.time_s.size
+    n = timeline.steps
     for k in range(n):
-        t = float(trace.time_s[k])
-        while pending and pending[0].time_s <= t - float(trace.time_s[0]) + GRID_TOLERANCE_S:
-            event = pending.pop(0)
-            if event.kind == "dropout":
-                dropout_until_s = t + event.duration_s
-                continue
-            front, verdict = _apply(event, front, x, v, trace, k, models)
-            verdicts.append(verdict)
-        gap = front.position_m - x if front is not None else math.nan
-        vf = front.speed_mps if front is not None else math.nan
-        truly_valid = front is not None and t + GRID_TOLERANCE_S >= dropout_until_s
-        m_gap, m_vf, valid = measurement.measure(gap, vf, truly_valid)
-        _log(log, t, gap, v, vf, m_gap, m_vf, valid, x)
-        if front is not None and gap <= 0.0:
+        t = timeline.time_s(k)
+        s = timeline.sense(k, x, v)
+        gap, vf, valid = s.gap_m, s.front_speed_mps, s.valid
+        _log(log, t, gap, v, vf, s.measured_gap_m, s.measured_front_speed_mps, valid, x)
+        if timeline.front is not None and gap <= 0.0:
             collision_at = (t, _closing_before_mps(log, v - vf))
             break
         if k == n - 1:
@@ -170,7 +109,8 @@ def run_scenario(
         if valid and not was_valid and hasattr(policy, "forget_speed"):
             policy.forget_speed()  # the command layer's jerk state skipped the lost steps
         was_valid = valid
-        actions.append(_command(policy, Observation(t, m_gap, v, m_vf), valid))
+        obs = Observation(t, s.measured_gap_m, v, s.measured_front_speed_mps)
+        actions.append(_command(policy, obs, valid))
         applied, flagged = actions[0]
         if applied is None:  # target lost (or the actuator's first steps): hold the speed
             applied = command_for_speed(models, v, v, dt)
@@ -183,11 +123,10 @@ def run_scenario(
         ):
             log[key].append(value)
         v, x = step.speed_next_mps, x + step.distance_m
-        if front is not None:
-            front.advance(float(trace.speed_mps[min(k + 1, n - 1)]), dt)
+        timeline.advance(k)
     trajectory = {key: np.asarray(values) for key, values in log.items()}
     metrics = scenario_metrics(trajectory, config, collision_at)
-    metrics["avoidable"] = combine_verdicts(verdicts)
+    metrics["avoidable"] = timeline.avoidable()
     return ScenarioRun(scenario.name, policy.name, runner, trajectory, metrics)
 
 
@@ -202,57 +141,11 @@ def _command(policy: Any, obs: Observation, valid: bool) -> tuple[Action | None,
     return command, flagged
 
 
-def _apply(
-    event: Event,
-    front: FrontCar | None,
-    host_x_m: float,
-    host_v_mps: float,
-    trace: DriveCycle,
-    k: int,
-    models: Models,
-) -> tuple[FrontCar | None, bool | None]:
-    """The front car after a cut-in, cut-out or brake event, and whether the physics lets
-    the host avoid a collision from here (None: unknown)."""
-    trace_now = float(trace.speed_mps[k])
-    if event.kind == "brake":
-        if front is None:
-            return None, True
-        front.mode, front.decel_mps2 = "brake", event.decel_mps2
-        front.floor_mps = min(event.to_speed_mps, front.speed_mps)
-        gap = front.position_m - host_x_m
-        verdict = brake_avoidable(
-            gap,
-            host_v_mps,
-            front.speed_mps,
-            event.decel_mps2,
-            front.floor_mps,
-            hardest_decel_mps2(models, host_v_mps),
-        )
-        return front, verdict
-    if event.kind == "cut_out" and event.gap_m is None:
-        return None, True
-    speed = float(event.speed_mps)
-    if event.ttc_s is not None:
-        closing = host_v_mps - speed
-        gap = event.ttc_s * (closing if closing > 0.0 else host_v_mps)
-    else:
-        gap = float(event.gap_m)
-    car = FrontCar(host_x_m + gap, speed, "constant" if event.then == "constant" else "trace")
-    car.offset_mps = speed - trace_now
-    return car, cut_in_avoidable(gap, host_v_mps, speed)
-
-
 def _closing_before_mps(log: dict[str, list[Any]], closing_now_mps: float) -> float:
     """The closing speed at the last sample before the contact (the contact lies between)."""
     if len(log["gap_m"]) < 2 or not math.isfinite(log["gap_m"][-2]):
         return closing_now_mps
     return log["speed_mps"][-2] - log["front_speed_mps"][-2]
-
-
-def hardest_decel_mps2(models: Models, speed_mps: float) -> float:
-    """The car's hardest deceleration at a speed: its lowest net force over its mass."""
-    low_N, _ = net_force_bounds_N(models, speed_mps)
-    return -low_N / models.vehicle.mass_kg
 
 
 def _log(
