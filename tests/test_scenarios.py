@@ -19,8 +19,13 @@ from ecoacc_codegen.scenarios.avoidability import (
     smallest_avoidable_ttc_s,
 )
 from ecoacc_codegen.scenarios.runner import run_scenario
-from ecoacc_codegen.scenarios.spec import RADAR_GAP_STD_M, load_scenario, scenario_from_mapping
-from ecoacc_codegen.scenarios.suite import CStepPolicy, shipped_scenarios
+from ecoacc_codegen.scenarios.spec import (
+    RADAR_GAP_STD_M,
+    load_scenario,
+    scenario_from_mapping,
+    shipped_scenarios,
+)
+from ecoacc_codegen.scenarios.suite import CStepPolicy
 from ecoacc_codegen.simulation.policy import IdmPolicy, NetForce, command_for_speed
 
 
@@ -334,6 +339,19 @@ def test_a_bad_scenario_file_fails_the_command_with_one_line(capsys, write_file)
     path = write_file("cycle = 'hwfet'\nfoo = 1\n", "bad.toml")
     assert main(["scenario", "run", str(path)]) == 2
     assert "unknown key 'foo'" in capsys.readouterr().err
+
+
+def test_a_shipped_scenario_is_named_by_its_stem_and_an_unknown_name_is_one_line(capsys):
+    assert main(["scenario", "run", "dropout_mid_cruise", "--policy", "idm", "--json", "-q"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert rows[0]["scenario"] == "dropout_mid_cruise" and rows[0]["time_without_target_s"] == 3
+    for name, problem in (
+        ("cut_in_nowhere", "unknown scenario 'cut_in_nowhere': no such file, and no shipped"),
+        ("missing/x.toml", "missing/x.toml: cannot read scenario file"),
+    ):
+        assert main(["scenario", "run", name]) == 2
+        err = capsys.readouterr().err
+        assert problem in err and len(err.splitlines()) == 1, err
 
 
 @pytest.mark.slow

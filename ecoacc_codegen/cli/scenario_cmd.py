@@ -8,13 +8,13 @@ from pathlib import Path
 
 from ..config import load_config
 from ..errors import EcoAccError
+from ..scenarios.spec import shipped_scenarios
 from ..scenarios.suite import (
     DEFAULT_POLICIES,
     SCENARIO_POLICIES,
     load_scenarios,
     markdown_table,
     run_suite,
-    shipped_scenarios,
     summary_lines,
     write_suite,
 )
@@ -34,7 +34,11 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
     run = actions.add_parser(
         "run", parents=[common], help="run one scenario file", description="Run one scenario."
     )
-    run.add_argument("file", metavar="FILE", help="the scenario file (TOML)")
+    run.add_argument(
+        "file",
+        metavar="FILE",
+        help="the scenario file (TOML), or a shipped scenario by name (cut_in_mid_close)",
+    )
     _add_common(run, default="idm")
     run.add_argument("--json", action="store_true", help="print every run's figures as JSON")
     run.set_defaults(handler=_run)
@@ -49,7 +53,8 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
     suite.add_argument(
         "--scenarios",
         metavar="FILES",
-        help="comma-separated scenario files instead of the shipped suite",
+        help="comma-separated scenario files (or shipped scenarios by name) instead of the "
+        "shipped suite",
     )
     add_out_argument(suite, default="")
     suite.set_defaults(handler=_suite)

@@ -19,6 +19,7 @@ import numpy as np
 
 from ..cycles import DriveCycle, load_cycle
 from ..errors import ConfigError, EcoAccError
+from ..resources import data_dir
 
 #: Radar-like measurement noise, the defaults of an empty ``[noise]`` table (an assumption,
 #: docs/scenarios.md): range about 0.25 m (1 sigma), range rate about 0.1 m/s.
@@ -115,6 +116,25 @@ _EVENT_KEYS = {
     "brake": ("kind", "time_s", "decel_mps2", "to_speed_mps"),
     "dropout": ("kind", "time_s", "duration_s"),
 }
+
+
+def shipped_scenarios() -> list[Path]:
+    """The scenario files shipped with the package, sorted by name."""
+    return sorted((data_dir() / "scenarios").glob("*.toml"))
+
+
+def scenario_file(spec: str | Path) -> Path:
+    """A scenario file's path, or a shipped scenario's by its stem (``cut_in_mid_close``)."""
+    path = Path(spec)
+    if path.exists() or path.suffix or len(path.parts) > 1:
+        return path
+    shipped = {p.stem: p for p in shipped_scenarios()}
+    if str(spec) in shipped:
+        return shipped[str(spec)]
+    raise ConfigError(
+        f"unknown scenario '{spec}': no such file, and no shipped scenario of that name "
+        f"(they are {', '.join(shipped)})"
+    )
 
 
 def load_scenario(path: str | Path) -> Scenario:

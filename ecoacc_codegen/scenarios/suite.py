@@ -22,10 +22,9 @@ from ..policies import (
     make_policy,
     names_of,
 )
-from ..resources import data_dir
 from ..simulation.policy import MotorBrake, Observation, Policy
 from .runner import ScenarioRun, run_scenario
-from .spec import Scenario, load_scenario
+from .spec import Scenario, load_scenario, scenario_file
 
 _log = logging.getLogger(__name__)
 
@@ -40,11 +39,6 @@ DEFAULT_POLICIES = (
     "dp2",
     *names_of(PolicyKind.VALUE_NETWORK, PolicyKind.POLICY_NETWORK),
 )
-
-
-def shipped_scenarios() -> list[Path]:
-    """The scenario files shipped with the package, sorted by name."""
-    return sorted((data_dir() / "scenarios").glob("*.toml"))
 
 
 class CStepPolicy:
@@ -166,8 +160,9 @@ def _c_policies(
 
 
 def load_scenarios(paths: Sequence[str | Path]) -> list[Scenario]:
-    """Scenario files, each checked (the first bad one stops the run)."""
-    return [load_scenario(p) for p in paths]
+    """Scenario files (or shipped scenarios by stem), each checked (the first bad one stops
+    the run)."""
+    return [load_scenario(scenario_file(p)) for p in paths]
 
 
 # --- output ----------------------------------------------------------------------
