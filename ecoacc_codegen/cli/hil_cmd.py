@@ -11,6 +11,7 @@ from pathlib import Path
 
 from ..config import config_from_mapping, load_config
 from ..errors import EcoAccError
+from ..scenarios.spec import shipped_scenarios
 from ..tables import EVALUATION_COLUMNS, Column, text_table
 from .common import split_names
 
@@ -54,10 +55,22 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
     )
     parser.add_argument(
         "--cycle",
-        required=True,
         metavar="NAMES",
         help="comma-separated built-in cycles (hwfet,us06,wltc3b) or CSV files "
         "(time_s,speed_mps); a file's runs are named after its stem (hil-dp1-my_cycle.json)",
+    )
+    parser.add_argument(
+        "--scenario",
+        metavar="FILES",
+        help="comma-separated scenario files (TOML, docs/scenarios.md) or shipped scenarios "
+        "by name (cut_in_mid_close,dropout_mid_cruise): the scenario's events, measurement "
+        "and delays as in ecoacc scenario run, over the bus, compared with the exported C in "
+        "the software loop",
+    )
+    parser.add_argument(
+        "--scenario-suite",
+        action="store_true",
+        help="every shipped scenario (ecoacc scenario suite's files), as --scenario",
     )
     parser.add_argument(
         "--ecu",
@@ -121,6 +134,7 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
 def _run(args: argparse.Namespace) -> int:
     # deferred: python-can (with asammdf), cantools
     from ..hil.batch import HilBatch, check_batch, run_hil_batch, runs_in_uml
+    from ..hil.scenario import agreement_table
 
     config = load_config(args.config)
     given = {
@@ -137,9 +151,15 @@ def _run(args: argparse.Namespace) -> int:
     config = replace(config, hil=replace(config.hil, **given))
     if not args.policy and args.ecu == "process":
         raise EcoAccError("--policy is required (it names the ECU program's controller)")
+    scenarios = split_names(args.scenario) if args.scenario else []
+    if args.scenario_suite:
+        scenarios += [str(p) for p in shipped_scenarios()]
+    if not args.cycle and not scenarios:
+        raise EcoAccError("give --cycle NAMES, --scenario FILES or --scenario-suite")
     batch = HilBatch(
         policies=tuple(split_names(args.policy)) if args.policy else (),
-        cycles=tuple(split_names(args.cycle)),
+        cycles=tuple(split_names(args.cycle)) if args.cycle else (),
+        scenarios=tuple(scenarios),
         generated=Path(args.generated),
         protocol=args.protocol,
         realtime=args.realtime,
@@ -149,7 +169,7 @@ def _run(args: argparse.Namespace) -> int:
         ecu=args.ecu,
     )
     check_batch(batch, config)  # a bad cycle name or file fails before anything starts
-    several = len(batch.run_policies()) * len(batch.cycles) > 1
+    several = len(batch.run_policies()) * (len(batch.cycles) + len(batch.scenarios)) > 1
     if not args.json and _quietly(runs_in_uml, config, batch):
         print(
             f"ecoacc hil: no SocketCAN in this kernel; running in user-mode Linux "
@@ -160,6 +180,10 @@ def _run(args: argparse.Namespace) -> int:
     rows = run_hil_batch(config, batch, on_row=show)
     if args.json:
         print(json.dumps(rows[0] if len(rows) == 1 else rows, indent=2))
+        return 0
+    scenario_rows = [row for row in rows if "scenario" in row]
+    if scenario_rows:
+        print(agreement_table(scenario_rows))
     return 0
 
 
@@ -172,6 +196,9 @@ def _quietly(check, *args) -> bool:
 
 def _print_line(row: dict) -> None:
     """One line per run where a command runs several."""
+    if "scenario" in row:
+        _print_scenario_line(row)
+        return
     agreement = row["sil_agreement"]
     sil = (
         f"SIL {agreement['identical_steps']}/{agreement['steps_compared']} identical"
@@ -191,7 +218,21 @@ def _print_line(row: dict) -> None:
     )
 
 
+def _print_scenario_line(row: dict) -> None:
+    """A scenario run: its collision and TTC (the table after all runs compares with SIL)."""
+    ttc = "-" if row["min_ttc_s"] is None else f"{row['min_ttc_s']:.2f} s"
+    hit = f"collision at {row['collision_time_s']:g} s" if row["collision"] else "no collision"
+    print(
+        f"hil {row['policy']} {row['scenario']}: {hit}, min TTC {ttc}, "
+        f"{row['frames_tx']} frames out, {row['deadline_misses']} deadline misses",
+        flush=True,
+    )
+
+
 def _print_row(row: dict) -> None:
+    if "scenario" in row:
+        _print_scenario_line(row)
+        return
     print(text_table([row], EVALUATION_COLUMNS + HIL_COLUMNS))
     agreement = row["sil_agreement"]
     if agreement is None:

@@ -23,6 +23,7 @@ from ..cycles import DriveCycle, cycle_spec, load_cycle
 from ..errors import EcoAccError
 from ..export.components import step_policies
 from ..fileio import write_json_atomic
+from ..scenarios.spec import Scenario, load_scenario, scenario_file
 from ..simulation.trip import warn_trip_end
 from .link import FaultPlan
 from .runner import (
@@ -34,6 +35,7 @@ from .runner import (
     run_file_stem,
     run_hil,
 )
+from .scenario import run_hil_scenario
 from .uml import interface_exists, kernel_has_can, run_in_uml, want_uml
 
 #: The environment variable that hands the guest its request file.
@@ -49,6 +51,7 @@ class HilBatch:
 
     policies: tuple[str, ...]
     cycles: tuple[str, ...]  # built-in names or CSV paths (cycles.load_cycle)
+    scenarios: tuple[str, ...] = ()  # scenario files or shipped scenarios' stems
     generated: Path = Path("generated")
     protocol: str = "paper"
     realtime: bool = False
@@ -76,36 +79,46 @@ def hil_unavailable(channel: str, interface: str = "socketcan") -> str | None:
 
 
 def check_batch(batch: HilBatch, config: Config | None = None) -> list[DriveCycle]:
-    """The policies, cycles, faults and bus asked for, checked before any ECU or UML starts;
-    the cycles, loaded."""
+    """The policies, cycles, scenarios, faults and bus asked for, checked before any ECU or
+    UML starts; the cycles, loaded."""
     manifest_path = Path(batch.generated) / "manifest.json"
     if not manifest_path.is_file():
         raise EcoAccError(f"{batch.generated}: no export here (run ecoacc-export)")
     exported = step_policies(json.loads(manifest_path.read_text(encoding="utf-8")))
-    if not batch.cycles or not (batch.policies or batch.ecu == "external"):
-        raise EcoAccError("a HiL batch needs at least one policy and one cycle")
+    if not (batch.cycles or batch.scenarios) or not (batch.policies or batch.ecu == "external"):
+        raise EcoAccError("a HiL batch needs at least one policy and one cycle or scenario")
     for policy in batch.policies:
         if policy not in exported:
             raise EcoAccError(f"{batch.generated}: no exported policy '{policy}'")
     cycles = [load_cycle(spec) for spec in batch.cycles]
-    _check_distinct_names(batch.cycles, cycles)
+    scenarios = batch_scenarios(batch)
+    names = [c.name for c in cycles] + [s.name for s in scenarios]
+    _check_distinct_names((*batch.cycles, *batch.scenarios), names)
     faults = FaultPlan.parse(batch.faults)
     if config is not None:
         check_bus_config(config.hil)
         check_ecu_mode(batch.ecu, config.hil, faults)
+        for scenario in scenarios:  # a delay off the control grid
+            scenario.delay_steps(config.simulation.time_step_s)
     return cycles
 
 
-def _check_distinct_names(specs: tuple[str, ...], cycles: list[DriveCycle]) -> None:
-    """Each cycle's files are named after it: two cycles of one name would share them."""
+def batch_scenarios(batch: HilBatch) -> list[Scenario]:
+    """The batch's scenarios, loaded and checked (one line for a bad or missing file)."""
+    return [load_scenario(scenario_file(spec)) for spec in batch.scenarios]
+
+
+def _check_distinct_names(specs: tuple[str, ...], names: list[str]) -> None:
+    """Each cycle's (or scenario's) files are named after it: two of one name would share
+    them."""
     seen: dict[str, str] = {}
-    for spec, cycle in zip(specs, cycles, strict=True):
-        stem = run_file_stem(None, cycle.name)
+    for spec, name in zip(specs, names, strict=True):
+        stem = run_file_stem(None, name)
         if stem in seen:
             raise EcoAccError(
-                f"cycles '{seen[stem]}' and '{spec}' are both named '{cycle.name}' (a HiL "
-                "run's files are named after its cycle): give each cycle once, user files "
-                "under different names"
+                f"'{seen[stem]}' and '{spec}' are both named '{name}' (a HiL "
+                "run's files are named after its cycle or scenario): give each once, user "
+                "files under different names"
             )
         seen[stem] = spec
 
@@ -128,13 +141,14 @@ def run_hil_batch(
 ) -> list[dict[str, Any]]:
     """Every policy x cycle of ``batch``: the ``ecoacc hil --json`` objects, in order."""
     cycles = check_batch(batch, config)
+    scenarios = batch_scenarios(batch)
     if runs_in_uml(config, batch):
         if batch.ecu == "process":
             build_ecu(Path(batch.generated))  # faster on the host; the guest reuses it
         if batch.protocol == "trip":  # the guest's log is not shown: say it here
             for cycle in cycles:
                 warn_trip_end(cycle, config.simulation.trip_end_decel_mps2)
-        rows = _run_in_uml(config, batch, cycles)
+        rows = _run_in_uml(config, batch, cycles, scenarios)
         for row in rows:
             if on_row is not None:
                 on_row(row)
@@ -142,7 +156,9 @@ def run_hil_batch(
     faults = FaultPlan.parse(batch.faults)
     rows = []
     for policy in batch.run_policies():
-        for cycle in batch.cycles:
+        runs: list[tuple[str, Scenario | None]] = [(c, None) for c in batch.cycles]
+        runs += [(s.source, s) for s in scenarios]
+        for cycle, scenario in runs:
             request = HilRequest(
                 policy=policy,
                 cycle=cycle,
@@ -153,13 +169,21 @@ def run_hil_batch(
                 out_dir=batch.out_dir,
                 ecu=batch.ecu,
             )
-            row = run_hil(config, request)
+            if scenario is None:
+                row = run_hil(config, request)
+            else:
+                row = run_hil_scenario(config, request, scenario)
             if batch.out_dir is not None:
-                write_json_atomic(Path(batch.out_dir) / result_name(policy, row["cycle"]), row)
+                write_json_atomic(Path(batch.out_dir) / result_name(policy, run_label(row)), row)
             rows.append(row)
             if on_row is not None:
                 on_row(row)
     return rows
+
+
+def run_label(row: dict[str, Any]) -> str:
+    """The cycle's or the scenario's name a row belongs to (its files are named after it)."""
+    return row["scenario"] if "scenario" in row else row["cycle"]
 
 
 def result_name(policy: str | None, cycle_name: str) -> str:
@@ -167,13 +191,16 @@ def result_name(policy: str | None, cycle_name: str) -> str:
     return f"{run_file_stem(policy, cycle_name)}.json"
 
 
-def _run_in_uml(config: Config, batch: HilBatch, cycles: list[DriveCycle]) -> list[dict[str, Any]]:
+def _run_in_uml(
+    config: Config, batch: HilBatch, cycles: list[DriveCycle], scenarios: list[Scenario]
+) -> list[dict[str, Any]]:
     """The same batch inside user-mode Linux, with a real vcan0."""
     with tempfile.TemporaryDirectory(prefix="ecoacc-hil-") as tmp:
         rows_dir = Path(tmp) / "rows"
         guest_batch = {
             **asdict(batch),
             "cycles": [cycle_spec(cycle) for cycle in cycles],  # user files: absolute paths
+            "scenarios": [str(Path(s.source).resolve()) for s in scenarios],
             "generated": str(Path(batch.generated).resolve()),
             "out_dir": str(Path(batch.out_dir).resolve()) if batch.out_dir else None,
             "uml": "never",
@@ -193,10 +220,11 @@ def _run_in_uml(config: Config, batch: HilBatch, cycles: list[DriveCycle]) -> li
                 f"the HiL batch in user-mode Linux failed (status {result.returncode}):\n"
                 + "\n".join(result.output.splitlines()[-20:])
             )
+        labels = [c.name for c in cycles] + [s.name for s in scenarios]
         return [
-            json.loads((rows_dir / result_name(p, c.name)).read_text(encoding="utf-8"))
+            json.loads((rows_dir / result_name(p, label)).read_text(encoding="utf-8"))
             for p in batch.run_policies()
-            for c in cycles
+            for label in labels
         ]
 
 
@@ -205,9 +233,10 @@ def run_guest_request(path: Path) -> None:
     request = json.loads(Path(path).read_text(encoding="utf-8"))
     config = config_from_mapping(tomllib.loads(request["config_toml"]), source="HiL request")
     fields = dict(request["batch"])
-    fields["policies"], fields["cycles"] = tuple(fields["policies"]), tuple(fields["cycles"])
+    for key in ("policies", "cycles", "scenarios"):
+        fields[key] = tuple(fields[key])
     fields["generated"] = Path(fields["generated"])
     fields["out_dir"] = Path(fields["out_dir"]) if fields["out_dir"] else None
     rows_dir = Path(request["rows"])
     for row in run_hil_batch(config, HilBatch(**fields)):
-        write_json_atomic(rows_dir / result_name(row["policy"], row["cycle"]), row)
+        write_json_atomic(rows_dir / result_name(row["policy"], run_label(row)), row)

@@ -177,13 +177,18 @@ class BusPolicy:
         self._plan.clear()
 
     def act(self, obs: Observation) -> Action:
+        return self.act_measured(obs, True)
+
+    def act_measured(self, obs: Observation, valid: bool) -> Action:
+        """One control period; ``valid`` goes out as the state frame's Valid signal (False:
+        the target is not valid, e.g. a scenario's dropout)."""
         if self.on_step is not None:
             self.on_step(self._step)
         self._step += 1
         self._wait_for_period()
-        command = self._exchange(obs)
+        command = self._exchange(obs, valid)
         if self._step == 1 and self.first_command_wait_s is not None:
-            command = self._await_first_command(obs, command)
+            command = self._await_first_command(obs, valid, command)
         entry = self._plan.pop(self._step, None)
         planned = entry[1] if entry is not None else None
         self._plan = {k: v for k, v in self._plan.items() if k > self._step}
@@ -201,11 +206,11 @@ class BusPolicy:
         self.stats.commands.append((self._last.motor_force_N, self._last.brake_force_N))
         return self._last
 
-    def _exchange(self, obs: Observation) -> CommandValues | None:
+    def _exchange(self, obs: Observation, valid: bool) -> CommandValues | None:
         """One state frame out, its command (or the ECU's fallback, or None) back."""
         counter = self._counter
         self._counter = (self._counter + 1) % P01_COUNTER_MODULO
-        state = StateValues(obs.gap_m, obs.speed_mps, obs.front_speed_mps, 1, counter)
+        state = StateValues(obs.gap_m, obs.speed_mps, obs.front_speed_mps, int(valid), counter)
         self._sent[counter] = self._step
         # wall clock, the base of the received frames' kernel timestamps: the receive loop
         # times itself from those instead of reading the clock (under user-mode Linux a
@@ -215,7 +220,7 @@ class BusPolicy:
         return self._receive(counter, sent_at)
 
     def _await_first_command(
-        self, obs: Observation, command: CommandValues | None
+        self, obs: Observation, valid: bool, command: CommandValues | None
     ) -> CommandValues:
         """External ECU: the first state again every period until a command answers it."""
         assert self.first_command_wait_s is not None
@@ -233,7 +238,7 @@ class BusPolicy:
                     f"{self.stats.frames_rx} frames received)"
                 )
             self._wait_for_period()
-            command = self._exchange(obs)
+            command = self._exchange(obs, valid)
         return command
 
     # -- sending, with the injected faults ---------------------------------------------
@@ -383,8 +388,11 @@ class SilPolicy:
         self.commands = []
 
     def act(self, obs: Observation) -> Action:
+        return self.act_measured(obs, True)
+
+    def act_measured(self, obs: Observation, valid: bool) -> Action:
         s = self.layout.quantise_state(
-            StateValues(obs.gap_m, obs.speed_mps, obs.front_speed_mps, 1)
+            StateValues(obs.gap_m, obs.speed_mps, obs.front_speed_mps, int(valid))
         )
         motor, brake, status = self.step_function.step(
             s.gap_m, s.speed_mps, s.front_speed_mps, s.valid

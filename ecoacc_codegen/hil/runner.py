@@ -29,6 +29,8 @@ import select
 import signal
 import subprocess
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -42,9 +44,10 @@ from ..errors import EcoAccError
 from ..model import build_models
 from ..policies import result_row
 from ..resources import build_cache_dir
+from ..scenarios.runner import ScenarioRun
 from ..simulation.simulator import SimResult, simulate, simulate_front
 from ..verify.cbinding import ExportedC
-from .link import BusPolicy, FaultPlan, LinkStats, SilPolicy
+from .link import BusPolicy, FaultPlan, SilPolicy
 
 ECU_READY_TIMEOUT_S = 10.0
 #: ``--ecu``: the shim starts the generated ECU program, or a controller on the bus answers
@@ -230,29 +233,42 @@ def run_file_stem(policy: str | None, cycle_name: str) -> str:
 _FILE_UNSAFE = re.compile(r"[^A-Za-z0-9._+-]")
 
 
-def run_hil(config: Config, request: HilRequest) -> dict[str, Any]:
-    """The HiL run of one policy on one cycle; the ``ecoacc hil --json`` object."""
-    hil = config.hil
-    external = request.ecu == "external"
-    check_bus_config(hil)
-    check_ecu_mode(request.ecu, hil, request.faults)
-    models = build_models(config)
-    cycle = load_cycle(request.cycle)
-    sim_config = hil_plant_config(config)
-    layout = CanLayout()
-    if request.policy is None and not external:
+def check_request(config: Config, request: HilRequest) -> None:
+    """The bus, the ECU mode and the exported policy of one run, checked before it starts."""
+    check_bus_config(config.hil)
+    check_ecu_mode(request.ecu, config.hil, request.faults)
+    if request.policy is None and request.ecu != "external":
         raise EcoAccError("a HiL run that starts the ECU program needs the policy it runs")
     if request.policy is not None:
         manifest = json.loads((request.generated / "manifest.json").read_text())
         if request.policy not in manifest["components"]:
             raise EcoAccError(f"{request.generated}: no exported policy '{request.policy}'")
+
+
+@dataclass
+class BusSession:
+    """One run's controller behind the bus, its ECU process (if started) and the time the
+    plant loop took."""
+
+    policy: BusPolicy
+    ecu: EcuProcess | None
+    elapsed_s: float = 0.0
+
+
+@contextmanager
+def bus_session(config: Config, request: HilRequest, run_label: str) -> Iterator[BusSession]:
+    """The ECU started (``--ecu process``), the bus opened and the plant's
+    :class:`.link.BusPolicy` made; afterwards the bus closed, the ECU stopped (its
+    counters kept) and the frame log written. ``run_label`` names the run's files."""
+    hil = config.hil
+    external = request.ecu == "external"
     ecu = None
     if not external:
         assert request.policy is not None
         binary = build_ecu(request.generated)
         ecu = EcuProcess(binary, request.policy, hil.channel, config, request.faults)
     realtime = request.realtime or external
-    logger = _frame_logger(request, cycle.name, config)
+    logger = _frame_logger(request, run_label, config)
     try:
         if ecu is not None:
             ecu.start()
@@ -267,7 +283,7 @@ def run_hil(config: Config, request: HilRequest) -> dict[str, Any]:
             policy = BusPolicy(
                 run_name(request.policy),
                 bus,
-                layout,
+                CanLayout(),
                 deadline_s=hil.realtime_period_s if realtime else hil.lockstep_timeout_s,
                 period_s=hil.realtime_period_s if realtime else None,
                 faults=request.faults,
@@ -276,9 +292,10 @@ def run_hil(config: Config, request: HilRequest) -> dict[str, Any]:
                 first_command_wait_s=hil.external_wait_s if external else None,
                 bus_name=f"{hil.interface}/{hil.channel}",
             )
+            session = BusSession(policy, ecu)
             started = time.monotonic()
-            run = simulate(policy, cycle, models, sim_config, request.protocol)
-            elapsed = time.monotonic() - started
+            yield session
+            session.elapsed_s = time.monotonic() - started
         finally:
             bus.shutdown()
     finally:
@@ -286,6 +303,17 @@ def run_hil(config: Config, request: HilRequest) -> dict[str, Any]:
             ecu.stop()
         if logger is not None:
             logger.write()
+
+
+def run_hil(config: Config, request: HilRequest) -> dict[str, Any]:
+    """The HiL run of one policy on one cycle; the ``ecoacc hil --json`` object."""
+    check_request(config, request)
+    models = build_models(config)
+    cycle = load_cycle(request.cycle)
+    sim_config = hil_plant_config(config)
+    with bus_session(config, request, cycle.name) as session:
+        run = simulate(session.policy, cycle, models, sim_config, request.protocol)
+    policy, layout = session.policy, session.policy.layout
     sil_policy = sil = None
     if request.policy is not None:
         sil_policy = SilPolicy(request.policy, _sil_step(request), layout)
@@ -294,7 +322,21 @@ def run_hil(config: Config, request: HilRequest) -> dict[str, Any]:
     if request.out_dir is not None:
         path = Path(request.out_dir) / f"{run_file_stem(request.policy, cycle.name)}.csv"
         write_trajectory_csv(run, path, {"command_source": policy.stats.sources})
-    return _report(run, sil, front, policy.stats, sil_policy, ecu, elapsed, config, request)
+    row = result_row(run, front)
+    row.update(link_report(session, config, request))
+    if sil is not None and sil_policy is not None:
+        row["sil_agreement"] = sil_agreement(policy.stats.commands, sil_policy.commands, run, sil)
+    else:
+        row["sil_agreement"] = None
+        row["sil_note"] = NO_SIL_NOTE
+    return row
+
+
+#: Why a run against an external controller not named has no software-loop comparison.
+NO_SIL_NOTE = (
+    "no --policy named: the controller on the bus is not known to the export, so "
+    "there is no software-loop run to agree with"
+)
 
 
 def _sil_step(request: HilRequest):
@@ -333,18 +375,10 @@ def _frame_logger(request: HilRequest, cycle_name: str, config: Config) -> Frame
     return FrameLog(Path(request.out_dir) / name)
 
 
-def _report(
-    run: SimResult,
-    sil: SimResult | None,
-    front: SimResult,
-    stats: LinkStats,
-    sil_policy: SilPolicy | None,
-    ecu: EcuProcess | None,
-    elapsed_s: float,
-    config: Config,
-    request: HilRequest,
-) -> dict[str, Any]:
-    row = result_row(run, front)
+def link_report(session: BusSession, config: Config, request: HilRequest) -> dict[str, Any]:
+    """What the bus and the ECU did in one run: frames, latency, deadline misses, drops,
+    fallback time, injected faults, plans, the ECU's counters."""
+    stats, ecu = session.policy.stats, session.ecu
     latency = stats.latency_ms()
     ecu_counts = _sum_counts(ecu.finished) if ecu is not None else {}
     dropped = {f"plant_{k}": v for k, v in sorted(stats.dropped.items())}
@@ -359,43 +393,27 @@ def _report(
         }
     else:
         ecu_row = {"mode": "external", "waited_frames": stats.wait_frames}
-    if sil is not None and sil_policy is not None:
-        agreement: dict[str, Any] | None = sil_agreement(
-            stats.commands, sil_policy.commands, run, sil
-        )
-        note = None
-    else:
-        agreement = None
-        note = (
-            "no --policy named: the controller on the bus is not known to the export, so "
-            "there is no software-loop run to agree with"
-        )
     hil = config.hil
-    row.update(
-        {
-            "transport": f"{hil.interface}:{hil.channel}",
-            "mode": "realtime" if request.realtime or ecu is None else "lockstep",
-            "frames_tx": stats.frames_tx,
-            "frames_rx": stats.frames_rx,
-            "latency_median_ms": latency["median"],
-            "latency_p99_ms": latency["p99"],
-            "latency_max_ms": latency["max"],
-            "deadline_misses": stats.deadline_misses,
-            "dropped": dropped,
-            "fallback_s": float(ecu_counts.get("fallback_s", 0.0))
-            + stats.fallback_steps * config.simulation.time_step_s,
-            "injected": dict(sorted(stats.injected.items())),
-            "plan_frames": stats.plan_frames,
-            "plan_steps": stats.plan_steps,
-            "held_steps": stats.held_steps,
-            "ecu": ecu_row,
-            "steps_per_second": steps / elapsed_s if elapsed_s > 0 else None,
-            "sil_agreement": agreement,
-        }
-    )
-    if note is not None:
-        row["sil_note"] = note
-    return row
+    elapsed_s = session.elapsed_s
+    return {
+        "transport": f"{hil.interface}:{hil.channel}",
+        "mode": "realtime" if request.realtime or ecu is None else "lockstep",
+        "frames_tx": stats.frames_tx,
+        "frames_rx": stats.frames_rx,
+        "latency_median_ms": latency["median"],
+        "latency_p99_ms": latency["p99"],
+        "latency_max_ms": latency["max"],
+        "deadline_misses": stats.deadline_misses,
+        "dropped": dropped,
+        "fallback_s": float(ecu_counts.get("fallback_s", 0.0))
+        + stats.fallback_steps * config.simulation.time_step_s,
+        "injected": dict(sorted(stats.injected.items())),
+        "plan_frames": stats.plan_frames,
+        "plan_steps": stats.plan_steps,
+        "held_steps": stats.held_steps,
+        "ecu": ecu_row,
+        "steps_per_second": steps / elapsed_s if elapsed_s > 0 else None,
+    }
 
 
 #: the ECU's counts of the frames it did not use (its E2E Profile 1 check's statuses included)
@@ -444,7 +462,7 @@ def sil_agreement(
 
 
 def write_trajectory_csv(
-    run: SimResult, path: Path, extra: dict[str, list[str]] | None = None
+    run: SimResult | ScenarioRun, path: Path, extra: dict[str, list[str]] | None = None
 ) -> Path:
     """The trajectory, one row per step; ``extra``: more columns of per-step text."""
     path.parent.mkdir(parents=True, exist_ok=True)
