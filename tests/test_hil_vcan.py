@@ -240,3 +240,96 @@ def test_hil_refuses_a_bad_cycle_in_one_line(tmp_path, capsys):
         err = capsys.readouterr().err
         assert status == 2
         assert len(err.splitlines()) == 1 and problem in err, err
+
+
+# -- scenarios over the bus ------------------------------------------------------------
+
+_CUT_IN_AND_DROPOUT = """\
+description = "72 km/h: a car cuts in 15 m ahead at 15 m/s, then 3 s without a valid target"
+initial_gap_m = 40
+[trace]
+speed_mps = 20.0
+duration_s = 25.0
+
+[noise]
+seed = 2
+
+[[event]]
+kind = "cut_in"
+time_s = 8.0
+gap_m = 15.0
+speed_mps = 15.0
+
+[[event]]
+kind = "dropout"
+time_s = 14.0
+duration_s = 3.0
+"""
+
+
+@pytest.mark.slow
+def test_a_scenario_over_vcan0_gives_the_software_loops_commands(tmp_path, capsys):
+    """A 25 s cut-in with a dropout and radar noise, dp1 and adp over vcan0: the commands are
+    those of the exported C on the bus's values, step by step; against the C on exact values
+    they differ by the CAN quantisation; the dropout goes out as Valid = 0."""
+    if (why := hil_unavailable("vcan0")) is not None:
+        pytest.fail(f"no HiL here: {why}")
+    path = tmp_path / "cut_in_dropout.toml"
+    path.write_text(_CUT_IN_AND_DROPOUT, encoding="utf-8")
+    out = tmp_path / "out"
+    argv = ["hil", "--policy", "dp1,adp", "--scenario", str(path), "--generated", str(GENERATED)]
+    status = main([*argv, "--out", str(out), "--json"])
+    captured = capsys.readouterr()
+    assert status == 0, captured.err
+    rows = json.loads(captured.out)
+    assert [(r["policy"], r["scenario"]) for r in rows] == [
+        ("dp1", "cut_in_dropout"),
+        ("adp", "cut_in_dropout"),
+    ]
+    for row in rows:
+        assert row["runner"] == "hil" and row["transport"] == "socketcan:vcan0"
+        assert row["collision"] is False and row["avoidable"] is True
+        assert row["time_without_target_s"] == 3.0 and row["deadline_misses"] == 0
+        bus, exact = row["sil_agreement"]["bus_values"], row["sil_agreement"]["exact_values"]
+        assert bus["identical_steps"] == bus["steps_compared"] == bus["steps_hil"] == 25
+        assert bus["max_speed_difference_mps"] == 0.0 and bus["max_gap_difference_m"] == 0.0
+        assert exact["steps_compared"] == 25 and exact["max_command_difference_N"] > 0.0
+        assert row["min_ttc_s"] == pytest.approx(row["sil_agreement"]["sil"]["min_ttc_s"], abs=0.1)
+    dp1 = rows[0]["sil_agreement"]["exact_values"]
+    # dp1 (a table lookup): half the MotorForce signal's 0.02 N step, and an input's rounding
+    assert dp1["max_command_difference_N"] <= 0.05 and dp1["max_speed_difference_mps"] < 1e-3
+    db = cantools.database.load_file(str(dbc_path()))
+    states = [
+        db.decode_message(m.arbitration_id, bytes(m.data))
+        for m in can.LogReader(out / "hil-dp1-cut_in_dropout.asc")
+        if m.arbitration_id == _STATE_FRAME
+    ]
+    assert len(states) == 25
+    assert [k for k, s in enumerate(states) if s["Valid"] == 0] == [14, 15, 16]
+    assert states[8]["Gap"] == pytest.approx(15.0, abs=1.0)  # the cut-in, with radar noise
+    assert sorted(p.name for p in out.iterdir()) == [
+        f"hil-{p}-cut_in_dropout.{x}" for p in ("adp", "dp1") for x in ("asc", "csv", "json")
+    ]
+
+
+def test_hil_refuses_a_bad_scenario_in_one_line(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[trace]\nspeed_mps = 20\n", encoding="utf-8")
+    broken = tmp_path / "broken.toml"
+    broken.write_text("cycle = [\n", encoding="utf-8")
+    late = tmp_path / "late.toml"
+    late.write_text("cycle = 'hwfet'\nactuator_delay_s = 0.5\n", encoding="utf-8")
+    base = ["hil", "--policy", "dp1", "--generated", str(GENERATED)]
+    for args, problem in (
+        (["--scenario", "cut_in_nowhere"], "unknown scenario 'cut_in_nowhere': no such file"),
+        (["--scenario", str(tmp_path / "x" / "gone.toml")], "cannot read scenario file"),
+        (["--scenario", str(bad)], "bad.toml: 'trace.duration_s' is required"),
+        (["--scenario", str(broken)], "broken.toml: not valid TOML"),
+        (["--scenario", str(late)], "'actuator_delay_s' must be a whole number of control"),
+        (["--scenario", "dropout_mid_cruise,dropout_mid_cruise"], "are both named"),
+        ([], "give --cycle NAMES, --scenario FILES or --scenario-suite"),
+    ):
+        status = main(base + args)
+        err = capsys.readouterr().err
+        assert status == 2
+        assert len(err.splitlines()) == 1 and problem in err, err
