@@ -328,6 +328,7 @@ def test_hil_refuses_a_bad_scenario_in_one_line(tmp_path, capsys):
         (["--scenario", str(late)], "'actuator_delay_s' must be a whole number of control"),
         (["--scenario", "dropout_mid_cruise,dropout_mid_cruise"], "are both named"),
         ([], "give --cycle NAMES, --scenario FILES or --scenario-suite"),
+        (["--scenario-suite", "--protocol", "trip"], "--protocol trip is for cycles"),
     ):
         status = main(base + args)
         err = capsys.readouterr().err

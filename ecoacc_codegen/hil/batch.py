@@ -90,6 +90,10 @@ def check_batch(batch: HilBatch, config: Config | None = None) -> list[DriveCycl
     for policy in batch.policies:
         if policy not in exported:
             raise EcoAccError(f"{batch.generated}: no exported policy '{policy}'")
+    if batch.scenarios and batch.protocol != "paper":
+        raise EcoAccError(
+            f"--protocol {batch.protocol} is for cycles: a scenario ends with its trace"
+        )
     cycles = [load_cycle(spec) for spec in batch.cycles]
     scenarios = batch_scenarios(batch)
     names = [c.name for c in cycles] + [s.name for s in scenarios]

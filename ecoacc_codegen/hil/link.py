@@ -2,7 +2,8 @@
 
 Both policies plug into the ordinary simulator (:func:`ecoacc_codegen.simulation.simulate`),
 so the HiL run, the SIL run and ``ecoacc evaluate`` share one plant loop and one set
-of metrics:
+of metrics; through ``act_measured`` (the target's validity as the state frame's ``Valid``)
+they plug into the scenario runner the same way (:mod:`.scenario`):
 
 - :class:`BusPolicy` sends each observation as an EcoAccState frame and waits for the
   EcoAccCommand that answers it (matching ``StateCounter``); faults are injected here.
