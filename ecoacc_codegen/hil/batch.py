@@ -44,14 +44,13 @@ REQUEST_ENV = "ECOACC_HIL_REQUEST"
 
 @dataclass(frozen=True)
 class HilBatch:
-    """Every policy on every cycle, with the same options.
+    """Every policy on every cycle and every scenario, with the same options.
 
     With ``ecu="external"`` the policies name the controller on the bus for the SIL
     comparison; none (an empty tuple) runs the plant against an unknown controller."""
 
     policies: tuple[str, ...]
     cycles: tuple[str, ...]  # built-in names or CSV paths (cycles.load_cycle)
-    scenarios: tuple[str, ...] = ()  # scenario files or shipped scenarios' stems
     generated: Path = Path("generated")
     protocol: str = "paper"
     realtime: bool = False
@@ -59,6 +58,7 @@ class HilBatch:
     out_dir: Path | None = None  # hil-POLICY-CYCLE.json, frame logs, trajectory CSVs
     uml: str = "auto"  # auto: only SocketCAN vcan where the kernel has none; always; never
     ecu: str = "process"  # process: the shim starts the ECU program; external: it is on the bus
+    scenarios: tuple[str, ...] = ()  # scenario files or shipped scenarios' stems
 
     def run_policies(self) -> tuple[str | None, ...]:
         """The policy of each run (None: an external controller, not named)."""
