@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from ecoacc_codegen.cli.main import main
-from ecoacc_codegen.config import Config
+from ecoacc_codegen.config import Config, config_from_mapping, load_config
 from ecoacc_codegen.errors import ConfigError
 from ecoacc_codegen.model import build_models
 from ecoacc_codegen.scenarios.avoidability import (
@@ -17,10 +17,17 @@ from ecoacc_codegen.scenarios.avoidability import (
     combine_verdicts,
     cut_in_avoidable,
     smallest_avoidable_ttc_s,
+    standstill_margin_holds,
 )
-from ecoacc_codegen.scenarios.runner import run_scenario
-from ecoacc_codegen.scenarios.spec import RADAR_GAP_STD_M, load_scenario, scenario_from_mapping
-from ecoacc_codegen.scenarios.suite import CStepPolicy, shipped_scenarios
+from ecoacc_codegen.scenarios.runner import config_knowing_delays, run_scenario
+from ecoacc_codegen.scenarios.spec import (
+    RADAR_GAP_STD_M,
+    load_scenario,
+    scenario_from_mapping,
+    shipped_scenarios,
+)
+from ecoacc_codegen.scenarios.suite import CStepPolicy
+from ecoacc_codegen.simulation.comfort import with_comfort_limits
 from ecoacc_codegen.simulation.policy import IdmPolicy, NetForce, command_for_speed
 
 
@@ -293,6 +300,43 @@ def test_brake_avoidability_from_the_physics():
     assert combine_verdicts([]) is True
 
 
+def test_a_gap_read_long_beyond_the_kept_margin_makes_a_stop_unavoidable(idm, models):
+    stop = [{"kind": "brake", "time_s": 5.0, "decel_mps2": 2.5}]
+    road = load_config("builtin:road")  # d0 2 m + gap error 0.5 m
+    for bias_m, verdict in ((0.0, True), (2.0, True), (2.5, False), (3.0, False)):
+        biased = scenario(stop, noise={"gap_std_m": 0.0, "gap_bias_m": bias_m})
+        run = run_scenario(idm, biased, models, road)
+        assert run.metrics["avoidable"] is verdict, bias_m
+    # no stop: the same bias leaves every event avoidable
+    cruise = scenario(noise={"gap_std_m": 0.0, "gap_bias_m": 3.0})
+    assert run_scenario(idm, cruise, models, road).metrics["avoidable"] is True
+    assert standstill_margin_holds(0.0, 0.0) and not standstill_margin_holds(0.1, 0.0)
+
+
+def test_the_suite_tells_the_safety_check_a_scenarios_delays():
+    delayed = scenario(measurement_delay_s=1.0, actuator_delay_s=2.0)
+    c = config_knowing_delays(Config(), delayed).constraints
+    assert (c.safety_measurement_delay_s, c.safety_actuator_delay_s) == (1.0, 2.0)
+    assert config_knowing_delays(Config(), scenario()) == Config()
+    off = config_from_mapping({"constraints": {"safety_front_decel_mps2": 0.0}})
+    assert config_knowing_delays(off, delayed) == off  # no check: nothing to tell
+
+
+def test_a_known_delay_keeps_the_host_off_the_stopping_car(models):
+    """The stop test with a 1 s measurement delay on the road profile: the check that knows
+    the delay keeps IDM clear; told nothing, it runs into the car."""
+    road = load_config("builtin:road")
+    stop = scenario(
+        [{"kind": "brake", "time_s": 10.0, "decel_mps2": 2.5}], gap=40.0, measurement_delay_s=1.0
+    )
+    runs = {}
+    for name, cfg in (("told", config_knowing_delays(road, stop)), ("untold", road)):
+        idm = IdmPolicy(cfg.idm, models, 1.0)
+        policy = with_comfort_limits(idm, models, cfg.constraints, 1.0)
+        runs[name] = run_scenario(policy, stop, models, road).metrics
+    assert not runs["told"]["collision"] and runs["untold"]["collision"]
+
+
 def test_an_unavoidable_cut_in_is_marked_so_from_the_physics(idm, models, config):
     path = next(p for p in shipped_scenarios() if p.stem == "cut_in_mid_unavoidable")
     run = run_scenario(idm, load_scenario(path), models, config)
@@ -334,6 +378,19 @@ def test_a_bad_scenario_file_fails_the_command_with_one_line(capsys, write_file)
     path = write_file("cycle = 'hwfet'\nfoo = 1\n", "bad.toml")
     assert main(["scenario", "run", str(path)]) == 2
     assert "unknown key 'foo'" in capsys.readouterr().err
+
+
+def test_a_shipped_scenario_is_named_by_its_stem_and_an_unknown_name_is_one_line(capsys):
+    assert main(["scenario", "run", "dropout_mid_cruise", "--policy", "idm", "--json", "-q"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert rows[0]["scenario"] == "dropout_mid_cruise" and rows[0]["time_without_target_s"] == 3
+    for name, problem in (
+        ("cut_in_nowhere", "unknown scenario 'cut_in_nowhere': no such file, and no shipped"),
+        ("missing/x.toml", "missing/x.toml: cannot read scenario file"),
+    ):
+        assert main(["scenario", "run", name]) == 2
+        err = capsys.readouterr().err
+        assert problem in err and len(err.splitlines()) == 1, err
 
 
 @pytest.mark.slow

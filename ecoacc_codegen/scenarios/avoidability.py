@@ -82,10 +82,10 @@ def brake_avoidable(
     return bool(np.min(gap_m + front - host) > 0.0)
 
 
-def standstill_margin_holds(gap_bias_m: float, standstill_gap_m: float, gap_error_m: float) -> bool:
-    """Whether a host stopped at the profile's margin behind a standing car, as its sensor
-    reads the gap, is still behind it: the gap's bias is within ``d0 + e``."""
-    return gap_bias_m <= 0.0 or gap_bias_m < standstill_gap_m + gap_error_m
+def standstill_margin_holds(gap_bias_m: float, margin_m: float) -> bool:
+    """Whether a host stopped ``margin_m`` behind a standing car, as its sensor reads the
+    gap, is still behind it: no bias, or one below the margin."""
+    return gap_bias_m <= 0.0 or gap_bias_m < margin_m
 
 
 def combine_verdicts(verdicts: Sequence[bool | None]) -> bool | None:
