@@ -169,7 +169,7 @@ class ConstraintsConfig:
         hash_neutral=True,
     )
     safety_gap_error_m: float = _key(
-        0.0,
+        0.5,
         _non_negative,
         "safety check: the measured gap may be this much too long (the sensor's error bound); "
         "the check keeps it beside d0",

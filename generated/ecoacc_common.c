@@ -97,7 +97,7 @@ double ecoacc_regain_next_mps(double speed_mps, double front_speed_mps)
 static const double SAFETY_FRONT_DECEL_MPS2 = 6.0;
 static const double SAFETY_HOST_DECEL_MPS2 = 6.0;
 static const double SAFETY_REACTION_S = 0.0;
-static const double SAFETY_GAP_ERROR_M = 0.0;
+static const double SAFETY_GAP_ERROR_M = 0.5;
 static const uint32_t SAFETY_MEASUREMENT_STEPS = 0u;
 
 /* Appends a value to a newest-last history of `capacity` entries, dropping the oldest. */
@@ -179,7 +179,8 @@ static double safe_next_speed_mps(const ecoacc_measurement_t *m, double travelle
                           + m->front_speed_mps * m->front_speed_mps
                                 / (2.0 * SAFETY_FRONT_DECEL_MPS2)
                           - 0.5 * m->speed_mps * ECOACC_TIME_STEP_S - ecoacc_gap_margin_m(0.0)
-                          - SAFETY_GAP_ERROR_M;
+                          - SAFETY_GAP_ERROR_M
+                          - SAFETY_HOST_DECEL_MPS2 * ECOACC_TIME_STEP_S * ECOACC_TIME_STEP_S / 8.0;
     if (room_m <= 0.0) {
         return 0.0;
     }

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
 
-from ..config import Config
+from ..config import Config, ConstraintsConfig
 from ..cycles import DriveCycle, select_training_cycles
 from ..errors import EcoAccError
 from ..model import Models
@@ -352,12 +352,17 @@ def check_policy_names(names: Sequence[str], allowed: Sequence[str] | None = Non
             raise EcoAccError(f"unknown policy '{name}' (known: {', '.join(known)})")
 
 
-def make_policy(name: str, context: PolicyContext) -> Policy:
-    """Build the named follower policy, held to the profile's comfort limits."""
+def make_policy(
+    name: str, context: PolicyContext, layer_constraints: ConstraintsConfig | None = None
+) -> Policy:
+    """Build the named follower policy, held to the profile's command layer
+    (``layer_constraints`` in place of the config's: a car's delays told to the safety
+    check, which no table or model depends on)."""
     check_policy_names([name])
     build = REGISTRY[name].build
     if build is None:
         raise EcoAccError(f"'{name}' is the reference run, not a follower policy")
     config = context.config
     dt = config.simulation.time_step_s
-    return with_comfort_limits(build(context), context.models, config.constraints, dt)
+    layer = config.constraints if layer_constraints is None else layer_constraints
+    return with_comfort_limits(build(context), context.models, layer, dt)

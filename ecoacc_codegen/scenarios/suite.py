@@ -86,13 +86,13 @@ class _Controllers:
         self.built: dict[tuple[str, str], Policy] = {}
 
     def get(self, name: str, scenario: Scenario) -> Policy:
-        config = config_knowing_delays(self.config, scenario)
-        key = (name, scenario.trace.name, config.constraints)
+        layer = config_knowing_delays(self.config, scenario).constraints
+        key = (name, scenario.trace.name, layer)
         if key not in self.built:
             context = PolicyContext(
-                self.models, config, scenario.trace, "paper", self.artifacts, progress=False
+                self.models, self.config, scenario.trace, "paper", self.artifacts, progress=False
             )
-            self.built[key] = make_policy(name, context)
+            self.built[key] = make_policy(name, context, layer)
         return self.built[key]
 
 

@@ -103,8 +103,9 @@ def safe_next_speed_mps(
     gap and front speed were measured and the gap reads ``safety_gap_error_m`` long: with the
     host having driven ``travelled_m`` since then (the delays), reacting ``safety_reaction_s``
     after the step, then braking at ``safety_host_decel_mps2``,
-    ``gap - e - s + vf^2 / 2a_f - (v + v1) dt / 2 - v1 t_r - v1^2 / 2a_h >= d0`` (inf: no
-    check; 0: no next speed passes, brake hardest)."""
+    ``gap - e - s + vf^2 / 2a_f - (v + v1) dt / 2 - v1 t_r - v1^2 / 2a_h - a_h dt^2 / 8 >= d0``
+    (inf: no check; 0: no next speed passes, brake hardest). The last term is the most the
+    host's whole-step speed targets travel beyond ``v1^2 / 2a_h`` while it stops."""
     c = constraints
     if c.safety_front_decel_mps2 <= 0.0:
         return math.inf
@@ -117,6 +118,7 @@ def safe_next_speed_mps(
         - 0.5 * speed_mps * dt_s
         - float(gap_margin_m(c, 0.0))
         - c.safety_gap_error_m
+        - c.safety_host_decel_mps2 * dt_s * dt_s / 8.0
     )
     if room_m <= 0.0:
         return 0.0
