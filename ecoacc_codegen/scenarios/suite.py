@@ -4,6 +4,7 @@ step functions (software in the loop); the shipped suite and its table."""
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -237,8 +238,36 @@ def summary_lines(outcome: SuiteOutcome) -> list[str]:
     return lines + [f"note: {n}" for n in outcome.notes]
 
 
+def _ttc_cell(run: ScenarioRun) -> str:
+    m = run.metrics
+    if m["collision"]:
+        return f"**hit {m['impact_speed_mps']:.1f}**"
+    ttc = m["min_ttc_s"]
+    return "-" if ttc is None or not math.isfinite(ttc) else f"{ttc:.1f}"
+
+
+def ttc_matrix(runs: Sequence[ScenarioRun]) -> str:
+    """Scenario x controller, each cell the smallest TTC [s] ("-": never closing in) or
+    **hit v** (a collision at closing speed v [m/s]), beside the scenario's verdict."""
+    columns = list(dict.fromkeys(table_row(r)[1] for r in runs))
+    cells: dict[str, dict[str, str]] = {}
+    verdicts: dict[str, str] = {}
+    for run in runs:
+        cells.setdefault(run.scenario, {})[table_row(run)[1]] = _ttc_cell(run)
+        verdicts[run.scenario] = _verdict(run.metrics["avoidable"])
+    lines = [
+        "| scenario | avoidable | " + " | ".join(columns) + " |",
+        "| --- | --- | " + " | ".join(["---:"] * len(columns)) + " |",
+    ]
+    for name in sorted(cells):
+        row = [cells[name].get(c, "") for c in columns]
+        lines.append(f"| {name} | {verdicts[name]} | " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
 def write_suite(outcome: SuiteOutcome, out_dir: Path) -> dict[str, Path]:
-    """``scenarios.json`` (every run's figures) and ``scenarios.md`` (the table)."""
+    """``scenarios.json`` (every run's figures), ``scenarios.md`` (the table) and
+    ``scenarios_ttc.md`` (the smallest TTC or the collision, scenario by controller)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     data = {
@@ -253,4 +282,10 @@ def write_suite(outcome: SuiteOutcome, out_dir: Path) -> dict[str, Path]:
         markdown_table(outcome.runs) + "\n\n" + "\n".join(summary_lines(outcome)) + "\n",
         encoding="utf-8",
     )
-    return {"json": write_json_atomic(out_dir / "scenarios.json", data), "table": table}
+    matrix = out_dir / "scenarios_ttc.md"
+    matrix.write_text(ttc_matrix(outcome.runs) + "\n", encoding="utf-8")
+    return {
+        "json": write_json_atomic(out_dir / "scenarios.json", data),
+        "table": table,
+        "matrix": matrix,
+    }
