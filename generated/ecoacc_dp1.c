@@ -6,6 +6,7 @@
 #include "ecoacc_dp1.h"
 
 #include <math.h>
+#include <stddef.h>
 
 #include "ecoacc_common.h"
 #include "ecoacc_model.h"
@@ -60,17 +61,95 @@ static double fallback_mps(const ecoacc_measurement_t *m)
     return candidate_mps(m->speed_mps, 0);
 }
 
+/* One stage of a step's search, as the DP body's Q of a candidate sees it. */
+typedef struct ecoacc_dp1_stage {
+    const ecoacc_measurement_t *m; /* the sanitised measurement */
+    const double *front_mps;       /* DP-II: the front car's speed now, in one and in two steps */
+    int32_t fine;                  /* 0: the coarse candidates; 1: the fine grid */
+    double fine_follow_mps;        /* in the fine grid: what the coarse best's Q followed it with */
+} ecoacc_dp1_stage_t;
+
+/*
+ * The DP body's Q of the move v -> next_mps (each body defines it): INFINITY and
+ * *feasible = 0 if that move itself is infeasible; *follow_mps what the Q looked further
+ * ahead with (DP-II: its best second speed; DP-I: the move's own next speed).
+ */
+static double candidate_q_J(const ecoacc_dp1_stage_t *stage, double next_mps,
+                            double *follow_mps, int *feasible);
+
+/* The first cheapest of the fine grid around the coarse best centre_mps, which holds it. */
+static double fine_best_mps(ecoacc_dp1_stage_t *stage, double centre_mps, double follow_mps)
+{
+    double best_q = INFINITY;
+    double chosen_mps = centre_mps;
+    int32_t i;
+    stage->fine = 1;
+    stage->fine_follow_mps = follow_mps;
+    for (i = 0; i < N_FINE; ++i) {
+        const double next_mps = fine_mps(centre_mps, i);
+        double next_follow_mps = follow_mps;
+        int feasible;
+        const double q = candidate_q_J(stage, next_mps, &next_follow_mps, &feasible);
+        if (q < best_q) {
+            best_q = q;
+            chosen_mps = next_mps;
+        }
+    }
+    return chosen_mps;
+}
+
+/*
+ * The step's next speed: the first cheapest feasible coarse candidate, refined on the fine
+ * grid; the fallback speed and ECOACC_STATUS_NO_FEASIBLE in *status if no candidate is
+ * feasible below the infeasibility threshold.
+ */
+static double search_next_mps(const ecoacc_measurement_t *m, const double *front_mps,
+                              uint32_t *status)
+{
+    ecoacc_dp1_stage_t stage;
+    double best_q = INFINITY;
+    double best_follow_mps = 0.0;
+    double chosen_mps;
+    int32_t best = -1;
+    int32_t i;
+    stage.m = m;
+    stage.front_mps = front_mps;
+    stage.fine = 0;
+    stage.fine_follow_mps = 0.0;
+    for (i = 0; i < N_CANDIDATES; ++i) {
+        const double next_mps = candidate_mps(m->speed_mps, i);
+        double follow_mps = next_mps;
+        int feasible;
+        const double q = candidate_q_J(&stage, next_mps, &follow_mps, &feasible);
+        if ((feasible != 0) && (q < best_q)) {
+            best_q = q;
+            best = i;
+            best_follow_mps = follow_mps;
+        }
+    }
+    if (best < 0 || !(best_q < INFEASIBLE_THRESHOLD_J)) {
+        *status |= ECOACC_STATUS_NO_FEASIBLE;
+        chosen_mps = fallback_mps(m);
+    } else {
+        chosen_mps = fine_best_mps(&stage, candidate_mps(m->speed_mps, best), best_follow_mps);
+    }
+    return chosen_mps;
+}
+
 void ecoacc_dp1_init(ecoacc_dp1_state_t *state)
 {
     state->steps = 0u;
 }
 
-/* Q of the move v -> next; INFINITY and *feasible = 0 if the move itself is infeasible. */
-static double candidate_q_J(const ecoacc_measurement_t *m, double next_mps, int *feasible)
+/* Q of the move v -> next (one step ahead, so it follows with nothing but next itself). */
+static double candidate_q_J(const ecoacc_dp1_stage_t *stage, double next_mps,
+                            double *follow_mps, int *feasible)
 {
+    const ecoacc_measurement_t *m = stage->m;
     const ecoacc_move_t move = ecoacc_step_cost(m->speed_mps, next_mps);
     double expected_J;
     *feasible = move.feasible;
+    *follow_mps = next_mps;
     if (!move.feasible) {
         return INFINITY;
     }
@@ -89,45 +168,14 @@ void ecoacc_dp1_step(ecoacc_dp1_state_t *state, const ecoacc_input_t *input,
                      ecoacc_output_t *output)
 {
     ecoacc_measurement_t m;
-    double best_q = INFINITY;
-    double chosen_mps;
-    int32_t best = -1;
-    int32_t i;
+    double next_mps;
     output->status = ECOACC_STATUS_OK;
     state->steps++;
     if (!ecoacc_sanitise_input(input, &m, &output->status)) {
         ecoacc_target_lost_command(input, output);
         return;
     }
-    for (i = 0; i < N_CANDIDATES; ++i) {
-        int feasible;
-        const double q = candidate_q_J(&m, candidate_mps(m.speed_mps, i), &feasible);
-        if (feasible == 0) {
-            continue;
-        }
-        if (q < best_q) {
-            best_q = q;
-            best = i;
-        }
-    }
-    if (best < 0 || !(best_q < INFEASIBLE_THRESHOLD_J)) {
-        output->status |= ECOACC_STATUS_NO_FEASIBLE;
-        chosen_mps = fallback_mps(&m);
-    } else {
-        /* the first cheapest of the fine grid, which holds the coarse best itself */
-        const double centre_mps = candidate_mps(m.speed_mps, best);
-        double best_fine_q = INFINITY;
-        chosen_mps = centre_mps;
-        for (i = 0; i < N_FINE; ++i) {
-            int feasible;
-            const double next_mps = fine_mps(centre_mps, i);
-            const double q = candidate_q_J(&m, next_mps, &feasible);
-            if (q < best_fine_q) {
-                best_fine_q = q;
-                chosen_mps = next_mps;
-            }
-        }
-    }
-    ecoacc_command_for_speed(m.speed_mps, chosen_mps, output);
+    next_mps = search_next_mps(&m, NULL, &output->status);
+    ecoacc_command_for_speed(m.speed_mps, next_mps, output);
     ecoacc_limit_output(m.speed_mps, output);
 }

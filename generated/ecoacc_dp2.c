@@ -60,6 +60,81 @@ static double fallback_mps(const ecoacc_measurement_t *m)
     return candidate_mps(m->speed_mps, 0);
 }
 
+/* One stage of a step's search, as the DP body's Q of a candidate sees it. */
+typedef struct ecoacc_dp2_stage {
+    const ecoacc_measurement_t *m; /* the sanitised measurement */
+    const double *front_mps;       /* DP-II: the front car's speed now, in one and in two steps */
+    int32_t fine;                  /* 0: the coarse candidates; 1: the fine grid */
+    double fine_follow_mps;        /* in the fine grid: what the coarse best's Q followed it with */
+} ecoacc_dp2_stage_t;
+
+/*
+ * The DP body's Q of the move v -> next_mps (each body defines it): INFINITY and
+ * *feasible = 0 if that move itself is infeasible; *follow_mps what the Q looked further
+ * ahead with (DP-II: its best second speed; DP-I: the move's own next speed).
+ */
+static double candidate_q_J(const ecoacc_dp2_stage_t *stage, double next_mps,
+                            double *follow_mps, int *feasible);
+
+/* The first cheapest of the fine grid around the coarse best centre_mps, which holds it. */
+static double fine_best_mps(ecoacc_dp2_stage_t *stage, double centre_mps, double follow_mps)
+{
+    double best_q = INFINITY;
+    double chosen_mps = centre_mps;
+    int32_t i;
+    stage->fine = 1;
+    stage->fine_follow_mps = follow_mps;
+    for (i = 0; i < N_FINE; ++i) {
+        const double next_mps = fine_mps(centre_mps, i);
+        double next_follow_mps = follow_mps;
+        int feasible;
+        const double q = candidate_q_J(stage, next_mps, &next_follow_mps, &feasible);
+        if (q < best_q) {
+            best_q = q;
+            chosen_mps = next_mps;
+        }
+    }
+    return chosen_mps;
+}
+
+/*
+ * The step's next speed: the first cheapest feasible coarse candidate, refined on the fine
+ * grid; the fallback speed and ECOACC_STATUS_NO_FEASIBLE in *status if no candidate is
+ * feasible below the infeasibility threshold.
+ */
+static double search_next_mps(const ecoacc_measurement_t *m, const double *front_mps,
+                              uint32_t *status)
+{
+    ecoacc_dp2_stage_t stage;
+    double best_q = INFINITY;
+    double best_follow_mps = 0.0;
+    double chosen_mps;
+    int32_t best = -1;
+    int32_t i;
+    stage.m = m;
+    stage.front_mps = front_mps;
+    stage.fine = 0;
+    stage.fine_follow_mps = 0.0;
+    for (i = 0; i < N_CANDIDATES; ++i) {
+        const double next_mps = candidate_mps(m->speed_mps, i);
+        double follow_mps = next_mps;
+        int feasible;
+        const double q = candidate_q_J(&stage, next_mps, &follow_mps, &feasible);
+        if ((feasible != 0) && (q < best_q)) {
+            best_q = q;
+            best = i;
+            best_follow_mps = follow_mps;
+        }
+    }
+    if (best < 0 || !(best_q < INFEASIBLE_THRESHOLD_J)) {
+        *status |= ECOACC_STATUS_NO_FEASIBLE;
+        chosen_mps = fallback_mps(m);
+    } else {
+        chosen_mps = fine_best_mps(&stage, candidate_mps(m->speed_mps, best), best_follow_mps);
+    }
+    return chosen_mps;
+}
+
 static const double DISCOUNT_SQUARED = 0.99800100000000003;
 
 /* V at a continuous state; the infeasible cost outside the feasible set. */
@@ -101,7 +176,7 @@ static double pair_q_J(const ecoacc_measurement_t *m, double first_mps, const ec
  * (fine != 0) the fine grid around centre_mps. INFINITY if none is feasible.
  */
 static double best_second_J(const ecoacc_measurement_t *m, double first_mps,
-                            const ecoacc_move_t *move1, const double front_mps[3], int fine,
+                            const ecoacc_move_t *move1, const double front_mps[3], int32_t fine,
                             double centre_mps, double *best_second_mps)
 {
     const double gap1_m = m->gap_m + 0.5 * (front_mps[0] + front_mps[1]) * ECOACC_TIME_STEP_S
@@ -121,19 +196,19 @@ static double best_second_J(const ecoacc_measurement_t *m, double first_mps,
 }
 
 /*
- * Best two-step Q starting with the move v -> first (as best_second_J); INFINITY and
- * *feasible = 0 if that first move itself is infeasible.
+ * Best two-step Q starting with the move v -> next_mps: over the coarse second moves from
+ * it, or in the fine grid over the fine ones around the coarse best's second speed.
  */
-static double first_move_q_J(const ecoacc_measurement_t *m, double first_mps,
-                             const double front_mps[3], int fine, double centre_mps,
-                             double *best_second_mps, int *feasible)
+static double candidate_q_J(const ecoacc_dp2_stage_t *stage, double next_mps,
+                            double *follow_mps, int *feasible)
 {
-    const ecoacc_move_t move1 = ecoacc_step_cost(m->speed_mps, first_mps);
+    const ecoacc_move_t move1 = ecoacc_step_cost(stage->m->speed_mps, next_mps);
     *feasible = move1.feasible;
     if (!move1.feasible) {
         return INFINITY;
     }
-    return best_second_J(m, first_mps, &move1, front_mps, fine, centre_mps, best_second_mps);
+    return best_second_J(stage->m, next_mps, &move1, stage->front_mps, stage->fine,
+                         stage->fine_follow_mps, follow_mps);
 }
 
 void ecoacc_dp2_step(ecoacc_dp2_state_t *state, const ecoacc_input_t *input,
@@ -142,51 +217,14 @@ void ecoacc_dp2_step(ecoacc_dp2_state_t *state, const ecoacc_input_t *input,
     ecoacc_measurement_t m;
     double trend;
     double front_mps[3];
-    double best_q = INFINITY;
-    double best_second_mps = 0.0;
-    double chosen_mps;
-    int32_t best = -1;
-    int32_t i;
+    double next_mps;
     if (ecoacc_begin_trend_step(&state->trend, input, &m, &trend, output) == 0) {
         return;
     }
     front_mps[0] = m.front_speed_mps;
     front_mps[1] = fmin(fmax(m.front_speed_mps + trend, 0.0), ECOACC_SPEED_MAX_MPS);
     front_mps[2] = fmin(fmax(m.front_speed_mps + 2.0 * trend, 0.0), ECOACC_SPEED_MAX_MPS);
-    for (i = 0; i < N_CANDIDATES; ++i) {
-        const double first_mps = candidate_mps(m.speed_mps, i);
-        double second_mps = first_mps;
-        int feasible;
-        const double q = first_move_q_J(&m, first_mps, front_mps, 0, 0.0, &second_mps, &feasible);
-        if (feasible == 0) {
-            continue;
-        }
-        if (q < best_q) {
-            best_q = q;
-            best = i;
-            best_second_mps = second_mps;
-        }
-    }
-    if (best < 0 || !(best_q < INFEASIBLE_THRESHOLD_J)) {
-        output->status |= ECOACC_STATUS_NO_FEASIBLE;
-        chosen_mps = fallback_mps(&m);
-    } else {
-        /* the fine grid around the best pair, which holds the pair itself */
-        const double centre_mps = candidate_mps(m.speed_mps, best);
-        double best_fine_q = INFINITY;
-        chosen_mps = centre_mps;
-        for (i = 0; i < N_FINE; ++i) {
-            const double first_mps = fine_mps(centre_mps, i);
-            double second_mps = best_second_mps;
-            int feasible;
-            const double q = first_move_q_J(&m, first_mps, front_mps, 1, best_second_mps,
-                                            &second_mps, &feasible);
-            if (q < best_fine_q) {
-                best_fine_q = q;
-                chosen_mps = first_mps;
-            }
-        }
-    }
-    ecoacc_command_for_speed(m.speed_mps, chosen_mps, output);
+    next_mps = search_next_mps(&m, front_mps, &output->status);
+    ecoacc_command_for_speed(m.speed_mps, next_mps, output);
     ecoacc_limit_output(m.speed_mps, output);
 }
