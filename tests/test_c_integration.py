@@ -3,6 +3,7 @@ C++ callers (extern "C")."""
 
 from __future__ import annotations
 
+import re
 import shutil
 import subprocess
 from pathlib import Path
@@ -97,6 +98,24 @@ def test_two_prefixes_link_into_one_program_without_a_clash(exports, tmp_path):
     assert len(values) == 4 and all(abs(v) < 1e5 for v in values)
     text = "".join(p.read_text() for p in exports["alpha"].rglob("*.[ch]"))
     assert "ecoacc_" not in text.replace("ecoacc_codegen", "") and "ECOACC_" not in text
+
+
+#: a default-prefix symbol, macro or library name (the toolkit's name ecoacc_codegen is none)
+DEFAULT_SYMBOL = re.compile(r"\becoacc_(?!codegen)|\bECOACC_|\blibecoacc\b")
+
+
+def test_no_default_prefix_symbol_is_left_in_a_prefixed_export(exports):
+    """Every file but the manifest (which names the templates): C, the CAN code cantools
+    wrote, the Makefile, the CMake package, the README."""
+    files = [p for p in exports["alpha"].rglob("*") if p.is_file() and p.name != "manifest.json"]
+    assert any(p.name == "alpha_can.h" for p in files) and any(p.name == "README.md" for p in files)
+    left = {
+        f"{p.relative_to(exports['alpha'])}:{n}": line
+        for p in files
+        for n, line in enumerate(p.read_text().splitlines(), 1)
+        if DEFAULT_SYMBOL.search(line)
+    }
+    assert not left
 
 
 def test_headers_are_callable_from_cpp(exports, tmp_path):

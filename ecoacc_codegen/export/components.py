@@ -51,7 +51,8 @@ from .plan import (
     pick,
     render_planned,
 )
-from .render import banner
+from .prefix import DEFAULT_PREFIX, with_macro_prefix
+from .render import banner, symbol, symbol_prefix
 
 
 class Role(StrEnum):
@@ -67,8 +68,8 @@ class Role(StrEnum):
 
 
 def export_prefix(manifest: dict[str, Any]) -> str:
-    """The symbol prefix an export was made with (``ecoacc`` for exports before it)."""
-    return str(manifest.get("prefix", "ecoacc"))
+    """The symbol prefix an export was made with (the default for exports before it)."""
+    return str(manifest.get("prefix", DEFAULT_PREFIX))
 
 
 def step_policies(manifest: dict[str, Any]) -> list[str]:
@@ -88,9 +89,14 @@ class Component:
     details: dict[str, Any] = field(default_factory=dict)
 
 
-#: The state of the policies that extrapolate the front speed's trend.
-TREND_STATE_FIELD = "ecoacc_trend_t trend; /* the front speed at the last valid step */"
-COMFORT_STATE_FIELD = "ecoacc_comfort_t comfort; /* the last speed and acceleration */"
+def trend_state_field(prefix: str) -> str:
+    """The state of the policies that extrapolate the front speed's trend."""
+    return f"{prefix}_trend_t trend; /* the front speed at the last valid step */"
+
+
+def comfort_state_field(prefix: str) -> str:
+    """The state of the command layer's comfort limits."""
+    return f"{prefix}_comfort_t comfort; /* the last speed and acceleration */"
 
 
 def comfort_context(constraints: ConstraintsConfig) -> dict[str, Any] | None:
@@ -120,9 +126,9 @@ def comfort_context(constraints: ConstraintsConfig) -> dict[str, Any] | None:
     }
 
 
-def state_fields(fields: list[str], constraints: ConstraintsConfig) -> list[str]:
+def state_fields(fields: list[str], constraints: ConstraintsConfig, prefix: str) -> list[str]:
     """A step function's state fields, with the comfort limits' where the profile has them."""
-    return fields + ([COMFORT_STATE_FIELD] if has_command_layer(constraints) else [])
+    return fields + ([comfort_state_field(prefix)] if has_command_layer(constraints) else [])
 
 
 def model_fit_hash(models: Models) -> str:
@@ -140,6 +146,7 @@ def core_component(env: jinja2.Environment, models: Models, config: Config) -> C
     """Types, the controller model in C and the shared sanitising/limits."""
     veh, fit = models.vehicle, models.controller.fit
     fit_hash = model_fit_hash(models)
+    pre = symbol_prefix(env)
     source = f"the fitted controller model (fit {fit_hash[:12]})"
     context = {
         "banner": banner(source),
@@ -150,7 +157,7 @@ def core_component(env: jinja2.Environment, models: Models, config: Config) -> C
         "speed_max_mps": c_double(config.constraints.speed_max_mps),
         "gap_max_m": c_double(config.constraints.gap_max_m),
         "time_step_s": c_double(config.simulation.time_step_s),
-        "model_functions": [emit(f) for f in model_c_functions(models, config)],
+        "model_functions": [emit(f) for f in model_c_functions(models, config, pre)],
         "standstill_gap_m": c_double(config.constraints.standstill_gap_m),
         "time_gap_s": c_double(config.constraints.time_gap_s),
         "fallback_decel_mps2": c_double(FALLBACK_DECEL_MPS2),
@@ -158,31 +165,25 @@ def core_component(env: jinja2.Environment, models: Models, config: Config) -> C
         "comfort": comfort_context(config.constraints),
         "infeasible_J": c_double(INFEASIBLE_COST_J),
         "status_bits": [
-            {"macro": f"ECOACC_STATUS_{bit.name}", "value": f"0x{int(bit):02x}u", "doc": doc}
+            {"macro": f"{pre.upper()}_STATUS_{bit.name}", "value": f"0x{int(bit):02x}u", "doc": doc}
             for bit, doc in STEP_STATUS_DOCS.items()
         ],
-        **step_struct_context(),
+        **step_struct_context(pre),
     }
     files = {
-        name: render_planned(env, f"{name}.j2", context)
-        for name in (
-            "ecoacc_types.h",
-            "ecoacc_model.h",
-            "ecoacc_model.c",
-            "ecoacc_common.h",
-            "ecoacc_common.c",
-        )
+        f"{pre}_{name}": render_planned(env, f"ecoacc_{name}.j2", context)
+        for name in ("types.h", "model.h", "model.c", "common.h", "common.c")
     }
     return Component("core", Role.CORE, files, source, fit_hash)
 
 
-def step_struct_context() -> dict[str, Any]:
+def step_struct_context(prefix: str = DEFAULT_PREFIX) -> dict[str, Any]:
     """The fields of ecoacc_input_t / ecoacc_output_t (step_api.STEP_SIGNALS), their comments
     aligned two columns after the longest declaration of both structs."""
     signals = step_api.STEP_SIGNALS
     fields = {
         direction: [
-            {"declaration": s.c_declaration, "doc": s.doc}
+            {"declaration": s.c_declaration, "doc": with_macro_prefix(s.doc, prefix)}
             for s in signals
             if s.direction == direction
         ]
@@ -192,8 +193,9 @@ def step_struct_context() -> dict[str, Any]:
     return {"step_fields": fields, "step_field_width": width}
 
 
-def model_c_functions(models: Models, config: Config) -> list[CFunction]:
-    """The controller model's C functions, from the CasADi form of expressions.py."""
+def model_c_functions(models: Models, config: Config, prefix: str) -> list[CFunction]:
+    """The controller model's C functions (``<prefix>_road_load_N``, ...), from the CasADi
+    form of expressions.py."""
     veh, dt = models.vehicle, config.simulation.time_step_s
     fns = models.controller.casadi_functions
     v, v_next, force = ca.SX.sym("v"), ca.SX.sym("v_next"), ca.SX.sym("force")
@@ -203,49 +205,49 @@ def model_c_functions(models: Models, config: Config) -> list[CFunction]:
 
     return [
         CFunction(
-            "ecoacc_road_load_N",
+            f"{prefix}_road_load_N",
             function("road_load", [v], ex.road_load_N(v, veh)),
             ("speed_mps",),
             ("force_N",),
             "F_road(v) = 0.5 rho C_d A_f v^2 + m g (sin(alpha) + C_r cos(alpha)), N",
         ),
         CFunction(
-            "ecoacc_mean_speed_step_mps",
+            f"{prefix}_mean_speed_step_mps",
             function("step", [v, force], ex.mean_speed_step(v, force, veh, dt, ex.CASADI)),
             ("speed_mps", "net_force_N"),
             ("speed_next_mps",),
             "v+ of m (v+ - v) / dt = F - F_road((v + v+) / 2), the root near v+ = v, m/s",
         ),
         CFunction(
-            "ecoacc_net_force_for_speed_N",
+            f"{prefix}_net_force_for_speed_N",
             function("force", [v, v_next], ex.net_force_for_speed_N(v, v_next, veh, dt)),
             ("speed_mps", "next_speed_mps"),
             ("force_N",),
             "F = m (v+ - v) / dt + F_road((v + v+) / 2), N",
         ),
         CFunction(
-            "ecoacc_motor_force_max_N",
+            f"{prefix}_motor_force_max_N",
             fns["force_max_N"],
             ("speed_mps",),
             ("force_N",),
             "F_m,max(v) = min(F_bar, c0 + c1 / max(v, eps)), N",
         ),
         CFunction(
-            "ecoacc_motor_force_min_N",
+            f"{prefix}_motor_force_min_N",
             fns["force_min_N"],
             ("speed_mps",),
             ("force_N",),
             "F_m,min(v) = -F_m,max(v), N",
         ),
         CFunction(
-            "ecoacc_motor_power_W",
+            f"{prefix}_motor_power_W",
             fns["motor_power_W"],
             ("speed_mps", "motor_force_N"),
             ("power_W",),
             "P_mot = c1 v + c2 v^3 + c3 v^5 + c4 v F_m + c5 v F_m^2 + c6 v^3 F_m, W",
         ),
         CFunction(
-            "ecoacc_optimal_split",
+            f"{prefix}_optimal_split",
             fns["split"],
             ("speed_mps", "net_force_N"),
             ("motor_force_N", "brake_force_N"),
@@ -262,7 +264,7 @@ def table_component(
 ) -> Component:
     """A table on (gap, speed, front speed) as a static const C array with its trilinear
     lookup: the value table, or DP-I's expected cost-to-go."""
-    prefix = f"ecoacc_{name}"
+    prefix = symbol(env, name)
     header, source_name = f"{prefix}.h", f"{prefix}.c"
     kind = "DP value table" if name == "value_table" else "DP-I expected cost-to-go table"
     source = f"{kind} {export.source_hash[:12]}"
@@ -319,10 +321,10 @@ def _step_export(spec: PolicySpec) -> StepExport:
     return spec.export
 
 
-def _own_state(step_export: StepExport) -> list[str]:
+def _own_state(step_export: StepExport, prefix: str) -> list[str]:
     """The step function's own state fields: the front-speed trend, or only a step count."""
     if step_export.keeps_front_trend:
-        return [TREND_STATE_FIELD]
+        return [trend_state_field(prefix)]
     return [f"uint32_t steps; /* {step_export.steps_state_doc} */"]
 
 
@@ -352,7 +354,7 @@ def dp_policy_component(
     cls = FORWARD_POLICIES[kind]
     policy = export.attach(cls(table, models, config))
     first, step, n = _candidate_deltas(policy)
-    prefix = f"ecoacc_{kind}"
+    prefix = symbol(env, kind)
     fine = policy.fine_offsets
     work = step_export.work_per_step.format(n=n, fine=fine.size)
     context = {
@@ -365,10 +367,12 @@ def dp_policy_component(
         "prefix": prefix,
         "kind": kind,
         "work_per_step": work,
-        "state_fields": state_fields(_own_state(step_export), config.constraints),
+        "state_fields": state_fields(
+            _own_state(step_export, symbol_prefix(env)), config.constraints, symbol_prefix(env)
+        ),
         "comfort": comfort_context(config.constraints),
-        "table_header": f"ecoacc_{table_name}.h",
-        "table_prefix": f"ecoacc_{table_name}",
+        "table_header": f"{symbol(env, table_name)}.h",
+        "table_prefix": symbol(env, table_name),
         "n_candidates": n,
         "delta_min": c_double(first),
         "delta_step": c_double(step),
@@ -400,7 +404,7 @@ def network_component(
     env: jinja2.Environment, net: CNetwork, onnx_path: Path, description: str
 ) -> Component:
     """An ONNX network as plain C inference."""
-    prefix = f"ecoacc_net_{c_identifier(net.name)}"
+    prefix = symbol(env, f"net_{c_identifier(net.name)}")
     header, source_name = f"{prefix}.h", f"{prefix}.c"
     constants = []
     for name, values in net.constants.items():
@@ -515,8 +519,8 @@ def rl_policy_component(
 ) -> Component:
     """An RL agent's step function (DQN, DDPG, ...) around its exported policy network."""
     algo, step_export = spec.name, _step_export(spec)
-    prefix = f"ecoacc_{algo}"
-    net_prefix = f"ecoacc_net_{c_identifier(net.name)}"
+    prefix = symbol(env, algo)
+    net_prefix = symbol(env, f"net_{c_identifier(net.name)}")
     ranges = json.loads(net.metadata["input_ranges"])
     names = ("gap_m", "speed_mps", "front_speed_mps", "front_speed_change_mps")
     context = {
@@ -528,7 +532,9 @@ def rl_policy_component(
         "prefix": prefix,
         "kind": algo,
         "work_per_step": f"one network inference ({net.macs} multiply-accumulates)",
-        "state_fields": state_fields(_own_state(step_export), constraints),
+        "state_fields": state_fields(
+            _own_state(step_export, symbol_prefix(env)), constraints, symbol_prefix(env)
+        ),
         "comfort": comfort_context(constraints),
         "net_header": f"{net_prefix}.h",
         "net_prefix": net_prefix,
@@ -564,8 +570,8 @@ def adp_policy_component(
 
     step_export = _step_export(spec)
     policy = AdpForwardPolicy(value_fn, models, config)
-    prefix = f"ecoacc_{spec.name}"
-    net_prefix = f"ecoacc_net_{c_identifier(net.name)}"
+    prefix = symbol(env, spec.name)
+    net_prefix = symbol(env, f"net_{c_identifier(net.name)}")
     adp = config.adp
     context = {
         "banner": banner(f"ONNX model of the ADP value network ({net.model_hash[:12]})"),
@@ -578,7 +584,9 @@ def adp_policy_component(
             f"{policy.sequences_per_step} look-ahead sequences, one network inference "
             f"({net.macs} multiply-accumulates) each"
         ),
-        "state_fields": state_fields(_own_state(step_export), config.constraints),
+        "state_fields": state_fields(
+            _own_state(step_export, symbol_prefix(env)), config.constraints, symbol_prefix(env)
+        ),
         "comfort": comfort_context(config.constraints),
         "net_header": f"{net_prefix}.h",
         "net_prefix": net_prefix,
@@ -597,7 +605,7 @@ def adp_policy_component(
     }
     files = {
         f"{prefix}.h": render_planned(env, "ecoacc_policy.h.j2", pick(context, StepHeaderContext)),
-        f"{prefix}.c": render_planned(env, f"{prefix}.c.j2", pick(context, AdpContext)),
+        f"{prefix}.c": render_planned(env, "ecoacc_adp.c.j2", pick(context, AdpContext)),
     }
     details = {"network": f"net_{net.name}", "sequences_per_step": policy.sequences_per_step}
     return Component(
@@ -608,8 +616,9 @@ def adp_policy_component(
 def hil_component(env: jinja2.Environment, dbc_path: Path, policies: list[str]) -> Component:
     """CAN pack/unpack (cantools, from the DBC), E2E protection and the Linux ECU program."""
     layout = CanLayout(dbc_path)
+    can = symbol(env, "can")
     header, source, _, _ = generate(
-        layout.db, "ecoacc_can", "ecoacc_can.h", "ecoacc_can.c", "fuzz.c", use_round=True
+        layout.db, can, f"{can}.h", f"{can}.c", "fuzz.c", use_round=True
     )
     fields, range_macros = ecu_signal_context(layout, dbc_path)
     banner_text = banner(f"hil/ecoacc.dbc ({layout.sha256[:12]})")
@@ -625,10 +634,10 @@ def hil_component(env: jinja2.Environment, dbc_path: Path, policies: list[str]) 
         "e2e": e2e_context(layout),
     }
     files = {
-        "ecoacc_can.h": RenderedFile(_without_timestamp(header, banner_text)),
-        "ecoacc_can.c": RenderedFile(_without_timestamp(source, banner_text)),
-        "ecoacc_e2e.h": render_planned(env, "ecoacc_e2e.h.j2", context),
-        "ecoacc_e2e.c": render_planned(env, "ecoacc_e2e.c.j2", context),
+        f"{can}.h": RenderedFile(_cantools_text(header, banner_text, symbol_prefix(env))),
+        f"{can}.c": RenderedFile(_cantools_text(source, banner_text, symbol_prefix(env))),
+        f"{symbol(env, 'e2e')}.h": render_planned(env, "ecoacc_e2e.h.j2", context),
+        f"{symbol(env, 'e2e')}.c": render_planned(env, "ecoacc_e2e.c.j2", context),
         "ecu/ecu_config.h": render_planned(env, "ecu_config.h.j2", context),
         "ecu/ecu_rx.h": render_planned(env, "ecu_rx.h.j2", {"banner": banner_text}),
         "ecu/ecu_rx.c": render_planned(
@@ -749,12 +758,13 @@ def e2e_context(layout) -> dict[str, Any]:
     }
 
 
-def _without_timestamp(text: str, first_line: str) -> str:
-    """cantools stamps the generation time into its files: replace it (reproducible output)."""
+def _cantools_text(text: str, first_line: str, prefix: str) -> str:
+    """cantools' file with ``first_line`` first, the DBC comments' macros named by ``prefix``
+    and no generation time (cantools stamps it in: replaced, for reproducible output)."""
     lines = [
         " * @brief This file was generated by cantools from hil/ecoacc.dbc (no timestamp)."
         if "was generated by cantools" in line
         else line
         for line in text.splitlines()
     ]
-    return first_line + "\n" + "\n".join(lines) + "\n"
+    return with_macro_prefix(first_line + "\n" + "\n".join(lines) + "\n", prefix)

@@ -18,7 +18,7 @@ import logging
 import shutil
 import tempfile
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -45,8 +45,8 @@ from .folder import check_export_folder, config_record
 from .lut import TableExport, build_table_export, check_grid_request, table_errors
 from .onnx_c import load_network
 from .plan import check_output_name, render_planned
-from .prefix import DEFAULT_PREFIX, check_prefix, prefixed_path, prefixed_text
-from .render import banner, environment
+from .prefix import DEFAULT_PREFIX, check_prefix, default_path
+from .render import banner, environment, symbol
 
 _log = logging.getLogger(__name__)
 
@@ -120,7 +120,7 @@ def export_policies(
     if replaced is not None:
         _log.warning(f"replacing {replaced} in {out_dir}/ (--force)")
     models = build_models(config)
-    env = environment()
+    env = environment(check_prefix(request.prefix))
     components: list[Component] = [core_component(env, models, config)]
     skipped: dict[str, str] = {}
     table_info: dict[str, Any] | None = None
@@ -199,11 +199,9 @@ def export_policies(
     if request.dbc is not None and step_functions:
         components.append(hil_component(env, Path(request.dbc), step_functions))
     components.append(_build_component(env, components, step_functions, networks, table_info))
-    _check_plan(components)
-    components = [_with_prefix(c, check_prefix(request.prefix)) for c in components]
     components.append(_cmake_component(env, components, request.prefix))
     components.append(_readme_component(env, components, config))  # lists the final names
-    _check_plan(components[-2:])
+    _check_plan(components, request.prefix)
     manifest = _manifest(components, config, request, table_info, expected_info, skipped)
     _write_folder(out_dir, components, manifest, checks.footprints)
     return ExportResult(out_dir, manifest)
@@ -344,13 +342,13 @@ def _build_component(env, components, step_policies, networks, table_info) -> Co
     )
     fuzz = {
         f"fuzz/fuzz_{p}.c": render_planned(
-            env, "fuzz_step.c.j2", {"banner": banner(f"ecoacc_{p}_step"), "policy": p}
+            env, "fuzz_step.c.j2", {"banner": banner(f"{symbol(env, p)}_step"), "policy": p}
         )
         for p in step_policies
     }
     for net in networks:
         fuzz[f"fuzz/fuzz_net_{net.name}.c"] = render_planned(
-            env, "fuzz_net.c.j2", {"banner": banner(f"ecoacc_net_{net.name}"), "net": net}
+            env, "fuzz_net.c.j2", {"banner": banner(symbol(env, f"net_{net.name}")), "net": net}
         )
     has_ecu = any("ecu/ecu_main.c" in c.files for c in components)
     if has_ecu:  # the ECU's receive path (ecu/ecu_rx.c), on any bus input
@@ -366,7 +364,7 @@ def _build_component(env, components, step_policies, networks, table_info) -> Co
         "has_table": table_info is not None,
         "fuzz_targets": [Path(name).stem for name in fuzz],
         # cantools' generated pack/unpack is third-party generator output, outside `make check`
-        "check_sources": [name for name in sources if name != "ecoacc_can.c"],
+        "check_sources": [name for name in sources if name != f"{symbol(env, 'can')}.c"],
         "has_ecu": has_ecu,
     }
     files = {
@@ -445,21 +443,12 @@ def _manifest(components, config, request, table_info, expected_info, skipped) -
     }
 
 
-def _check_plan(components: list[Component]) -> None:
-    """Every templated file is named as the export plan says."""
+def _check_plan(components: list[Component], prefix: str) -> None:
+    """Every templated file is named as the export plan says (for the default prefix)."""
     for component in components:
         for name, rendered in component.files.items():
             if rendered.template is not None:
-                check_output_name(rendered.template, name)
-
-
-def _with_prefix(component: Component, prefix: str) -> Component:
-    """The component with its files and symbols renamed to ``prefix``."""
-    files = {
-        prefixed_path(name, prefix): replace(rendered, text=prefixed_text(rendered.text, prefix))
-        for name, rendered in component.files.items()
-    }
-    return replace(component, files=files)
+                check_output_name(rendered.template, default_path(name, prefix))
 
 
 def _json(data: dict[str, Any]) -> str:

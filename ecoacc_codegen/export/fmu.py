@@ -46,6 +46,7 @@ from ..errors import EcoAccError
 from .cflags import CFLAGS
 from .components import step_policies
 from .plan import render_planned
+from .prefix import DEFAULT_PREFIX
 from .render import banner, environment
 
 _log = logging.getLogger(__name__)
@@ -186,7 +187,7 @@ def build_fmus(
     generated: Path,
     out_dir: Path,
     fmi_versions: Sequence[str] = FMI_VERSIONS,
-    prefix: str = "ecoacc",
+    prefix: str = DEFAULT_PREFIX,
     policies: Iterable[str] | None = None,
     progress: Callable[[str], None] | None = None,
     cc: str = "gcc",
@@ -212,7 +213,7 @@ def build_fmus(
     return paths
 
 
-def read_export(generated: Path, prefix: str = "ecoacc") -> ExportFolder:
+def read_export(generated: Path, prefix: str = DEFAULT_PREFIX) -> ExportFolder:
     """The policies, control period and status bits of an export folder."""
     if not re.fullmatch(r"[a-z][a-z0-9_]*", prefix):
         raise EcoAccError(f"FMU build: prefix '{prefix}' is not a lower-case C identifier")
@@ -239,7 +240,7 @@ def build_fmu(
     token = _token(target, identifier, sources)
     compilation_units = [wrapper, *(name for name in sources if name.endswith(".c"))]
     context = _context(export, policy, identifier, wrapper, token, compilation_units)
-    env = environment()
+    env = environment(export.prefix)
     sources[wrapper] = render_planned(env, target.wrapper_template, context).text.encode()
     entries = {f"sources/{name}": data for name, data in sources.items()}
     description = render_planned(env, target.description_template, context)

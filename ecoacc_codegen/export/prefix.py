@@ -1,9 +1,9 @@
 """The export's symbol prefix: every external symbol, macro, type and file of an export
 starts with it (default ``ecoacc``), so two exports link into one program.
 
-The templates write ``ecoacc_`` / ``ECOACC_`` for everything external; an export with
-another prefix renames exactly those (and ``libecoacc``), nothing else: the toolkit's own
-name in comments (``ecoacc_codegen``) stays, and no ``ecoacc_`` may be left (checked).
+The templates write the prefix themselves (``{{ pre }}_`` and ``{{ PRE }}_``, see
+:mod:`.render`); the toolkit's own name in comments (``ecoacc_codegen``) is no symbol and
+stays in every export.
 """
 
 from __future__ import annotations
@@ -22,9 +22,6 @@ _RESERVED = {
     "switch", "typedef", "union", "unsigned", "void", "volatile", "while",
     "ecu", "fmi2", "fmi3", "fuzz", "main",
 }  # fmt: skip
-_LOWER = re.compile(r"\becoacc_(?!codegen)")
-_UPPER = re.compile(r"\bECOACC_")
-_LIBRARY = re.compile(r"\blibecoacc\b")
 
 
 def check_prefix(prefix: str) -> str:
@@ -37,21 +34,23 @@ def check_prefix(prefix: str) -> str:
     return prefix
 
 
-def prefixed_text(text: str, prefix: str) -> str:
-    """``text`` with the default prefix's symbols, macros and library name renamed."""
-    if prefix == DEFAULT_PREFIX:
-        return text
-    text = _LOWER.sub(f"{prefix}_", text)
-    text = _UPPER.sub(f"{prefix.upper()}_", text)
-    text = _LIBRARY.sub(f"lib{prefix}", text)
-    if _LOWER.search(text) or _UPPER.search(text):
-        raise EcoAccError("internal: a default-prefix symbol is left after renaming")
-    return text
-
-
 def prefixed_path(path: str, prefix: str) -> str:
     """An export file's path with its name's default prefix renamed."""
     folder, _, name = path.rpartition("/")
     if name.startswith(f"{DEFAULT_PREFIX}_"):
         name = f"{prefix}_{name.removeprefix(f'{DEFAULT_PREFIX}_')}"
     return f"{folder}/{name}" if folder else name
+
+
+def default_path(path: str, prefix: str) -> str:
+    """An export file's path as the default prefix names it (the export plan's name)."""
+    folder, _, name = path.rpartition("/")
+    if name.startswith(f"{prefix}_"):
+        name = f"{DEFAULT_PREFIX}_{name.removeprefix(f'{prefix}_')}"
+    return f"{folder}/{name}" if folder else name
+
+
+def with_macro_prefix(text: str, prefix: str) -> str:
+    """``text`` (a comment from outside the templates: a step signal's doc, the DBC's
+    comments) with the default prefix's macros (``ECOACC_*``) named by ``prefix``'s."""
+    return text.replace(f"{DEFAULT_PREFIX.upper()}_", f"{prefix.upper()}_")

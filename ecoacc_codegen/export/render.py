@@ -1,6 +1,8 @@
 """jinja2 rendering of the templates in ``templates/`` into C sources.
 
-Rendering is deterministic: no timestamps, no absolute paths, sorted data.
+Rendering is deterministic: no timestamps, no absolute paths, sorted data. Every template
+writes the export's symbol prefix itself: ``{{ pre }}_`` (symbols, types, files) and
+``{{ PRE }}_`` (macros), from the environment's globals.
 """
 
 from __future__ import annotations
@@ -11,10 +13,13 @@ import jinja2
 
 from .. import __version__
 from ..resources import templates_dir
+from .prefix import DEFAULT_PREFIX
 
 
-def environment() -> jinja2.Environment:
-    return jinja2.Environment(
+def environment(prefix: str = DEFAULT_PREFIX) -> jinja2.Environment:
+    """The templates' environment; ``prefix`` (checked by the caller) is every template's
+    ``pre`` and, upper case, ``PRE``."""
+    env = jinja2.Environment(
         loader=jinja2.FileSystemLoader(str(templates_dir())),
         undefined=jinja2.StrictUndefined,
         trim_blocks=True,
@@ -22,6 +27,18 @@ def environment() -> jinja2.Environment:
         keep_trailing_newline=True,
         autoescape=False,
     )
+    env.globals.update(pre=prefix, PRE=prefix.upper())
+    return env
+
+
+def symbol_prefix(env: jinja2.Environment) -> str:
+    """The export's symbol prefix that ``env`` renders with."""
+    return str(env.globals["pre"])
+
+
+def symbol(env: jinja2.Environment, name: str) -> str:
+    """``name`` with the export's prefix: ``<prefix>_<name>``."""
+    return f"{symbol_prefix(env)}_{name}"
 
 
 def banner(source: str) -> str:
