@@ -97,7 +97,9 @@ double ecoacc_regain_next_mps(double speed_mps, double front_speed_mps)
 static const double SAFETY_FRONT_DECEL_MPS2 = 6.0;
 static const double SAFETY_HOST_DECEL_MPS2 = 6.0;
 static const double SAFETY_REACTION_S = 0.0;
-static const double SAFETY_GAP_ERROR_M = 0.5;
+/* the gap the check's stop leaves: d0, and at least the gap's error bound plus the most
+   whole-step speed targets travel beyond v^2 / 2a_h (simulation/comfort.py) */
+static const double SAFETY_STANDSTILL_GAP_M = 1.25;
 static const uint32_t SAFETY_MEASUREMENT_STEPS = 0u;
 
 /* Appends a value to a newest-last history of `capacity` entries, dropping the oldest. */
@@ -166,10 +168,9 @@ static double driven_since_measurement_m(const ecoacc_comfort_t *comfort, double
 }
 
 /*
- * The fastest next speed from which the host still stops outside d0 if the front car brakes
- * at SAFETY_FRONT_DECEL_MPS2 from the measurement's moment and the gap reads
- * SAFETY_GAP_ERROR_M long, the host having driven travelled_m since
- * (simulation/comfort.py, safe_next_speed_mps).
+ * The fastest next speed from which the host still stops SAFETY_STANDSTILL_GAP_M behind the
+ * front car if it brakes at SAFETY_FRONT_DECEL_MPS2 from the measurement's moment, the host
+ * having driven travelled_m since (simulation/comfort.py, safe_next_speed_mps).
  */
 static double safe_next_speed_mps(const ecoacc_measurement_t *m, double travelled_m)
 {
@@ -178,9 +179,7 @@ static double safe_next_speed_mps(const ecoacc_measurement_t *m, double travelle
     const double room_m = m->gap_m - travelled_m
                           + m->front_speed_mps * m->front_speed_mps
                                 / (2.0 * SAFETY_FRONT_DECEL_MPS2)
-                          - 0.5 * m->speed_mps * ECOACC_TIME_STEP_S - ecoacc_gap_margin_m(0.0)
-                          - SAFETY_GAP_ERROR_M
-                          - SAFETY_HOST_DECEL_MPS2 * ECOACC_TIME_STEP_S * ECOACC_TIME_STEP_S / 8.0;
+                          - 0.5 * m->speed_mps * ECOACC_TIME_STEP_S - SAFETY_STANDSTILL_GAP_M;
     if (room_m <= 0.0) {
         return 0.0;
     }

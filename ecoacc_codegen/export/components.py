@@ -37,6 +37,7 @@ from ..simulation.comfort import (
     delay_steps,
     has_comfort_limits,
     has_command_layer,
+    safety_standstill_gap_m,
 )
 from ..step_api import FALLBACK_DECEL_MPS2, PLAN_STEPS, STEP_STATUS_DOCS, Status
 from .casadi_c import CFunction, emit
@@ -126,7 +127,9 @@ def comfort_context(config: Config) -> dict[str, Any] | None:
         "safety_front_decel_mps2": c_double(constraints.safety_front_decel_mps2),
         "safety_host_decel_mps2": c_double(constraints.safety_host_decel_mps2),
         "safety_reaction_s": c_double(constraints.safety_reaction_s),
-        "safety_gap_error_m": c_double(constraints.safety_gap_error_m),
+        "safety_standstill_gap_m": c_double(
+            safety_standstill_gap_m(constraints, config.simulation.time_step_s)
+        ),
         "measurement_steps": measurement_steps,
         "actuator_steps": actuator_steps,
         "past_steps": measurement_steps + 2,

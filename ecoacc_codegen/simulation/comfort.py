@@ -90,6 +90,15 @@ def has_command_layer(constraints: ConstraintsConfig) -> bool:
     return has_comfort_limits(constraints) or constraints.safety_front_decel_mps2 > 0.0
 
 
+def safety_standstill_gap_m(constraints: ConstraintsConfig, dt_s: float) -> float:
+    """The gap the safety check's stop leaves: the profile's ``d0``, and never less than the
+    gap's error bound plus ``a_h dt^2 / 8``, the most the host's whole-step speed targets
+    travel beyond ``v^2 / 2a_h`` while it stops."""
+    c = constraints
+    slack_m = c.safety_host_decel_mps2 * dt_s * dt_s / 8.0
+    return max(c.standstill_gap_m, c.safety_gap_error_m + slack_m)
+
+
 def safe_next_speed_mps(
     constraints: ConstraintsConfig,
     gap_m: float,
@@ -98,14 +107,13 @@ def safe_next_speed_mps(
     dt_s: float,
     travelled_m: float = 0.0,
 ) -> float:
-    """The fastest next speed ``v1`` from which the host still stops outside the safety
-    margin ``d0`` if the front car brakes at ``safety_front_decel_mps2`` from the moment the
-    gap and front speed were measured and the gap reads ``safety_gap_error_m`` long: with the
-    host having driven ``travelled_m`` since then (the delays), reacting ``safety_reaction_s``
-    after the step, then braking at ``safety_host_decel_mps2``,
-    ``gap - e - s + vf^2 / 2a_f - (v + v1) dt / 2 - v1 t_r - v1^2 / 2a_h - a_h dt^2 / 8 >= d0``
-    (inf: no check; 0: no next speed passes, brake hardest). The last term is the most the
-    host's whole-step speed targets travel beyond ``v1^2 / 2a_h`` while it stops."""
+    """The fastest next speed ``v1`` from which the host still stops at least
+    :func:`safety_standstill_gap_m` behind the front car if it brakes at
+    ``safety_front_decel_mps2`` from the moment the gap and front speed were measured: with
+    the host having driven ``travelled_m`` since then (the delays), reacting
+    ``safety_reaction_s`` after the step, then braking at ``safety_host_decel_mps2``,
+    ``gap - s + vf^2 / 2a_f - (v + v1) dt / 2 - v1 t_r - v1^2 / 2a_h >= d_stop``
+    (inf: no check; 0: no next speed passes, brake hardest)."""
     c = constraints
     if c.safety_front_decel_mps2 <= 0.0:
         return math.inf
@@ -116,9 +124,7 @@ def safe_next_speed_mps(
         - travelled_m
         + front_speed_mps * front_speed_mps / (2.0 * c.safety_front_decel_mps2)
         - 0.5 * speed_mps * dt_s
-        - float(gap_margin_m(c, 0.0))
-        - c.safety_gap_error_m
-        - c.safety_host_decel_mps2 * dt_s * dt_s / 8.0
+        - safety_standstill_gap_m(c, dt_s)
     )
     if room_m <= 0.0:
         return 0.0
