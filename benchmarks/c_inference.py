@@ -28,9 +28,9 @@ sys.path.insert(0, str(ROOT))
 
 from ecoacc_codegen.config import Config  # noqa: E402
 from ecoacc_codegen.export.cformat import c_float  # noqa: E402
-from ecoacc_codegen.export.components import network_component, sigmoid_constants  # noqa: E402
+from ecoacc_codegen.export.components import network_component, runtime_component  # noqa: E402
 from ecoacc_codegen.export.onnx_c import CNetwork, load_network  # noqa: E402
-from ecoacc_codegen.export.render import environment, render  # noqa: E402
+from ecoacc_codegen.export.render import environment  # noqa: E402
 from ecoacc_codegen.verify.golden import find_onnx  # noqa: E402
 
 CALLS = 200
@@ -68,10 +68,8 @@ def synthetic_actor(path: Path) -> Path:
 
 def reference_c(net: CNetwork, prefix: str) -> str:
     """The plain loop: weights [N][K] as ONNX stores them, one sequential sum per output."""
-    lines = ["#include <math.h>", "#include <stdint.h>", "#include <string.h>", ""]
-    constants = sigmoid_constants(net)
-    if constants is not None:
-        lines.append(render(environment(), "ecoacc_sigmoid.inc.j2", sigmoid=constants))
+    lines = ["#include <math.h>", "#include <stdint.h>", "#include <string.h>"]
+    lines += ['#include "ecoacc_runtime_net.h"', ""]  # its sigmoid
     weights = {op.params["w"] for op in net.ops if op.kind == "gemm"}
     for name, values in net.constants.items():
         # ONNX's [N][K] layout for the reference: contiguous along its inner loop
@@ -104,8 +102,8 @@ def reference_c(net: CNetwork, prefix: str) -> str:
         elif op.kind == "tanh":
             tanh = f"(float)tanh((double){src}[i])"
             lines.append(f"    for (i = 0; i < {op.size}; ++i) {op.out}[i] = {tanh};")
-        elif op.kind == "sigmoid":  # the generated sigmoid function, included above
-            lines.append(f"    for (i = 0; i < {op.size}; ++i) {op.out}[i] = sigmoid({src}[i]);")
+        elif op.kind == "sigmoid":  # the runtime's sigmoid
+            lines.append(f"    ecoacc_sigmoid({src}, {op.size}, {op.out});")
         elif op.kind in ("mul", "add"):
             sym, other = ("*" if op.kind == "mul" else "+"), op.inputs[1]
             loop = f"for (i = 0; i < {op.size}; ++i)"
@@ -158,7 +156,8 @@ int main(int argc, char **argv)
 
 def build(folder: Path, net: CNetwork, onnx_path: Path, opt: str) -> tuple[Path, str, str]:
     comp = network_component(environment(), net, onnx_path, "benchmark")
-    for name, rendered in comp.files.items():
+    runtime = runtime_component(environment(), tables=False, networks=True)
+    for name, rendered in {**comp.files, **runtime.files}.items():
         (folder / name).write_text(rendered.text)
     gen = f"ecoacc_net_{net.name}_infer"
     ref = f"reference_{net.name}_infer"
@@ -168,6 +167,7 @@ def build(folder: Path, net: CNetwork, onnx_path: Path, opt: str) -> tuple[Path,
     )
     exe = folder / "bench"
     sources = [folder / "main.c", folder / "reference.c", folder / f"ecoacc_net_{net.name}.c"]
+    sources.append(folder / "ecoacc_runtime_net.c")
     subprocess.run(
         ["gcc", *CFLAGS, "-Wno-unused-parameter", opt, "-o", str(exe), *map(str, sources), "-lm"],
         check=True,

@@ -14,6 +14,8 @@ include(CMakePackageConfigHelpers)
 add_library(ecoacc STATIC
     ecoacc_common.c
     ecoacc_model.c
+    ecoacc_runtime_net.c
+    ecoacc_runtime_table.c
     ecoacc_value_table.c
     ecoacc_dp1_expected.c
     ecoacc_dp1.c
@@ -46,6 +48,8 @@ install(FILES
     ecoacc_common.h
     ecoacc_model.h
     ecoacc_types.h
+    ecoacc_runtime_net.h
+    ecoacc_runtime_table.h
     ecoacc_value_table.h
     ecoacc_dp1_expected.h
     ecoacc_dp1.h

@@ -22,9 +22,9 @@ CFLAGS ?= $(OPT) -ffp-contract=off
 LDFLAGS ?=
 BUILD ?= build
 
-SOURCES = ecoacc_adp.c ecoacc_can.c ecoacc_common.c ecoacc_ddpg.c ecoacc_dp1.c ecoacc_dp1_expected.c ecoacc_dp2.c ecoacc_dqn.c ecoacc_e2e.c ecoacc_model.c ecoacc_net_adp_value.c ecoacc_net_ddpg.c ecoacc_net_dqn.c ecoacc_value_table.c
+SOURCES = ecoacc_adp.c ecoacc_can.c ecoacc_common.c ecoacc_ddpg.c ecoacc_dp1.c ecoacc_dp1_expected.c ecoacc_dp2.c ecoacc_dqn.c ecoacc_e2e.c ecoacc_model.c ecoacc_net_adp_value.c ecoacc_net_ddpg.c ecoacc_net_dqn.c ecoacc_runtime_net.c ecoacc_runtime_table.c ecoacc_value_table.c
 OBJECTS = $(SOURCES:%.c=$(BUILD)/%.o)
-CHECK_SOURCES = ecoacc_adp.c ecoacc_common.c ecoacc_ddpg.c ecoacc_dp1.c ecoacc_dp1_expected.c ecoacc_dp2.c ecoacc_dqn.c ecoacc_e2e.c ecoacc_model.c ecoacc_net_adp_value.c ecoacc_net_ddpg.c ecoacc_net_dqn.c ecoacc_value_table.c
+CHECK_SOURCES = ecoacc_adp.c ecoacc_common.c ecoacc_ddpg.c ecoacc_dp1.c ecoacc_dp1_expected.c ecoacc_dp2.c ecoacc_dqn.c ecoacc_e2e.c ecoacc_model.c ecoacc_net_adp_value.c ecoacc_net_ddpg.c ecoacc_net_dqn.c ecoacc_runtime_net.c ecoacc_runtime_table.c ecoacc_value_table.c
 
 CPPCHECK ?= cppcheck
 CPPCHECK_FLAGS = --std=c99 --enable=all --inconclusive --addon=misra --quiet \

@@ -4,19 +4,7 @@
 
 #include <math.h>
 
-/*
- * Where the compiler has a vector unit (SSE2, NEON, AltiVec) the Gemm runs over blocks of
- * output columns held in vector registers and the sigmoid eight values at a time; a scalar
- * core (the PowerPC 750) sums one output at a time and takes one value at a time, in its
- * registers. Both forms sum each output's products in input order from the bias: the same
- * bits. Define ECOACC_SCALAR_NETWORKS to force the scalar forms.
- */
-#if (defined(__SSE2__) || defined(__ARM_NEON) || defined(__ALTIVEC__)) \
-    && !defined(ECOACC_SCALAR_NETWORKS)
-#define BY_LANES 1
-#else
-#define BY_LANES 0
-#endif
+#include "ecoacc_runtime_net.h"
 
 /* Gemm weights, input-major [3][48] */
 static const float K0[144] = {
@@ -932,142 +920,41 @@ static const float K7[8] = {
     0.0f, 0.0f,
 };
 
-/*
- * 1 / (1 + e^-x) in float: e^y (y = -x clamped to [-87.0f, 87.0f]: beyond, the
- * float sigmoid is 1 or below 1.7e-38 either way) by range reduction y = k ln2 + r,
- * |r| <= ln2 / 2 (k ln2_hi exact), Cephes' degree-5 minimax polynomial for expf and an
- * exact power of two from a table. Only + - * / and integer conversions: the same bits on every
- * IEEE-754 target, no libm (mirrored by ecoacc_codegen.activations.sigmoid_c).
- * NaN stays NaN.
- *
- * Two forms of the same operations, the same bits (BY_LANES, see above): sigmoid_lanes
- * computes SIGMOID_LANES values with each step a loop over the lanes, which gcc -O2
- * vectorises; a scalar core calls sigmoid once per value, which keeps it in registers (a file that
- * includes this one without BY_LANES gets the scalar form).
- */
-#define SIGMOID_LANES 8
-
-/* 2^k, k = -126 .. 126: exact powers of two */
-static const float SIGMOID_POW2[253] = {
-    1.17549435e-38f, 2.3509887e-38f, 4.7019774e-38f, 9.40395481e-38f, 1.88079096e-37f, 3.76158192e-37f,
-    7.52316385e-37f, 1.50463277e-36f, 3.00926554e-36f, 6.01853108e-36f, 1.20370622e-35f, 2.40741243e-35f,
-    4.81482486e-35f, 9.62964972e-35f, 1.92592994e-34f, 3.85185989e-34f, 7.70371978e-34f, 1.54074396e-33f,
-    3.08148791e-33f, 6.16297582e-33f, 1.23259516e-32f, 2.46519033e-32f, 4.93038066e-32f, 9.86076132e-32f,
-    1.97215226e-31f, 3.94430453e-31f, 7.88860905e-31f, 1.57772181e-30f, 3.15544362e-30f, 6.31088724e-30f,
-    1.26217745e-29f, 2.5243549e-29f, 5.04870979e-29f, 1.00974196e-28f, 2.01948392e-28f, 4.03896783e-28f,
-    8.07793567e-28f, 1.61558713e-27f, 3.23117427e-27f, 6.46234854e-27f, 1.29246971e-26f, 2.58493941e-26f,
-    5.16987883e-26f, 1.03397577e-25f, 2.06795153e-25f, 4.13590306e-25f, 8.27180613e-25f, 1.65436123e-24f,
-    3.30872245e-24f, 6.6174449e-24f, 1.32348898e-23f, 2.64697796e-23f, 5.29395592e-23f, 1.05879118e-22f,
-    2.11758237e-22f, 4.23516474e-22f, 8.47032947e-22f, 1.69406589e-21f, 3.38813179e-21f, 6.77626358e-21f,
-    1.35525272e-20f, 2.71050543e-20f, 5.42101086e-20f, 1.08420217e-19f, 2.16840434e-19f, 4.33680869e-19f,
-    8.67361738e-19f, 1.73472348e-18f, 3.46944695e-18f, 6.9388939e-18f, 1.38777878e-17f, 2.77555756e-17f,
-    5.55111512e-17f, 1.11022302e-16f, 2.22044605e-16f, 4.4408921e-16f, 8.8817842e-16f, 1.77635684e-15f,
-    3.55271368e-15f, 7.10542736e-15f, 1.42108547e-14f, 2.84217094e-14f, 5.68434189e-14f, 1.13686838e-13f,
-    2.27373675e-13f, 4.54747351e-13f, 9.09494702e-13f, 1.8189894e-12f, 3.63797881e-12f, 7.27595761e-12f,
-    1.45519152e-11f, 2.91038305e-11f, 5.82076609e-11f, 1.16415322e-10f, 2.32830644e-10f, 4.65661287e-10f,
-    9.31322575e-10f, 1.86264515e-09f, 3.7252903e-09f, 7.4505806e-09f, 1.49011612e-08f, 2.98023224e-08f,
-    5.96046448e-08f, 1.1920929e-07f, 2.38418579e-07f, 4.76837158e-07f, 9.53674316e-07f, 1.90734863e-06f,
-    3.81469727e-06f, 7.62939453e-06f, 1.52587891e-05f, 3.05175781e-05f, 6.10351562e-05f, 0.000122070312f,
-    0.000244140625f, 0.00048828125f, 0.0009765625f, 0.001953125f, 0.00390625f, 0.0078125f,
-    0.015625f, 0.03125f, 0.0625f, 0.125f, 0.25f, 0.5f,
-    1.0f, 2.0f, 4.0f, 8.0f, 16.0f, 32.0f,
-    64.0f, 128.0f, 256.0f, 512.0f, 1024.0f, 2048.0f,
-    4096.0f, 8192.0f, 16384.0f, 32768.0f, 65536.0f, 131072.0f,
-    262144.0f, 524288.0f, 1048576.0f, 2097152.0f, 4194304.0f, 8388608.0f,
-    16777216.0f, 33554432.0f, 67108864.0f, 134217728.0f, 268435456.0f, 536870912.0f,
-    1.07374182e+09f, 2.14748365e+09f, 4.2949673e+09f, 8.58993459e+09f, 1.71798692e+10f, 3.43597384e+10f,
-    6.87194767e+10f, 1.37438953e+11f, 2.74877907e+11f, 5.49755814e+11f, 1.09951163e+12f, 2.19902326e+12f,
-    4.39804651e+12f, 8.79609302e+12f, 1.7592186e+13f, 3.51843721e+13f, 7.03687442e+13f, 1.40737488e+14f,
-    2.81474977e+14f, 5.62949953e+14f, 1.12589991e+15f, 2.25179981e+15f, 4.50359963e+15f, 9.00719925e+15f,
-    1.80143985e+16f, 3.6028797e+16f, 7.2057594e+16f, 1.44115188e+17f, 2.88230376e+17f, 5.76460752e+17f,
-    1.1529215e+18f, 2.30584301e+18f, 4.61168602e+18f, 9.22337204e+18f, 1.84467441e+19f, 3.68934881e+19f,
-    7.37869763e+19f, 1.47573953e+20f, 2.95147905e+20f, 5.9029581e+20f, 1.18059162e+21f, 2.36118324e+21f,
-    4.72236648e+21f, 9.44473297e+21f, 1.88894659e+22f, 3.77789319e+22f, 7.55578637e+22f, 1.51115727e+23f,
-    3.02231455e+23f, 6.0446291e+23f, 1.20892582e+24f, 2.41785164e+24f, 4.83570328e+24f, 9.67140656e+24f,
-    1.93428131e+25f, 3.86856262e+25f, 7.73712525e+25f, 1.54742505e+26f, 3.0948501e+26f, 6.1897002e+26f,
-    1.23794004e+27f, 2.47588008e+27f, 4.95176016e+27f, 9.90352031e+27f, 1.98070406e+28f, 3.96140813e+28f,
-    7.92281625e+28f, 1.58456325e+29f, 3.1691265e+29f, 6.338253e+29f, 1.2676506e+30f, 2.5353012e+30f,
-    5.0706024e+30f, 1.01412048e+31f, 2.02824096e+31f, 4.05648192e+31f, 8.11296384e+31f, 1.62259277e+32f,
-    3.24518554e+32f, 6.49037107e+32f, 1.29807421e+33f, 2.59614843e+33f, 5.19229686e+33f, 1.03845937e+34f,
-    2.07691874e+34f, 4.15383749e+34f, 8.30767497e+34f, 1.66153499e+35f, 3.32306999e+35f, 6.64613998e+35f,
-    1.329228e+36f, 2.65845599e+36f, 5.31691198e+36f, 1.0633824e+37f, 2.12676479e+37f, 4.25352959e+37f,
-    8.50705917e+37f,
+/* Gemm 3 -> 48 */
+static const ecoacc_gemm_t GEMM_K0 = {
+    .w = K0,
+    .b = K1,
+    .k = 3,
+    .n = 48,
+    .stride = 48,
 };
 
-/* t = -x clamped to the exponent's range (NaN: -87.0f) */
-static inline float sigmoid_exponent(float y)
-{
-    return y > -87.0f ? (y < 87.0f ? y : 87.0f) : -87.0f;
-}
+/* Gemm 48 -> 48 */
+static const ecoacc_gemm_t GEMM_K2 = {
+    .w = K2,
+    .b = K3,
+    .k = 48,
+    .n = 48,
+    .stride = 48,
+};
 
-/* k = round(t / ln2), in [-126, 126] */
-static inline int32_t sigmoid_power(float t)
-{
-    const float shifted = t * 1.44269502f + 128.5f; /* > 0: truncation floors */
-    return (int32_t)shifted - 128;
-}
+/* Gemm 48 -> 48 */
+static const ecoacc_gemm_t GEMM_K4 = {
+    .w = K4,
+    .b = K5,
+    .k = 48,
+    .n = 48,
+    .stride = 48,
+};
 
-/* e^r, r = t - k ln2 */
-static inline float sigmoid_mantissa(float t, int32_t k)
-{
-    const float kf = (float)k;
-    const float r = (t - kf * 0.693359375f) - kf * -0.000212194442f;
-    float p = 0.000198756912f;
-    p = p * r + 0.00139819994f;
-    p = p * r + 0.00833345205f;
-    p = p * r + 0.0416657962f;
-    p = p * r + 0.166666657f;
-    p = p * r + 0.5f;
-    return (p * (r * r) + r) + 1.0f;
-}
-
-#if BY_LANES
-/* SIGMOID_LANES values of x into out (the same array or another) */
-static void sigmoid_lanes(const float *x, float *out)
-{
-    float y[SIGMOID_LANES];
-    float t[SIGMOID_LANES];
-    float e[SIGMOID_LANES];
-    float two_k[SIGMOID_LANES];
-    int32_t k[SIGMOID_LANES];
-    int32_t i;
-    for (i = 0; i < SIGMOID_LANES; ++i) {
-        y[i] = -x[i];
-        t[i] = sigmoid_exponent(y[i]);
-    }
-    for (i = 0; i < SIGMOID_LANES; ++i) {
-        k[i] = sigmoid_power(t[i]);
-    }
-    for (i = 0; i < SIGMOID_LANES; ++i) {
-        two_k[i] = SIGMOID_POW2[k[i] - (-126)];
-    }
-    for (i = 0; i < SIGMOID_LANES; ++i) {
-        e[i] = 1.0f / (1.0f + sigmoid_mantissa(t[i], k[i]) * two_k[i]);
-    }
-    for (i = 0; i < SIGMOID_LANES; ++i) {
-        out[i] = isnan(y[i]) ? y[i] : e[i];
-    }
-}
-#else
-static inline float sigmoid(float x)
-{
-    const float y = -x;
-    const float t = sigmoid_exponent(y);
-    const int32_t k = sigmoid_power(t);
-    return isnan(y) ? y : 1.0f / (1.0f + sigmoid_mantissa(t, k) * SIGMOID_POW2[k - (-126)]);
-}
-#endif
-
-static int32_t all_finite(const float *x, int32_t n)
-{
-    int32_t i;
-    for (i = 0; i < n; ++i) {
-        if (!(x[i] - x[i] == 0.0f)) {
-            return 0;
-        }
-    }
-    return 1;
-}
+/* Gemm 48 -> 2 */
+static const ecoacc_gemm_t GEMM_K6 = {
+    .w = K6,
+    .b = K7,
+    .k = 48,
+    .n = 2,
+    .stride = 8,
+};
 
 int32_t ecoacc_net_adp_value_infer(const float in[ECOACC_NET_ADP_VALUE_N_INPUTS], float out[ECOACC_NET_ADP_VALUE_N_OUTPUTS])
 {
@@ -1076,264 +963,18 @@ int32_t ecoacc_net_adp_value_infer(const float in[ECOACC_NET_ADP_VALUE_N_INPUTS]
     float t5[48];
     float t7[2];
     int32_t i;
-    int32_t j;
-    int32_t status = all_finite(in, ECOACC_NET_ADP_VALUE_N_INPUTS) ? 0 : 1;
-    /* Gemm 3 -> 48: each output sums its products in input order from
-       the bias; by lanes: input-major over blocks of output columns held in registers */
-#if BY_LANES
-    for (j = 0; j < 32; j += 32) {
-        int32_t k;
-        float a0[8];
-        float a1[8];
-        float a2[8];
-        float a3[8];
-        for (i = 0; i < 8; ++i) {
-            a0[i] = K1[j + i];
-            a1[i] = K1[j + 8 + i];
-            a2[i] = K1[j + 16 + i];
-            a3[i] = K1[j + 24 + i];
-        }
-        for (k = 0; k < 3; ++k) {
-            const float xk = in[k];
-            const float *w = &K0[k * 48 + j];
-            for (i = 0; i < 8; ++i) {
-                a0[i] = a0[i] + xk * w[i];
-            }
-            for (i = 0; i < 8; ++i) {
-                a1[i] = a1[i] + xk * w[8 + i];
-            }
-            for (i = 0; i < 8; ++i) {
-                a2[i] = a2[i] + xk * w[16 + i];
-            }
-            for (i = 0; i < 8; ++i) {
-                a3[i] = a3[i] + xk * w[24 + i];
-            }
-        }
-        for (i = 0; i < 8; ++i) {
-            t1[j + i] = a0[i];
-            t1[j + 8 + i] = a1[i];
-            t1[j + 16 + i] = a2[i];
-            t1[j + 24 + i] = a3[i];
-        }
-    }
-    for (j = 32; j < 48; j += 8) {
-        int32_t k;
-        float a0[8];
-        for (i = 0; i < 8; ++i) {
-            a0[i] = K1[j + i];
-        }
-        for (k = 0; k < 3; ++k) {
-            const float xk = in[k];
-            const float *w = &K0[k * 48 + j];
-            for (i = 0; i < 8; ++i) {
-                a0[i] = a0[i] + xk * w[i];
-            }
-        }
-        for (i = 0; i < 8; ++i) {
-            t1[j + i] = a0[i];
-        }
-    }
-#else
-    for (j = 0; j < 48; ++j) {
-        int32_t k;
-        float acc = K1[j];
-        for (k = 0; k < 3; ++k) {
-            acc = acc + in[k] * K0[k * 48 + j];
-        }
-        t1[j] = acc;
-    }
-#endif
-#if BY_LANES
-    for (i = 0; i < 48; i += SIGMOID_LANES) {
-        sigmoid_lanes(&t1[i], &t1[i]);
-    }
-#else
-    for (i = 0; i < 48; ++i) {
-        t1[i] = sigmoid(t1[i]);
-    }
-#endif
-    /* Gemm 48 -> 48: each output sums its products in input order from
-       the bias; by lanes: input-major over blocks of output columns held in registers */
-#if BY_LANES
-    for (j = 0; j < 32; j += 32) {
-        int32_t k;
-        float a0[8];
-        float a1[8];
-        float a2[8];
-        float a3[8];
-        for (i = 0; i < 8; ++i) {
-            a0[i] = K3[j + i];
-            a1[i] = K3[j + 8 + i];
-            a2[i] = K3[j + 16 + i];
-            a3[i] = K3[j + 24 + i];
-        }
-        for (k = 0; k < 48; ++k) {
-            const float xk = t1[k];
-            const float *w = &K2[k * 48 + j];
-            for (i = 0; i < 8; ++i) {
-                a0[i] = a0[i] + xk * w[i];
-            }
-            for (i = 0; i < 8; ++i) {
-                a1[i] = a1[i] + xk * w[8 + i];
-            }
-            for (i = 0; i < 8; ++i) {
-                a2[i] = a2[i] + xk * w[16 + i];
-            }
-            for (i = 0; i < 8; ++i) {
-                a3[i] = a3[i] + xk * w[24 + i];
-            }
-        }
-        for (i = 0; i < 8; ++i) {
-            t3[j + i] = a0[i];
-            t3[j + 8 + i] = a1[i];
-            t3[j + 16 + i] = a2[i];
-            t3[j + 24 + i] = a3[i];
-        }
-    }
-    for (j = 32; j < 48; j += 8) {
-        int32_t k;
-        float a0[8];
-        for (i = 0; i < 8; ++i) {
-            a0[i] = K3[j + i];
-        }
-        for (k = 0; k < 48; ++k) {
-            const float xk = t1[k];
-            const float *w = &K2[k * 48 + j];
-            for (i = 0; i < 8; ++i) {
-                a0[i] = a0[i] + xk * w[i];
-            }
-        }
-        for (i = 0; i < 8; ++i) {
-            t3[j + i] = a0[i];
-        }
-    }
-#else
-    for (j = 0; j < 48; ++j) {
-        int32_t k;
-        float acc = K3[j];
-        for (k = 0; k < 48; ++k) {
-            acc = acc + t1[k] * K2[k * 48 + j];
-        }
-        t3[j] = acc;
-    }
-#endif
-#if BY_LANES
-    for (i = 0; i < 48; i += SIGMOID_LANES) {
-        sigmoid_lanes(&t3[i], &t3[i]);
-    }
-#else
-    for (i = 0; i < 48; ++i) {
-        t3[i] = sigmoid(t3[i]);
-    }
-#endif
-    /* Gemm 48 -> 48: each output sums its products in input order from
-       the bias; by lanes: input-major over blocks of output columns held in registers */
-#if BY_LANES
-    for (j = 0; j < 32; j += 32) {
-        int32_t k;
-        float a0[8];
-        float a1[8];
-        float a2[8];
-        float a3[8];
-        for (i = 0; i < 8; ++i) {
-            a0[i] = K5[j + i];
-            a1[i] = K5[j + 8 + i];
-            a2[i] = K5[j + 16 + i];
-            a3[i] = K5[j + 24 + i];
-        }
-        for (k = 0; k < 48; ++k) {
-            const float xk = t3[k];
-            const float *w = &K4[k * 48 + j];
-            for (i = 0; i < 8; ++i) {
-                a0[i] = a0[i] + xk * w[i];
-            }
-            for (i = 0; i < 8; ++i) {
-                a1[i] = a1[i] + xk * w[8 + i];
-            }
-            for (i = 0; i < 8; ++i) {
-                a2[i] = a2[i] + xk * w[16 + i];
-            }
-            for (i = 0; i < 8; ++i) {
-                a3[i] = a3[i] + xk * w[24 + i];
-            }
-        }
-        for (i = 0; i < 8; ++i) {
-            t5[j + i] = a0[i];
-            t5[j + 8 + i] = a1[i];
-            t5[j + 16 + i] = a2[i];
-            t5[j + 24 + i] = a3[i];
-        }
-    }
-    for (j = 32; j < 48; j += 8) {
-        int32_t k;
-        float a0[8];
-        for (i = 0; i < 8; ++i) {
-            a0[i] = K5[j + i];
-        }
-        for (k = 0; k < 48; ++k) {
-            const float xk = t3[k];
-            const float *w = &K4[k * 48 + j];
-            for (i = 0; i < 8; ++i) {
-                a0[i] = a0[i] + xk * w[i];
-            }
-        }
-        for (i = 0; i < 8; ++i) {
-            t5[j + i] = a0[i];
-        }
-    }
-#else
-    for (j = 0; j < 48; ++j) {
-        int32_t k;
-        float acc = K5[j];
-        for (k = 0; k < 48; ++k) {
-            acc = acc + t3[k] * K4[k * 48 + j];
-        }
-        t5[j] = acc;
-    }
-#endif
-#if BY_LANES
-    for (i = 0; i < 48; i += SIGMOID_LANES) {
-        sigmoid_lanes(&t5[i], &t5[i]);
-    }
-#else
-    for (i = 0; i < 48; ++i) {
-        t5[i] = sigmoid(t5[i]);
-    }
-#endif
-    /* Gemm 48 -> 2: each output sums its products in input order from
-       the bias; by lanes: input-major over blocks of output columns held in registers */
-#if BY_LANES
-    for (j = 0; j < 2; j += 8) {
-        int32_t k;
-        float a0[8];
-        for (i = 0; i < 8; ++i) {
-            a0[i] = K7[j + i];
-        }
-        for (k = 0; k < 48; ++k) {
-            const float xk = t5[k];
-            const float *w = &K6[k * 8 + j];
-            for (i = 0; i < 8; ++i) {
-                a0[i] = a0[i] + xk * w[i];
-            }
-        }
-        for (i = 0; i < 2; ++i) {
-            t7[j + i] = a0[i];
-        }
-    }
-#else
-    for (j = 0; j < 2; ++j) {
-        int32_t k;
-        float acc = K7[j];
-        for (k = 0; k < 48; ++k) {
-            acc = acc + t5[k] * K6[k * 8 + j];
-        }
-        t7[j] = acc;
-    }
-#endif
+    int32_t status = ecoacc_all_finite(in, ECOACC_NET_ADP_VALUE_N_INPUTS) ? 0 : 1;
+    ecoacc_gemm(&GEMM_K0, in, t1);
+    ecoacc_sigmoid(t1, 48, t1);
+    ecoacc_gemm(&GEMM_K2, t1, t3);
+    ecoacc_sigmoid(t3, 48, t3);
+    ecoacc_gemm(&GEMM_K4, t3, t5);
+    ecoacc_sigmoid(t5, 48, t5);
+    ecoacc_gemm(&GEMM_K6, t5, t7);
     for (i = 0; i < ECOACC_NET_ADP_VALUE_N_OUTPUTS; ++i) {
         out[i] = t7[i];
     }
-    if (!all_finite(out, ECOACC_NET_ADP_VALUE_N_OUTPUTS)) {
+    if (!ecoacc_all_finite(out, ECOACC_NET_ADP_VALUE_N_OUTPUTS)) {
         status = 1;
     }
     return status;

@@ -4,19 +4,7 @@
 
 #include <math.h>
 
-/*
- * Where the compiler has a vector unit (SSE2, NEON, AltiVec) the Gemm runs over blocks of
- * output columns held in vector registers and the sigmoid eight values at a time; a scalar
- * core (the PowerPC 750) sums one output at a time and takes one value at a time, in its
- * registers. Both forms sum each output's products in input order from the bias: the same
- * bits. Define ECOACC_SCALAR_NETWORKS to force the scalar forms.
- */
-#if (defined(__SSE2__) || defined(__ARM_NEON) || defined(__ALTIVEC__)) \
-    && !defined(ECOACC_SCALAR_NETWORKS)
-#define BY_LANES 1
-#else
-#define BY_LANES 0
-#endif
+#include "ecoacc_runtime_net.h"
 
 /* Gemm weights, input-major [4][256] */
 static const float K0[1024] = {
@@ -11581,16 +11569,32 @@ static const float K8[2] = {
     0.0f, 1.0f,
 };
 
-static int32_t all_finite(const float *x, int32_t n)
-{
-    int32_t i;
-    for (i = 0; i < n; ++i) {
-        if (!(x[i] - x[i] == 0.0f)) {
-            return 0;
-        }
-    }
-    return 1;
-}
+/* Gemm 4 -> 256 */
+static const ecoacc_gemm_t GEMM_K0 = {
+    .w = K0,
+    .b = K1,
+    .k = 4,
+    .n = 256,
+    .stride = 256,
+};
+
+/* Gemm 256 -> 256 */
+static const ecoacc_gemm_t GEMM_K2 = {
+    .w = K2,
+    .b = K3,
+    .k = 256,
+    .n = 256,
+    .stride = 256,
+};
+
+/* Gemm 256 -> 2 */
+static const ecoacc_gemm_t GEMM_K4 = {
+    .w = K4,
+    .b = K5,
+    .k = 256,
+    .n = 2,
+    .stride = 8,
+};
 
 int32_t ecoacc_net_ddpg_infer(const float in[ECOACC_NET_DDPG_N_INPUTS], float out[ECOACC_NET_DDPG_N_OUTPUTS])
 {
@@ -11601,154 +11605,20 @@ int32_t ecoacc_net_ddpg_infer(const float in[ECOACC_NET_DDPG_N_INPUTS], float ou
     float t9[2];
     float t11[2];
     int32_t i;
-    int32_t j;
-    int32_t status = all_finite(in, ECOACC_NET_DDPG_N_INPUTS) ? 0 : 1;
-    /* Gemm 4 -> 256: each output sums its products in input order from
-       the bias; by lanes: input-major over blocks of output columns held in registers */
-#if BY_LANES
-    for (j = 0; j < 256; j += 32) {
-        int32_t k;
-        float a0[8];
-        float a1[8];
-        float a2[8];
-        float a3[8];
-        for (i = 0; i < 8; ++i) {
-            a0[i] = K1[j + i];
-            a1[i] = K1[j + 8 + i];
-            a2[i] = K1[j + 16 + i];
-            a3[i] = K1[j + 24 + i];
-        }
-        for (k = 0; k < 4; ++k) {
-            const float xk = in[k];
-            const float *w = &K0[k * 256 + j];
-            for (i = 0; i < 8; ++i) {
-                a0[i] = a0[i] + xk * w[i];
-            }
-            for (i = 0; i < 8; ++i) {
-                a1[i] = a1[i] + xk * w[8 + i];
-            }
-            for (i = 0; i < 8; ++i) {
-                a2[i] = a2[i] + xk * w[16 + i];
-            }
-            for (i = 0; i < 8; ++i) {
-                a3[i] = a3[i] + xk * w[24 + i];
-            }
-        }
-        for (i = 0; i < 8; ++i) {
-            t1[j + i] = a0[i];
-            t1[j + 8 + i] = a1[i];
-            t1[j + 16 + i] = a2[i];
-            t1[j + 24 + i] = a3[i];
-        }
-    }
-#else
-    for (j = 0; j < 256; ++j) {
-        int32_t k;
-        float acc = K1[j];
-        for (k = 0; k < 4; ++k) {
-            acc = acc + in[k] * K0[k * 256 + j];
-        }
-        t1[j] = acc;
-    }
-#endif
-    for (i = 0; i < 256; ++i) {
-        t1[i] = t1[i] > 0.0f ? t1[i] : 0.0f;
-    }
-    /* Gemm 256 -> 256: each output sums its products in input order from
-       the bias; by lanes: input-major over blocks of output columns held in registers */
-#if BY_LANES
-    for (j = 0; j < 256; j += 32) {
-        int32_t k;
-        float a0[8];
-        float a1[8];
-        float a2[8];
-        float a3[8];
-        for (i = 0; i < 8; ++i) {
-            a0[i] = K3[j + i];
-            a1[i] = K3[j + 8 + i];
-            a2[i] = K3[j + 16 + i];
-            a3[i] = K3[j + 24 + i];
-        }
-        for (k = 0; k < 256; ++k) {
-            const float xk = t1[k];
-            const float *w = &K2[k * 256 + j];
-            for (i = 0; i < 8; ++i) {
-                a0[i] = a0[i] + xk * w[i];
-            }
-            for (i = 0; i < 8; ++i) {
-                a1[i] = a1[i] + xk * w[8 + i];
-            }
-            for (i = 0; i < 8; ++i) {
-                a2[i] = a2[i] + xk * w[16 + i];
-            }
-            for (i = 0; i < 8; ++i) {
-                a3[i] = a3[i] + xk * w[24 + i];
-            }
-        }
-        for (i = 0; i < 8; ++i) {
-            t3[j + i] = a0[i];
-            t3[j + 8 + i] = a1[i];
-            t3[j + 16 + i] = a2[i];
-            t3[j + 24 + i] = a3[i];
-        }
-    }
-#else
-    for (j = 0; j < 256; ++j) {
-        int32_t k;
-        float acc = K3[j];
-        for (k = 0; k < 256; ++k) {
-            acc = acc + t1[k] * K2[k * 256 + j];
-        }
-        t3[j] = acc;
-    }
-#endif
-    for (i = 0; i < 256; ++i) {
-        t3[i] = t3[i] > 0.0f ? t3[i] : 0.0f;
-    }
-    /* Gemm 256 -> 2: each output sums its products in input order from
-       the bias; by lanes: input-major over blocks of output columns held in registers */
-#if BY_LANES
-    for (j = 0; j < 2; j += 8) {
-        int32_t k;
-        float a0[8];
-        for (i = 0; i < 8; ++i) {
-            a0[i] = K5[j + i];
-        }
-        for (k = 0; k < 256; ++k) {
-            const float xk = t3[k];
-            const float *w = &K4[k * 8 + j];
-            for (i = 0; i < 8; ++i) {
-                a0[i] = a0[i] + xk * w[i];
-            }
-        }
-        for (i = 0; i < 2; ++i) {
-            t5[j + i] = a0[i];
-        }
-    }
-#else
-    for (j = 0; j < 2; ++j) {
-        int32_t k;
-        float acc = K5[j];
-        for (k = 0; k < 256; ++k) {
-            acc = acc + t3[k] * K4[k * 8 + j];
-        }
-        t5[j] = acc;
-    }
-#endif
-    /* activations in double, rounded once to float: the result does not depend on which
-       libm's float tanhf/expf the target has (they differ in the last bit) */
-    for (i = 0; i < 2; ++i) {
-        t5[i] = (float)tanh((double)t5[i]);
-    }
+    int32_t status = ecoacc_all_finite(in, ECOACC_NET_DDPG_N_INPUTS) ? 0 : 1;
+    ecoacc_gemm(&GEMM_K0, in, t1);
+    ecoacc_relu(t1, 256, t1);
+    ecoacc_gemm(&GEMM_K2, t1, t3);
+    ecoacc_relu(t3, 256, t3);
+    ecoacc_gemm(&GEMM_K4, t3, t5);
+    ecoacc_tanh(t5, 2, t5);
     for (i = 0; i < 2; ++i) {
         t5[i] = t5[i] * K6[i];
     }
     for (i = 0; i < 2; ++i) {
         t8[i] = t5[i] * K7[i];
     }
-    for (i = 0; i < 2; ++i) {
-        t9[i] = t5[i] > 0.0f ? t5[i] : 0.0f;
-    }
+    ecoacc_relu(t5, 2, t9);
     for (i = 0; i < 2; ++i) {
         t9[i] = t9[i] * K8[i];
     }
@@ -11758,7 +11628,7 @@ int32_t ecoacc_net_ddpg_infer(const float in[ECOACC_NET_DDPG_N_INPUTS], float ou
     for (i = 0; i < ECOACC_NET_DDPG_N_OUTPUTS; ++i) {
         out[i] = t11[i];
     }
-    if (!all_finite(out, ECOACC_NET_DDPG_N_OUTPUTS)) {
+    if (!ecoacc_all_finite(out, ECOACC_NET_DDPG_N_OUTPUTS)) {
         status = 1;
     }
     return status;

@@ -4,19 +4,7 @@
 
 #include <math.h>
 
-/*
- * Where the compiler has a vector unit (SSE2, NEON, AltiVec) the Gemm runs over blocks of
- * output columns held in vector registers and the sigmoid eight values at a time; a scalar
- * core (the PowerPC 750) sums one output at a time and takes one value at a time, in its
- * registers. Both forms sum each output's products in input order from the bias: the same
- * bits. Define ECOACC_SCALAR_NETWORKS to force the scalar forms.
- */
-#if (defined(__SSE2__) || defined(__ARM_NEON) || defined(__ALTIVEC__)) \
-    && !defined(ECOACC_SCALAR_NETWORKS)
-#define BY_LANES 1
-#else
-#define BY_LANES 0
-#endif
+#include "ecoacc_runtime_net.h"
 
 /* Gemm weights, input-major [4][72], 2 zero columns pad it to whole vectors */
 static const float K0[288] = {
@@ -2105,16 +2093,41 @@ static const float K8[17] = {
     1200.0f, 1600.0f, 2400.0f, 3200.0f, 4800.0f,
 };
 
-static int32_t all_finite(const float *x, int32_t n)
-{
-    int32_t i;
-    for (i = 0; i < n; ++i) {
-        if (!(x[i] - x[i] == 0.0f)) {
-            return 0;
-        }
-    }
-    return 1;
-}
+/* Gemm 4 -> 70 */
+static const ecoacc_gemm_t GEMM_K0 = {
+    .w = K0,
+    .b = K1,
+    .k = 4,
+    .n = 70,
+    .stride = 72,
+};
+
+/* Gemm 70 -> 70 */
+static const ecoacc_gemm_t GEMM_K2 = {
+    .w = K2,
+    .b = K3,
+    .k = 70,
+    .n = 70,
+    .stride = 72,
+};
+
+/* Gemm 70 -> 70 */
+static const ecoacc_gemm_t GEMM_K4 = {
+    .w = K4,
+    .b = K5,
+    .k = 70,
+    .n = 70,
+    .stride = 72,
+};
+
+/* Gemm 70 -> 17 */
+static const ecoacc_gemm_t GEMM_K6 = {
+    .w = K6,
+    .b = K7,
+    .k = 70,
+    .n = 17,
+    .stride = 24,
+};
 
 int32_t ecoacc_net_dqn_infer(const float in[ECOACC_NET_DQN_N_INPUTS], float out[ECOACC_NET_DQN_N_OUTPUTS])
 {
@@ -2125,259 +2138,14 @@ int32_t ecoacc_net_dqn_infer(const float in[ECOACC_NET_DQN_N_INPUTS], float out[
     int32_t t8[1];
     float t9[1];
     int32_t i;
-    int32_t j;
-    int32_t status = all_finite(in, ECOACC_NET_DQN_N_INPUTS) ? 0 : 1;
-    /* Gemm 4 -> 70: each output sums its products in input order from
-       the bias; by lanes: input-major over blocks of output columns held in registers */
-#if BY_LANES
-    for (j = 0; j < 64; j += 32) {
-        int32_t k;
-        float a0[8];
-        float a1[8];
-        float a2[8];
-        float a3[8];
-        for (i = 0; i < 8; ++i) {
-            a0[i] = K1[j + i];
-            a1[i] = K1[j + 8 + i];
-            a2[i] = K1[j + 16 + i];
-            a3[i] = K1[j + 24 + i];
-        }
-        for (k = 0; k < 4; ++k) {
-            const float xk = in[k];
-            const float *w = &K0[k * 72 + j];
-            for (i = 0; i < 8; ++i) {
-                a0[i] = a0[i] + xk * w[i];
-            }
-            for (i = 0; i < 8; ++i) {
-                a1[i] = a1[i] + xk * w[8 + i];
-            }
-            for (i = 0; i < 8; ++i) {
-                a2[i] = a2[i] + xk * w[16 + i];
-            }
-            for (i = 0; i < 8; ++i) {
-                a3[i] = a3[i] + xk * w[24 + i];
-            }
-        }
-        for (i = 0; i < 8; ++i) {
-            t1[j + i] = a0[i];
-            t1[j + 8 + i] = a1[i];
-            t1[j + 16 + i] = a2[i];
-            t1[j + 24 + i] = a3[i];
-        }
-    }
-    for (j = 64; j < 70; j += 8) {
-        int32_t k;
-        float a0[8];
-        for (i = 0; i < 8; ++i) {
-            a0[i] = K1[j + i];
-        }
-        for (k = 0; k < 4; ++k) {
-            const float xk = in[k];
-            const float *w = &K0[k * 72 + j];
-            for (i = 0; i < 8; ++i) {
-                a0[i] = a0[i] + xk * w[i];
-            }
-        }
-        for (i = 0; i < 6; ++i) {
-            t1[j + i] = a0[i];
-        }
-    }
-#else
-    for (j = 0; j < 70; ++j) {
-        int32_t k;
-        float acc = K1[j];
-        for (k = 0; k < 4; ++k) {
-            acc = acc + in[k] * K0[k * 72 + j];
-        }
-        t1[j] = acc;
-    }
-#endif
-    for (i = 0; i < 70; ++i) {
-        t1[i] = t1[i] > 0.0f ? t1[i] : 0.0f;
-    }
-    /* Gemm 70 -> 70: each output sums its products in input order from
-       the bias; by lanes: input-major over blocks of output columns held in registers */
-#if BY_LANES
-    for (j = 0; j < 64; j += 32) {
-        int32_t k;
-        float a0[8];
-        float a1[8];
-        float a2[8];
-        float a3[8];
-        for (i = 0; i < 8; ++i) {
-            a0[i] = K3[j + i];
-            a1[i] = K3[j + 8 + i];
-            a2[i] = K3[j + 16 + i];
-            a3[i] = K3[j + 24 + i];
-        }
-        for (k = 0; k < 70; ++k) {
-            const float xk = t1[k];
-            const float *w = &K2[k * 72 + j];
-            for (i = 0; i < 8; ++i) {
-                a0[i] = a0[i] + xk * w[i];
-            }
-            for (i = 0; i < 8; ++i) {
-                a1[i] = a1[i] + xk * w[8 + i];
-            }
-            for (i = 0; i < 8; ++i) {
-                a2[i] = a2[i] + xk * w[16 + i];
-            }
-            for (i = 0; i < 8; ++i) {
-                a3[i] = a3[i] + xk * w[24 + i];
-            }
-        }
-        for (i = 0; i < 8; ++i) {
-            t3[j + i] = a0[i];
-            t3[j + 8 + i] = a1[i];
-            t3[j + 16 + i] = a2[i];
-            t3[j + 24 + i] = a3[i];
-        }
-    }
-    for (j = 64; j < 70; j += 8) {
-        int32_t k;
-        float a0[8];
-        for (i = 0; i < 8; ++i) {
-            a0[i] = K3[j + i];
-        }
-        for (k = 0; k < 70; ++k) {
-            const float xk = t1[k];
-            const float *w = &K2[k * 72 + j];
-            for (i = 0; i < 8; ++i) {
-                a0[i] = a0[i] + xk * w[i];
-            }
-        }
-        for (i = 0; i < 6; ++i) {
-            t3[j + i] = a0[i];
-        }
-    }
-#else
-    for (j = 0; j < 70; ++j) {
-        int32_t k;
-        float acc = K3[j];
-        for (k = 0; k < 70; ++k) {
-            acc = acc + t1[k] * K2[k * 72 + j];
-        }
-        t3[j] = acc;
-    }
-#endif
-    for (i = 0; i < 70; ++i) {
-        t3[i] = t3[i] > 0.0f ? t3[i] : 0.0f;
-    }
-    /* Gemm 70 -> 70: each output sums its products in input order from
-       the bias; by lanes: input-major over blocks of output columns held in registers */
-#if BY_LANES
-    for (j = 0; j < 64; j += 32) {
-        int32_t k;
-        float a0[8];
-        float a1[8];
-        float a2[8];
-        float a3[8];
-        for (i = 0; i < 8; ++i) {
-            a0[i] = K5[j + i];
-            a1[i] = K5[j + 8 + i];
-            a2[i] = K5[j + 16 + i];
-            a3[i] = K5[j + 24 + i];
-        }
-        for (k = 0; k < 70; ++k) {
-            const float xk = t3[k];
-            const float *w = &K4[k * 72 + j];
-            for (i = 0; i < 8; ++i) {
-                a0[i] = a0[i] + xk * w[i];
-            }
-            for (i = 0; i < 8; ++i) {
-                a1[i] = a1[i] + xk * w[8 + i];
-            }
-            for (i = 0; i < 8; ++i) {
-                a2[i] = a2[i] + xk * w[16 + i];
-            }
-            for (i = 0; i < 8; ++i) {
-                a3[i] = a3[i] + xk * w[24 + i];
-            }
-        }
-        for (i = 0; i < 8; ++i) {
-            t5[j + i] = a0[i];
-            t5[j + 8 + i] = a1[i];
-            t5[j + 16 + i] = a2[i];
-            t5[j + 24 + i] = a3[i];
-        }
-    }
-    for (j = 64; j < 70; j += 8) {
-        int32_t k;
-        float a0[8];
-        for (i = 0; i < 8; ++i) {
-            a0[i] = K5[j + i];
-        }
-        for (k = 0; k < 70; ++k) {
-            const float xk = t3[k];
-            const float *w = &K4[k * 72 + j];
-            for (i = 0; i < 8; ++i) {
-                a0[i] = a0[i] + xk * w[i];
-            }
-        }
-        for (i = 0; i < 6; ++i) {
-            t5[j + i] = a0[i];
-        }
-    }
-#else
-    for (j = 0; j < 70; ++j) {
-        int32_t k;
-        float acc = K5[j];
-        for (k = 0; k < 70; ++k) {
-            acc = acc + t3[k] * K4[k * 72 + j];
-        }
-        t5[j] = acc;
-    }
-#endif
-    for (i = 0; i < 70; ++i) {
-        t5[i] = t5[i] > 0.0f ? t5[i] : 0.0f;
-    }
-    /* Gemm 70 -> 17: each output sums its products in input order from
-       the bias; by lanes: input-major over blocks of output columns held in registers */
-#if BY_LANES
-    for (j = 0; j < 16; j += 8) {
-        int32_t k;
-        float a0[8];
-        for (i = 0; i < 8; ++i) {
-            a0[i] = K7[j + i];
-        }
-        for (k = 0; k < 70; ++k) {
-            const float xk = t5[k];
-            const float *w = &K6[k * 24 + j];
-            for (i = 0; i < 8; ++i) {
-                a0[i] = a0[i] + xk * w[i];
-            }
-        }
-        for (i = 0; i < 8; ++i) {
-            t7[j + i] = a0[i];
-        }
-    }
-    for (j = 16; j < 17; j += 8) {
-        int32_t k;
-        float a0[8];
-        for (i = 0; i < 8; ++i) {
-            a0[i] = K7[j + i];
-        }
-        for (k = 0; k < 70; ++k) {
-            const float xk = t5[k];
-            const float *w = &K6[k * 24 + j];
-            for (i = 0; i < 8; ++i) {
-                a0[i] = a0[i] + xk * w[i];
-            }
-        }
-        for (i = 0; i < 1; ++i) {
-            t7[j + i] = a0[i];
-        }
-    }
-#else
-    for (j = 0; j < 17; ++j) {
-        int32_t k;
-        float acc = K7[j];
-        for (k = 0; k < 70; ++k) {
-            acc = acc + t5[k] * K6[k * 24 + j];
-        }
-        t7[j] = acc;
-    }
-#endif
+    int32_t status = ecoacc_all_finite(in, ECOACC_NET_DQN_N_INPUTS) ? 0 : 1;
+    ecoacc_gemm(&GEMM_K0, in, t1);
+    ecoacc_relu(t1, 70, t1);
+    ecoacc_gemm(&GEMM_K2, t1, t3);
+    ecoacc_relu(t3, 70, t3);
+    ecoacc_gemm(&GEMM_K4, t3, t5);
+    ecoacc_relu(t5, 70, t5);
+    ecoacc_gemm(&GEMM_K6, t5, t7);
     /* ArgMax: the first largest value (NaN never wins) */
     t8[0] = 0;
     for (i = 1; i < 17; ++i) {
@@ -2389,7 +2157,7 @@ int32_t ecoacc_net_dqn_infer(const float in[ECOACC_NET_DQN_N_INPUTS], float out[
     for (i = 0; i < ECOACC_NET_DQN_N_OUTPUTS; ++i) {
         out[i] = t9[i];
     }
-    if (!all_finite(out, ECOACC_NET_DQN_N_OUTPUTS)) {
+    if (!ecoacc_all_finite(out, ECOACC_NET_DQN_N_OUTPUTS)) {
         status = 1;
     }
     return status;

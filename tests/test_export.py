@@ -646,14 +646,15 @@ def test_unsupported_operators_are_refused_by_name(tmp_path):
 
 def test_generated_network_is_bit_identical_to_the_sequential_reference(tmp_path):
     _require("gcc")
-    from ecoacc_codegen.export.components import network_component
+    from ecoacc_codegen.export.components import network_component, runtime_component
     from ecoacc_codegen.export.render import environment
 
     net = load_network(_mlp_onnx(tmp_path / "m.onnx"), "tiny")
     comp = network_component(environment(), net, tmp_path / "m.onnx", "test network")
+    runtime = runtime_component(environment(), tables=False, networks=True)
     folder = tmp_path / "src"
     folder.mkdir()
-    for name, rendered in comp.files.items():
+    for name, rendered in {**comp.files, **runtime.files}.items():
         (folder / name).write_text(rendered.text)
     (folder / "main.c").write_text(
         '#include <stdio.h>\n#include <stdlib.h>\n#include "ecoacc_net_tiny.h"\n'
@@ -679,6 +680,7 @@ def test_generated_network_is_bit_identical_to_the_sequential_reference(tmp_path
             str(exe),
             str(folder / "main.c"),
             str(folder / "ecoacc_net_tiny.c"),
+            str(folder / "ecoacc_runtime_net.c"),
             "-lm",
         ],
         check=True,
@@ -712,3 +714,41 @@ def test_casadi_emitter_translates_the_model_and_refuses_what_it_cannot():
     bad = CFunction("g", ca.Function("g", [x], [ca.sin(x)]), ("x",), ("y",), "y")
     with pytest.raises(EcoAccError, match="OP_SIN"):
         emit(bad)
+
+
+@pytest.mark.parametrize(
+    ("storage", "grid"),
+    [("float32", None), ("float64", None), ("float64", (80.0, 4.0)), ("uint16", (80.0, 4.0))],
+)
+def test_the_runtime_lookup_reads_every_storage_and_layout(coarse_config, tmp_path, storage, grid):
+    """A table's descriptor and the runtime's lookup give the coded table's values, bit for
+    bit, for each storage type, dense and split."""
+    import ctypes
+    import subprocess
+
+    from ecoacc_codegen.export.cflags import CFLAGS
+    from ecoacc_codegen.export.components import runtime_component, table_component
+    from ecoacc_codegen.export.render import environment
+
+    _require("gcc")
+    models = build_models(coarse_config)
+    table = ensure_value_table(
+        coarse_config, models, training_cycles(coarse_config), tmp_path / "dp", progress=False
+    )
+    coded = build_table_export(table, storage, grid)
+    assert coded.layout == ("dense" if grid is None else "split")
+    env = environment()
+    files = {**table_component(env, coded).files, **runtime_component(env, True, False).files}
+    for name, rendered in files.items():
+        (tmp_path / name).write_text(rendered.text)
+    lib = tmp_path / "table.so"
+    sources = [str(tmp_path / n) for n in files if n.endswith(".c")]
+    cmd = ["gcc", *CFLAGS, "-O2", "-fPIC", "-shared", "-o", str(lib), *sources, "-lm"]
+    subprocess.run(cmd, check=True)
+    lookup = ctypes.CDLL(str(lib)).ecoacc_value_table_lookup
+    lookup.restype, lookup.argtypes = ctypes.c_double, [ctypes.c_double] * 3
+    rng = np.random.default_rng(1)
+    states = rng.uniform([-50.0, -2.0, -2.0], [2100.0, 42.0, 42.0], size=(300, 3))
+    got = [lookup(*s) for s in states]
+    want = coded.lookup(states[:, 0], states[:, 1], states[:, 2])
+    np.testing.assert_array_equal(got, want)

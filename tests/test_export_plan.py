@@ -18,7 +18,7 @@ from ecoacc_codegen.export.render import environment
 from ecoacc_codegen.resources import templates_dir
 
 GENERATED = Path(__file__).resolve().parents[1] / "generated"
-INCLUDED = {"ecoacc_dp_search.inc.j2", "ecoacc_sigmoid.inc.j2", "fmu_core.c.j2"}
+INCLUDED = {"ecoacc_dp_search.inc.j2", "fmu_core.c.j2"}
 
 
 def test_every_template_is_in_the_plan_or_included():

@@ -41,7 +41,7 @@ from ..step_api import FALLBACK_DECEL_MPS2, PLAN_STEPS, STEP_STATUS_DOCS, Status
 from .casadi_c import CFunction, emit
 from .cformat import c_array_body, c_double, c_float, c_identifier
 from .lut import TableExport
-from .onnx_c import CNetwork
+from .onnx_c import VECTOR_LANES, VECTORS_PER_BLOCK, CNetwork
 from .plan import (
     AdpContext,
     DpForwardContext,
@@ -59,6 +59,7 @@ class Role(StrEnum):
     """What a component is (``manifest.json``'s ``role``)."""
 
     CORE = "step API types, controller model, input/output checks"
+    RUNTIME = "the C runtime: table lookup, network layers"
     TABLE = "lookup table"
     STEP_FUNCTION = "controller step function"
     NETWORK = "neural network inference"
@@ -286,7 +287,6 @@ def table_component(
         "infeasible_J": c_double(INFEASIBLE_COST_J),
         "offset": c_double(export.offset_J),
         "scale": c_double(export.scale_J),
-        "sentinel": 0xFFFF,
         "ctype": export.ctype,
         "count": export.codes.size,
         "data": c_array_body(export.codes.ravel(), export.ctype),
@@ -440,7 +440,6 @@ def network_component(
         "inputs_doc": net.metadata.get("inputs", f"{net.n_inputs} values"),
         "outputs_doc": net.metadata.get("outputs", f"{net.n_outputs} values"),
         "constants": constants,
-        "sigmoid": sigmoid_constants(net),
         "ops": ops,
         "buffers": [b for b in net.buffers.values() if b.name != net.input_name],
     }
@@ -467,12 +466,36 @@ def network_component(
 #: The generated sigmoid's block of values where the target has a vector unit: each of its
 #: operations is a loop over this many lanes (two SSE vectors), which gcc -O2 vectorises.
 SIGMOID_LANES = 8
+#: The uint16 code of an infeasible table entry.
+INFEASIBLE_CODE = 0xFFFF
 
 
-def sigmoid_constants(net: CNetwork) -> dict[str, Any] | None:
-    """The literals of the generated sigmoid (None if the network has none)."""
-    if not any(op.kind == "sigmoid" for op in net.ops):
-        return None
+def runtime_component(env: jinja2.Environment, tables: bool, networks: bool) -> Component:
+    """The C runtime the artefacts call: the table lookup (``tables``), the network layers
+    (``networks``); ``None``-free: an export without either has no runtime files."""
+    pre = symbol_prefix(env)
+    banner_text = banner("the export's runtime")
+    files = {}
+    if tables:
+        context = {"banner": banner_text, "sentinel": INFEASIBLE_CODE}
+        for ext in ("h", "c"):
+            template = f"ecoacc_runtime_table.{ext}.j2"
+            files[f"{pre}_runtime_table.{ext}"] = render_planned(env, template, context)
+    if networks:
+        context = {
+            "banner": banner_text,
+            "vector_lanes": VECTOR_LANES,
+            "vectors_per_block": VECTORS_PER_BLOCK,
+            "sigmoid": sigmoid_constants(),
+        }
+        for ext in ("h", "c"):
+            template = f"ecoacc_runtime_net.{ext}.j2"
+            files[f"{pre}_runtime_net.{ext}"] = render_planned(env, template, context)
+    return Component("runtime", Role.RUNTIME, files, "templates", "")
+
+
+def sigmoid_constants() -> dict[str, Any]:
+    """The literals of the runtime's sigmoid."""
     return {
         "lanes": SIGMOID_LANES,
         "clamp": c_float(activations.SIGMOID_CLAMP),

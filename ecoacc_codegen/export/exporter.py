@@ -39,6 +39,7 @@ from .components import (
     hil_component,
     network_component,
     rl_policy_component,
+    runtime_component,
     table_component,
 )
 from .folder import check_export_folder, config_record
@@ -195,6 +196,9 @@ def export_policies(
         components.append(net_component)
         components.append(rl_policy_component(env, spec, net, config.constraints))
         networks.append(net)
+    runtime = runtime_component(env, tables=bool(table_specs), networks=bool(networks))
+    if runtime.files:
+        components.insert(1, runtime)  # after the core: what the tables and networks call
     step_functions = [c.name for c in components if c.role == Role.STEP_FUNCTION]
     if request.dbc is not None and step_functions:
         components.append(hil_component(env, Path(request.dbc), step_functions))

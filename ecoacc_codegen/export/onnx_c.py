@@ -185,7 +185,6 @@ class _GraphWalker:
             "w": self._add_constant(w),
             "b": self._add_constant(bias),
             "k": x.size,
-            "blocks": column_blocks(n),
             "stride": padded_columns(n),
         }
         self.macs += x.size * n
@@ -264,8 +263,8 @@ class _GraphWalker:
         self.ops.append(Op("gather", out, [index.name], 1, {"table": name, "n": table.size}))
 
 
-#: Output columns per register block: 4 vectors of 8 floats keep the sums in registers
-#: (measured: 0.91 instructions per multiply-accumulate at -O2 on x86-64, gcc and clang).
+#: Output columns per register block of the runtime's Gemm: 4 vectors of 8 floats keep the
+#: sums in registers (docs/studies/networks_in_c.md).
 VECTOR_LANES = 8
 VECTORS_PER_BLOCK = 4
 
@@ -273,44 +272,6 @@ VECTORS_PER_BLOCK = 4
 def padded_columns(n: int) -> int:
     """A Gemm's output columns as stored: whole vectors (zero weights pad the last one)."""
     return -(-n // VECTOR_LANES) * VECTOR_LANES
-
-
-def column_blocks(n: int) -> list[dict[str, int]]:
-    """Column ranges of a Gemm: wide blocks, then single vectors; each stores ``store`` columns.
-
-    A last partial vector is computed whole on zero-padded weights (one vector operation per
-    input instead of scalar code) and stores only its real columns: every output still sums
-    the same products in the same order."""
-    wide = VECTOR_LANES * VECTORS_PER_BLOCK
-    n_wide = n // wide * wide
-    blocks = []
-    if n_wide:
-        blocks.append(
-            {
-                "start": 0,
-                "stop": n_wide,
-                "width": wide,
-                "lanes": VECTOR_LANES,
-                "sub": VECTORS_PER_BLOCK,
-                "store": VECTOR_LANES,
-            }
-        )
-    for start in range(n_wide, n, VECTOR_LANES):
-        store = min(VECTOR_LANES, n - start)
-        if blocks and blocks[-1]["sub"] == 1 and blocks[-1]["store"] == store == VECTOR_LANES:
-            blocks[-1]["stop"] = start + VECTOR_LANES
-            continue
-        blocks.append(
-            {
-                "start": start,
-                "stop": start + store,
-                "width": VECTOR_LANES,
-                "lanes": VECTOR_LANES,
-                "sub": 1,
-                "store": store,
-            }
-        )
-    return blocks
 
 
 def reference_forward(net: CNetwork, x: np.ndarray) -> np.ndarray:

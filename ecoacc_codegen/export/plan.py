@@ -53,7 +53,6 @@ class TableContext(TypedDict):
     infeasible_J: str
     offset: str
     scale: str
-    sentinel: int
     ctype: str
     count: int
     data: str
@@ -151,7 +150,18 @@ class NetworkContext(TypedDict):
     ops: list[Any]
     inputs_doc: str
     outputs_doc: str
-    sigmoid: bool
+
+
+class RuntimeTableContext(TypedDict):
+    banner: str
+    sentinel: int  # the uint16 code of an infeasible entry
+
+
+class RuntimeNetContext(TypedDict):
+    banner: str
+    vector_lanes: int  # floats per stored column vector of a Gemm
+    vectors_per_block: int  # vectors of a wide Gemm block (sums in registers)
+    sigmoid: dict[str, Any]  # the sigmoid's literals
 
 
 class CanContext(TypedDict):
@@ -261,8 +271,32 @@ EXPORT_PLAN: tuple[PlanEntry, ...] = (
     PlanEntry("ecoacc_model.c.j2", ("ecoacc_model.c",), CoreContext, "the controller model"),
     PlanEntry("ecoacc_common.h.j2", ("ecoacc_common.h",), CoreContext, "what every step shares"),
     PlanEntry("ecoacc_common.c.j2", ("ecoacc_common.c",), CoreContext, "what every step shares"),
-    PlanEntry("ecoacc_lut.h.j2", tuple(f"{t}.h" for t in _TABLES), TableContext, "a lookup table"),
-    PlanEntry("ecoacc_lut.c.j2", tuple(f"{t}.c" for t in _TABLES), TableContext, "a lookup table"),
+    PlanEntry(
+        "ecoacc_runtime_table.h.j2",
+        ("ecoacc_runtime_table.h",),
+        RuntimeTableContext,
+        "the runtime's table lookup",
+    ),
+    PlanEntry(
+        "ecoacc_runtime_table.c.j2",
+        ("ecoacc_runtime_table.c",),
+        RuntimeTableContext,
+        "the runtime's table lookup",
+    ),
+    PlanEntry(
+        "ecoacc_runtime_net.h.j2",
+        ("ecoacc_runtime_net.h",),
+        RuntimeNetContext,
+        "the runtime's network layers",
+    ),
+    PlanEntry(
+        "ecoacc_runtime_net.c.j2",
+        ("ecoacc_runtime_net.c",),
+        RuntimeNetContext,
+        "the runtime's network layers",
+    ),
+    PlanEntry("ecoacc_lut.h.j2", tuple(f"{t}.h" for t in _TABLES), TableContext, "a table's data"),
+    PlanEntry("ecoacc_lut.c.j2", tuple(f"{t}.c" for t in _TABLES), TableContext, "a table's data"),
     PlanEntry(
         "ecoacc_policy.h.j2", tuple(f"{p}.h" for p in _STEP), StepHeaderContext, "a step API"
     ),

@@ -3,8 +3,10 @@
 For every step function and network in ``manifest.json``:
 
 - ROM: ``.text*`` + ``.rodata*`` of the object files it links (the closure of its
-  undefined symbols over the exported objects), RAM: their ``.data*`` + ``.bss*``
-  plus the caller-owned state struct;
+  undefined symbols over the exported objects) and ``.data.rel.ro*`` (const data holding
+  addresses, such as the tables' and layers' descriptors: read-only, in ``.data.rel.ro``
+  only because the compiler builds position-independent code), RAM: their other
+  ``.data*`` + ``.bss*`` plus the caller-owned state struct;
 - worst-case stack: the deepest path of the call graph from the entry point, with
   gcc's ``-fcallgraph-info=su`` frame sizes (library functions such as ``exp`` are
   outside the exported code and listed, not counted);
@@ -372,7 +374,7 @@ def _section_bytes(objects: list[Path], target: Target) -> tuple[int, int]:
             if len(parts) < 2 or not parts[1].isdigit():
                 continue
             section, size = parts[0], int(parts[1])
-            if section.startswith((".text", ".rodata")):
+            if section.startswith((".text", ".rodata", ".data.rel.ro")):
                 rom += size
             elif section.startswith((".data", ".bss")):
                 ram += size
