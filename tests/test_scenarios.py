@@ -302,8 +302,8 @@ def test_brake_avoidability_from_the_physics():
 
 def test_a_gap_read_long_beyond_the_kept_margin_makes_a_stop_unavoidable(idm, models):
     stop = [{"kind": "brake", "time_s": 5.0, "decel_mps2": 2.5}]
-    road = load_config("builtin:road")  # d0 2 m + gap error 0.5 m
-    for bias_m, verdict in ((0.0, True), (2.0, True), (2.5, False), (3.0, False)):
+    road = load_config("builtin:road")  # the check stops d0 = 2 m behind
+    for bias_m, verdict in ((0.0, True), (1.5, True), (2.0, False), (3.0, False)):
         biased = scenario(stop, noise={"gap_std_m": 0.0, "gap_bias_m": bias_m})
         run = run_scenario(idm, biased, models, road)
         assert run.metrics["avoidable"] is verdict, bias_m
@@ -311,6 +311,9 @@ def test_a_gap_read_long_beyond_the_kept_margin_makes_a_stop_unavoidable(idm, mo
     cruise = scenario(noise={"gap_std_m": 0.0, "gap_bias_m": 3.0})
     assert run_scenario(idm, cruise, models, road).metrics["avoidable"] is True
     assert standstill_margin_holds(0.0, 0.0) and not standstill_margin_holds(0.1, 0.0)
+    paper = Config()  # d0 = 0: the check's stop leaves 0.5 m error bound + 0.75 m slack
+    biased = scenario(stop, noise={"gap_std_m": 0.0, "gap_bias_m": 1.5})
+    assert run_scenario(idm, biased, models, paper).metrics["avoidable"] is False
 
 
 def test_the_suite_tells_the_safety_check_a_scenarios_delays():

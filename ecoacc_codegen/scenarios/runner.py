@@ -20,8 +20,9 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from ..config import Config
+from ..config import Config, ConstraintsConfig
 from ..model import Models
+from ..simulation.comfort import safety_standstill_gap_m
 from ..simulation.metrics import (
     CLOSING_MIN_SPEED_MPS,
     J_PER_KWH,
@@ -32,7 +33,7 @@ from ..simulation.metrics import (
 from ..simulation.policy import Action, Observation, Policy, command_for_speed
 from ..simulation.simulator import plant_step
 from .spec import Scenario
-from .timeline import Timeline, standstill_margin_m
+from .timeline import Timeline
 
 
 class ValidityAwarePolicy(Protocol):
@@ -72,6 +73,14 @@ _LOG_KEYS = (
 )
 
 
+def kept_standstill_gap_m(constraints: ConstraintsConfig, dt_s: float) -> float:
+    """The gap the controllers keep to a standing car, as they measure it: the safety
+    check's standstill gap, or ``d0`` without the check."""
+    if constraints.safety_front_decel_mps2 <= 0.0:
+        return constraints.standstill_gap_m
+    return safety_standstill_gap_m(constraints, dt_s)
+
+
 def config_knowing_delays(config: Config, scenario: Scenario) -> Config:
     """``config`` with its safety check told the scenario's delays (they are the car's: its
     sensor's latency and its actuators' lag), where the profile has a check and the
@@ -100,7 +109,7 @@ def run_scenario(
     dt = sim.time_step_s
     _, act_steps = scenario.delay_steps(dt)
     gap0 = sim.initial_gap_m if scenario.initial_gap_m is None else scenario.initial_gap_m
-    timeline = Timeline(scenario, models, dt, gap0, standstill_margin_m(config.constraints))
+    timeline = Timeline(scenario, models, dt, gap0, kept_standstill_gap_m(config.constraints, dt))
     trace = timeline.trace
     actions: deque[tuple[Action | None, bool]] = deque(
         [(None, False)] * act_steps, maxlen=act_steps + 1

@@ -17,7 +17,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..config import ConstraintsConfig
 from ..model import Models
 from ..simulation.policy import net_force_bounds_N
 from .avoidability import (
@@ -100,7 +99,7 @@ class Timeline:
         margin_m: float = 0.0,
     ):
         """``margin_m``: the gap the controllers keep to a standing car as they measure it
-        (:func:`standstill_margin_m`), against which a gap bias is judged."""
+        (the safety check's standstill gap), against which a gap bias is judged."""
         self.scenario, self.models, self.dt_s = scenario, models, dt_s
         self.margin_m = margin_m
         self.trace = scenario.trace.resample(dt_s)
@@ -159,12 +158,6 @@ class Timeline:
     def avoidable(self) -> bool | None:
         """The scenario's verdict from the events applied so far."""
         return combine_verdicts(self.verdicts)
-
-
-def standstill_margin_m(constraints: ConstraintsConfig) -> float:
-    """The gap the controllers keep to a standing car, as they measure it: the profile's
-    ``d0`` plus the safety check's ``safety_gap_error_m``."""
-    return constraints.standstill_gap_m + constraints.safety_gap_error_m
 
 
 def apply_event(

@@ -91,12 +91,12 @@ def has_command_layer(constraints: ConstraintsConfig) -> bool:
 
 
 def safety_standstill_gap_m(constraints: ConstraintsConfig, dt_s: float) -> float:
-    """The gap the safety check's stop leaves: the profile's ``d0``, and never less than the
-    gap's error bound plus ``a_h dt^2 / 8``, the most the host's whole-step speed targets
-    travel beyond ``v^2 / 2a_h`` while it stops."""
+    """The gap the safety check's stop leaves, as the sensor reads it: the gap's error bound
+    beyond the profile's ``d0``, and beyond ``a_h dt^2 / 8`` (the most the host's whole-step
+    speed targets travel beyond ``v^2 / 2a_h`` while it stops) where that is larger."""
     c = constraints
     slack_m = c.safety_host_decel_mps2 * dt_s * dt_s / 8.0
-    return max(c.standstill_gap_m, c.safety_gap_error_m + slack_m)
+    return max(c.standstill_gap_m, slack_m) + c.safety_gap_error_m
 
 
 def safe_next_speed_mps(
