@@ -172,8 +172,8 @@ def test_the_safety_check_caps_the_next_speed_where_the_host_could_not_stop():
     gap, v, vf = 20.0, 25.0, 15.0
     v1 = safe_next_speed_mps(c, gap, v, vf, 1.0)
     stop_m = gap + vf**2 / 12.0 - 0.5 * (v + v1) - v1**2 / 12.0
-    assert stop_m == pytest.approx(c.standstill_gap_m)  # d0 = 2 m above 0.5 m + 6/8 m
-    assert safety_standstill_gap_m(Config().constraints, 1.0) == pytest.approx(0.5 + 6.0 / 8.0)
+    assert stop_m == pytest.approx(c.standstill_gap_m + c.safety_gap_error_m)  # d0 > 6/8 m
+    assert safety_standstill_gap_m(Config().constraints, 1.0) == pytest.approx(6.0 / 8.0 + 0.5)
     assert 0.0 < v1 < v
     assert safe_next_speed_mps(c, 0.5, 30.0, 0.0, 1.0) == 0.0  # nothing passes: brake hardest
     off = dataclasses.replace(c, safety_front_decel_mps2=0.0)

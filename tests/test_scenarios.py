@@ -302,8 +302,8 @@ def test_brake_avoidability_from_the_physics():
 
 def test_a_gap_read_long_beyond_the_kept_margin_makes_a_stop_unavoidable(idm, models):
     stop = [{"kind": "brake", "time_s": 5.0, "decel_mps2": 2.5}]
-    road = load_config("builtin:road")  # the check stops d0 = 2 m behind
-    for bias_m, verdict in ((0.0, True), (1.5, True), (2.0, False), (3.0, False)):
+    road = load_config("builtin:road")  # the check stops d0 + 0.5 m error bound behind
+    for bias_m, verdict in ((0.0, True), (2.0, True), (2.5, False), (3.0, False)):
         biased = scenario(stop, noise={"gap_std_m": 0.0, "gap_bias_m": bias_m})
         run = run_scenario(idm, biased, models, road)
         assert run.metrics["avoidable"] is verdict, bias_m

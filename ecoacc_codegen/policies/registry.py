@@ -18,7 +18,7 @@ from ..config import Config, ConstraintsConfig
 from ..cycles import DriveCycle, select_training_cycles
 from ..errors import EcoAccError
 from ..model import Models
-from ..simulation.comfort import with_comfort_limits
+from ..simulation.comfort import with_comfort_limits, without_safety_check
 from ..simulation.policy import IdmPolicy, Policy
 
 
@@ -357,7 +357,8 @@ def make_policy(
 ) -> Policy:
     """Build the named follower policy, held to the profile's command layer
     (``layer_constraints`` in place of the config's: a car's delays told to the safety
-    check, which no table or model depends on)."""
+    check, which no table or model depends on). The bound keeps the comfort limits but not
+    the safety check, which guards against a front car it cannot foresee."""
     check_policy_names([name])
     build = REGISTRY[name].build
     if build is None:
@@ -365,4 +366,6 @@ def make_policy(
     config = context.config
     dt = config.simulation.time_step_s
     layer = config.constraints if layer_constraints is None else layer_constraints
+    if REGISTRY[name].kind is PolicyKind.BOUND:
+        layer = without_safety_check(layer)  # it knows the front car's future
     return with_comfort_limits(build(context), context.models, layer, dt)

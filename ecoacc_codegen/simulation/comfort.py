@@ -131,6 +131,11 @@ def safe_next_speed_mps(
     return (math.sqrt(b * b + 4.0 * a * room_m) - b) / (2.0 * a)
 
 
+def without_safety_check(constraints: ConstraintsConfig) -> ConstraintsConfig:
+    """The same constraints with the safety check off."""
+    return dataclasses.replace(constraints, safety_front_decel_mps2=0.0)
+
+
 def without_comfort(constraints: ConstraintsConfig) -> ConstraintsConfig:
     """The same constraints with the comfort limits off: what the car itself can do."""
     return dataclasses.replace(constraints, **dict.fromkeys(COMFORT_KEYS, 0.0))
