@@ -38,6 +38,7 @@ from .model import build_models
 from .policies import REGISTRY, exported_names, learned_names, policy_names
 from .provenance import digest, file_sha256, toolkit_hash
 from .report import STATE_FILE, write_report
+from .report.document import SCENARIOS_DIR
 from .simulation.simulator import EvalProtocol
 from .sweep import Needs, evaluate_sweep, folders, run_phases
 from .tables import EVALUATION_COLUMNS, text_table
@@ -118,7 +119,7 @@ def run_pipeline(config: Config, options: PipelineOptions) -> int:
     stages = Stages.load(out, options.force)
     toolkit = toolkit_hash()
     base = digest(toolkit, config_to_toml(config))
-    total = 9
+    total = 10
     step = _Progress(total)
 
     step("fitting the controller model to the motor map")
@@ -164,6 +165,14 @@ def run_pipeline(config: Config, options: PipelineOptions) -> int:
     step("build: make (library, harness, ECU program)")
     _build(options)
     manifest_sha = file_sha256(manifest)
+
+    step("scenario suite: every policy and its exported C (software in the loop)")
+    stages.run(
+        "scenarios",
+        digest(manifest_sha, base, artefact_key, policies),
+        [out / SCENARIOS_DIR / "scenarios.json"],
+        lambda: _scenarios(config, options, policies),
+    )
 
     step(f"FMUs (FMI 3.0 and 2.0) into {out / 'fmu'}/, closed loop through FMPy")
     stages.run(
@@ -304,6 +313,36 @@ def _fmus(config: Config, models: Models, options: PipelineOptions) -> None:
             {"fmu": path.name, "policy": policy, "bytes": path.stat().st_size, "runs": runs}
         )
     write_json_atomic(folder / FMU_CHECKS, checks)
+
+
+def _scenarios(config: Config, options: PipelineOptions, policies: Sequence[str]) -> dict[str, Any]:
+    """The shipped scenario suite for the evaluated policies and their exported C."""
+    from .scenarios.spec import shipped_scenarios
+    from .scenarios.suite import (  # deferred: the suite loads the exported C through ctypes
+        SCENARIO_POLICIES,
+        avoidable_collisions,
+        load_scenarios,
+        run_suite,
+        summary_lines,
+        write_suite,
+    )
+
+    names = [p for p in policies if p in SCENARIO_POLICIES]
+    outcome = run_suite(
+        load_scenarios(shipped_scenarios()),
+        names,
+        config,
+        options.artifacts,
+        c_export=options.generated,
+        skip_missing=True,
+    )
+    write_suite(outcome, options.out / SCENARIOS_DIR)
+    for line in summary_lines(outcome):
+        _log.info("      %s", line)
+    return {
+        "runs": len(outcome.runs),
+        "avoidable_collisions": len(avoidable_collisions(outcome.runs)),
+    }
 
 
 def _build(options: PipelineOptions) -> None:

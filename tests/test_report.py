@@ -364,3 +364,21 @@ def test_the_gap_window_study_joins_the_report_when_present(tiny_run, tmp_path: 
     assert (copy / "gap_window_trip.png").read_bytes().startswith(b"\x89PNG")
     sources = json.loads((copy / "report_sources.json").read_text(encoding="utf-8"))
     assert check_sources(copy, sources) == []
+
+
+@pytest.mark.slow
+def test_the_main_job_runs_the_scenario_suite_into_the_report(tiny_run) -> None:
+    out = tiny_run["out"]
+    data = json.loads((out / "scenarios" / "scenarios.json").read_text(encoding="utf-8"))
+    assert {r["runner"] for r in data["runs"]} == {"python", "c"}  # the export beside Python
+    report = (out / "report.md").read_text(encoding="utf-8")
+    section = report.split("## Scenarios: cut-ins, stops, dropouts, noise and delays")[1]
+    section = section.split("\n## ")[0]
+    table = markdown_tables(section)[0]
+    assert {row[0] for row in table} == {r["scenario"] for r in data["runs"]}
+    first = data["runs"][0]
+    row = next(r for r in table if r[0] == first["scenario"])
+    if not first["collision"] and first["min_ttc_s"] is not None:
+        assert row[2] == f"{first['min_ttc_s']:.1f}"
+    sources = json.loads((out / "report_sources.json").read_text(encoding="utf-8"))
+    assert check_sources(out, sources) == []

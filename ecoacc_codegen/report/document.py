@@ -34,6 +34,8 @@ RL_STUDY_FIGURE = "rl_study.png"
 SEED_SUMMARY = "rl_seeds.json"
 #: What ``ecoacc study gap-window`` writes; the report reads it from the folder's subfolders.
 GAP_WINDOW_FILE = "gap_window.json"
+#: The main job's scenario suite, a folder of the results (written by the pipeline).
+SCENARIOS_DIR = "scenarios"
 GAP_WINDOW_FIGURE = "gap_window.png"
 
 
@@ -440,6 +442,55 @@ class Report:
             ]
         )
 
+    def scenarios(self) -> str | None:
+        """The scenario suite of the main job (``scenarios/scenarios.json``), if run: the
+        smallest TTC of every run, or its collision's closing speed, scenario by controller."""
+        path = f"{SCENARIOS_DIR}/scenarios.json"
+        if not (self.folder / path).is_file():
+            return None
+        runs = self.ledger.load(path)["runs"]
+        columns = list(dict.fromkeys(_scenario_column(r) for r in runs))
+        by_scenario: dict[str, dict[str, Cell | str]] = {}
+        verdicts: dict[str, str] = {}
+        for i, run in enumerate(runs):
+            by_scenario.setdefault(run["scenario"], {})[_scenario_column(run)] = (
+                self._scenario_cell(path, i, run)
+            )
+            verdicts[run["scenario"]] = {True: "yes", False: "no", None: "unknown"}[
+                run["avoidable"]
+            ]
+        rows = [
+            [name, verdicts[name], *(cells.get(c, "") for c in columns)]
+            for name, cells in sorted(by_scenario.items())
+        ]
+        bad = [r for r in runs if r["collision"] and r["avoidable"] is True]
+        verdict = (
+            "No collision in any scenario the physics allows avoiding."
+            if not bad
+            else "Avoidable, yet collided: "
+            + ", ".join(f"{_scenario_column(r)} in {r['scenario']}" for r in bad)
+            + "."
+        )
+        return "\n\n".join(
+            [
+                f"`{path}`: the shipped suite (docs/scenarios.md) for every evaluated policy "
+                'and, as "(C)", its exported step function. Each cell is the smallest TTC [s] '
+                '("-": never closing in) or **hit** and the closing speed [m/s] of a collision; '
+                '"avoidable" is decided from the physics and the configuration before the run.',
+                self.ledger.table(["scenario", "avoidable", *columns], rows),
+                verdict,
+            ]
+        )
+
+    def _scenario_cell(self, path: str, i: int, run: dict[str, Any]) -> Cell | str:
+        if run["collision"]:
+            return self.ledger.cells(
+                "**hit {}**", [(path, pointer("runs", i, "impact_speed_mps"), ".1f")]
+            )
+        if run["min_ttc_s"] is None:
+            return "-"
+        return self.ledger.num(path, pointer("runs", i, "min_ttc_s"), ".1f")
+
     def _gap_window_cell(
         self, path: str, i: int, window: dict[str, Any], policy: str, cycle: str
     ) -> Cell:
@@ -631,11 +682,18 @@ class Report:
         gap_window = self.gap_window()
         if gap_window is not None:
             parts += ["## Gap window: what a longer sensor range is worth", gap_window]
+        scenarios = self.scenarios()
+        if scenarios is not None:
+            parts += ["## Scenarios: cut-ins, stops, dropouts, noise and delays", scenarios]
         parts += ["## Footprint of the exported C", self.footprint()]
         parts += ["## FMUs (co-simulation, FMI 3.0 and 2.0)", self.fmu()]
         parts += ["## HiL over virtual SocketCAN", self.hil()]
         parts += ["## Result files", self.sources()]
         return "\n\n".join(parts) + "\n"
+
+
+def _scenario_column(run: dict[str, Any]) -> str:
+    return run["policy"] if run["runner"] == "python" else f"{run['policy']} (C)"
 
 
 def seed_summary_path() -> Path:
