@@ -97,7 +97,8 @@ def test_environment_has_the_simulators_dynamics(models):
 
 
 def test_collision_and_lost_gap_terminate_and_the_cycle_end_truncates(models):
-    config = Config()
+    # the safety check off: it would keep full throttle off the front car
+    config = config_from_mapping({"constraints": {"safety_front_decel_mps2": 0.0}})
     env = EcoAccEnv(config, ["hwfet"], "continuous", models)
     env.reset(seed=0, options={"exploring_start": False})
     for _ in range(400):  # never move: the front car drives away
@@ -111,6 +112,13 @@ def test_collision_and_lost_gap_terminate_and_the_cycle_end_truncates(models):
         if terminated:
             break
     assert terminated and info["collision"]
+    guarded = EcoAccEnv(Config(), ["hwfet"], "continuous", models)
+    guarded.reset(seed=0, options={"exploring_start": False})
+    for _ in range(400):  # full throttle with the paper's safety check: it brakes in time
+        _, _, terminated, truncated, info = guarded.step(np.array([1.0, -1.0], np.float32))
+        if terminated:
+            break
+    assert not info["collision"]
     short = EcoAccEnv(config, ["hwfet"], "discrete", models)
     short.reset(seed=0, options={"exploring_start": False})
     short._k = short._cycle.speed_mps.size - 2  # one step before the end of the cycle

@@ -124,7 +124,8 @@ def test_a_trip_run_goes_on_until_the_host_parks_behind_the_front_car(models):
 @pytest.mark.parametrize("kind", ["discrete", "continuous"])
 def test_pretraining_clones_the_teacher_and_warms_the_critic(models, kind):
     torch.manual_seed(0)
-    config = config_from_mapping({"rl": SMALL})
+    # the safety check off: the clone is judged on the teacher's own states
+    config = config_from_mapping({"rl": SMALL, "constraints": {"safety_front_decel_mps2": 0.0}})
     env = EcoAccEnv(config, ["hwfet"], kind, models)
     env.reset(seed=0)
     agent = build_agent("dqn" if kind == "discrete" else "ddpg", env, config)
@@ -238,7 +239,8 @@ class _GreedyTeacher:
 
 
 def test_the_greedy_evaluation_drives_to_the_trips_end(models):
-    config = Config()
+    # the safety check off: it would keep the flat-out policy below off the front car
+    config = config_from_mapping({"constraints": {"safety_front_decel_mps2": 0.0}})
     env = EcoAccEnv(config, ["hwfet"], "discrete", models)
     front = front_km_per_kwh(models, config, ("hwfet",))
     idm = IdmPolicy(config.idm, models, config.simulation.time_step_s)
