@@ -39,6 +39,7 @@ from .policies import REGISTRY, exported_names, learned_names, policy_names
 from .provenance import digest, file_sha256, toolkit_hash
 from .report import STATE_FILE, write_report
 from .report.document import SCENARIOS_DIR
+from .scenarios.spec import shipped_scenarios
 from .simulation.simulator import EvalProtocol
 from .sweep import Needs, evaluate_sweep, folders, run_phases
 from .tables import EVALUATION_COLUMNS, text_table
@@ -317,7 +318,6 @@ def _fmus(config: Config, models: Models, options: PipelineOptions) -> None:
 
 def _scenarios(config: Config, options: PipelineOptions, policies: Sequence[str]) -> dict[str, Any]:
     """The shipped scenario suite for the evaluated policies and their exported C."""
-    from .scenarios.spec import shipped_scenarios
     from .scenarios.suite import (  # deferred: the suite loads the exported C through ctypes
         SCENARIO_POLICIES,
         avoidable_collisions,
