@@ -17,7 +17,7 @@ extern "C" {
 
 typedef struct {
     ecoacc_trend_t trend; /* the front speed at the last valid step */
-    ecoacc_comfort_t comfort; /* the last speed and acceleration */
+    ecoacc_comfort_t comfort; /* the command layer: speeds, commands sent, gap */
 } ecoacc_adp_state_t;
 
 /* Reset the state before the first step (and after a restart). */

@@ -17,7 +17,7 @@ extern "C" {
 
 typedef struct {
     uint32_t steps; /* steps since init (DP-I keeps no other state) */
-    ecoacc_comfort_t comfort; /* the last speed and acceleration */
+    ecoacc_comfort_t comfort; /* the command layer: speeds, commands sent, gap */
 } ecoacc_dp1_state_t;
 
 /* Reset the state before the first step (and after a restart). */

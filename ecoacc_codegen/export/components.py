@@ -98,8 +98,8 @@ def trend_state_field(prefix: str) -> str:
 
 
 def comfort_state_field(prefix: str) -> str:
-    """The state of the command layer's comfort limits."""
-    return f"{prefix}_comfort_t comfort; /* the last speed and acceleration */"
+    """The state of the command layer (comfort limits and safety check)."""
+    return f"{prefix}_comfort_t comfort; /* the command layer: speeds, commands sent, gap */"
 
 
 def comfort_context(config: Config) -> dict[str, Any] | None:
