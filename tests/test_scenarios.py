@@ -19,14 +19,14 @@ from ecoacc_codegen.scenarios.avoidability import (
     smallest_avoidable_ttc_s,
     standstill_margin_holds,
 )
-from ecoacc_codegen.scenarios.runner import config_knowing_delays, run_scenario
+from ecoacc_codegen.scenarios.runner import ScenarioRun, constraints_knowing_delays, run_scenario
 from ecoacc_codegen.scenarios.spec import (
     RADAR_GAP_STD_M,
     load_scenario,
     scenario_from_mapping,
     shipped_scenarios,
 )
-from ecoacc_codegen.scenarios.suite import CStepPolicy
+from ecoacc_codegen.scenarios.suite import CStepPolicy, noise_cost_table
 from ecoacc_codegen.simulation.comfort import with_comfort_limits
 from ecoacc_codegen.simulation.policy import IdmPolicy, NetForce, command_for_speed
 
@@ -318,11 +318,12 @@ def test_a_gap_read_long_beyond_the_kept_margin_makes_a_stop_unavoidable(idm, mo
 
 def test_the_suite_tells_the_safety_check_a_scenarios_delays():
     delayed = scenario(measurement_delay_s=1.0, actuator_delay_s=2.0)
-    c = config_knowing_delays(Config(), delayed).constraints
+    c = constraints_knowing_delays(Config().constraints, delayed)
     assert (c.safety_measurement_delay_s, c.safety_actuator_delay_s) == (1.0, 2.0)
-    assert config_knowing_delays(Config(), scenario()) == Config()
+    assert constraints_knowing_delays(Config().constraints, scenario()) == Config().constraints
     off = config_from_mapping({"constraints": {"safety_front_decel_mps2": 0.0}})
-    assert config_knowing_delays(off, delayed) == off  # no check: nothing to tell
+    # no check: nothing to tell
+    assert constraints_knowing_delays(off.constraints, delayed) == off.constraints
 
 
 def test_a_known_delay_keeps_the_host_off_the_stopping_car(models):
@@ -333,9 +334,10 @@ def test_a_known_delay_keeps_the_host_off_the_stopping_car(models):
         [{"kind": "brake", "time_s": 10.0, "decel_mps2": 2.5}], gap=40.0, measurement_delay_s=1.0
     )
     runs = {}
-    for name, cfg in (("told", config_knowing_delays(road, stop)), ("untold", road)):
-        idm = IdmPolicy(cfg.idm, models, 1.0)
-        policy = with_comfort_limits(idm, models, cfg.constraints, 1.0)
+    told = constraints_knowing_delays(road.constraints, stop)
+    for name, layer in (("told", told), ("untold", road.constraints)):
+        idm = IdmPolicy(road.idm, models, 1.0)
+        policy = with_comfort_limits(idm, models, layer, 1.0)
         runs[name] = run_scenario(policy, stop, models, road).metrics
     assert not runs["told"]["collision"] and runs["untold"]["collision"]
 
@@ -410,3 +412,20 @@ def test_the_exported_c_runs_beside_python_and_takes_the_validity_flag(tmp_path,
     # told the target is not valid, the C holds the speed as the runner does for Python: no
     # braking at the 2 m/s² fallback (docs/export.md)
     assert rows["c"]["max_decel_mps2"] < 1.5 and rows["python"]["max_decel_mps2"] < 1.5
+
+
+def test_the_noise_table_pairs_each_exact_cycle_with_its_noisy_run():
+    def run(name, policy, km_per_kwh, capped=0, ttc=None):
+        metrics = {"km_per_kWh": km_per_kwh, "collision": False, "min_ttc_s": ttc}
+        metrics["safety_interventions"] = capped
+        return ScenarioRun(name, policy, "python", {}, metrics)
+
+    runs = [
+        run("cycle_us06", "dp1", 7.5),
+        run("noise_radar_us06", "dp1", 7.4, capped=2, ttc=3.25),
+        run("cut_in_mid_close", "dp1", 9.0),
+    ]
+    lines = noise_cost_table(runs).splitlines()
+    assert lines[0].startswith("| controller | us06 exact / noisy [km/kWh] | collisions")
+    assert lines[2] == "| dp1 | 7.500 / 7.400 | 0 | 3.2 | 2 |"
+    assert noise_cost_table(runs[1:]) is None  # no exact run to pair with

@@ -16,6 +16,7 @@ from ..paper import paper_results_path
 from ..policies import REGISTRY, PolicyKind, names_of, policy_names
 from ..provenance import file_sha256
 from ..resources import data_dir
+from ..scenarios.suite import run_label, verdict_text
 from . import figures
 from .ledger import Cell, Ledger, pointer
 
@@ -449,16 +450,14 @@ class Report:
         if not (self.folder / path).is_file():
             return None
         runs = self.ledger.load(path)["runs"]
-        columns = list(dict.fromkeys(_scenario_column(r) for r in runs))
+        columns = list(dict.fromkeys(run_label(r["policy"], r["runner"]) for r in runs))
         by_scenario: dict[str, dict[str, Cell | str]] = {}
         verdicts: dict[str, str] = {}
         for i, run in enumerate(runs):
-            by_scenario.setdefault(run["scenario"], {})[_scenario_column(run)] = (
+            by_scenario.setdefault(run["scenario"], {})[run_label(run["policy"], run["runner"])] = (
                 self._scenario_cell(path, i, run)
             )
-            verdicts[run["scenario"]] = {True: "yes", False: "no", None: "unknown"}[
-                run["avoidable"]
-            ]
+            verdicts[run["scenario"]] = verdict_text(run["avoidable"])
         rows = [
             [name, verdicts[name], *(cells.get(c, "") for c in columns)]
             for name, cells in sorted(by_scenario.items())
@@ -468,7 +467,7 @@ class Report:
             "No collision in any scenario the physics allows avoiding."
             if not bad
             else "Avoidable, yet collided: "
-            + ", ".join(f"{_scenario_column(r)} in {r['scenario']}" for r in bad)
+            + ", ".join(f"{run_label(r['policy'], r['runner'])} in {r['scenario']}" for r in bad)
             + "."
         )
         return "\n\n".join(
@@ -690,10 +689,6 @@ class Report:
         parts += ["## HiL over virtual SocketCAN", self.hil()]
         parts += ["## Result files", self.sources()]
         return "\n\n".join(parts) + "\n"
-
-
-def _scenario_column(run: dict[str, Any]) -> str:
-    return run["policy"] if run["runner"] == "python" else f"{run['policy']} (C)"
 
 
 def seed_summary_path() -> Path:

@@ -81,19 +81,20 @@ def kept_standstill_gap_m(constraints: ConstraintsConfig, dt_s: float) -> float:
     return safety_standstill_gap_m(constraints, dt_s)
 
 
-def config_knowing_delays(config: Config, scenario: Scenario) -> Config:
-    """``config`` with its safety check told the scenario's delays (they are the car's: its
-    sensor's latency and its actuators' lag), where the profile has a check and the
+def constraints_knowing_delays(
+    constraints: ConstraintsConfig, scenario: Scenario
+) -> ConstraintsConfig:
+    """``constraints`` with the safety check told the scenario's delays (they are the car's:
+    its sensor's latency and its actuators' lag), where the profile has a check and the
     scenario's delays exceed the check's own."""
-    c = config.constraints
+    c = constraints
     if c.safety_front_decel_mps2 <= 0.0:
-        return config
-    known = dataclasses.replace(
+        return c
+    return dataclasses.replace(
         c,
         safety_measurement_delay_s=max(c.safety_measurement_delay_s, scenario.measurement_delay_s),
         safety_actuator_delay_s=max(c.safety_actuator_delay_s, scenario.actuator_delay_s),
     )
-    return config if known == c else dataclasses.replace(config, constraints=known)
 
 
 def run_scenario(

@@ -24,7 +24,7 @@ from ..policies import (
     names_of,
 )
 from ..simulation.policy import MotorBrake, Observation, Policy
-from .runner import ScenarioRun, config_knowing_delays, run_scenario
+from .runner import ScenarioRun, constraints_knowing_delays, run_scenario
 from .spec import Scenario, load_scenario, scenario_file
 
 _log = logging.getLogger(__name__)
@@ -87,7 +87,7 @@ class _Controllers:
         self.built: dict[tuple[str, str], Policy] = {}
 
     def get(self, name: str, scenario: Scenario) -> Policy:
-        layer = config_knowing_delays(self.config, scenario).constraints
+        layer = constraints_knowing_delays(self.config.constraints, scenario)
         key = (name, scenario.trace.name, layer)
         if key not in self.built:
             context = PolicyContext(
@@ -185,22 +185,27 @@ def _number(value: float | None, digits: int = 2) -> str:
     return "-" if value is None else f"{value:.{digits}f}"
 
 
-def _verdict(value: bool | None) -> str:
+def verdict_text(value: bool | None) -> str:
+    """A scenario's avoidability as the tables print it."""
     return {True: "yes", False: "no", None: "unknown"}[value]
+
+
+def run_label(policy: str, runner: str) -> str:
+    """A run's column: the policy, and "(C)" for its exported step function."""
+    return policy if runner == "python" else f"{policy} (C)"
 
 
 def table_row(run: ScenarioRun) -> list[str]:
     """One run's cells in :data:`TABLE_COLUMNS`' order."""
     m = run.metrics
-    label = run.policy if run.runner == "python" else f"{run.policy} (C)"
     collision = "no"
     if m["collision"]:
         collision = f"yes at {m['collision_time_s']:g} s ({m['impact_speed_mps']:.2f} m/s)"
     return [
         run.scenario,
-        label,
+        run_label(run.policy, run.runner),
         collision,
-        _verdict(m["avoidable"]),
+        verdict_text(m["avoidable"]),
         _number(m["min_ttc_s"]),
         _number(m["min_time_gap_s"]),
         _number(m.get("max_decel_mps2")),
@@ -231,7 +236,7 @@ def summary_lines(outcome: SuiteOutcome) -> list[str]:
     if bad:
         lines.append(
             "avoidable, yet collided: "
-            + ", ".join(f"{table_row(r)[1]} in {r.scenario}" for r in bad)
+            + ", ".join(f"{run_label(r.policy, r.runner)} in {r.scenario}" for r in bad)
         )
     else:
         lines.append("no collision in any scenario the physics allows avoiding")
@@ -249,12 +254,12 @@ def _ttc_cell(run: ScenarioRun) -> str:
 def ttc_matrix(runs: Sequence[ScenarioRun]) -> str:
     """Scenario x controller, each cell the smallest TTC [s] ("-": never closing in) or
     **hit v** (a collision at closing speed v [m/s]), beside the scenario's verdict."""
-    columns = list(dict.fromkeys(table_row(r)[1] for r in runs))
+    columns = list(dict.fromkeys(run_label(r.policy, r.runner) for r in runs))
     cells: dict[str, dict[str, str]] = {}
     verdicts: dict[str, str] = {}
     for run in runs:
-        cells.setdefault(run.scenario, {})[table_row(run)[1]] = _ttc_cell(run)
-        verdicts[run.scenario] = _verdict(run.metrics["avoidable"])
+        cells.setdefault(run.scenario, {})[run_label(run.policy, run.runner)] = _ttc_cell(run)
+        verdicts[run.scenario] = verdict_text(run.metrics["avoidable"])
     lines = [
         "| scenario | avoidable | " + " | ".join(columns) + " |",
         "| --- | --- | " + " | ".join(["---:"] * len(columns)) + " |",
@@ -265,9 +270,48 @@ def ttc_matrix(runs: Sequence[ScenarioRun]) -> str:
     return "\n".join(lines)
 
 
+#: A cycle as a scenario with exact measurements, and with radar-like noise (shipped pairs).
+EXACT_PREFIX, NOISY_PREFIX = "cycle_", "noise_radar_"
+
+
+def noise_cost_table(runs: Sequence[ScenarioRun]) -> str | None:
+    """What radar-like noise costs each controller: km/kWh exact / noisy for every cycle run
+    both as ``cycle_<name>`` and ``noise_radar_<name>``, collisions over both, the noisy
+    runs' smallest TTC and their capped steps; None without such a pair."""
+    by_key = {(r.scenario, run_label(r.policy, r.runner)): r.metrics for r in runs}
+    scenarios = {scenario for scenario, _ in by_key}
+    cycles = sorted(
+        s.removeprefix(EXACT_PREFIX)
+        for s in scenarios
+        if s.startswith(EXACT_PREFIX) and NOISY_PREFIX + s.removeprefix(EXACT_PREFIX) in scenarios
+    )
+    if not cycles:
+        return None
+    labels = list(dict.fromkeys(label for s, label in by_key if s.startswith(EXACT_PREFIX)))
+    km_per_kwh_heads = [f"{cycles[0]} exact / noisy [km/kWh]", *cycles[1:]]
+    lines = [
+        "| controller | " + " | ".join(km_per_kwh_heads) + " | collisions | "
+        f"smallest TTC, noisy [s] | capped steps, noisy ({' / '.join(cycles)}) |",
+        "| --- |" + " ---: |" * (len(cycles) + 3),
+    ]
+    for label in labels:
+        pairs = [
+            (by_key[(EXACT_PREFIX + c, label)], by_key[(NOISY_PREFIX + c, label)]) for c in cycles
+        ]
+        km_per_kwh = " | ".join(f"{a['km_per_kWh']:.3f} / {b['km_per_kWh']:.3f}" for a, b in pairs)
+        collisions = sum(int(a["collision"]) + int(b["collision"]) for a, b in pairs)
+        ttcs = [b["min_ttc_s"] for _, b in pairs if b["min_ttc_s"] is not None]
+        ttc = f"{min(ttcs):.1f}" if ttcs else "-"
+        capped = " / ".join(str(b["safety_interventions"]) for _, b in pairs)
+        lines.append(f"| {label} | {km_per_kwh} | {collisions} | {ttc} | {capped} |")
+    return "\n".join(lines)
+
+
 def write_suite(outcome: SuiteOutcome, out_dir: Path) -> dict[str, Path]:
-    """``scenarios.json`` (every run's figures), ``scenarios.md`` (the table) and
-    ``scenarios_ttc.md`` (the smallest TTC or the collision, scenario by controller)."""
+    """``scenarios.json`` (every run's figures), ``scenarios.md`` (the table),
+    ``scenarios_ttc.md`` (the smallest TTC or the collision, scenario by controller) and,
+    where the runs hold exact and noisy cycles, ``scenarios_noise.md``
+    (:func:`noise_cost_table`)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     data = {
@@ -284,8 +328,13 @@ def write_suite(outcome: SuiteOutcome, out_dir: Path) -> dict[str, Path]:
     )
     matrix = out_dir / "scenarios_ttc.md"
     matrix.write_text(ttc_matrix(outcome.runs) + "\n", encoding="utf-8")
-    return {
+    paths = {
         "json": write_json_atomic(out_dir / "scenarios.json", data),
         "table": table,
         "matrix": matrix,
     }
+    noise = noise_cost_table(outcome.runs)
+    if noise is not None:
+        paths["noise"] = out_dir / "scenarios_noise.md"
+        paths["noise"].write_text(noise + "\n", encoding="utf-8")
+    return paths
