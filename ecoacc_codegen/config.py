@@ -102,6 +102,13 @@ class ConstraintsConfig:
 
     speed_max_mps: float = _key(40.0, _positive, "host speed limit v_max")
     gap_max_m: float = _key(2000.0, _positive, "largest allowed gap")
+    gap_max_price_J_per_m: float = _key(
+        0.0,
+        _non_negative,
+        "the DP's far limit: a next gap beyond gap_max_m costs the value at gap_max_m plus this "
+        "per metre beyond (0 = beyond is infeasible, the paper's; the oracle keeps it so)",
+        hash_neutral=True,
+    )
     standstill_gap_m: float = _key(
         0.0, _non_negative, "safety margin d >= d0 + t_h*v: d0 (0 = paper, gap > 0 only)"
     )

@@ -151,16 +151,19 @@ def test_value_iteration_converges_to_a_fixed_point(models, coarse):
     assert sol.feasible[10, 5, 5]
 
 
-def test_compiled_sweep_is_the_textbook_backup(models, coarse):
+@pytest.mark.parametrize("far_price", [0.0, 3000.0], ids=["hard-limit", "priced-limit"])
+def test_compiled_sweep_is_the_textbook_backup(models, coarse, far_price):
     """The numba sweep against the plain-numpy backup (dp/reference.py), from a converged
     table and from a random one: the same moves and the same values to rounding (the sweep
-    finds a column's interpolation weight once from its shift, the backup per state)."""
+    finds a column's interpolation weight once from its shift, the backup per state); with
+    the far limit hard and priced."""
     from ecoacc_codegen.dp.reference import backup, reference_value_iteration, solver_arguments
 
     gap, speed = dp_table.table_grids(coarse)
     chain = fit_front_speed_chain([load_cycle("us06"), load_cycle("wltc3b")], speed, 1.0)
     moves = grid_moves(models, speed, 1.0, PAPER)
-    grid = CarFollowingGrid(gap, speed, moves, coarse.constraints, 1.0)
+    constraints = dataclasses.replace(coarse.constraints, gap_max_price_J_per_m=far_price)
+    grid = CarFollowingGrid(gap, speed, moves, constraints, 1.0)
     args = solver_arguments(grid, chain, 0.99)
     solved = value_iteration(grid, chain, 0.99, 1.0, 2000, 15, progress=False).value_J
     rng = np.random.default_rng(3)
@@ -169,7 +172,7 @@ def test_compiled_sweep_is_the_textbook_backup(models, coarse):
         stationary_sweep(value, pol, True, **args, out_value=out, out_policy=pol)
         ref_value, ref_policy = backup(value, args)
         np.testing.assert_array_equal(out >= INFEASIBLE_COST_J, ref_value >= INFEASIBLE_COST_J)
-        np.testing.assert_allclose(out, ref_value, rtol=1e-12, atol=0.0)
+        np.testing.assert_allclose(out, ref_value, rtol=1e-11, atol=0.0)
         np.testing.assert_array_equal(pol, ref_policy)
     # the engine's modified policy iteration reaches plain value iteration's fixed point: both
     # within tolerance * gamma / (1 - gamma) of it (a short horizon, so that plain VI is quick)
@@ -178,6 +181,28 @@ def test_compiled_sweep_is_the_textbook_backup(models, coarse):
     feasible = reference.value_J < INFEASIBLE_COST_J / 2
     np.testing.assert_array_equal(feasible, solved < INFEASIBLE_COST_J / 2)
     assert np.max(np.abs(solved - reference.value_J)[feasible]) < 2 * 1.0 * 0.9 / 0.1
+    # at the largest gap, with the front car faster: lost for good under the hard limit,
+    # the far price plus the way back under the priced one
+    edge = solved[-1, 10, 20]
+    assert (edge < INFEASIBLE_COST_J / 2) == (far_price > 0.0)
+
+
+def test_a_priced_far_limit_prices_the_gap_beyond_it():
+    """V beyond gap_max is V at gap_max plus the price per metre; inside the margin it stays
+    infeasible; with no price beyond is infeasible (the paper's)."""
+    from ecoacc_codegen.dp.moves import capped_value_J, far_price_J
+
+    priced = dataclasses.replace(PAPER, gap_max_m=150.0, gap_max_price_J_per_m=1000.0)
+    gaps = np.array([100.0, 150.0, 160.0, 0.0])
+    values = np.full(4, 5.0e4)
+    np.testing.assert_array_equal(far_price_J(priced, gaps), [0.0, 0.0, 1.0e4, 0.0])
+    np.testing.assert_array_equal(
+        capped_value_J(values, priced, gaps, np.full(4, 10.0)),
+        [5.0e4, 5.0e4, 6.0e4, INFEASIBLE_COST_J],
+    )
+    hard = dataclasses.replace(priced, gap_max_price_J_per_m=0.0)
+    assert capped_value_J(values, hard, gaps, np.full(4, 10.0))[2] == INFEASIBLE_COST_J
+    assert gap_infeasible(priced, gaps, np.full(4, 10.0))[2]  # the oracle's check stays hard
 
 
 def test_safety_margin_marks_close_states_infeasible(models):

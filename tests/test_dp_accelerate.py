@@ -3,6 +3,8 @@ exactly, the front-speed correction, and the table it reaches against the plain 
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from coarse_config import COARSE
@@ -135,9 +137,13 @@ def test_accelerated_solver_reaches_the_same_table_in_fewer_sweeps(small_problem
         assert np.max(np.abs(solution.value_J - tight.value_J)[tight.feasible]) < bound
 
 
-def test_accelerated_solver_reaches_plain_value_iterations_fixed_point(small_problem):
-    """Against the textbook numpy value iteration (a short horizon, so that it is quick)."""
+@pytest.mark.parametrize("far_price", [0.0, 3000.0], ids=["hard-limit", "priced-limit"])
+def test_accelerated_solver_reaches_plain_value_iterations_fixed_point(small_problem, far_price):
+    """Against the textbook numpy value iteration (a short horizon, so that it is quick), with
+    the far limit hard and priced."""
     grid, chain = small_problem
+    constraints = dataclasses.replace(grid.constraints, gap_max_price_J_per_m=far_price)
+    grid = dataclasses.replace(grid, constraints=constraints)
     fast = value_iteration(grid, chain, 0.9, 0.1, 2000, 15, progress=False, solver="accelerated")
     reference = reference_value_iteration(grid, chain, 0.9, 0.1)
     feasible = reference.value_J < INFEASIBLE_THRESHOLD_J
@@ -164,6 +170,7 @@ def test_the_coarse_system_sums_the_policys_transitions_state_by_state(small_pro
     got = _coarse_system(
         change, settled, policy, a["next_index"], a["next_weight"], a["host_dx"], a["chain_p"],
         a["chain_next"], a["front_dx"], a["gap_points"], a["margin"], float(a["gap_max"]),
+        float(a["far_price"]),
     )  # fmt: skip
     for name, g, w in zip(
         ("gram", "moments", "operator"), got, _coarse_sums(a, settled, policy, change), strict=True

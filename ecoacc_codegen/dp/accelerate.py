@@ -123,6 +123,7 @@ def _policy_value(args: dict, policy: np.ndarray, pinned: np.ndarray) -> np.ndar
         args["gap_cost"],
         args["margin"],
         float(args["gap_max"]),
+        float(args["far_price"]),
         float(args["discount"]),
     )
     unknown = np.flatnonzero(free)
@@ -147,7 +148,7 @@ def _policy_value(args: dict, policy: np.ndarray, pinned: np.ndarray) -> np.ndar
 @numba.njit(cache=True)
 def _policy_matrix(
     policy, pinned, cost, next_index, next_weight, host_dx, front_dx, gap_points, gap_cost,
-    margin, gap_max, discount,
+    margin, gap_max, far_price, discount,
 ):  # fmt: skip
     """gamma P of a policy on one front speed as (row, column, weight) triplets over the flat
     (gap, speed) states, the stage cost plus the discounted infeasible cost of leaving the
@@ -177,8 +178,14 @@ def _policy_matrix(
                 w_speed = 1.0 - next_weight[j, m] if side == 0 else next_weight[j, m]
                 if w_speed == 0.0:
                     continue
-                if d_next <= margin[jp] or d_next > gap_max:
+                if d_next <= margin[jp] or (d_next > gap_max and far_price <= 0.0):
                     b += discount * w_speed * INFEASIBLE_COST_J
+                    continue
+                if d_next > gap_max:  # the value at the largest gap plus the far price
+                    b += discount * w_speed * far_price * (d_next - gap_max)
+                    rows[n], cols[n] = s, (nd - 1) * nv + jp
+                    weights[n] = discount * w_speed
+                    n += 1
                     continue
                 k, w_gap = kernels.gap_cell(d_next, gap_min, gap_step, nd)
                 for kk, w in ((k, 1.0 - w_gap), (k + 1, w_gap)):
@@ -206,7 +213,7 @@ def front_speed_correction(
     gram, moments, operator = _coarse_system(
         last_change, settled, policy, a["next_index"], a["next_weight"], a["host_dx"],
         a["chain_p"], a["chain_next"], a["front_dx"], a["gap_points"], a["margin"],
-        float(a["gap_max"]),
+        float(a["gap_max"]), float(a["far_price"]),
     )  # fmt: skip
     determinant = gram[:, 0, 0] * gram[:, 1, 1] - gram[:, 0, 1] ** 2
     live = np.flatnonzero(determinant > 1e-9 * np.maximum(gram[:, 0, 0], 1.0) ** 2)
@@ -238,7 +245,7 @@ def _gap_coordinate(gap_points: np.ndarray) -> np.ndarray:
 @numba.njit(cache=True, parallel=True)
 def _coarse_system(
     change, settled, policy, next_index, next_weight, host_dx, chain_p, chain_next, front_dx,
-    gap_points, margin, gap_max,
+    gap_points, margin, gap_max, far_price,
 ):  # fmt: skip
     """The Galerkin system of the coarse correction over the ``settled`` states, per front
     speed f and basis function b in (1, u), u the gap scaled to [0, 1]: ``gram[f, b, b']`` =
@@ -282,7 +289,7 @@ def _coarse_system(
                             continue
                         sums = _settled_mass(
                             lo, hi, shift, settled[:, jp, lp], margin[jp], gap_points, gap_max,
-                            u_of,
+                            far_price, u_of,
                         )  # fmt: skip
                         weight = chain_p[f, t] * w_speed
                         for b in range(4):
@@ -295,16 +302,19 @@ def _coarse_system(
 
 
 @numba.njit(cache=True, inline="always")
-def _settled_mass(lo, hi, shift, settled_column, margin, gap_points, gap_max, u_of):
+def _settled_mass(
+    lo, hi, shift, settled_column, margin, gap_points, gap_max, far_price, u_of
+):  # fmt: skip
     """Over the gaps ``lo <= i < hi`` of a column, the sums of b(i) times b' at the next gap
     ``gap_i + shift`` (linear between nodes, zero at nodes not settled, at or inside
-    ``margin`` and past ``gap_max``), for (b, b') = (1, 1), (1, u), (u, 1), (u, u)."""
+    ``margin`` and past ``gap_max`` unless priced there: then b' at the last node), for
+    (b, b') = (1, 1), (1, u), (u, 1), (u, u)."""
     nd = settled_column.shape[0]
     offset, w = kernels.stencil_cell(shift, gap_points)
     s11, s1u, su1, suu = 0.0, 0.0, 0.0, 0.0
     for i in range(lo, hi):
         d_next = gap_points[i] + shift
-        if d_next <= margin or d_next > gap_max:
+        if d_next <= margin or (d_next > gap_max and far_price <= 0.0):
             continue
         k = i + offset
         if k >= nd - 1:  # at or past the last node: feasible only on it

@@ -69,6 +69,7 @@ class CarFollowingGrid:
             "gap_cost": self.gap_weight_W_per_m * self.gap.points * self.dt_s,
             "margin": self.constraints.standstill_gap_m + self.constraints.time_gap_s * speeds,
             "gap_max": float(self.constraints.gap_max_m),
+            "far_price": float(self.constraints.gap_max_price_J_per_m),
         }
 
 
@@ -280,7 +281,7 @@ def backward_induction(
     progress: bool = True,
 ) -> TimeIndexedSolution:
     """Finite-horizon DP with the front profile known (``front_speed_mps``: N+1 samples)."""
-    args = grid.kernel_arguments()
+    args = {**grid.kernel_arguments(), "far_price": 0.0}  # the bound keeps the window hard
     n_steps = front_speed_mps.size - 1
     nd, nv = grid.gap.n, grid.speed.n
     values = np.empty((n_steps + 1, nd, nv), dtype=np.float32)

@@ -37,6 +37,22 @@ def stencil_cell(shift_m: float, gap_points: np.ndarray) -> tuple[int, float]:
 
 
 @numba.njit(cache=True, inline="always")
+def edge_value(
+    at_gap: float, top: float, d_next: float, margin: float, gap_max: float, far_price: float
+) -> float:
+    """``at_gap`` (V interpolated at ``d_next``) inside the feasible set; the infeasible cost
+    at or inside ``margin``; beyond ``gap_max``, ``top`` (V at ``gap_max``) plus ``far_price``
+    per metre beyond, or the infeasible cost where ``far_price`` is 0."""
+    if d_next <= margin:
+        return INF
+    if d_next > gap_max:
+        if far_price <= 0.0:
+            return INF
+        return min(top + far_price * (d_next - gap_max), INF)
+    return min(at_gap, INF)
+
+
+@numba.njit(cache=True, inline="always")
 def _gap_value(
     value: np.ndarray,
     d_next: float,
@@ -46,10 +62,13 @@ def _gap_value(
     gap_step: float,
     margin: float,
     gap_max: float,
+    far_price: float,
 ) -> float:
-    """V(d_next, v_jp, v_f,lp), linear in the gap; the infeasible cost outside the feasible set."""
+    """V(d_next, v_jp, v_f,lp), linear in the gap, outside the feasible set as
+    :func:`edge_value` says."""
+    top = value[value.shape[0] - 1, jp, lp]
     if d_next <= margin or d_next > gap_max:
-        return INF
+        return edge_value(top, top, d_next, margin, gap_max, far_price)
     k, w = gap_cell(d_next, gap_min, gap_step, value.shape[0])
     out = (1.0 - w) * value[k, jp, lp] + w * value[k + 1, jp, lp]
     return min(out, INF)
@@ -66,11 +85,14 @@ def _next_value(
     gap_step: float,
     margin: np.ndarray,
     gap_max: float,
+    far_price: float,
 ) -> float:
     """V(d_next, v+, v_f,lp) with v+ between speed nodes jp and jp + 1 (weight wv)."""
-    out = _gap_value(value, d_next, jp, lp, gap_min, gap_step, margin[jp], gap_max)
+    out = _gap_value(value, d_next, jp, lp, gap_min, gap_step, margin[jp], gap_max, far_price)
     if wv > 0.0:
-        upper = _gap_value(value, d_next, jp + 1, lp, gap_min, gap_step, margin[jp + 1], gap_max)
+        upper = _gap_value(
+            value, d_next, jp + 1, lp, gap_min, gap_step, margin[jp + 1], gap_max, far_price
+        )
         out = (1.0 - wv) * out + wv * upper
     return out
 
@@ -87,11 +109,12 @@ def _add_column_values(
     host_dx: float,
     gap_points: np.ndarray,
     gap_max: float,
+    far_price: float,
 ) -> None:
     """``expected[i] += weight * V(d_next)`` for ``lo <= i < hi``, with
     ``d_next = gap_i + front_dx - host_dx`` and V linear in the gap along ``column`` (one
-    host speed, one front speed); the infeasible cost where ``d_next`` is at or inside
-    ``margin`` or beyond ``gap_max``, as :func:`_gap_value` decides it.
+    host speed, one front speed); at or inside ``margin`` and beyond ``gap_max`` as
+    :func:`edge_value` decides it.
 
     On the uniform gap grid every ``d_next`` of the column lies the same fraction of a cell
     past its node, so the node offset and the weight are found once from the shift: a
@@ -109,15 +132,14 @@ def _add_column_values(
     gaps = gap_points[first:last]
     below = column[first + offset : last + offset]
     above = column[first + offset + 1 : last + offset + 1]
+    top = column[nd - 1]
     for q in range(last - first):
         d_next = gaps[q] + front_dx - host_dx
-        inside = (d_next > margin) & (d_next <= gap_max)
-        at_gap = min((1.0 - w) * below[q] + w * above[q], INF)
-        out[q] += weight * (at_gap if inside else INF)
-    for i in range(last, hi):  # the next gap at or past the last node: feasible only on it
+        at_gap = (1.0 - w) * below[q] + w * above[q]
+        out[q] += weight * edge_value(at_gap, top, d_next, margin, gap_max, far_price)
+    for i in range(last, hi):  # the next gap at or past the last node: V there, or beyond
         d_next = gap_points[i] + front_dx - host_dx
-        inside = (d_next > margin) & (d_next <= gap_max)
-        expected[i] += weight * (min(column[nd - 1], INF) if inside else INF)
+        expected[i] += weight * edge_value(top, top, d_next, margin, gap_max, far_price)
 
 
 @numba.njit(cache=True, inline="always")
@@ -137,6 +159,7 @@ def _expected_values(
     margin: np.ndarray,
     gap_points: np.ndarray,
     gap_max: float,
+    far_price: float,
 ) -> None:
     """``expected[lo:hi]``: E[V(d_next, v+, v_f+)] over the front speed's transitions from
     ``f`` for one move (next speed between nodes ``jp`` and ``jp + 1``, weight ``wv``), at
@@ -152,18 +175,18 @@ def _expected_values(
             scratch[lo:hi] = 0.0
             _add_column_values(
                 scratch, lo, hi, columns[jp, lp], 1.0 - wv, margin[jp], fdx, host_dx,
-                gap_points, gap_max,
+                gap_points, gap_max, far_price,
             )  # fmt: skip
             _add_column_values(
                 scratch, lo, hi, columns[jp + 1, lp], wv, margin[jp + 1], fdx, host_dx,
-                gap_points, gap_max,
+                gap_points, gap_max, far_price,
             )  # fmt: skip
             for i in range(lo, hi):
                 expected[i] += p * scratch[i]
         else:
             _add_column_values(
                 expected, lo, hi, columns[jp, lp], p, margin[jp], fdx, host_dx, gap_points,
-                gap_max,
+                gap_max, far_price,
             )  # fmt: skip
 
 
@@ -184,6 +207,7 @@ def stationary_sweep(
     gap_cost: np.ndarray,
     margin: np.ndarray,
     gap_max: float,
+    far_price: float,
     discount: float,
     out_value: np.ndarray,
     out_policy: np.ndarray,
@@ -233,7 +257,7 @@ def stationary_sweep(
                     _expected_values(
                         expected, scratch, lo, hi, columns, next_index[j, move],
                         next_weight[j, move], host_dx[j, move], f, chain_p, chain_next,
-                        front_dx, margin, gap_points, gap_max,
+                        front_dx, margin, gap_points, gap_max, far_price,
                     )  # fmt: skip
                     c = cost[j, move]
                     if greedy:
@@ -268,6 +292,7 @@ def time_step_sweep(
     gap_cost: np.ndarray,
     margin: np.ndarray,
     gap_max: float,
+    far_price: float,
     out_value: np.ndarray,
     out_policy: np.ndarray,
 ) -> None:
@@ -300,6 +325,7 @@ def time_step_sweep(
                         gap_step,
                         margin,
                         gap_max,
+                        far_price,
                     )
                 )
                 if q < best:

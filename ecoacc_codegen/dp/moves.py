@@ -166,18 +166,46 @@ def _bisect(feasible, inside: np.ndarray, outside: np.ndarray) -> np.ndarray:
 
 
 def gap_infeasible(
-    constraints: ConstraintsConfig, gap_m: np.ndarray, speed_mps: np.ndarray
+    constraints: ConstraintsConfig,
+    gap_m: np.ndarray,
+    speed_mps: np.ndarray,
+    far_priced: bool = False,
 ) -> np.ndarray:
-    """Collision (or inside the safety margin), or farther than gap_max."""
-    return (gap_m <= gap_margin_m(constraints, speed_mps)) | (gap_m > constraints.gap_max_m)
+    """Collision (or inside the safety margin), or farther than gap_max (unless
+    ``far_priced`` and the profile prices the far limit: ``gap_max_price_J_per_m``)."""
+    beyond = np.asarray(gap_m) > constraints.gap_max_m
+    if far_priced and constraints.gap_max_price_J_per_m > 0.0:
+        beyond = np.zeros_like(beyond)
+    return (gap_m <= gap_margin_m(constraints, speed_mps)) | beyond
+
+
+def far_price_J(constraints: ConstraintsConfig, gap_m: np.ndarray) -> np.ndarray:
+    """The far limit's price of a gap: ``gap_max_price_J_per_m`` per metre beyond gap_max_m."""
+    beyond_m = np.maximum(np.asarray(gap_m, dtype=float) - constraints.gap_max_m, 0.0)
+    return constraints.gap_max_price_J_per_m * beyond_m
+
+
+#: With a priced far limit the controllers take measured gaps up to this many times gap_max_m
+#: (larger ones are clamped there, as the exported C's input sanitiser does).
+FAR_INPUT_SPAN = 2.0
+
+
+def measured_gap_max_m(constraints: ConstraintsConfig) -> float:
+    """The largest measured gap a DP controller takes as it is: gap_max_m, or with a priced
+    far limit :data:`FAR_INPUT_SPAN` times it (beyond the window the table steers back)."""
+    if constraints.gap_max_price_J_per_m > 0.0:
+        return FAR_INPUT_SPAN * constraints.gap_max_m
+    return constraints.gap_max_m
 
 
 def capped_value_J(
     value_J: np.ndarray, constraints: ConstraintsConfig, gap_m: np.ndarray, speed_mps: np.ndarray
 ) -> np.ndarray:
-    """Interpolated values with the infeasible cost outside the feasible set (and as a cap)."""
-    bad = gap_infeasible(constraints, gap_m, speed_mps)
-    return np.where(bad, INFEASIBLE_COST_J, np.minimum(value_J, INFEASIBLE_COST_J))
+    """Interpolated values (clamped at the grid, so V at gap_max beyond it) plus the far
+    price, with the infeasible cost outside the feasible set (and as a cap)."""
+    bad = gap_infeasible(constraints, gap_m, speed_mps, far_priced=True)
+    priced = np.asarray(value_J) + far_price_J(constraints, gap_m)
+    return np.where(bad, INFEASIBLE_COST_J, np.minimum(priced, INFEASIBLE_COST_J))
 
 
 #: The far-side fallback's acceleration towards the front car's speed (at most the profile's

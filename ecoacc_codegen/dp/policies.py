@@ -38,6 +38,7 @@ from .moves import (
     capped_value_J,
     fallback_next_speed_mps,
     gap_infeasible,
+    measured_gap_max_m,
     step_cost,
 )
 from .table import ValueTable
@@ -61,6 +62,7 @@ class _TableLookAhead:
     ) -> None:
         self.table, self.models, self.config = table, models, config
         self.looked_up = table if looked_up is None else looked_up
+        self.lookup_gap_top_m = self.looked_up.gap.max  # the top of lookup's gap axis
         self.dt = config.simulation.time_step_s
         self.speed_max = config.constraints.speed_max_mps
         veh = models.vehicle
@@ -73,7 +75,8 @@ class _TableLookAhead:
         self.last_step_infeasible = False  # no candidate kept the state feasible (last act)
 
     def lookup(self, gap_m: np.ndarray, speed_mps: np.ndarray, front_mps: np.ndarray) -> np.ndarray:
-        """``looked_up`` at continuous states (trilinear; an exported table may replace it)."""
+        """``looked_up`` at continuous states (trilinear, clamped at ``lookup_gap_top_m``; an
+        exported table may replace it, and its top)."""
         table = self.looked_up
         return interp_trilinear(table.value_J, table.axes, gap_m, speed_mps, front_mps)
 
@@ -98,12 +101,15 @@ class _TableLookAhead:
         val = self.lookup(gap_m, speed_mps, front_mps)
         return capped_value_J(val, self.config.constraints, gap_m, speed_mps)
 
-    @staticmethod
-    def measured(obs: Observation, speed_max: float) -> tuple[float, float, float]:
-        """(gap, speed, front speed) clipped to the table's domain."""
+    def measured(self, obs: Observation, speed_max: float) -> tuple[float, float, float]:
+        """(gap, speed, front speed) clipped to the table's domain (the gap only where the
+        far limit is priced, at :func:`.measured_gap_max_m`)."""
         v = float(np.clip(obs.speed_mps, 0.0, speed_max))
         vf = float(np.clip(obs.front_speed_mps, 0.0, speed_max))
-        return float(obs.gap_m), v, vf
+        d = float(obs.gap_m)
+        if self.config.constraints.gap_max_price_J_per_m > 0.0:
+            d = min(d, measured_gap_max_m(self.config.constraints))
+        return d, v, vf
 
 
 class DpForward1Policy(_TableLookAhead):
@@ -144,7 +150,11 @@ class DpForward1Policy(_TableLookAhead):
         move = step_cost(self.models, v, cand, self.dt, self.config.constraints)
         # the gap after the step but for the front car's half of its next speed (in E)
         gap_m = d + 0.5 * vf * self.dt - move.host_dx_m
-        expected = np.minimum(self.lookup(gap_m, cand, np.full(cand.shape, vf)), INFEASIBLE_COST_J)
+        expected = self.lookup(gap_m, cand, np.full(cand.shape, vf))
+        # beyond E's gap axis every next gap is beyond gap_max: E grows by the far price
+        price = self.config.constraints.gap_max_price_J_per_m
+        expected = expected + price * np.maximum(gap_m - self.lookup_gap_top_m, 0.0)
+        expected = np.minimum(expected, INFEASIBLE_COST_J)
         q = move.cost_J + self.gap_cost_J(d) + self.table.discount * expected
         return np.where(move.feasible, q, np.inf), move.feasible
 
@@ -225,7 +235,7 @@ class DpForward2Policy(_TableLookAhead):
             + gamma * (move2.cost_J + self.gap_cost_J(d1)[:, None])
             + gamma**2 * val
         )
-        step1_bad = gap_infeasible(self.config.constraints, d1, first)
+        step1_bad = gap_infeasible(self.config.constraints, d1, first, far_priced=True)
         q = np.where(step1_bad[:, None], INFEASIBLE_COST_J, q)
         return np.where(move1.feasible[:, None] & move2.feasible, q, np.inf), move1.feasible
 

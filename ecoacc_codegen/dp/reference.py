@@ -22,7 +22,8 @@ from .moves import INFEASIBLE_COST_J, INFEASIBLE_THRESHOLD_J
 
 
 def _gap_value(value, d_next, speed_index, front_index, args) -> np.ndarray:
-    """V(d_next, v_speed_index, v_f,front_index), linear in the gap; infeasible outside."""
+    """V(d_next, v_speed_index, v_f,front_index), linear in the gap; infeasible inside the
+    margin; beyond the largest gap V there plus ``far_price`` per metre (infeasible if 0)."""
     gap = args["gap_points"]
     nd = gap.size
     pos = (d_next - gap[0]) / (gap[1] - gap[0])
@@ -32,7 +33,11 @@ def _gap_value(value, d_next, speed_index, front_index, args) -> np.ndarray:
     f = np.broadcast_to(front_index[None, None, :], d_next.shape)
     out = np.minimum((1.0 - w) * value[k, j, f] + w * value[k + 1, j, f], INFEASIBLE_COST_J)
     margin = args["margin"][speed_index][None, :, None]
-    outside = (d_next <= margin) | (d_next > args["gap_max"])
+    beyond = d_next - args["gap_max"]
+    price = args["far_price"]
+    out = np.where(beyond > 0.0, value[nd - 1, j, f] + price * beyond, out)
+    out = np.minimum(out, INFEASIBLE_COST_J)
+    outside = (d_next <= margin) | ((beyond > 0.0) & (price <= 0.0))
     return np.where(outside, INFEASIBLE_COST_J, out)
 
 

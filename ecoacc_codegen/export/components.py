@@ -24,7 +24,12 @@ from .. import activations, step_api
 from ..can import e2e
 from ..can.layout import CanLayout
 from ..config import Config, ConstraintsConfig
-from ..dp.moves import INFEASIBLE_COST_J, INFEASIBLE_THRESHOLD_J, regain_accel_mps2
+from ..dp.moves import (
+    INFEASIBLE_COST_J,
+    INFEASIBLE_THRESHOLD_J,
+    measured_gap_max_m,
+    regain_accel_mps2,
+)
 from ..dp.policies import FORWARD_POLICIES, DpForward1Policy, DpForward2Policy
 from ..dp.table import ValueTable
 from ..errors import EcoAccError
@@ -102,6 +107,24 @@ def comfort_state_field(prefix: str) -> str:
     return f"{prefix}_comfort_t comfort; /* the command layer: speeds, commands sent, gap */"
 
 
+def far_limit_context(
+    config: Config, lookup_gap_top_m: float | None = None
+) -> dict[str, str] | None:
+    """The priced far limit's constants (``[constraints] gap_max_price_J_per_m``; None where
+    a gap beyond gap_max_m is infeasible); ``lookup_gap_top_m``: the top of the gap axis of
+    the table a DP-Forward step reads."""
+    c = config.constraints
+    if c.gap_max_price_J_per_m <= 0.0:
+        return None
+    context = {
+        "price_J_per_m": c_double(c.gap_max_price_J_per_m),
+        "gap_input_max_m": c_double(measured_gap_max_m(c)),
+    }
+    if lookup_gap_top_m is not None:
+        context["lookup_gap_top_m"] = c_double(lookup_gap_top_m)
+    return context
+
+
 def comfort_context(config: Config) -> dict[str, Any] | None:
     """The profile's command layer as C constants (``INFINITY``: no limit); ``None`` on a
     profile without one (the C then has no layer code)."""
@@ -175,6 +198,7 @@ def core_component(env: jinja2.Environment, models: Models, config: Config) -> C
         "fallback_decel_mps2": c_double(FALLBACK_DECEL_MPS2),
         "regain_accel_mps2": c_double(regain_accel_mps2(config.constraints)),
         "comfort": comfort_context(config),
+        "far_limit": far_limit_context(config),
         "infeasible_J": c_double(INFEASIBLE_COST_J),
         "status_bits": [
             {"macro": f"{pre.upper()}_STATUS_{bit.name}", "value": f"0x{int(bit):02x}u", "doc": doc}
@@ -382,6 +406,7 @@ def dp_policy_component(
             _own_state(step_export, symbol_prefix(env)), config.constraints, symbol_prefix(env)
         ),
         "comfort": comfort_context(config),
+        "far_limit": far_limit_context(config, policy.lookup_gap_top_m),
         "table_header": f"{symbol(env, table_name)}.h",
         "table_prefix": symbol(env, table_name),
         "n_candidates": n,

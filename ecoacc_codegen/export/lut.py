@@ -132,6 +132,7 @@ class TableExport:
     def attach(self, policy):
         """``policy`` (a DP look-ahead) reading this exported table instead of its own."""
         policy.lookup = self.lookup
+        policy.lookup_gap_top_m = self.axes[0].max
         return policy
 
 

@@ -36,6 +36,7 @@ class CoreContext(TypedDict):
     step_fields: dict[str, list[dict[str, str]]]  # input/output: declaration, doc
     step_field_width: int  # the column of the fields' comments
     comfort: dict[str, Any] | None  # the comfort limits (None: the profile has none)
+    far_limit: dict[str, str] | None  # the priced far limit (None: beyond gap_max infeasible)
 
 
 class TableContext(TypedDict):
@@ -94,6 +95,7 @@ class DpForwardContext(TypedDict):
     gap_weight: str
     infeasible_threshold_J: str
     comfort: dict[str, Any] | None  # the comfort limits (None: the profile has none)
+    far_limit: dict[str, str] | None  # the priced far limit (None: beyond gap_max infeasible)
 
 
 class AdpContext(TypedDict):

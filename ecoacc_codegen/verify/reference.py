@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..dp.moves import measured_gap_max_m
 from ..config import Config
 from ..model import Models
 from ..simulation.comfort import ComfortLimitedPolicy, with_comfort_limits
@@ -46,7 +47,7 @@ def sanitise(x: StepInput, config: Config) -> tuple[tuple[float, float, float] |
     if x.valid != 1 or not all(math.isfinite(v) for v in values):
         return None, int(Status.INPUT_INVALID)
     c = config.constraints
-    highs = (c.gap_max_m, c.speed_max_mps, c.speed_max_mps)
+    highs = (measured_gap_max_m(c), c.speed_max_mps, c.speed_max_mps)
     clamped = tuple(min(max(v, 0.0), h) for v, h in zip(values, highs, strict=True))
     return clamped, (int(Status.INPUT_CLAMPED) if clamped != values else 0)
 
