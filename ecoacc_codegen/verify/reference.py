@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..dp.moves import measured_gap_max_m
 from ..config import Config
+from ..dp.moves import measured_gap_max_m
 from ..model import Models
 from ..simulation.comfort import ComfortLimitedPolicy, with_comfort_limits
 from ..simulation.policy import NetForce, Observation, Policy, command_for_speed
