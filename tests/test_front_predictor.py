@@ -22,7 +22,7 @@ from ecoacc_codegen.dp.front_predictor import (
 )
 from ecoacc_codegen.dp.moves import INFEASIBLE_THRESHOLD_J
 from ecoacc_codegen.dp.policies import DpForward2Policy
-from ecoacc_codegen.errors import ConfigError
+from ecoacc_codegen.errors import ConfigError, EcoAccError
 from ecoacc_codegen.model import build_models
 from ecoacc_codegen.simulation.policy import Observation, command_for_speed
 from ecoacc_codegen.simulation.simulator import simulate
@@ -153,7 +153,7 @@ def test_study_prediction_writes_its_json(tmp_path, write_file, capsys):
     )
     out = tmp_path / "study"
     args = ["study", "prediction", "--config", str(config), "--out", str(out)]
-    args += ["--closed-loop", "linear,damped", "--no-oracle", "--cycle", "hwfet"]
+    args += ["--closed-loop", "linear,damped,preview-3", "--no-oracle", "--cycle", "hwfet"]
     args += ["--artifacts", str(tmp_path / "artifacts"), "--train-cycles", "hwfet,us06"]
     assert main(args) == 0
     study = json.loads((out / "prediction.json").read_text(encoding="utf-8"))
@@ -162,13 +162,53 @@ def test_study_prediction_writes_its_json(tmp_path, write_file, capsys):
     linear = [r for r in study["prediction"] if r["predictor"] == "linear"]
     assert all(r["rmse_2_mps"] > r["rmse_1_mps"] > 0 for r in linear)
     policies = {r["policy"] for r in study["closed_loop"]}
-    assert policies == {"front", "dp1", "dp2 linear", "dp2 damped"}
+    assert policies == {"front", "dp1", "dp2 linear", "dp2 damped", "dp preview 3 s"}
     for row in study["closed_loop"]:
         if row["policy"] == "front":  # its own run: no gap
             assert row["mean_gap_m"] is None and row["traction_Wh_per_km"] > 0
         else:
             assert 0.0 <= row["far_edge_share"] <= 1.0 and row["mean_gap_m"] > 0
     assert "RMSE 1 step" in capsys.readouterr().out
+
+
+def test_preview_names_give_their_horizon():
+    from ecoacc_codegen.studies.prediction import check_predictor_names, preview_horizon_s
+
+    assert preview_horizon_s("preview-10") == 10.0 and preview_horizon_s("preview-2.5") == 2.5
+    assert preview_horizon_s("preview") is None and preview_horizon_s("preview-0") is None
+    check_predictor_names(["linear", "preview", "preview-20"])
+    with pytest.raises(EcoAccError, match="preview-SECONDS"):
+        check_predictor_names(["preview-x"])
+
+
+def test_a_longer_preview_saves_more_and_one_step_is_dp1_with_the_next_speed_known(tmp_path):
+    """The V2V preview controller on a coarse road-like window (US06, trip): 1 step of
+    preview already beats DP-I's chain, 8 steps save more again; none collides or leaves
+    the window."""
+    from ecoacc_codegen.dp.preview import DpPreviewPolicy
+    from ecoacc_codegen.policies import evaluate
+    from ecoacc_codegen.simulation.simulator import front_profile
+
+    road = {
+        "gap_max_m": 150.0,
+        "gap_max_price_J_per_m": 10000.0,
+        "standstill_gap_m": 2.0,
+        "time_gap_s": 1.0,
+    }
+    dp = {**COARSE["dp"], "gap_step_m": 5.0}
+    config = config_from_mapping({**COARSE, "dp": dp, "constraints": road})
+    models = build_models(config)
+    table = dp_table.ensure_value_table(config, models, ["us06"], tmp_path, progress=False)
+    cycle = load_cycle("us06")
+    profile = front_profile(cycle, config, "trip")
+    dp1 = evaluate(["dp1"], [cycle], ["trip"], config, models, False, tmp_path, False).runs[0]
+    km_per_kWh = [dp1.metrics["km_per_kWh"]]
+    for steps in (1, 8):
+        run = simulate(DpPreviewPolicy(table, models, config, profile, steps), cycle, models,
+                       config, "trip")  # fmt: skip
+        assert run.metrics["collisions"] == 0 and run.metrics["gap_violations"] == 0, steps
+        km_per_kWh.append(run.metrics["km_per_kWh"])
+    assert km_per_kWh[0] < km_per_kWh[1] < km_per_kWh[2], km_per_kWh
 
 
 def test_export_refuses_a_predictor_the_c_lacks(tmp_path, write_file, capsys):

@@ -11,7 +11,8 @@ Two parts (docs/studies/front_speed_prediction.md):
   asked for, and with ``preview``: the front car's true next two speeds, the bound on
   what any predictor can give DP-II) under one protocol: the share of the oracle's
   saving, the mean gap, the time at either edge of the gap window and the energy per km
-  split into traction, regeneration and friction braking.
+  split into traction, regeneration and friction braking; with ``preview-<seconds>``: a
+  receding-horizon DP over a V2V preview of that many seconds (what such a link is worth).
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from ..dp.front_predictor import (
 )
 from ..dp.markov import FrontSpeedChain, fit_front_speed_chain
 from ..dp.policies import DpForward2Policy
+from ..dp.preview import DpPreviewPolicy
 from ..dp.table import ValueTable, ensure_value_table, table_grids, training_cycles
 from ..errors import EcoAccError
 from ..fileio import write_json_atomic, write_text_atomic
@@ -180,6 +182,20 @@ def trajectory_figures(run: SimResult, config: Config) -> dict[str, float | None
 
 #: ``closed_loop``'s name for DP-II with the front car's true next speeds (not deployable).
 PREVIEW = "preview"
+#: ``closed_loop``'s names ``preview-<seconds>``: a V2V preview of that many seconds
+#: (:class:`~ecoacc_codegen.dp.preview.DpPreviewPolicy`, not deployable without the link).
+PREVIEW_HORIZON_PREFIX = "preview-"
+
+
+def preview_horizon_s(name: str) -> float | None:
+    """The preview horizon of a ``preview-<seconds>`` name (None for any other name)."""
+    if not name.startswith(PREVIEW_HORIZON_PREFIX):
+        return None
+    try:
+        seconds = float(name[len(PREVIEW_HORIZON_PREFIX) :])
+    except ValueError:
+        return None
+    return seconds if seconds > 0 else None
 
 
 class PreviewDp2(DpForward2Policy):
@@ -198,16 +214,27 @@ class PreviewDp2(DpForward2Policy):
 
 
 def preview_runs(
-    config: Config, models: Models, cycles: Sequence[str], protocol: str, artifacts_dir: Path
+    config: Config,
+    models: Models,
+    cycles: Sequence[str],
+    protocol: str,
+    artifacts_dir: Path,
+    horizon_s: float | None = None,
 ) -> list[SimResult]:
-    """DP-II with :class:`PreviewDp2` on each cycle, held to the comfort limits."""
+    """DP-II with :class:`PreviewDp2` on each cycle, or (``horizon_s``) the V2V preview
+    controller over that horizon, held to the comfort limits."""
     runs = []
     dt = config.simulation.time_step_s
     for name in cycles:
         cycle = load_cycle(name)
         train = training_cycles(config, cycle.name)
         table = ensure_value_table(config, models, train, artifacts_dir / "dp", progress=False)
-        policy = PreviewDp2(table, models, config, front_profile(cycle, config, protocol))
+        profile = front_profile(cycle, config, protocol)
+        if horizon_s is None:
+            policy = PreviewDp2(table, models, config, profile)
+        else:
+            steps = max(1, round(horizon_s / dt))
+            policy = DpPreviewPolicy(table, models, config, profile, steps)
         limited = with_comfort_limits(policy, models, config.constraints, dt)
         runs.append(simulate(limited, cycle, models, config, protocol))
     return runs
@@ -231,6 +258,11 @@ def closed_loop(
             for r in preview_runs(config, models, cycles, protocol, artifacts_dir):
                 runs[(f"dp2 {PREVIEW}", r.cycle)] = r
             continue
+        horizon_s = preview_horizon_s(kind)
+        if horizon_s is not None:
+            for r in preview_runs(config, models, cycles, protocol, artifacts_dir, horizon_s):
+                runs[(f"dp {PREVIEW} {horizon_s:g} s", r.cycle)] = r
+            continue
         variant = config.replace(dp=dataclasses.replace(config.dp, front_predictor=kind))
         run = evaluate(["dp2"], cycles, [protocol], variant, models, False, artifacts_dir, False)
         for r in run.runs:
@@ -248,10 +280,11 @@ def closed_loop(
 
 def check_predictor_names(names: Sequence[str]) -> None:
     for name in names:
-        if name not in (*FRONT_PREDICTORS, PREVIEW):
+        if name not in (*FRONT_PREDICTORS, PREVIEW) and preview_horizon_s(name) is None:
             raise EcoAccError(
                 f"unknown front predictor '{name}' "
-                f"(known: {', '.join(FRONT_PREDICTORS)}, {PREVIEW})"
+                f"(known: {', '.join(FRONT_PREDICTORS)}, {PREVIEW}, "
+                f"{PREVIEW_HORIZON_PREFIX}SECONDS)"
             )
 
 
