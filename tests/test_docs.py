@@ -87,6 +87,26 @@ def test_a_readme_number_without_a_source_fails(tmp_path: Path) -> None:
     assert any("101.2 has no source block" in p for p in check_readme(readme, root))
 
 
+def test_the_road_block_is_the_headline_of_its_own_sources(tmp_path: Path) -> None:
+    """The README's road block renders from docs/results_files/road/ without the paper's
+    figures; a changed figure in it is caught, and ``--readme-block road`` writes it."""
+    rendered = headline_from_sources(ROOT, "road")
+    assert readme_headline(ROOT / "README.md", "road") == rendered
+    assert "Kim & Kim" not in rendered and "| dp2 |" in rendered
+    root = _repository_copy(tmp_path)
+    readme = root / "README.md"
+    text = readme.read_text(encoding="utf-8")
+    road = text.split("<!-- road:start -->", 1)[1].split("<!-- road:end -->", 1)[0]
+    changed = road.replace("| oracle | 101.2", "| oracle | 101.3", 1)
+    assert changed != road
+    readme.write_text(text.replace(road, changed), encoding="utf-8")
+    assert any("road block differs" in p for p in check_readme(readme, root))
+    results = tmp_path / "results-road"
+    shutil.copytree(ROOT / SOURCES_DIR / "road", results)
+    update_readme(results, readme, "road")
+    assert readme_headline(readme, "road") == rendered
+
+
 def test_report_readme_on_the_main_jobs_results_keeps_the_seed_rows(tmp_path: Path) -> None:
     """``ecoacc report --readme`` on a results folder of the shipped models (the committed
     sources as that folder): the seed rows come from the committed seed summary."""

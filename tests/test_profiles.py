@@ -252,6 +252,30 @@ def test_the_layer_replaces_a_command_that_fails_the_check(models):
     assert policy.last_step_infeasible and action.force_N < -5000.0
 
 
+def test_comfort_braking_never_undoes_the_check(models):
+    """A controller that brakes harder than comfort allows but not as hard as the check asks
+    is braked at the check's cap, flagged: the comfort limit raised it above the cap."""
+    from ecoacc_codegen.simulation.comfort import CommandLayer, needs_hard_brake
+    from ecoacc_codegen.simulation.policy import command_for_speed
+
+    c, v, vf = ROAD.constraints, 20.0, 5.0
+    low = v - float(decel_limit_mps2(c, v))  # the comfort limit's next speed: 16.5 m/s
+    gaps = np.arange(20.0, 80.0, 0.05)
+    safe = np.array([safe_next_speed_mps(c, d, v, vf, 1.0) for d in gaps])
+    usable = (safe > 15.2) & (safe < low - 0.1)
+    usable &= ~np.array([needs_hard_brake(c, d, v, vf) for d in gaps])
+    assert usable.any()
+    gap = float(gaps[usable][0])
+    layer = CommandLayer(models, c, 1.0)
+    wanted = command_for_speed(models, v, 15.0, 1.0)  # 5 m/s², between comfort and the cap
+    action, flagged = layer.apply(Observation(0.0, gap, v, vf), wanted, False)
+    next_mps = v + action.force_N / models.vehicle.mass_kg  # roughly: below the cap
+    assert flagged and next_mps < low
+    assert action.force_N == pytest.approx(
+        command_for_speed(models, v, float(safe[usable][0]), 1.0).force_N
+    )
+
+
 def _road_coarse(**constraints) -> Config:
     mapping = {**COARSE, "dp": {**COARSE["dp"], "gap_step_m": 10.0}}
     config = config_from_mapping(mapping)

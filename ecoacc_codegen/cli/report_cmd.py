@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from ..report import write_report
-from ..report.readme import update_readme, write_results_page
+from ..report.readme import MAIN_BLOCK, README_BLOCKS, update_readme, write_results_page
 
 
 def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -34,6 +34,14 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         "docs/ beside FILE)",
     )
     parser.add_argument(
+        "--readme-block",
+        default=MAIN_BLOCK,
+        choices=README_BLOCKS,
+        help="which results block of --readme to fill: results (the main job's, default) or "
+        "road (a run of 'ecoacc pipeline --config builtin:road', between '<!-- road:start "
+        "-->' and '<!-- road:end -->'; its sources go to docs/results_files/road/)",
+    )
+    parser.add_argument(
         "--page",
         metavar="FILE.md",
         help="also write the report as a documentation page FILE.md, its figures in "
@@ -46,8 +54,8 @@ def _run(args: argparse.Namespace) -> int:
     path = write_report(Path(args.out))
     print(f"wrote {path} (+ report_sources.json and the figures)")
     if args.readme:
-        update_readme(Path(args.out), Path(args.readme))
-        print(f"updated the results block of {args.readme}")
+        update_readme(Path(args.out), Path(args.readme), args.readme_block)
+        print(f"updated the {args.readme_block} block of {args.readme}")
     if args.page:
         print(f"wrote {write_results_page(Path(args.out), Path(args.page))}")
     return 0

@@ -28,12 +28,15 @@ from typing import Any
 
 from ..errors import EcoAccError
 from .readme import (
-    END,
+    MAIN_BLOCK,
+    README_BLOCKS,
     RESULTS_FILE,
     SOURCES_DIR,
-    START,
+    has_block,
     headline_from_sources,
+    markers,
     readme_headline,
+    sources_dir,
 )
 
 BLOCK = re.compile(
@@ -136,16 +139,20 @@ def check_readme(readme: Path, root: Path) -> list[str]:
     """The results block against the committed sources, the generated blocks, and no table
     number outside a block."""
     problems = check_page(readme, root)
-    try:
-        rendered = headline_from_sources(root)
-    except EcoAccError as exc:
-        return [*problems, f"{readme}: the headline's sources: {exc}"]
-    if readme_headline(readme) != rendered:
-        problems.append(
-            f"{readme}: the results block differs from the headline of its sources "
-            "(docs/results_files/, the paper's table, the seed summary); run "
-            "'ecoacc report --out results --readme README.md'"
-        )
+    for block in README_BLOCKS:
+        if block != MAIN_BLOCK and not has_block(readme, block):
+            continue
+        try:
+            rendered = headline_from_sources(root, block)
+        except EcoAccError as exc:
+            return [*problems, f"{readme}: the {block} block's sources: {exc}"]
+        if readme_headline(readme, block) != rendered:
+            option = "" if block == MAIN_BLOCK else f" --readme-block {block}"
+            problems.append(
+                f"{readme}: the {block} block differs from the headline of its sources "
+                f"({sources_dir(block)}/, the paper's table, the seed summary); run "
+                f"'ecoacc report --out RESULTS --readme README.md{option}'"
+            )
     for number, line in _table_lines_outside_blocks(readme):
         found = figures(line)
         if found:
@@ -210,10 +217,12 @@ def check_docs(root: Path) -> list[str]:
 
 def _table_lines_outside_blocks(page: Path) -> Iterator[tuple[int, str]]:
     inside = False
+    starts = tuple(markers(b)[0] for b in README_BLOCKS)
+    ends = tuple(markers(b)[1] for b in README_BLOCKS)
     for number, line in enumerate(page.read_text(encoding="utf-8").splitlines(), 1):
-        if line.startswith((START, "<!-- generated:")):
+        if line.startswith((*starts, "<!-- generated:")):
             inside = True
-        elif line.startswith((END, "<!-- end generated -->")):
+        elif line.startswith((*ends, "<!-- end generated -->")):
             inside = False
         elif not inside and line.startswith("|"):
             yield number, line

@@ -87,8 +87,9 @@ class Report:
 
     # --- sections -----------------------------------------------------------------------
 
-    def headline(self) -> str:
-        """Ratio % (oracle share) per cycle, trip and paper protocol side by side."""
+    def headline(self, with_paper: bool = True) -> str:
+        """Ratio % (oracle share) per cycle, trip and paper protocol side by side (with the
+        paper's figures under each policy unless ``with_paper`` is False)."""
         columns = [(p, c) for p in ("trip", "paper") for c in self.cycles]
         headers = ["policy"] + [f"{c} ({p})" for p, c in columns]
         rows: list[list[Any]] = []
@@ -100,7 +101,7 @@ class Report:
                 self.paper_cell(c, policy, "ratio_pct", ".1f") if p == "paper" else ""
                 for p, c in columns
             ]
-            if any(isinstance(x, Cell) and x.refs for x in paper):
+            if with_paper and any(isinstance(x, Cell) and x.refs for x in paper):
                 rows.append([f"*{policy}, Kim & Kim (CarMaker)*", *paper])
             seeds = self._seed_row(policy, columns)
             if seeds:

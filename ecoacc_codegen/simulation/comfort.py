@@ -283,7 +283,9 @@ class CommandLayer:
     2. The comfort limits keep it within :meth:`ComfortLimiter.bounds`, except where the step
        is flagged (by the safety check or by the controller itself) or
        :func:`needs_hard_brake` finds that comfort braking would not do: then it brakes as
-       asked, flagged.
+       asked, flagged. Nor do they raise a next speed above the check's cap: a controller
+       that brakes harder than comfort allows but not as hard as the check asks is braked
+       at the cap, flagged.
     """
 
     def __init__(self, models: Models, constraints: ConstraintsConfig, dt_s: float):
@@ -347,6 +349,8 @@ class CommandLayer:
             inside = low - LIMIT_TOLERANCE_MPS2 <= next_mps <= high + LIMIT_TOLERANCE_MPS2
             if not (hard or inside):
                 next_mps, capped = min(max(next_mps, low), high), True
+                if next_mps > safe:  # comfort braking would undo the check: brake as it asks
+                    next_mps, flagged = safe, True
         return (next_mps if capped else None), flagged
 
 
