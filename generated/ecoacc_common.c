@@ -221,6 +221,14 @@ void ecoacc_comfort_init(ecoacc_comfort_t *comfort)
     comfort->last_gap_m = NAN;
 }
 
+/* The net force the actuators deliver of a command: as ecoacc_limit_output leaves it. */
+static double delivered_force_N(double speed_mps, const ecoacc_output_t *output)
+{
+    ecoacc_output_t delivered = *output;
+    ecoacc_limit_output(speed_mps, &delivered);
+    return delivered.motor_force_N - delivered.brake_force_N;
+}
+
 void ecoacc_comfort_limit(ecoacc_comfort_t *comfort, const ecoacc_measurement_t *m,
                           ecoacc_output_t *output)
 {
@@ -250,7 +258,7 @@ void ecoacc_comfort_limit(ecoacc_comfort_t *comfort, const ecoacc_measurement_t 
     if (!is_finite(net_force_N)) {
         return; /* ecoacc_limit_output makes it safe */
     }
-    next_mps = fmax(ecoacc_mean_speed_step_mps(v, net_force_N), 0.0);
+    next_mps = fmax(ecoacc_mean_speed_step_mps(v, delivered_force_N(m->speed_mps, output)), 0.0);
     driven_m = driven_since_measurement_m(comfort, m->speed_mps);
     safe_mps = safe_next_speed_mps(&seen, driven_m);
     if (next_mps > safe_mps) {

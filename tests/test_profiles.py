@@ -276,6 +276,30 @@ def test_comfort_braking_never_undoes_the_check(models):
     )
 
 
+def test_the_check_judges_a_motor_command_by_what_the_motor_delivers(models):
+    """Regeneration asked beyond the motor's limit at speed brakes less than asked: the
+    check judges the command by the force the actuators deliver, and caps it."""
+    from ecoacc_codegen.model import expressions as ex
+    from ecoacc_codegen.simulation.comfort import CommandLayer
+    from ecoacc_codegen.simulation.policy import MotorBrake
+
+    c, v, vf = Config().constraints, 29.4, 20.0
+    asked_N, delivered_N = -4200.0, float(models.controller.force_min_N(v))
+    assert asked_N < delivered_N  # beyond what the motor regenerates at 29.4 m/s
+    asked, delivered = (
+        float(ex.mean_speed_step(v, f, models.vehicle, 1.0, ex.NUMPY))
+        for f in (asked_N, delivered_N)
+    )
+    gaps = np.arange(10.0, 80.0, 0.05)
+    safe = np.array([safe_next_speed_mps(c, d, v, vf, 1.0) for d in gaps])
+    between = (safe > asked + 0.05) & (safe < delivered - 0.05)
+    assert between.any()
+    layer = CommandLayer(models, c, 1.0)
+    command = MotorBrake(asked_N, 0.0)
+    action, flagged = layer.apply(Observation(0.0, float(gaps[between][0]), v, vf), command, False)
+    assert flagged and action != command
+
+
 def _road_coarse(**constraints) -> Config:
     mapping = {**COARSE, "dp": {**COARSE["dp"], "gap_step_m": 10.0}}
     config = config_from_mapping(mapping)

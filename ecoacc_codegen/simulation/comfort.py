@@ -28,7 +28,15 @@ import numpy as np
 from ..config import ConstraintsConfig
 from ..model import Models
 from ..model import expressions as ex
-from .policy import Action, MotorBrake, NetForce, Observation, Policy, command_for_speed
+from .policy import (
+    Action,
+    MotorBrake,
+    NetForce,
+    Observation,
+    Policy,
+    command_for_speed,
+    limited_motor_brake_N,
+)
 
 #: Slack on the limits, so a move exactly at a limit stays inside it after rounding.
 LIMIT_TOLERANCE_MPS2 = 1e-9
@@ -320,6 +328,7 @@ class CommandLayer:
             force = action.motor_force_N - action.brake_force_N
         if force is None or not math.isfinite(force):
             return action, flagged  # the simulator rejects it and counts the violation
+        force = self.delivered_force_N(action, v_now)
         dt = self.limiter.dt_s
         wanted = max(float(ex.mean_speed_step(v, force, self.models.vehicle, dt, ex.NUMPY)), 0.0)
         travelled = self.delays.travelled_m(v_now)
@@ -328,6 +337,21 @@ class CommandLayer:
         if limited is None:
             return action, flagged
         return command_for_speed(self.models, v, limited, dt), flagged
+
+    def delivered_force_N(self, action: NetForce | MotorBrake, speed_mps: float) -> float:
+        """The net force of a command as the actuators take it at ``speed_mps``: a net force
+        split as the simulator splits it, then limited as ``ecoacc_limit_output`` limits it
+        (a regeneration beyond the motor's limit brakes less than asked)."""
+        if isinstance(action, NetForce):
+            dt = self.limiter.dt_s
+            force = float(action.force_N)
+            v_next = float(ex.mean_speed_step(speed_mps, force, self.models.vehicle, dt, ex.NUMPY))
+            mean_mps = 0.5 * (speed_mps + max(v_next, 0.0))
+            motor, brake = (float(x) for x in self.models.controller.split(mean_mps, force))
+        else:
+            motor, brake = float(action.motor_force_N), float(action.brake_force_N)
+        motor, brake = limited_motor_brake_N(self.models, speed_mps, motor, brake)
+        return motor - brake
 
     def _limited(
         self, obs: Observation, v: float, wanted: float, flagged: bool, travelled_m: float

@@ -65,6 +65,22 @@ def net_force_bounds_N(models: Models, speed_mps: float) -> tuple[float, float]:
     return low, float(ctrl.force_max_N(speed_mps))
 
 
+def limited_motor_brake_N(
+    models: Models, speed_mps: float, motor_force_N: float, brake_force_N: float
+) -> tuple[float, float]:
+    """(F_m, F_b) as the actuators take them (``ecoacc_limit_output``): finite, F_b in
+    [0, F_b,max], F_m within the controller model's limits at ``speed_mps``, brake over
+    throttle."""
+    ctrl = models.controller
+    motor = motor_force_N if math.isfinite(motor_force_N) else 0.0
+    brake = brake_force_N if math.isfinite(brake_force_N) else 0.0
+    brake = min(max(brake, 0.0), models.vehicle.brake_force_max_N)
+    motor = min(max(motor, float(ctrl.force_min_N(speed_mps))), float(ctrl.force_max_N(speed_mps)))
+    if motor > 0.0 and brake > 0.0:
+        motor = 0.0
+    return motor, brake
+
+
 def command_for_speed(
     models: Models, speed_mps: float, next_speed_mps: float, dt_s: float
 ) -> Action:

@@ -83,7 +83,27 @@ def policy_inputs(models: Models, config: Config, rng: np.random.Generator) -> n
         ]
     )
     return np.vstack(
-        [loop, random_states, far_side_states(config), np.array(BAD_INPUTS), loop[:10]]
+        [
+            loop,
+            random_states,
+            far_side_states(config),
+            closing_states(),
+            np.array(BAD_INPUTS),
+            loop[:10],
+        ]
+    )
+
+
+def closing_states() -> np.ndarray:
+    """States closing in at speed on a slower car, where the safety check caps what a
+    controller asks (a regeneration beyond the motor's limit there brakes less than asked)."""
+    return np.array(
+        [
+            [30.0, 29.4, 20.0, 1.0],
+            [28.0, 29.4, 20.0, 1.0],
+            [40.0, 25.0, 12.0, 1.0],
+            [22.0, 20.0, 10.0, 1.0],
+        ]
     )
 
 

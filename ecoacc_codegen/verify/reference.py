@@ -17,7 +17,13 @@ from ..config import Config
 from ..dp.moves import measured_gap_max_m
 from ..model import Models
 from ..simulation.comfort import ComfortLimitedPolicy, with_comfort_limits
-from ..simulation.policy import NetForce, Observation, Policy, command_for_speed
+from ..simulation.policy import (
+    NetForce,
+    Observation,
+    Policy,
+    command_for_speed,
+    limited_motor_brake_N,
+)
 from ..simulation.simulator import to_motor_brake
 from ..step_api import FALLBACK_DECEL_MPS2, Status, step_inputs, step_outputs
 
@@ -56,13 +62,7 @@ def limit_output(
     models: Models, speed_mps: float, fm: float, fb: float
 ) -> tuple[float, float, int]:
     """ecoacc_limit_output: finite, F_b in [0, F_b,max], F_m within limits at v, brake wins."""
-    ctrl = models.controller
-    motor = fm if math.isfinite(fm) else 0.0
-    brake = fb if math.isfinite(fb) else 0.0
-    brake = min(max(brake, 0.0), models.vehicle.brake_force_max_N)
-    motor = min(max(motor, float(ctrl.force_min_N(speed_mps))), float(ctrl.force_max_N(speed_mps)))
-    if motor > 0.0 and brake > 0.0:
-        motor = 0.0
+    motor, brake = limited_motor_brake_N(models, speed_mps, fm, fb)
     changed = motor != fm or brake != fb
     return motor, brake, int(Status.OUTPUT_LIMITED) if changed else 0
 
