@@ -36,6 +36,7 @@ from ecoacc_codegen.simulation.policy import NetForce, Observation
 from ecoacc_codegen.step_api import Status
 
 ROAD = load_config("builtin:road")
+ROAD_FAR_PRICE_J_PER_M = ROAD.constraints.gap_max_price_J_per_m
 
 
 @pytest.fixture(scope="module")
@@ -332,6 +333,29 @@ def test_the_road_profiles_controllers_keep_its_window_and_limits(models, tmp_pa
         assert row["km_per_kWh"] <= oracle * (1 + 1e-9), (name, cycle)
     for cycle in ("hwfet", "us06", "wltc3b"):
         assert rows[("oracle", cycle)]["gap_violations"] == 0
+
+
+@pytest.mark.slow
+def test_the_priced_far_limit_saves_more_inside_the_window(models, tmp_path):
+    """On a coarse road grid, US06 and WLTC 3b (trip): with the far limit priced, DP-I and
+    DP-II save more than with it hard, beat IDM and still keep the window."""
+    hard, priced = (
+        _road_coarse(gap_max_price_J_per_m=price) for price in (0.0, ROAD_FAR_PRICE_J_PER_M)
+    )
+    names, cycles = ["idm", "dp1", "dp2"], ["us06", "wltc3b"]
+    runs = {
+        label: {
+            (r["policy"], r["cycle"]): r
+            for r in evaluate(names, cycles, ["trip"], config, models, False, tmp_path).rows
+        }
+        for label, config in (("hard", hard), ("priced", priced))
+    }
+    for name in ("dp1", "dp2"):
+        for cycle in cycles:
+            row = runs["priced"][(name, cycle)]
+            assert row["km_per_kWh"] > runs["hard"][(name, cycle)]["km_per_kWh"], (name, cycle)
+            assert row["km_per_kWh"] > runs["priced"][("idm", cycle)]["km_per_kWh"], (name, cycle)
+            assert row["gap_violations"] == 0 and row["collisions"] == 0, (name, cycle)
 
 
 def test_a_trace_that_pulls_away_is_followed_without_phantom_braking(models, tmp_path):

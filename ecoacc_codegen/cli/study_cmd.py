@@ -248,7 +248,8 @@ def _add_prediction_parser(actions: argparse._SubParsersAction, common) -> None:
         help="also drive DP-II with each of these comma-separated predictors (e.g. "
         "linear,damped,regression; preview: the front car's true next two speeds, a bound "
         "that no car can drive; preview-SECONDS, e.g. preview-10: a DP over a V2V preview "
-        "of the front car's speeds that long), beside front, DP-I and the oracle",
+        "of the front car's speeds that long; predicted-SECONDS: the same DP over the "
+        "[dp] front_predictor's speeds), beside front, DP-I and the oracle",
     )
     prediction.add_argument(
         "--protocol", choices=("trip", "paper"), default="trip", help="(default: %(default)s)"

@@ -22,6 +22,7 @@ from ..simulation.policy import Action, Observation, command_for_speed
 from ..simulation.simulator import front_speeds
 from . import kernels
 from .engine import CarFollowingGrid
+from .front_predictor import FrontSpeedPredictor, remember
 from .moves import INFEASIBLE_COST_J, INFEASIBLE_THRESHOLD_J, capped_value_J, grid_moves, step_cost
 from .policies import _TableLookAhead
 from .table import ValueTable
@@ -111,3 +112,31 @@ class DpPreviewPolicy(_TableLookAhead):
             fine = self.refined(float(cand[int(np.argmin(q))]))
             chosen = float(fine[np.argmin(self.costs(d, v, front, value, fine))])
         return command_for_speed(self.models, v, chosen, self.dt)
+
+
+class DpPredictedHorizonPolicy(DpPreviewPolicy):
+    """The same receding-horizon DP with the front speeds predicted by ``predictor`` (the
+    ``[dp] front_predictor`` over ``horizon_steps``) instead of previewed: a longer
+    look-ahead without a link."""
+
+    name = "dp-horizon"
+
+    def __init__(
+        self,
+        table: ValueTable,
+        models: Models,
+        config: Config,
+        profile: DriveCycle,
+        predictor: FrontSpeedPredictor,
+    ) -> None:
+        super().__init__(table, models, config, profile, predictor.horizon_steps)
+        self.predictor = predictor
+        self.front_history_mps: list[float] = []
+
+    def reset(self) -> None:
+        self.front_history_mps = []
+
+    def preview_mps(self, obs: Observation) -> np.ndarray:
+        vf = float(np.clip(obs.front_speed_mps, 0.0, self.speed_max))
+        self.front_history_mps = remember(self.front_history_mps, vf, self.predictor)
+        return np.asarray(self.predictor.predict(self.front_history_mps, self.speed_max))

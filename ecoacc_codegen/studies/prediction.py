@@ -30,13 +30,14 @@ from ..dp.front_predictor import (
     FITTED_PREDICTORS,
     FrontSpeedPredictor,
     fit_predictor,
+    front_predictor,
     hold_predictor,
     linear_predictor,
     training_pairs,
 )
 from ..dp.markov import FrontSpeedChain, fit_front_speed_chain
 from ..dp.policies import DpForward2Policy
-from ..dp.preview import DpPreviewPolicy
+from ..dp.preview import DpPredictedHorizonPolicy, DpPreviewPolicy
 from ..dp.table import ValueTable, ensure_value_table, table_grids, training_cycles
 from ..errors import EcoAccError
 from ..fileio import write_json_atomic, write_text_atomic
@@ -185,14 +186,20 @@ PREVIEW = "preview"
 #: ``closed_loop``'s names ``preview-<seconds>``: a V2V preview of that many seconds
 #: (:class:`~ecoacc_codegen.dp.preview.DpPreviewPolicy`, not deployable without the link).
 PREVIEW_HORIZON_PREFIX = "preview-"
+#: ``closed_loop``'s names ``predicted-<seconds>``: the same DP over that many seconds of the
+#: ``[dp] front_predictor``'s predicted front speeds (no link needed).
+PREDICTED_HORIZON_PREFIX = "predicted-"
 
 
-def preview_horizon_s(name: str) -> float | None:
-    """The preview horizon of a ``preview-<seconds>`` name (None for any other name)."""
-    if not name.startswith(PREVIEW_HORIZON_PREFIX):
+HORIZON_PREFIXES = (PREVIEW_HORIZON_PREFIX, PREDICTED_HORIZON_PREFIX)
+
+
+def preview_horizon_s(name: str, prefix: str = PREVIEW_HORIZON_PREFIX) -> float | None:
+    """The horizon of a ``<prefix><seconds>`` name (None for any other name)."""
+    if not name.startswith(prefix):
         return None
     try:
-        seconds = float(name[len(PREVIEW_HORIZON_PREFIX) :])
+        seconds = float(name[len(prefix) :])
     except ValueError:
         return None
     return seconds if seconds > 0 else None
@@ -220,9 +227,11 @@ def preview_runs(
     protocol: str,
     artifacts_dir: Path,
     horizon_s: float | None = None,
+    predicted: bool = False,
 ) -> list[SimResult]:
     """DP-II with :class:`PreviewDp2` on each cycle, or (``horizon_s``) the V2V preview
-    controller over that horizon, held to the comfort limits."""
+    controller over that horizon (``predicted``: over the front predictor's speeds), held
+    to the comfort limits."""
     runs = []
     dt = config.simulation.time_step_s
     for name in cycles:
@@ -232,6 +241,10 @@ def preview_runs(
         profile = front_profile(cycle, config, protocol)
         if horizon_s is None:
             policy = PreviewDp2(table, models, config, profile)
+        elif predicted:
+            steps = max(1, round(horizon_s / dt))
+            predictor = front_predictor(config, train, horizon_steps=steps)
+            policy = DpPredictedHorizonPolicy(table, models, config, profile, predictor)
         else:
             steps = max(1, round(horizon_s / dt))
             policy = DpPreviewPolicy(table, models, config, profile, steps)
@@ -263,6 +276,12 @@ def closed_loop(
             for r in preview_runs(config, models, cycles, protocol, artifacts_dir, horizon_s):
                 runs[(f"dp {PREVIEW} {horizon_s:g} s", r.cycle)] = r
             continue
+        horizon_s = preview_horizon_s(kind, PREDICTED_HORIZON_PREFIX)
+        if horizon_s is not None:
+            label = f"dp {config.dp.front_predictor} {horizon_s:g} s"
+            for r in preview_runs(config, models, cycles, protocol, artifacts_dir, horizon_s, True):
+                runs[(label, r.cycle)] = r
+            continue
         variant = config.replace(dp=dataclasses.replace(config.dp, front_predictor=kind))
         run = evaluate(["dp2"], cycles, [protocol], variant, models, False, artifacts_dir, False)
         for r in run.runs:
@@ -280,11 +299,12 @@ def closed_loop(
 
 def check_predictor_names(names: Sequence[str]) -> None:
     for name in names:
-        if name not in (*FRONT_PREDICTORS, PREVIEW) and preview_horizon_s(name) is None:
+        horizons = (preview_horizon_s(name, p) for p in HORIZON_PREFIXES)
+        if name not in (*FRONT_PREDICTORS, PREVIEW) and all(h is None for h in horizons):
             raise EcoAccError(
                 f"unknown front predictor '{name}' "
                 f"(known: {', '.join(FRONT_PREDICTORS)}, {PREVIEW}, "
-                f"{PREVIEW_HORIZON_PREFIX}SECONDS)"
+                f"{PREVIEW_HORIZON_PREFIX}SECONDS, {PREDICTED_HORIZON_PREFIX}SECONDS)"
             )
 
 
