@@ -153,7 +153,8 @@ def test_study_prediction_writes_its_json(tmp_path, write_file, capsys):
     )
     out = tmp_path / "study"
     args = ["study", "prediction", "--config", str(config), "--out", str(out)]
-    args += ["--closed-loop", "linear,damped,preview-3", "--no-oracle", "--cycle", "hwfet"]
+    args += ["--closed-loop", "linear,damped,preview-3,predicted-3", "--no-oracle"]
+    args += ["--cycle", "hwfet"]
     args += ["--artifacts", str(tmp_path / "artifacts"), "--train-cycles", "hwfet,us06"]
     assert main(args) == 0
     study = json.loads((out / "prediction.json").read_text(encoding="utf-8"))
@@ -162,7 +163,9 @@ def test_study_prediction_writes_its_json(tmp_path, write_file, capsys):
     linear = [r for r in study["prediction"] if r["predictor"] == "linear"]
     assert all(r["rmse_2_mps"] > r["rmse_1_mps"] > 0 for r in linear)
     policies = {r["policy"] for r in study["closed_loop"]}
-    assert policies == {"front", "dp1", "dp2 linear", "dp2 damped", "dp preview 3 s"}
+    assert policies == {
+        "front", "dp1", "dp2 linear", "dp2 damped", "dp preview 3 s", "dp linear 3 s"
+    }  # fmt: skip
     for row in study["closed_loop"]:
         if row["policy"] == "front":  # its own run: no gap
             assert row["mean_gap_m"] is None and row["traction_Wh_per_km"] > 0
@@ -176,7 +179,8 @@ def test_preview_names_give_their_horizon():
 
     assert preview_horizon_s("preview-10") == 10.0 and preview_horizon_s("preview-2.5") == 2.5
     assert preview_horizon_s("preview") is None and preview_horizon_s("preview-0") is None
-    check_predictor_names(["linear", "preview", "preview-20"])
+    assert preview_horizon_s("predicted-5", "predicted-") == 5.0
+    check_predictor_names(["linear", "preview", "preview-20", "predicted-5"])
     with pytest.raises(EcoAccError, match="preview-SECONDS"):
         check_predictor_names(["preview-x"])
 
