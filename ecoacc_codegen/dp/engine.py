@@ -274,6 +274,27 @@ class TimeIndexedSolution:
     state_action_evaluations: int
 
 
+def backward_step(
+    args: dict,
+    value_next: np.ndarray,
+    front_mps: tuple[float, float],
+    dt_s: float,
+    out_value: np.ndarray,
+    out_policy: np.ndarray,
+) -> np.ndarray:
+    """V_k (nd, nv) from V_k+1 with the front car at ``front_mps`` (at k, at k + 1);
+    ``args``: the grid's kernel arguments; the moves go to ``out_policy``."""
+    front_dx = 0.5 * (float(front_mps[0]) + float(front_mps[1])) * dt_s
+    kernels.time_step_sweep(
+        value_next[:, :, None],
+        front_dx=front_dx,
+        **args,
+        out_value=out_value,
+        out_policy=out_policy,
+    )
+    return out_value.copy()
+
+
 def backward_induction(
     grid: CarFollowingGrid,
     front_speed_mps: np.ndarray,
@@ -294,15 +315,8 @@ def backward_induction(
     for k in progress_bar(
         range(n_steps - 1, -1, -1), desc="oracle DP", unit="step", disable=not progress
     ):
-        front_dx = 0.5 * (front_speed_mps[k] + front_speed_mps[k + 1]) * grid.dt_s
-        kernels.time_step_sweep(
-            value[:, :, None],
-            front_dx=float(front_dx),
-            **args,
-            out_value=out_value,
-            out_policy=out_policy,
-        )
-        value = out_value.copy()
+        front = (front_speed_mps[k], front_speed_mps[k + 1])
+        value = backward_step(args, value, front, grid.dt_s, out_value, out_policy)
         values[k], policy[k] = value, out_policy
     evaluations = n_steps * nd * nv * grid.moves.cost_J.shape[1]
     return TimeIndexedSolution(values, policy, time.perf_counter() - start, evaluations)

@@ -20,8 +20,7 @@ from ..cycles import DriveCycle
 from ..model import Models
 from ..simulation.policy import Action, Observation, command_for_speed
 from ..simulation.simulator import front_speeds
-from . import kernels
-from .engine import CarFollowingGrid
+from .engine import CarFollowingGrid, backward_step
 from .front_predictor import FrontSpeedPredictor, remember
 from .moves import INFEASIBLE_COST_J, INFEASIBLE_THRESHOLD_J, capped_value_J, grid_moves, step_cost
 from .policies import _TableLookAhead
@@ -30,7 +29,9 @@ from .table import ValueTable
 
 class DpPreviewPolicy(_TableLookAhead):
     """Receding-horizon DP over a preview of the front car's next speeds (``profile``, read
-    ``horizon_steps`` ahead of the observation's time)."""
+    ``horizon_steps`` ahead of the observation's time), or with ``predictor`` over its
+    predictions instead (``[dp] front_predictor`` over ``horizon_steps``: a longer
+    look-ahead without a link)."""
 
     name = "dp-preview"
 
@@ -41,6 +42,7 @@ class DpPreviewPolicy(_TableLookAhead):
         config: Config,
         profile: DriveCycle,
         horizon_steps: int,
+        predictor: FrontSpeedPredictor | None = None,
     ) -> None:
         dp = config.dp
         super().__init__(
@@ -49,17 +51,25 @@ class DpPreviewPolicy(_TableLookAhead):
         if horizon_steps < 1:
             raise ValueError(f"a preview needs at least one step, not {horizon_steps}")
         self.profile, self.horizon_steps = profile, horizon_steps
+        if predictor is not None and predictor.horizon_steps != horizon_steps:
+            raise ValueError("the predictor's horizon is not the preview's")
+        self.predictor = predictor
+        self.front_history_mps: list[float] = []
         moves = grid_moves(models, table.speed, self.dt, config.constraints, dp.full_throttle_moves)
         self.grid_args = CarFollowingGrid(
             table.gap, table.speed, moves, config.constraints, self.dt
         ).kernel_arguments()
 
     def reset(self) -> None:
-        """The preview's only state is the time index, read from the observation."""
+        self.front_history_mps = []
 
     def preview_mps(self, obs: Observation) -> np.ndarray:
         """The front car's speeds now and at the next ``horizon_steps`` steps (parked after
-        the profile's end), clipped to the table's front-speed axis."""
+        the profile's end, or predicted), clipped to the table's front-speed axis."""
+        if self.predictor is not None:
+            vf = float(np.clip(obs.front_speed_mps, 0.0, self.speed_max))
+            self.front_history_mps = remember(self.front_history_mps, vf, self.predictor)
+            return np.asarray(self.predictor.predict(self.front_history_mps, self.speed_max))
         k = round((obs.time_s - float(self.profile.time_s[0])) / self.dt)
         ahead = [front_speeds(self.profile, k + h)[0] for h in range(self.horizon_steps + 1)]
         return np.clip(np.array(ahead), 0.0, self.speed_max)
@@ -73,15 +83,8 @@ class DpPreviewPolicy(_TableLookAhead):
         out_value = np.empty_like(value)
         out_policy = np.empty(value.shape, dtype=np.int64)
         for h in range(self.horizon_steps - 1, 0, -1):
-            front_dx = 0.5 * (front_mps[h] + front_mps[h + 1]) * self.dt
-            kernels.time_step_sweep(
-                value[:, :, None],
-                front_dx=float(front_dx),
-                **self.grid_args,
-                out_value=out_value,
-                out_policy=out_policy,
-            )
-            value = out_value.copy()
+            front = (front_mps[h], front_mps[h + 1])
+            value = backward_step(self.grid_args, value, front, self.dt, out_value, out_policy)
         return value
 
     def costs(
@@ -112,31 +115,3 @@ class DpPreviewPolicy(_TableLookAhead):
             fine = self.refined(float(cand[int(np.argmin(q))]))
             chosen = float(fine[np.argmin(self.costs(d, v, front, value, fine))])
         return command_for_speed(self.models, v, chosen, self.dt)
-
-
-class DpPredictedHorizonPolicy(DpPreviewPolicy):
-    """The same receding-horizon DP with the front speeds predicted by ``predictor`` (the
-    ``[dp] front_predictor`` over ``horizon_steps``) instead of previewed: a longer
-    look-ahead without a link."""
-
-    name = "dp-horizon"
-
-    def __init__(
-        self,
-        table: ValueTable,
-        models: Models,
-        config: Config,
-        profile: DriveCycle,
-        predictor: FrontSpeedPredictor,
-    ) -> None:
-        super().__init__(table, models, config, profile, predictor.horizon_steps)
-        self.predictor = predictor
-        self.front_history_mps: list[float] = []
-
-    def reset(self) -> None:
-        self.front_history_mps = []
-
-    def preview_mps(self, obs: Observation) -> np.ndarray:
-        vf = float(np.clip(obs.front_speed_mps, 0.0, self.speed_max))
-        self.front_history_mps = remember(self.front_history_mps, vf, self.predictor)
-        return np.asarray(self.predictor.predict(self.front_history_mps, self.speed_max))

@@ -37,7 +37,7 @@ from ..dp.front_predictor import (
 )
 from ..dp.markov import FrontSpeedChain, fit_front_speed_chain
 from ..dp.policies import DpForward2Policy
-from ..dp.preview import DpPredictedHorizonPolicy, DpPreviewPolicy
+from ..dp.preview import DpPreviewPolicy
 from ..dp.table import ValueTable, ensure_value_table, table_grids, training_cycles
 from ..errors import EcoAccError
 from ..fileio import write_json_atomic, write_text_atomic
@@ -244,7 +244,7 @@ def preview_runs(
         elif predicted:
             steps = max(1, round(horizon_s / dt))
             predictor = front_predictor(config, train, horizon_steps=steps)
-            policy = DpPredictedHorizonPolicy(table, models, config, profile, predictor)
+            policy = DpPreviewPolicy(table, models, config, profile, steps, predictor)
         else:
             steps = max(1, round(horizon_s / dt))
             policy = DpPreviewPolicy(table, models, config, profile, steps)
