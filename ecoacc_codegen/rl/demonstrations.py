@@ -52,8 +52,8 @@ from ..dp.table import ensure_value_table
 from ..model import Models
 from ..model.expressions import NUMPY, mean_speed_step
 from ..progress import progress_bar
-from ..simulation.policy import Policy
-from ..simulation.simulator import simulate, to_motor_brake
+from ..simulation.policy import Policy, to_motor_brake
+from ..simulation.simulator import simulate
 from .env import ContinuousActions, DiscreteActions, EcoAccEnv
 from .evaluation import front_km_per_kwh
 

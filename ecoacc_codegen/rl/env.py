@@ -44,8 +44,8 @@ from ..config import Config, RlConfig
 from ..cycles import DriveCycle, load_cycle
 from ..model import Models, build_models
 from ..simulation.comfort import CommandLayer, gap_margin_m, has_command_layer
-from ..simulation.policy import MotorBrake, NetForce, Observation
-from ..simulation.simulator import front_profile, front_speeds, to_motor_brake
+from ..simulation.policy import MotorBrake, NetForce, Observation, to_motor_brake
+from ..simulation.simulator import front_profile, front_speeds
 from ..simulation.trip import trip_done
 from ..simulation.vehicle_step import step_vehicle
 

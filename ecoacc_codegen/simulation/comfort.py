@@ -36,6 +36,7 @@ from .policy import (
     Policy,
     command_for_speed,
     limited_motor_brake_N,
+    to_motor_brake,
 )
 
 #: Slack on the limits, so a move exactly at a limit stays inside it after rounding.
@@ -342,14 +343,7 @@ class CommandLayer:
         """The net force of a command as the actuators take it at ``speed_mps``: a net force
         split as the simulator splits it, then limited as ``ecoacc_limit_output`` limits it
         (a regeneration beyond the motor's limit brakes less than asked)."""
-        if isinstance(action, NetForce):
-            dt = self.limiter.dt_s
-            force = float(action.force_N)
-            v_next = float(ex.mean_speed_step(speed_mps, force, self.models.vehicle, dt, ex.NUMPY))
-            mean_mps = 0.5 * (speed_mps + max(v_next, 0.0))
-            motor, brake = (float(x) for x in self.models.controller.split(mean_mps, force))
-        else:
-            motor, brake = float(action.motor_force_N), float(action.brake_force_N)
+        motor, brake = to_motor_brake(self.models, action, speed_mps, self.limiter.dt_s)
         motor, brake = limited_motor_brake_N(self.models, speed_mps, motor, brake)
         return motor - brake
 

@@ -65,6 +65,20 @@ def net_force_bounds_N(models: Models, speed_mps: float) -> tuple[float, float]:
     return low, float(ctrl.force_max_N(speed_mps))
 
 
+def to_motor_brake(models: Models, action: Action, v: float, dt: float) -> tuple[float, float]:
+    """(F_m, F_b) of an action; a net force is split optimally at the step's mean speed."""
+    if isinstance(action, MotorBrake):
+        return float(action.motor_force_N), float(action.brake_force_N)
+    if not isinstance(action, NetForce):
+        raise TypeError(f"policy returned {type(action).__name__}, not NetForce or MotorBrake")
+    force = float(action.force_N)
+    if not math.isfinite(force):
+        return force, 0.0  # step_vehicle rejects it and counts the violation
+    v_next = float(ex.mean_speed_step(v, force, models.vehicle, dt, ex.NUMPY))
+    motor, brake = models.controller.split(0.5 * (v + max(v_next, 0.0)), force)
+    return float(motor), float(brake)
+
+
 def limited_motor_brake_N(
     models: Models, speed_mps: float, motor_force_N: float, brake_force_N: float
 ) -> tuple[float, float]:

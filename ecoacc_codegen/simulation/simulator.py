@@ -26,9 +26,14 @@ import numpy as np
 from ..config import Config
 from ..cycles import DriveCycle
 from ..model import Models
-from ..model import expressions as ex
 from .metrics import run_metrics, trace_following_metrics
-from .policy import Action, FrontTrackingPolicy, MotorBrake, NetForce, Observation, Policy
+from .policy import (
+    Action,
+    FrontTrackingPolicy,
+    Observation,
+    Policy,
+    to_motor_brake,
+)
 from .trip import trip_done, trip_front_profile, warn_trip_end
 from .vehicle_step import StepResult, step_vehicle_substeps
 
@@ -201,20 +206,6 @@ def plant_step(models: Models, config: Config, action: Action, speed_mps: float)
         config.constraints.speed_max_mps,
         sim.plant_substeps,
     )
-
-
-def to_motor_brake(models: Models, action: Action, v: float, dt: float) -> tuple[float, float]:
-    """(F_m, F_b) of an action; a net force is split optimally at the step's mean speed."""
-    if isinstance(action, MotorBrake):
-        return float(action.motor_force_N), float(action.brake_force_N)
-    if not isinstance(action, NetForce):
-        raise TypeError(f"policy returned {type(action).__name__}, not NetForce or MotorBrake")
-    force = float(action.force_N)
-    if not math.isfinite(force):
-        return force, 0.0  # step_vehicle rejects it and counts the violation
-    v_next = float(ex.mean_speed_step(v, force, models.vehicle, dt, ex.NUMPY))
-    motor, brake = models.controller.split(0.5 * (v + max(v_next, 0.0)), force)
-    return float(motor), float(brake)
 
 
 def _log_state(

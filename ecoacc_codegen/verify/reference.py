@@ -23,8 +23,8 @@ from ..simulation.policy import (
     Policy,
     command_for_speed,
     limited_motor_brake_N,
+    to_motor_brake,
 )
-from ..simulation.simulator import to_motor_brake
 from ..step_api import FALLBACK_DECEL_MPS2, Status, step_inputs, step_outputs
 
 
