@@ -151,6 +151,26 @@ def test_accelerated_solver_reaches_plain_value_iterations_fixed_point(small_pro
     assert np.max(np.abs(fast.value_J - reference.value_J)[feasible]) < 2 * 0.1 * 0.9 / 0.1
 
 
+def test_a_priced_far_limit_is_solved_without_the_front_speed_correction(small_problem):
+    """At the default's discount, where the hard limit's solve corrects: with a priced far
+    limit the solver converges without the correction (whose basis the price breaks) to the
+    plain sweeps' table within the tolerance bound."""
+    grid, chain = small_problem
+    gamma, tol = 0.999, 1.0
+    hard = value_iteration(grid, chain, gamma, tol, 5000, 30, progress=False, solver="accelerated")
+    assert hard.front_speed_corrections >= 1
+    constraints = dataclasses.replace(grid.constraints, gap_max_price_J_per_m=3000.0)
+    priced = dataclasses.replace(grid, constraints=constraints)
+    fast = value_iteration(
+        priced, chain, gamma, tol, 5000, 30, progress=False, solver="accelerated"
+    )
+    plain = value_iteration(priced, chain, gamma, tol, 5000, 30, progress=False)
+    assert fast.converged and plain.converged and fast.front_speed_corrections == 0
+    np.testing.assert_array_equal(fast.feasible, plain.feasible)
+    bound = 2 * tol * gamma / (1 - gamma)
+    assert np.max(np.abs(fast.value_J - plain.value_J)[plain.feasible]) < bound
+
+
 def test_solver_is_checked():
     with pytest.raises(ConfigError, match="solver"):
         config_from_mapping({"dp": {"solver": "fastest"}})

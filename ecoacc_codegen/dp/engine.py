@@ -132,6 +132,7 @@ def value_iteration(
         value[...] = np.minimum(np.asarray(initial_value_J, dtype=float), INFEASIBLE_COST_J)
     new_value, new_policy = _gap_innermost(shape, float), _gap_innermost(shape, np.int64)
     accelerated = solver == "accelerated"
+    priced_far = float(args["far_price"])
     start = time.perf_counter()  # the slices solved apart are part of the solve
     exact = absorbing_front_speeds(chain.matrix) if accelerated else []
     _solve_apart(args, exact, value, policy)
@@ -167,7 +168,10 @@ def value_iteration(
                 block = evaluation_block(evaluation_sweeps, changed)
                 if block < evaluation_sweeps:
                     creep_sweeps += follow_policy_creep(value, policy, changed.any(axis=0), args)
-            correcting = accelerated and correction_is_due(residual, value)
+            # the correction's basis does not hold where the far limit is priced (a gap
+            # beyond it carries the largest gap's error on): it can keep the sweeps from
+            # converging, so those tables are swept and solved apart only
+            correcting = accelerated and priced_far <= 0.0 and correction_is_due(residual, value)
             for sweep in range(1, block + 1):
                 kernels.stationary_sweep(
                     value, policy, False, **args, out_value=new_value, out_policy=new_policy,
