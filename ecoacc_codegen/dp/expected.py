@@ -10,7 +10,8 @@ front car's half of its next speed; then the expectation depends on three number
 
 and is tabulated once on V's speed grids and a gap axis that reaches ``v_max dt / 2``
 below V's and one gap step above it (both ends are then wholly infeasible, so a
-lookup clamped there stays infeasible). Along ``v_f`` the table is exact (the chain's
+lookup clamped there stays infeasible; with a priced far limit the top end is priced
+instead, and DP-I adds the price per metre beyond it). Along ``v_f`` the table is exact (the chain's
 row for an off-grid ``v_f`` blends two rows linearly, as the interpolation does);
 along ``g`` and ``v+`` it interpolates what was a sum of interpolations.
 

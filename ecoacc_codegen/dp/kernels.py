@@ -66,8 +66,8 @@ def _gap_value(
 ) -> float:
     """V(d_next, v_jp, v_f,lp), linear in the gap, outside the feasible set as
     :func:`edge_value` says."""
-    top = value[value.shape[0] - 1, jp, lp]
     if d_next <= margin or d_next > gap_max:
+        top = value[value.shape[0] - 1, jp, lp]  # V at gap_max: read only off the window
         return edge_value(top, top, d_next, margin, gap_max, far_price)
     k, w = gap_cell(d_next, gap_min, gap_step, value.shape[0])
     out = (1.0 - w) * value[k, jp, lp] + w * value[k + 1, jp, lp]
