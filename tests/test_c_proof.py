@@ -162,11 +162,13 @@ def test_fuzz_target_runs_clean(fuzz_build, target, tmp_path):
             "-timeout=10",  # one input running longer is a hang, reported as a crash
             "-print_final_stats=1",
             "-seed=1",
+            f"-artifact_prefix={tmp_path}/",  # a crash's input goes here, not into the cwd
             str(corpus),
         ],
         capture_output=True,
         text=True,
         timeout=seconds * 3 + 60,
+        cwd=tmp_path,
     )
     log = result.stderr
     assert result.returncode == 0, log[-3000:]
