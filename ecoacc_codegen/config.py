@@ -22,6 +22,7 @@ from typing import Any
 
 import tomli_w
 
+from .cycles import EVALUATION_CYCLES, VALIDATION_CYCLES
 from .errors import ConfigError
 from .step_api import PLAN_STEPS
 
@@ -278,15 +279,18 @@ class DpConfig:
     tolerance_J: float = _key(20.0, _positive, "value iteration stops at this Bellman residual")
     max_iterations: int = _key(5000, _positive_int, "value iteration sweeps at most")
     evaluation_sweeps: int = _key(
-        100, _positive_int, "policy-evaluation sweeps between two greedy improvements"
+        20,
+        _positive_int,
+        "policy-evaluation sweeps between two greedy improvements (20: the accelerated "
+        "solver's fastest; the sweeps solver's tables up to 0.3 used 100)",
     )
     solver: str = _key(
-        "sweeps",
+        "accelerated",
         lambda v: None if v in DP_SOLVERS else f"must be one of {', '.join(DP_SOLVERS)}",
-        "sweeps: modified policy iteration as in 0.2.0; accelerated: the never-seen front "
-        "speeds solved apart exactly and the error along the front speed corrected every 10 "
-        "evaluation sweeps, fastest with evaluation_sweeps = 20 (a different table within "
-        "the tolerance; docs/experiments.md, DP solve time)",
+        "accelerated: the never-seen front speeds solved apart exactly and the error along "
+        "the front speed corrected every 10 evaluation sweeps; sweeps: plain modified policy "
+        "iteration, the reference (a different table within the tolerance; "
+        "docs/studies/dp_solver.md)",
         hash_neutral=True,
     )
     train_cycles: tuple[str, ...] = _key(
@@ -380,7 +384,13 @@ class AdpConfig:
         "states whose DP value exceeds this share of the infeasible cost count as infeasible",
     )
     seed: int = _key(
-        1, None, "seed of the split, the initial weights and the batches (1: the shipped network)"
+        1, None, "seed of the split, the initial weights and the batches of the first network"
+    )
+    seeds: int = _key(
+        5,
+        _positive_int,
+        "networks fitted, with seeds seed .. seed + seeds - 1; the one whose ADP-Forward "
+        "drives the [validation] cycles best is kept (1: the seed's network, no choice)",
     )
     table_speed_refinement: int = _key(
         1,
@@ -539,7 +549,7 @@ class RlConfig:
     eval_every_episodes: int = _key(
         25,
         _positive_int,
-        "evaluate the greedy policy on the training cycles this often; the best is kept",
+        "evaluate the greedy policy on the [validation] cycles this often; the best is kept",
     )
     max_training_minutes: float = _key(
         50.0, _positive, "stop training after this wall-clock time even before 'episodes'"
@@ -611,6 +621,25 @@ class HilConfig:
     )
 
 
+def _validation_cycles(value: tuple[str, ...]) -> str | None:
+    if not value:
+        return "must name at least one cycle"
+    shared = sorted(set(value) & set(EVALUATION_CYCLES))
+    return f"must not name an evaluation cycle ({', '.join(shared)})" if shared else None
+
+
+@dataclass(frozen=True)
+class ValidationConfig:
+    """Where every choice made from closed-loop results is made: never an evaluation cycle."""
+
+    cycles: tuple[str, ...] = _key(
+        VALIDATION_CYCLES,
+        _validation_cycles,
+        "cycles that rank candidates (ADP's seeds, RL's DAgger rounds and checkpoints, a "
+        "teacher's chain), trip protocol; never an evaluation or a training cycle",
+    )
+
+
 @dataclass(frozen=True)
 class Config:
     """The effective configuration."""
@@ -625,6 +654,7 @@ class Config:
     adp: AdpConfig = field(default_factory=AdpConfig)
     rl: RlConfig = field(default_factory=RlConfig)
     hil: HilConfig = field(default_factory=HilConfig)
+    validation: ValidationConfig = field(default_factory=ValidationConfig)
     source: str = field(default="<defaults>", compare=False)
 
     def replace(self, **sections: Any) -> Config:
@@ -865,6 +895,13 @@ def _check_across_keys(config: Config, source: str) -> None:
         )
     for key in ("safety_measurement_delay_s", "safety_actuator_delay_s"):
         _check_whole_steps(source, key, getattr(c, key), config.simulation.time_step_s)
+    for section in ("dp", "rl"):
+        trained = sorted(set(config.validation.cycles) & set(getattr(config, section).train_cycles))
+        if trained:
+            raise ConfigError(
+                f"{source}: 'validation.cycles' must not name a training cycle of "
+                f"'{section}.train_cycles' ({', '.join(trained)})"
+            )
 
 
 def _check_whole_steps(source: str, key: str, value_s: float, dt_s: float) -> None:

@@ -1,8 +1,11 @@
 """Drive cycles: the built-in speed traces and user CSV files.
 
-A drive cycle is a speed trace over time. Three standard cycles ship as package
-data (``hwfet``, ``us06``, ``wltc3b``); any other CSV with the columns
-``time_s`` and ``speed_mps`` can be loaded too. Every problem with a user file
+A drive cycle is a speed trace over time. The built-in cycles ship as package data,
+in three roles (declared here once): the evaluation cycles that every figure reports
+(``hwfet``, ``us06``, ``wltc3b``, the paper's), the validation cycles on which every
+choice made from closed-loop results is made (``udds``, ``nedc``), and the check cycles
+that neither reaches (``stopgo``, generated; ``tsdc42648``, recorded). Any other CSV with
+the columns ``time_s`` and ``speed_mps`` can be loaded too. Every problem with a user file
 raises :class:`~ecoacc_codegen.errors.InputDataError` with a one-line message
 ``"{path}:{line}: {problem}"`` (or ``"{path}: {problem}"`` when no line applies).
 """
@@ -24,6 +27,9 @@ from ecoacc_codegen.errors import EcoAccError, InputDataError
 
 __all__ = [
     "BUILTIN_CYCLES",
+    "CHECK_CYCLES",
+    "EVALUATION_CYCLES",
+    "VALIDATION_CYCLES",
     "DriveCycle",
     "cycle_spec",
     "list_cycles",
@@ -35,8 +41,19 @@ BUILTIN_CYCLES: dict[str, str] = {
     "hwfet": "hwfet.csv",
     "us06": "us06.csv",
     "wltc3b": "wltc_class3b.csv",
+    "udds": "udds.csv",
+    "nedc": "nedc.csv",
+    "stopgo": "stopgo.csv",
+    "tsdc42648": "tsdc_trip_42648.csv",
 }
 """Public name of each built-in cycle -> its file under ``ecoacc_codegen/data/cycles``."""
+
+EVALUATION_CYCLES: tuple[str, ...] = ("hwfet", "us06", "wltc3b")
+"""The paper's cycles: every reported figure; no choice is made on them."""
+VALIDATION_CYCLES: tuple[str, ...] = ("udds", "nedc")
+"""Where a choice made from closed-loop results is made (the ``[validation]`` default)."""
+CHECK_CYCLES: tuple[str, ...] = ("stopgo", "tsdc42648")
+"""Generated or recorded apart from both: a check that a controller holds off them."""
 
 TIME_COLUMN = "time_s"
 SPEED_COLUMN = "speed_mps"

@@ -15,8 +15,8 @@ COARSE = {
 }
 
 #: COARSE plus a small value network fitted to the DP controllers' own table (no finer
-#: one); a coarse grid blurs the infeasibility barrier wide, so every DP-feasible state
-#: counts as feasible.
+#: one), one seed (no choice in closed loop); a coarse grid blurs the infeasibility barrier
+#: wide, so every DP-feasible state counts as feasible.
 TINY_ADP = {
     **COARSE,
     "adp": {
@@ -25,6 +25,7 @@ TINY_ADP = {
         "batch_size": 1024,
         "feasible_value_cap": 0.4,
         "table_speed_refinement": 1,
+        "seeds": 1,
     },
 }
 

@@ -299,7 +299,7 @@ def test_adp_cli_and_closed_loop(tmp_path, capsys, table, config, models):
         "[dp]\ngap_step_m = 40.0\nspeed_step_mps = 2.0\ntolerance_J = 50.0\n"
         "discount = 0.99\nevaluation_sweeps = 15\n"
         "[adp]\nepochs = 30\nhidden_units = 24\nbatch_size = 1024\nfeasible_value_cap = 0.4\n"
-        "table_speed_refinement = 1\n"
+        "table_speed_refinement = 1\nseeds = 1\n"
     )
     assert (
         main(

@@ -9,20 +9,29 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from ecoacc_codegen.config import load_config
 from ecoacc_codegen.cycles import (
     BUILTIN_CYCLES,
+    CHECK_CYCLES,
+    EVALUATION_CYCLES,
+    VALIDATION_CYCLES,
     DriveCycle,
     list_cycles,
     load_cycle,
     load_cycle_csv,
 )
-from ecoacc_codegen.errors import EcoAccError, InputDataError
+from ecoacc_codegen.errors import ConfigError, EcoAccError, InputDataError
+from ecoacc_codegen.stop_and_go import stop_and_go_speeds
 
 BUILTIN_FACTS = {
     # name: (duration_s, trapezoidal distance_m)
     "hwfet": (765.0, 16506.8),
     "us06": (600.0, 12887.6),
     "wltc3b": (1800.0, 23266.3),
+    "udds": (1369.0, 11990.4),
+    "nedc": (1179.0, 11022.2),
+    "stopgo": (900.0, 4623.2),
+    "tsdc42648": (300.0, 3414.8),
 }
 
 
@@ -54,12 +63,35 @@ def assert_at(message: str, path: Path, line: int | None, word: str) -> None:
 
 
 def test_list_cycles() -> None:
-    assert list_cycles() == ["hwfet", "us06", "wltc3b"]
-    assert BUILTIN_CYCLES == {
-        "hwfet": "hwfet.csv",
-        "us06": "us06.csv",
-        "wltc3b": "wltc_class3b.csv",
-    }
+    assert list_cycles() == sorted(BUILTIN_FACTS)
+    assert set(BUILTIN_CYCLES) == set(BUILTIN_FACTS)
+    assert BUILTIN_CYCLES["wltc3b"] == "wltc_class3b.csv"
+
+
+def test_cycle_roles_are_disjoint() -> None:
+    roles = (EVALUATION_CYCLES, VALIDATION_CYCLES, CHECK_CYCLES)
+    assert sorted(sum(roles, ())) == list_cycles()
+    assert len(set(sum(roles, ()))) == sum(len(r) for r in roles)
+
+
+def test_shipped_stop_and_go_is_the_generator_s() -> None:
+    assert np.array_equal(load_cycle("stopgo").speed_mps, stop_and_go_speeds())
+    other = stop_and_go_speeds(seed=1)
+    assert other[0] == other[-1] == 0.0 and not np.array_equal(other, stop_and_go_speeds())
+
+
+@pytest.mark.parametrize("bad", ["hwfet", "us06,udds"])
+def test_validation_cycles_refuse_an_evaluation_cycle(tmp_path: Path, bad: str) -> None:
+    names = ", ".join(f'"{n}"' for n in bad.split(","))
+    path = write_csv(tmp_path, f"[validation]\ncycles = [{names}]\n", "bad.toml")
+    with pytest.raises(ConfigError, match="evaluation cycle"):
+        load_config(path)
+
+
+def test_validation_cycles_refuse_a_training_cycle(tmp_path: Path) -> None:
+    path = write_csv(tmp_path, '[rl]\ntrain_cycles = ["udds"]\n', "bad.toml")
+    with pytest.raises(ConfigError, match=r"training cycle of 'rl\.train_cycles'"):
+        load_config(path)
 
 
 @pytest.mark.parametrize("name", sorted(BUILTIN_FACTS))
@@ -93,7 +125,8 @@ def test_unknown_cycle_name() -> None:
     with pytest.raises(InputDataError) as info:
         load_cycle("foo")
     assert str(info.value) == (
-        "unknown cycle 'foo': not a built-in (hwfet, us06, wltc3b) and no such file"
+        "unknown cycle 'foo': not a built-in (hwfet, nedc, stopgo, tsdc42648, udds, us06, "
+        "wltc3b) and no such file"
     )
     assert isinstance(info.value, EcoAccError)
 

@@ -37,6 +37,7 @@ hidden_units = 24
 batch_size = 1024
 feasible_value_cap = 0.4
 table_speed_refinement = 1
+seeds = 1
 [rl]
 episodes = 3
 learning_starts = 50

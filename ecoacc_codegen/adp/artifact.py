@@ -30,9 +30,11 @@ from ..dp.table import (
     training_chain,
 )
 from ..fileio import write_json_atomic
-from ..model import Models
+from ..model import Models, build_models
 from ..resources import shipped_adp_models_dir
-from .network import TrainingReport, train_value_network
+from ..simulation.validation import validation_score
+from .controller import AdpForwardPolicy
+from .network import PhysicalValueNet, TrainingReport, train_value_network
 from .onnx_model import OnnxValueFunction, export_onnx, validate_with_onnxruntime
 
 VALIDATION_POINTS = 5000
@@ -51,6 +53,17 @@ TRAINING_KEYS = (
     "slope_loss_weight",
     "feasible_value_cap",
     "seed",
+    "seeds",
+)
+
+
+#: ADP-Forward's settings: they decide which of several networks drives best.
+LOOK_AHEAD_KEYS = (
+    "horizon_steps",
+    "search_points",
+    "search_levels",
+    "safety_host_decel_mps2",
+    "safety_front_decel_mps2",
 )
 
 
@@ -93,8 +106,13 @@ def find_adp_value_table(
 
 
 def model_stem(table_key: str, config: Config) -> str:
-    """File stem: the table's inputs hash and a hash of the training settings."""
-    settings = json.dumps({k: getattr(config.adp, k) for k in TRAINING_KEYS}, sort_keys=True)
+    """File stem: the table's inputs hash and a hash of the training settings (with the
+    validation cycles and the look-ahead settings where the seed is chosen in closed loop)."""
+    keys: dict[str, Any] = {k: getattr(config.adp, k) for k in TRAINING_KEYS}
+    if config.adp.seeds > 1:
+        keys["chosen_on"] = list(config.validation.cycles)
+        keys["look_ahead"] = {k: getattr(config.adp, k) for k in LOOK_AHEAD_KEYS}
+    settings = json.dumps(keys, sort_keys=True)
     return f"value_net-{table_key[:12]}-{hashlib.sha256(settings.encode()).hexdigest()[:8]}"
 
 
@@ -105,9 +123,9 @@ def train_adp_model(
     # deferred: matplotlib (plots), loaded only to draw
     from ..plots import plot_loss_curve
 
-    net, report = train_value_network(table, config.adp, progress=progress)
     folder = Path(folder)
     stem = model_stem(table.metadata["inputs_hash"], config)
+    net, report, config, selection = _chosen_network(table, config, folder / stem, progress)
     metadata = onnx_metadata(table, config, report)
     onnx_path = export_onnx(net, folder / f"{stem}.onnx", metadata)
     rng = np.random.default_rng(config.adp.seed)
@@ -117,6 +135,7 @@ def train_adp_model(
     validation = validate_with_onnxruntime(net, onnx_path, states)
     summary = {
         "training": dataclasses.asdict(report),
+        "selection": selection,
         "onnx_validation": validation,
         "metadata": metadata,
         "onnx": onnx_path.name,
@@ -124,6 +143,48 @@ def train_adp_model(
     write_json_atomic(folder / f"{stem}.json", summary)
     plot_loss_curve(report, folder / f"{stem}_loss.png")
     return onnx_path, summary
+
+
+def _chosen_network(
+    table: ValueTable, config: Config, scratch: Path, progress: bool
+) -> tuple[PhysicalValueNet, TrainingReport, Config, dict[str, Any] | None]:
+    """The network of ``[adp] seed`` or, with ``seeds > 1``, of the seed whose ADP-Forward
+    scores best on the validation cycles (:func:`validation_score`), with its config."""
+    adp = config.adp
+    if adp.seeds == 1:
+        net, report = train_value_network(table, adp, progress=progress)
+        return net, report, config, None
+    models = build_models(config)
+    best: tuple[float, PhysicalValueNet, TrainingReport, Config] | None = None
+    candidates = []
+    scratch.parent.mkdir(parents=True, exist_ok=True)
+    for seed in range(adp.seed, adp.seed + adp.seeds):
+        seeded = config.replace(adp=dataclasses.replace(adp, seed=seed))
+        net, report = train_value_network(table, seeded.adp, progress=progress)
+        figures = _validation_figures(net, seeded, models, scratch)
+        candidates.append({"seed": seed, "holdout_rrmse": report.holdout_rrmse, **figures})
+        if progress:
+            print(f"ADP seed {seed}: validation score {figures['score']:.4f}")
+        if best is None or figures["score"] > best[0]:
+            best = (figures["score"], net, report, seeded)
+    assert best is not None
+    _, net, report, chosen = best
+    rule = f"best validation score on {', '.join(config.validation.cycles)} (trip protocol)"
+    selection = {"rule": rule, "chosen_seed": chosen.adp.seed, "candidates": candidates}
+    return net, report, chosen, selection
+
+
+def _validation_figures(
+    net: PhysicalValueNet, config: Config, models: Models, scratch: Path
+) -> dict[str, Any]:
+    """ADP-Forward with ``net`` (through its ONNX export, as it ships) on the validation
+    cycles."""
+    path = export_onnx(net, scratch.with_name(f"{scratch.name}.seed{config.adp.seed}.onnx"), {})
+    try:
+        value_fn = OnnxValueFunction(path)
+        return validation_score(lambda: AdpForwardPolicy(value_fn, models, config), models, config)
+    finally:
+        path.unlink()
 
 
 def onnx_metadata(table: ValueTable, config: Config, report: TrainingReport) -> dict[str, Any]:

@@ -6,7 +6,7 @@ import argparse
 import logging
 import sys
 
-from ..cycles import list_cycles
+from ..cycles import EVALUATION_CYCLES
 from ..executor import EXECUTORS, ExecutorOptions
 
 DEFAULT_ARTIFACTS = "artifacts"
@@ -34,10 +34,10 @@ def add_out_argument(parser: argparse.ArgumentParser, default: str) -> None:
 
 
 def add_cycles_argument(parser: argparse.ArgumentParser) -> None:
-    """``--cycle NAMES``: comma-separated cycles, by default every built-in one."""
+    """``--cycle NAMES``: comma-separated cycles, by default the evaluation cycles."""
     parser.add_argument(
         "--cycle",
-        default=",".join(list_cycles()),
+        default=",".join(EVALUATION_CYCLES),
         metavar="NAMES",
         help="comma-separated cycles (default: %(default)s)",
     )

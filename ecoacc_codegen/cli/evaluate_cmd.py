@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from ..cycles import list_cycles, load_cycle
+from ..cycles import EVALUATION_CYCLES, load_cycle
 from ..policies import check_policy_names, policy_descriptions
 from ..simulation.simulator import EvalProtocol
 from ..tables import EVALUATION_COLUMNS, text_table
@@ -33,7 +33,7 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
     )
     parser.add_argument(
         "--cycle",
-        default=",".join(list_cycles()),
+        default=",".join(EVALUATION_CYCLES),
         metavar="NAMES",
         help="comma-separated built-in cycles or CSV files (time_s,speed_mps) "
         "(default: %(default)s)",

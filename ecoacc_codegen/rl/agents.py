@@ -344,7 +344,9 @@ def _scored(evaluator: Any):
 
 
 def _evaluator(env: EcoAccEnv, config: Config):
-    """Greedy runs on a separate copy of the environment (the training one keeps its state)."""
-    eval_env = EcoAccEnv(config, [c.name for c in env.cycles], env.action_kind, env.models)
-    front = front_km_per_kwh(env.models, config, tuple(c.name for c in env.cycles))
+    """Greedy runs on the validation cycles, in an environment of their own (the training one
+    keeps its state): they rank DAgger rounds and checkpoints."""
+    cycles = config.validation.cycles
+    eval_env = EcoAccEnv(config, list(cycles), env.action_kind, env.models)
+    front = front_km_per_kwh(env.models, config, cycles)
     return lambda agent: evaluate_greedy(agent, eval_env, front)

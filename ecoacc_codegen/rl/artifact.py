@@ -4,8 +4,8 @@
 training time and throughput, ONNX validation, metadata), ``_rewards.png``
 (episodic rewards, the paper's Fig. "Episodic rewards") and ``.toml`` (the
 config it was trained with). The settings hash covers everything that changes
-what is learnt (the ``[rl]`` keys, the vehicle, motor, constraints and
-simulation sections), so a changed config never picks up a stale model. Shipped
+what is learnt (the ``[rl]`` keys, the vehicle, motor, constraints,
+simulation and validation sections), so a changed config never picks up a stale model. Shipped
 models (package data) are used first, then the artefacts folder, else training.
 """
 
@@ -37,7 +37,7 @@ _log = logging.getLogger(__name__)
 #: [rl] keys that do not change the trained policy.
 #: (``training`` changes a per-cycle agent's teacher, ``teacher_chain``)
 _NON_LEARNING_KEYS = ("checkpoint_episodes", "torch_threads", "train_cycles")
-_LEARNING_SECTIONS = ("vehicle", "motor", "constraints", "simulation")
+_LEARNING_SECTIONS = ("vehicle", "motor", "constraints", "simulation", "validation")
 #: the environment steps at the control period: the HiL plant's sub-steps change nothing learnt;
 #: a DP teacher's table is fitted to the agent's own training cycles, not to [dp]'s
 _NON_LEARNING_SECTION_KEYS = {

@@ -27,9 +27,7 @@ set, training starts from a DP-Forward controller's demonstrations:
 The teacher is built from the training cycles only (its DP table's Markov chain
 too), so the honest protocol stays honest. With ``[rl] teacher_chain = "best"`` a
 per-cycle agent's teacher may instead use the chain of the whole training pool
-(``[rl] train_cycles``), if that one drives the agent's cycle better (measured
-here: DP-II on WLTC with WLTC's own chain 107.1 %, with the pool's 116.3 %; on
-US06 125.9 % against 120.6 %).
+(``[rl] train_cycles``), if that one drives the validation cycles better.
 """
 
 from __future__ import annotations
@@ -46,16 +44,14 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.logger import Logger
 
 from ..config import Config
-from ..cycles import load_cycle
 from ..dp.policies import FORWARD_POLICIES
 from ..dp.table import ensure_value_table
 from ..model import Models
 from ..model.expressions import NUMPY, mean_speed_step
 from ..progress import progress_bar
 from ..simulation.policy import Policy, to_motor_brake
-from ..simulation.simulator import simulate
+from ..simulation.validation import validation_score
 from .env import ContinuousActions, DiscreteActions, EcoAccEnv
-from .evaluation import front_km_per_kwh
 
 #: DDPG's brake target where the teacher does not brake: inside the dead band of
 #: ``F_b = max(a1, 0) F_b,max``, so that a small fitting error does not brake.
@@ -79,7 +75,7 @@ class Teacher:
 
     policy: Policy
     chain_cycles: tuple[str, ...]
-    candidates: dict[str, float]  # chain cycles -> mean ratio to the front car on the training set
+    candidates: dict[str, float]  # chain cycles -> validation score (validation_score)
 
 
 def teacher_chain_candidates(
@@ -99,7 +95,7 @@ def make_teacher(
     config: Config, models: Models, train_cycles: tuple[str, ...], tables_dir: Path, progress: bool
 ) -> Teacher | None:
     """The configured teacher (``None``: none): on a DP table of the training cycles, or the
-    candidate chain whose teacher drives the training cycles best (paper protocol)."""
+    candidate chain whose teacher drives the validation cycles best."""
     name = config.rl.teacher
     if name == "none":
         return None
@@ -111,22 +107,10 @@ def make_teacher(
         policy = FORWARD_POLICIES[name](table, models, config)
         policies.append(policy)
         if len(candidates) > 1:
-            scores["+".join(chain)] = _mean_ratio(policy, train_cycles, models, config)
+            figures = validation_score(lambda p=policy: p, models, config)
+            scores["+".join(chain)] = figures["score"]
     best = int(np.argmax(list(scores.values()))) if scores else 0
     return Teacher(policies[best], candidates[best], scores)
-
-
-def _mean_ratio(policy: Policy, cycles: tuple[str, ...], models: Models, config: Config) -> float:
-    """Mean km/kWh ratio to the front car over ``cycles`` (paper protocol); -inf on a
-    collision."""
-    front = front_km_per_kwh(models, config, cycles)
-    ratios = []
-    for name in cycles:
-        metrics = simulate(policy, load_cycle(name), models, config).metrics
-        if metrics["collisions"] > 0:
-            return -np.inf
-        ratios.append(metrics["km_per_kWh"] / front[name])
-    return float(np.mean(ratios))
 
 
 def teacher_label(env: EcoAccEnv, teacher: Policy) -> np.ndarray | int:

@@ -1,6 +1,7 @@
 """Greedy evaluation of an agent during training: whole cycles from their start, to the trip's end.
 
-Each training cycle is driven once, as the trip protocol does (after the cycle the front car
+Each validation cycle (``[validation] cycles``, never a training or evaluation cycle) is driven
+once, as the trip protocol does (after the cycle the front car
 stays parked until the host has stopped behind it); the paper protocol's figures are read at
 the cycle's end of the same run. The score ranks DAgger rounds and checkpoints: a run that
 ends early (collision, gap lost, the trip not completed) scores below every complete one, by
@@ -46,7 +47,8 @@ def _km_per_kwh(distance_m: float, energy_J: float) -> float | None:
 
 
 def evaluate_greedy(agent: Any, env: EcoAccEnv, front: dict[str, float]) -> list[CycleEvaluation]:
-    """Each training cycle once from its start to the trip's end, deterministic actions."""
+    """Each of the environment's cycles once from its start to the trip's end, deterministic
+    actions."""
     out = []
     for cycle in env.cycles:
         options = {"cycle": cycle.name, "exploring_start": False, "trip": True}

@@ -1,0 +1,45 @@
+"""Ranking candidates in closed loop on the validation cycles, never on an evaluation cycle.
+
+Every choice made from closed-loop results (ADP's seed, RL's DAgger round and checkpoint,
+a teacher's chain) reads :func:`validation_score` or, for an agent driving its own
+environment, the same cycles (``[validation] cycles``, trip protocol). The evaluation
+cycles are for reporting only.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from ..config import Config
+from ..cycles import load_cycle
+from ..model import Models
+from .policy import Policy
+from .simulator import EvalProtocol, simulate, simulate_front
+
+
+def validation_score(
+    make_policy: Callable[[], Policy], models: Models, config: Config
+) -> dict[str, Any]:
+    """Each validation cycle driven once (trip protocol) by a fresh policy: the mean ratio of
+    km/kWh to the front car as ``score``; a run with a collision, a gap beyond the window or
+    an unfinished trip scores minus its count of such steps instead (below any clean run)."""
+    cycles: dict[str, dict[str, Any]] = {}
+    for name in config.validation.cycles:
+        cycle = load_cycle(name)
+        front = simulate_front(cycle, models, config).metrics["km_per_kWh"]
+        metrics = simulate(make_policy(), cycle, models, config, EvalProtocol.TRIP).metrics
+        cycles[name] = {
+            "ratio_to_front": float(metrics["km_per_kWh"] / front),
+            "collisions": int(metrics["collisions"]),
+            "gap_violations": int(metrics["gap_violations"]),
+            "trip_completed": bool(metrics["trip_completed"]),
+        }
+    faults = sum(
+        c["collisions"] + c["gap_violations"] + (0 if c["trip_completed"] else 1)
+        for c in cycles.values()
+    )
+    ratios = [c["ratio_to_front"] for c in cycles.values()]
+    return {"score": -float(faults) if faults else float(np.mean(ratios)), "cycles": cycles}
