@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/dp.py [--tables default,fine] [--solvers sweeps,accelerated:20]
                                       [--config FILE | builtin:NAME] [--json FILE]
+                                      [--cli-runs N]
 
 Solves the value table of the default config (``--tables default``) and, with ``fine``, the
 same problem on a 0.5 m/s speed grid, each from zero with the engine
@@ -15,7 +16,10 @@ gap step x speed step) twice: with the engine, and with the plain numpy referenc
 (``ecoacc_codegen.dp.reference``: textbook value iteration, the expectation inside the
 backup) to the same, tighter tolerance (``--small-tolerance``), and prints both values'
 maximum absolute and relative difference over the feasible states and the engine's
-speed-up over the reference.
+speed-up over the reference. With ``--cli-runs N`` it instead times N cold runs of
+``ecoacc dp solve -q`` per solver (each a new process writing into a new folder, as a user
+runs it: start-up, chain, solve, writing the table) and prints their wall times, the median
+and each solver's median over the first's.
 """
 
 from __future__ import annotations
@@ -23,7 +27,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import statistics
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -123,6 +130,36 @@ def compare_small(config: Config) -> dict:
     }
 
 
+def cli_runs(solvers: list[str], runs: int, config_path: str | None) -> dict:
+    """Wall time of ``runs`` cold ``ecoacc dp solve`` runs per solver label."""
+    figures: dict[str, dict] = {}
+    with tempfile.TemporaryDirectory() as folder:
+        for label in solvers:
+            solver, _, evaluation = label.partition(":")
+            toml = Path(folder) / f"{solver}-{evaluation or 'config'}.toml"
+            if config_path and not config_path.startswith("builtin:"):
+                config_path = str(Path(config_path).resolve())  # read from the temp folder
+            base = f'base = "{config_path}"\n' if config_path else ""
+            sweeps = f"evaluation_sweeps = {evaluation}\n" if evaluation else ""
+            toml.write_text(f'{base}[dp]\nsolver = "{solver}"\n{sweeps}')
+            walls = []
+            for run in range(runs):
+                out = Path(folder) / f"{toml.stem}-{run}"
+                command = [sys.executable, "-m", "ecoacc_codegen", "dp", "solve", "-q"]
+                start = time.perf_counter()
+                subprocess.run([*command, "--config", str(toml), "--out", str(out)], check=True)
+                walls.append(time.perf_counter() - start)
+            median = statistics.median(walls)
+            first = figures[solvers[0]]["median_s"] if figures else median
+            figures[label] = {"wall_s": walls, "median_s": median, "vs_first": median / first}
+            print(
+                f"ecoacc dp solve, {label:14s}: {', '.join(f'{w:.1f}' for w in walls)} s; median "
+                f"{median:.2f} s ({median / first:.2f}x the {solvers[0]} solver's)",
+                flush=True,
+            )
+    return figures
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tables", default="default", help="default, fine, or both: default,fine")
@@ -147,6 +184,12 @@ def main() -> int:
         "--config", help="TOML config or builtin:NAME (default: the built-in defaults)"
     )
     parser.add_argument("--json", type=Path, help="also write the figures as JSON")
+    parser.add_argument(
+        "--cli-runs",
+        type=int,
+        metavar="N",
+        help="time N cold runs of 'ecoacc dp solve' per solver instead (the median is the figure)",
+    )
     args = parser.parse_args()
     names = [t.strip() for t in args.tables.split(",") if t.strip()]
     unknown = sorted(set(names) - set(TABLES))
@@ -157,6 +200,11 @@ def main() -> int:
     if bad or not solvers:
         parser.error(f"unknown solver(s) {', '.join(bad)}; known: {', '.join(DP_SOLVERS)}")
     gap_step, speed_step = (float(x) for x in args.small.split("x"))
+    if args.cli_runs:
+        figures = cli_runs(solvers, args.cli_runs, args.config)
+        if args.json:
+            args.json.write_text(json.dumps(figures, indent=2) + "\n")
+        return 0
 
     base = load_config(args.config)
     tiny = dataclasses.replace(base.dp, gap_step_m=200.0, speed_step_mps=8.0)

@@ -22,7 +22,7 @@ from typing import Any
 
 import tomli_w
 
-from .cycles import EVALUATION_CYCLES, VALIDATION_CYCLES
+from .cycles import EVALUATION_CYCLES, REVERSED_PREFIX, VALIDATION_CYCLES
 from .errors import ConfigError
 from .step_api import PLAN_STEPS
 
@@ -624,7 +624,7 @@ class HilConfig:
 def _validation_cycles(value: tuple[str, ...]) -> str | None:
     if not value:
         return "must name at least one cycle"
-    shared = sorted(set(value) & set(EVALUATION_CYCLES))
+    shared = sorted(n for n in value if n.removeprefix(REVERSED_PREFIX) in EVALUATION_CYCLES)
     return f"must not name an evaluation cycle ({', '.join(shared)})" if shared else None
 
 
@@ -637,6 +637,12 @@ class ValidationConfig:
         _validation_cycles,
         "cycles that rank candidates (ADP's seeds, RL's DAgger rounds and checkpoints, a "
         "teacher's chain), trip protocol; never an evaluation or a training cycle",
+    )
+    reversed_training_cycles: bool = _key(
+        True,
+        None,
+        "a candidate's own training cycles, driven backwards (reversed:NAME), rank it too: "
+        "they reach the far gaps that the urban validation cycles do not",
     )
 
 
@@ -896,7 +902,8 @@ def _check_across_keys(config: Config, source: str) -> None:
     for key in ("safety_measurement_delay_s", "safety_actuator_delay_s"):
         _check_whole_steps(source, key, getattr(c, key), config.simulation.time_step_s)
     for section in ("dp", "rl"):
-        trained = sorted(set(config.validation.cycles) & set(getattr(config, section).train_cycles))
+        names = {n.removeprefix(REVERSED_PREFIX) for n in config.validation.cycles}
+        trained = sorted(names & set(getattr(config, section).train_cycles))
         if trained:
             raise ConfigError(
                 f"{source}: 'validation.cycles' must not name a training cycle of "

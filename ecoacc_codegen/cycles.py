@@ -35,6 +35,8 @@ __all__ = [
     "list_cycles",
     "load_cycle",
     "load_cycle_csv",
+    "reversed_cycle",
+    "reversed_names",
 ]
 
 BUILTIN_CYCLES: dict[str, str] = {
@@ -51,7 +53,8 @@ BUILTIN_CYCLES: dict[str, str] = {
 EVALUATION_CYCLES: tuple[str, ...] = ("hwfet", "us06", "wltc3b")
 """The paper's cycles: every reported figure; no choice is made on them."""
 VALIDATION_CYCLES: tuple[str, ...] = ("udds", "nedc")
-"""Where a choice made from closed-loop results is made (the ``[validation]`` default)."""
+"""Where a choice made from closed-loop results is made (the ``[validation]`` default),
+beside the candidate's own training cycles driven backwards (:func:`reversed_cycle`)."""
 CHECK_CYCLES: tuple[str, ...] = ("stopgo", "tsdc42648")
 """Generated or recorded apart from both: a check that a controller holds off them."""
 
@@ -60,6 +63,7 @@ SPEED_COLUMN = "speed_mps"
 _REQUIRED_COLUMNS = (TIME_COLUMN, SPEED_COLUMN)
 _GRID_TOLERANCE_S = 1e-9
 _BUILTIN_SOURCE = "builtin:"  # a built-in cycle's source: builtin:NAME
+REVERSED_PREFIX = "reversed:"  # reversed:NAME, a cycle driven backwards in time
 
 
 @dataclass(frozen=True, eq=False)
@@ -150,8 +154,11 @@ def list_cycles() -> list[str]:
 
 
 def load_cycle(name_or_path: str | os.PathLike[str]) -> DriveCycle:
-    """Load a built-in cycle by name (case-insensitive) or a user CSV by path."""
+    """Load a built-in cycle by name (case-insensitive) or a user CSV by path;
+    ``reversed:NAME`` is that cycle driven backwards in time (:func:`reversed_cycle`)."""
     if isinstance(name_or_path, str):
+        if name_or_path.strip().lower().startswith(REVERSED_PREFIX):
+            return reversed_cycle(load_cycle(name_or_path.strip()[len(REVERSED_PREFIX) :]))
         key = name_or_path.strip().lower()
         if key in BUILTIN_CYCLES:
             return _load_builtin(key)
@@ -165,9 +172,28 @@ def load_cycle(name_or_path: str | os.PathLike[str]) -> DriveCycle:
     return load_cycle_csv(path)
 
 
+def reversed_cycle(cycle: DriveCycle) -> DriveCycle:
+    """``cycle``'s speeds in reverse order on its own time grid: the same speeds, stops and
+    distance, each acceleration a deceleration (a perturbed copy of a training cycle)."""
+    return DriveCycle(
+        name=f"{REVERSED_PREFIX}{cycle.name}",
+        time_s=cycle.time_s,
+        speed_mps=cycle.speed_mps[::-1],
+        source=f"{REVERSED_PREFIX}{cycle.source}",
+    )
+
+
+def reversed_names(names: Iterable[str]) -> tuple[str, ...]:
+    """``reversed:NAME`` for each of ``names``."""
+    return tuple(f"{REVERSED_PREFIX}{name}" for name in names)
+
+
 def cycle_spec(cycle: DriveCycle) -> str:
     """What :func:`load_cycle` loads ``cycle`` again from, in any working directory: a
-    built-in's name, a user file's absolute path."""
+    built-in's name, a user file's absolute path (``reversed:`` before a reversed one's)."""
+    if cycle.source.startswith(REVERSED_PREFIX):
+        inner = cycle.source.removeprefix(REVERSED_PREFIX)
+        return REVERSED_PREFIX + inner.removeprefix(_BUILTIN_SOURCE)
     if cycle.source.startswith(_BUILTIN_SOURCE):
         return cycle.source.removeprefix(_BUILTIN_SOURCE)
     return cycle.source

@@ -1,7 +1,7 @@
 """A synthetic urban stop-and-go trace, generated apart from every standard cycle.
 
 The shipped ``stopgo`` cycle is :func:`stop_and_go_speeds` with its defaults, written by
-``ecoacc cycles --generate-stop-and-go FILE``: phases of standstill, acceleration, cruise
+``ecoacc cycles --stop-and-go FILE``: phases of standstill, acceleration, cruise
 with small speed changes, and deceleration to a stop or to a crawl, drawn from a seeded
 random generator. It checks a controller on traffic that no training, validation or
 evaluation cycle contains.

@@ -16,6 +16,7 @@ from ecoacc_codegen.cycles import (
     EVALUATION_CYCLES,
     VALIDATION_CYCLES,
     DriveCycle,
+    cycle_spec,
     list_cycles,
     load_cycle,
     load_cycle_csv,
@@ -461,3 +462,26 @@ def test_drive_cycle_copies_input() -> None:
     t[1] = 5.0
     assert cycle.time_s[1] == 1.0
     assert cycle.speed_mps.dtype == np.float64
+
+
+def test_the_cli_writes_the_shipped_stop_and_go_trace(tmp_path: Path, capsys) -> None:
+    from ecoacc_codegen.cli.main import main
+
+    path = tmp_path / "sg.csv"
+    assert main(["cycles", "--stop-and-go", str(path)]) == 0
+    assert load_cycle(path).speed_mps.tolist() == load_cycle("stopgo").speed_mps.tolist()
+    assert "900" in capsys.readouterr().out
+
+
+def test_a_reversed_cycle_is_the_trace_backwards() -> None:
+    forward, backward = load_cycle("us06"), load_cycle("reversed:US06")
+    assert backward.name == "reversed:us06" and cycle_spec(backward) == "reversed:us06"
+    assert np.array_equal(backward.speed_mps, forward.speed_mps[::-1])
+    assert backward.distance_m == pytest.approx(forward.distance_m)
+    assert load_cycle(cycle_spec(backward)).speed_mps.tolist() == backward.speed_mps.tolist()
+
+
+def test_validation_cycles_refuse_a_reversed_evaluation_cycle(tmp_path: Path) -> None:
+    path = write_csv(tmp_path, '[validation]\ncycles = ["reversed:wltc3b"]\n', "bad.toml")
+    with pytest.raises(ConfigError, match="evaluation cycle"):
+        load_config(path)

@@ -1,6 +1,6 @@
 """The selection rule: every choice made from closed-loop results reads the validation cycles
-only, never an evaluation cycle (ADP's seed, RL's DAgger round and checkpoint, a teacher's
-chain)."""
+and the candidate's own training cycles driven backwards, never an evaluation cycle it was
+not trained on (ADP's seed, RL's DAgger round and checkpoint, a teacher's chain)."""
 
 from __future__ import annotations
 
@@ -40,7 +40,7 @@ def test_adp_keeps_the_seed_that_drives_the_validation_cycles_best(tmp_path, loa
     table = solve_value_table(config, build_models(config), ["us06"], progress=False)
     loaded.clear()
     path, summary = train_adp_model(table, config, tmp_path, progress=False)
-    assert loaded and set(loaded) <= set(VALIDATION_CYCLES)
+    assert loaded and set(loaded) == {*VALIDATION_CYCLES, "us06"}  # reversed:us06 loads it
     selection = summary["selection"]
     scores = [c["score"] for c in selection["candidates"]]
     assert [c["seed"] for c in selection["candidates"]] == [1, 2]
@@ -76,11 +76,12 @@ def test_no_evaluation_cycle_ranks_an_rl_round_or_checkpoint(tmp_path, monkeypat
     monkeypatch.setattr(agents_module, "evaluate_greedy", recording)
     result = train_agent("dqn", config, ("hwfet",), 2, progress=False, tables_dir=tmp_path)
     assert len(ranked) >= 3  # the DAgger rounds, the RL phase's evaluations and its end
-    assert set(ranked) == {VALIDATION_CYCLES}
+    ranking = (*VALIDATION_CYCLES, "reversed:hwfet")
+    assert set(ranked) == {ranking}
     assert result.evaluations and all(
-        {c["cycle"] for c in e["cycles"]} == set(VALIDATION_CYCLES) for e in result.evaluations
+        [c["cycle"] for c in e["cycles"]] == list(ranking) for e in result.evaluations
     )
-    assert "hwfet" in loaded  # trained on it, ranked on none of it
+    assert not set(loaded) & {"us06", "wltc3b"}  # evaluation cycles it was not trained on
 
 
 def test_a_teachers_chain_is_chosen_on_the_validation_cycles(tmp_path, monkeypatch, loaded):
@@ -89,15 +90,15 @@ def test_a_teachers_chain_is_chosen_on_the_validation_cycles(tmp_path, monkeypat
     ranked: list[str] = []  # the cycles loaded while a candidate chain is scored
     original = demonstrations_module.validation_score
 
-    def recording(make_policy, models, config):
+    def recording(make_policy, models, config, training_cycles):
         start = len(loaded)
-        figures = original(make_policy, models, config)
+        figures = original(make_policy, models, config, training_cycles)
         ranked.extend(loaded[start:])
         return figures
 
     monkeypatch.setattr(demonstrations_module, "validation_score", recording)
     teacher = make_teacher(config, models, ("us06",), tmp_path, progress=False)
     assert set(teacher.candidates) == {"us06", "+".join(config.rl.train_cycles)}
-    assert sorted(ranked) == sorted(2 * VALIDATION_CYCLES)
+    assert sorted(ranked) == sorted(2 * (*VALIDATION_CYCLES, "us06"))  # and reversed:us06
     chosen = max(teacher.candidates, key=teacher.candidates.get)
     assert "+".join(teacher.chain_cycles) == chosen

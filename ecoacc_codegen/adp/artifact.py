@@ -32,7 +32,7 @@ from ..dp.table import (
 from ..fileio import write_json_atomic
 from ..model import Models, build_models
 from ..resources import shipped_adp_models_dir
-from ..simulation.validation import validation_score
+from ..simulation.validation import ranking_cycles, validation_score
 from .controller import AdpForwardPolicy
 from .network import PhysicalValueNet, TrainingReport, train_value_network
 from .onnx_model import OnnxValueFunction, export_onnx, validate_with_onnxruntime
@@ -110,7 +110,7 @@ def model_stem(table_key: str, config: Config) -> str:
     validation cycles and the look-ahead settings where the seed is chosen in closed loop)."""
     keys: dict[str, Any] = {k: getattr(config.adp, k) for k in TRAINING_KEYS}
     if config.adp.seeds > 1:
-        keys["chosen_on"] = list(config.validation.cycles)
+        keys["chosen_on"] = dataclasses.asdict(config.validation)
         keys["look_ahead"] = {k: getattr(config.adp, k) for k in LOOK_AHEAD_KEYS}
     settings = json.dumps(keys, sort_keys=True)
     return f"value_net-{table_key[:12]}-{hashlib.sha256(settings.encode()).hexdigest()[:8]}"
@@ -161,7 +161,7 @@ def _chosen_network(
     for seed in range(adp.seed, adp.seed + adp.seeds):
         seeded = config.replace(adp=dataclasses.replace(adp, seed=seed))
         net, report = train_value_network(table, seeded.adp, progress=progress)
-        figures = _validation_figures(net, seeded, models, scratch)
+        figures = _validation_figures(net, seeded, models, table, scratch)
         candidates.append({"seed": seed, "holdout_rrmse": report.holdout_rrmse, **figures})
         if progress:
             print(f"ADP seed {seed}: validation score {figures['score']:.4f}")
@@ -169,20 +169,22 @@ def _chosen_network(
             best = (figures["score"], net, report, seeded)
     assert best is not None
     _, net, report, chosen = best
-    rule = f"best validation score on {', '.join(config.validation.cycles)} (trip protocol)"
+    ranked_on = ", ".join(ranking_cycles(config, table.chain.cycles))
+    rule = f"best validation score on {ranked_on} (trip protocol)"
     selection = {"rule": rule, "chosen_seed": chosen.adp.seed, "candidates": candidates}
     return net, report, chosen, selection
 
 
 def _validation_figures(
-    net: PhysicalValueNet, config: Config, models: Models, scratch: Path
+    net: PhysicalValueNet, config: Config, models: Models, table: ValueTable, scratch: Path
 ) -> dict[str, Any]:
-    """ADP-Forward with ``net`` (through its ONNX export, as it ships) on the validation
-    cycles."""
+    """ADP-Forward with ``net`` (through its ONNX export, as it ships) on the ranking cycles
+    of its table's training cycles."""
     path = export_onnx(net, scratch.with_name(f"{scratch.name}.seed{config.adp.seed}.onnx"), {})
     try:
         value_fn = OnnxValueFunction(path)
-        return validation_score(lambda: AdpForwardPolicy(value_fn, models, config), models, config)
+        make = lambda: AdpForwardPolicy(value_fn, models, config)  # noqa: E731
+        return validation_score(make, models, config, table.chain.cycles)
     finally:
         path.unlink()
 

@@ -24,6 +24,7 @@ from stable_baselines3.common.noise import NormalActionNoise
 
 from ..config import Config, RlConfig
 from ..progress import progress_bar
+from ..simulation.validation import ranking_cycles
 from .demonstrations import TeacherLabels, make_teacher, pretrain
 from .env import EcoAccEnv
 from .evaluation import evaluate_greedy, front_km_per_kwh, score
@@ -344,9 +345,9 @@ def _scored(evaluator: Any):
 
 
 def _evaluator(env: EcoAccEnv, config: Config):
-    """Greedy runs on the validation cycles, in an environment of their own (the training one
+    """Greedy runs on the ranking cycles, in an environment of their own (the training one
     keeps its state): they rank DAgger rounds and checkpoints."""
-    cycles = config.validation.cycles
+    cycles = ranking_cycles(config, [c.name for c in env.cycles])
     eval_env = EcoAccEnv(config, list(cycles), env.action_kind, env.models)
     front = front_km_per_kwh(env.models, config, cycles)
     return lambda agent: evaluate_greedy(agent, eval_env, front)

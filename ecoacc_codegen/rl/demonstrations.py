@@ -107,7 +107,7 @@ def make_teacher(
         policy = FORWARD_POLICIES[name](table, models, config)
         policies.append(policy)
         if len(candidates) > 1:
-            figures = validation_score(lambda p=policy: p, models, config)
+            figures = validation_score(lambda p=policy: p, models, config, train_cycles)
             scores["+".join(chain)] = figures["score"]
     best = int(np.argmax(list(scores.values()))) if scores else 0
     return Teacher(policies[best], candidates[best], scores)

@@ -2,32 +2,42 @@
 
 Every choice made from closed-loop results (ADP's seed, RL's DAgger round and checkpoint,
 a teacher's chain) reads :func:`validation_score` or, for an agent driving its own
-environment, the same cycles (``[validation] cycles``, trip protocol). The evaluation
-cycles are for reporting only.
+environment, the same cycles (:func:`ranking_cycles`: ``[validation] cycles`` and the
+candidate's own training cycles driven backwards, trip protocol). The evaluation cycles are
+for reporting only.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 
 from ..config import Config
-from ..cycles import load_cycle
+from ..cycles import load_cycle, reversed_names
 from ..model import Models
 from .policy import Policy
 from .simulator import EvalProtocol, simulate, simulate_front
 
 
+def ranking_cycles(config: Config, training_cycles: Sequence[str]) -> tuple[str, ...]:
+    """The cycles that rank a candidate trained on ``training_cycles``."""
+    own = reversed_names(training_cycles) if config.validation.reversed_training_cycles else ()
+    return tuple(config.validation.cycles) + own
+
+
 def validation_score(
-    make_policy: Callable[[], Policy], models: Models, config: Config
+    make_policy: Callable[[], Policy],
+    models: Models,
+    config: Config,
+    training_cycles: Sequence[str],
 ) -> dict[str, Any]:
-    """Each validation cycle driven once (trip protocol) by a fresh policy: the mean ratio of
+    """Each ranking cycle driven once (trip protocol) by a fresh policy: the mean ratio of
     km/kWh to the front car as ``score``; a run with a collision, a gap beyond the window or
     an unfinished trip scores minus its count of such steps instead (below any clean run)."""
     cycles: dict[str, dict[str, Any]] = {}
-    for name in config.validation.cycles:
+    for name in ranking_cycles(config, training_cycles):
         cycle = load_cycle(name)
         front = simulate_front(cycle, models, config).metrics["km_per_kWh"]
         metrics = simulate(make_policy(), cycle, models, config, EvalProtocol.TRIP).metrics
