@@ -29,7 +29,7 @@ from ecoacc_codegen.studies.rl_seeds import summarise, write_seed_summary
 
 ROOT = Path(__file__).resolve().parents[1]
 PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
-SHIPPED = ("dqn-hwfet+us06+wltc3b-52f739ac", "ddpg-hwfet+us06+wltc3b-52f739ac")
+SHIPPED = ("dqn-hwfet+us06+wltc3b-19f8ba61", "ddpg-hwfet+us06+wltc3b-19f8ba61")
 
 
 def _page(tmp_path: Path, body: str, spec: str = "results.json") -> Path:
