@@ -13,6 +13,7 @@ trained.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 from collections.abc import Sequence
@@ -149,7 +150,7 @@ def _chosen_network(
     table: ValueTable, config: Config, scratch: Path, progress: bool
 ) -> tuple[PhysicalValueNet, TrainingReport, Config, dict[str, Any] | None]:
     """The network of ``[adp] seed`` or, with ``seeds > 1``, of the seed whose ADP-Forward
-    scores best on the validation cycles (:func:`validation_score`), with its config."""
+    scores best on the ranking cycles (:func:`validation_score`), with its config."""
     adp = config.adp
     if adp.seeds == 1:
         net, report = train_value_network(table, adp, progress=progress)
@@ -164,7 +165,7 @@ def _chosen_network(
         figures = _validation_figures(net, seeded, models, table, scratch)
         candidates.append({"seed": seed, "holdout_rrmse": report.holdout_rrmse, **figures})
         if progress:
-            print(f"ADP seed {seed}: validation score {figures['score']:.4f}")
+            print(f"ADP seed {seed}: ranking score {figures['score']:.4f}")
         if best is None or figures["score"] > best[0]:
             best = (figures["score"], net, report, seeded)
     assert best is not None
@@ -183,7 +184,7 @@ def _validation_figures(
     path = export_onnx(net, scratch.with_name(f"{scratch.name}.seed{config.adp.seed}.onnx"), {})
     try:
         value_fn = OnnxValueFunction(path)
-        make = lambda: AdpForwardPolicy(value_fn, models, config)  # noqa: E731
+        make = functools.partial(AdpForwardPolicy, value_fn, models, config)
         return validation_score(make, models, config, table.chain.cycles)
     finally:
         path.unlink()
