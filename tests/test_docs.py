@@ -62,8 +62,8 @@ def test_the_docs_and_the_readme_cite_only_figures_their_sources_have() -> None:
 def test_the_readme_block_is_the_headline_of_the_committed_sources() -> None:
     rendered = headline_from_sources(ROOT)
     assert readme_headline(ROOT / "README.md") == rendered
-    assert "| *dqn over the seeds: mean ± std* | 111.4 ± 1.6 |" in rendered
-    assert "| *ddpg over the seeds: mean ± std* | 109.8 ± 2.2 |" in rendered
+    assert "| *dqn over the seeds: mean ± std* | 112.1 ± 0.2 |" in rendered
+    assert "| *ddpg over the seeds: mean ± std* | 111.3 ± 0.7 |" in rendered
 
 
 def _repository_copy(tmp_path: Path) -> Path:
