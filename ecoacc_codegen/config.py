@@ -390,7 +390,8 @@ class AdpConfig:
         5,
         _positive_int,
         "networks fitted, with seeds seed .. seed + seeds - 1; the one whose ADP-Forward "
-        "drives the [validation] cycles best is kept (1: the seed's network, no choice)",
+        "ranks best on the [validation] cycles and its training cycles driven backwards is "
+        "kept (1: the seed's network, no choice)",
     )
     table_speed_refinement: int = _key(
         1,
@@ -549,7 +550,8 @@ class RlConfig:
     eval_every_episodes: int = _key(
         25,
         _positive_int,
-        "evaluate the greedy policy on the [validation] cycles this often; the best is kept",
+        "evaluate the greedy policy on the [validation] cycles and the training cycles driven "
+        "backwards this often; the best is kept",
     )
     max_training_minutes: float = _key(
         50.0, _positive, "stop training after this wall-clock time even before 'episodes'"

@@ -354,7 +354,7 @@ def test_dp_cli_solve_and_evaluate(tmp_path, capsys):
     )
     text = capsys.readouterr().out
     assert "Bellman residual" in text and "converged" in text
-    assert "solver sweeps" in text and "solved exactly" not in text
+    assert "solver accelerated" in text and "solved exactly" in text
     assert "state-action evaluations per second" in text
     assert len(list(out.glob("value_table-hwfet+us06-*.npz"))) == 1
     assert (

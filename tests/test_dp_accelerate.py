@@ -260,15 +260,15 @@ def test_the_tail_gets_a_short_evaluation_block():
 
 
 def test_an_accelerated_table_is_keyed_on_the_solvers_revision(monkeypatch):
-    """A table the accelerated solver cached before a revision is not reused after it; the
-    sweeps solver's tables keep their keys."""
-    accelerated = config_from_mapping({"dp": {"solver": "accelerated"}})
+    """A table the accelerated solver (the default) cached before a revision is not reused
+    after it; the sweeps solver's tables keep their keys."""
+    reference = config_from_mapping({"dp": {"solver": "sweeps"}})
     models = build_models(Config())
     chain = dp_table.training_chain(Config(), ["us06"])
-    keys = {c: dp_table.inputs_hash(c, models, chain) for c in (Config(), accelerated)}
+    keys = {c: dp_table.inputs_hash(c, models, chain) for c in (Config(), reference)}
     monkeypatch.setattr(dp_table, "ACCELERATED_REVISION", dp_table.ACCELERATED_REVISION + 1)
-    assert dp_table.inputs_hash(accelerated, models, chain) != keys[accelerated]
-    assert dp_table.inputs_hash(Config(), models, chain) == keys[Config()]
+    assert dp_table.inputs_hash(Config(), models, chain) != keys[Config()]
+    assert dp_table.inputs_hash(reference, models, chain) == keys[reference]
 
 
 def test_dp_solve_reports_the_accelerated_solvers_work(tmp_path, capsys):

@@ -4,9 +4,9 @@
 training time and throughput, ONNX validation, metadata), ``_rewards.png``
 (episodic rewards, the paper's Fig. "Episodic rewards") and ``.toml`` (the
 config it was trained with). The settings hash covers everything that changes
-what is learnt (the ``[rl]`` keys, the vehicle, motor, constraints,
-simulation and validation sections), so a changed config never picks up a stale model. Shipped
-models (package data) are used first, then the artefacts folder, else training.
+what is learnt (the ``[rl]`` keys, the vehicle, motor, constraints, simulation and
+validation sections), so a changed config never picks up a stale model. Shipped models
+(package data) are used first, then the artefacts folder, else training.
 """
 
 from __future__ import annotations

@@ -27,7 +27,7 @@ set, training starts from a DP-Forward controller's demonstrations:
 The teacher is built from the training cycles only (its DP table's Markov chain
 too), so the honest protocol stays honest. With ``[rl] teacher_chain = "best"`` a
 per-cycle agent's teacher may instead use the chain of the whole training pool
-(``[rl] train_cycles``), if that one drives the validation cycles better.
+(``[rl] train_cycles``), if that one ranks better (``simulation/validation.py``).
 """
 
 from __future__ import annotations
@@ -75,7 +75,7 @@ class Teacher:
 
     policy: Policy
     chain_cycles: tuple[str, ...]
-    candidates: dict[str, float]  # chain cycles -> validation score (validation_score)
+    candidates: dict[str, float]  # chain cycles -> ranking score (validation_score)
 
 
 def teacher_chain_candidates(
@@ -95,7 +95,7 @@ def make_teacher(
     config: Config, models: Models, train_cycles: tuple[str, ...], tables_dir: Path, progress: bool
 ) -> Teacher | None:
     """The configured teacher (``None``: none): on a DP table of the training cycles, or the
-    candidate chain whose teacher drives the validation cycles best."""
+    candidate chain whose teacher ranks best (:func:`validation_score`)."""
     name = config.rl.teacher
     if name == "none":
         return None
