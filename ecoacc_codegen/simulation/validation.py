@@ -34,8 +34,8 @@ def validation_score(
     training_cycles: Sequence[str],
 ) -> dict[str, Any]:
     """Each ranking cycle driven once (trip protocol) by a fresh policy: the mean ratio of
-    km/kWh to the front car as ``score``; a run with a collision, a gap beyond the window or
-    an unfinished trip scores minus its count of such steps instead (below any clean run)."""
+    km/kWh to the front car as ``score``; with collisions, gaps beyond the window or unfinished
+    trips it is minus the count of such steps and trips instead (below any clean run)."""
     cycles: dict[str, dict[str, Any]] = {}
     for name in ranking_cycles(config, training_cycles):
         cycle = load_cycle(name)
