@@ -133,13 +133,13 @@ def compare_small(config: Config) -> dict:
 def cli_runs(solvers: list[str], runs: int, config_path: str | None) -> dict:
     """Wall time of ``runs`` cold ``ecoacc dp solve`` runs per solver label."""
     figures: dict[str, dict] = {}
+    if config_path and not config_path.startswith("builtin:"):
+        config_path = str(Path(config_path).resolve())  # read from the temp folder
+    base = f'base = "{config_path}"\n' if config_path else ""
     with tempfile.TemporaryDirectory() as folder:
         for label in solvers:
             solver, _, evaluation = label.partition(":")
             toml = Path(folder) / f"{solver}-{evaluation or 'config'}.toml"
-            if config_path and not config_path.startswith("builtin:"):
-                config_path = str(Path(config_path).resolve())  # read from the temp folder
-            base = f'base = "{config_path}"\n' if config_path else ""
             sweeps = f"evaluation_sweeps = {evaluation}\n" if evaluation else ""
             toml.write_text(f'{base}[dp]\nsolver = "{solver}"\n{sweeps}')
             walls = []

@@ -157,9 +157,9 @@ def load_cycle(name_or_path: str | os.PathLike[str]) -> DriveCycle:
     """Load a built-in cycle by name (case-insensitive) or a user CSV by path;
     ``reversed:NAME`` is that cycle driven backwards in time (:func:`reversed_cycle`)."""
     if isinstance(name_or_path, str):
-        if name_or_path.strip().lower().startswith(REVERSED_PREFIX):
-            return reversed_cycle(load_cycle(name_or_path.strip()[len(REVERSED_PREFIX) :]))
         key = name_or_path.strip().lower()
+        if key.startswith(REVERSED_PREFIX):
+            return reversed_cycle(load_cycle(name_or_path.strip()[len(REVERSED_PREFIX) :]))
         if key in BUILTIN_CYCLES:
             return _load_builtin(key)
     path = Path(name_or_path)
@@ -191,12 +191,13 @@ def reversed_names(names: Iterable[str]) -> tuple[str, ...]:
 def cycle_spec(cycle: DriveCycle) -> str:
     """What :func:`load_cycle` loads ``cycle`` again from, in any working directory: a
     built-in's name, a user file's absolute path (``reversed:`` before a reversed one's)."""
-    if cycle.source.startswith(REVERSED_PREFIX):
-        inner = cycle.source.removeprefix(REVERSED_PREFIX)
-        return REVERSED_PREFIX + inner.removeprefix(_BUILTIN_SOURCE)
-    if cycle.source.startswith(_BUILTIN_SOURCE):
-        return cycle.source.removeprefix(_BUILTIN_SOURCE)
-    return cycle.source
+    return _spec_of_source(cycle.source)
+
+
+def _spec_of_source(source: str) -> str:
+    if source.startswith(REVERSED_PREFIX):
+        return REVERSED_PREFIX + _spec_of_source(source.removeprefix(REVERSED_PREFIX))
+    return source.removeprefix(_BUILTIN_SOURCE)
 
 
 def load_cycle_csv(path: str | os.PathLike[str]) -> DriveCycle:

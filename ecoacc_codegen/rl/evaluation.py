@@ -16,11 +16,10 @@ from typing import Any
 
 import numpy as np
 
-from ..config import Config
-from ..cycles import load_cycle
-from ..model import Models
-from ..simulation.simulator import simulate_front
+from ..simulation.validation import front_km_per_kwh
 from .env import EcoAccEnv
+
+__all__ = ["CycleEvaluation", "evaluate_greedy", "front_km_per_kwh", "score"]
 
 J_PER_KWH = 3.6e6
 
@@ -33,13 +32,6 @@ class CycleEvaluation:
     km_per_kWh: float | None  # paper protocol: at the cycle's end
     ratio_to_front: float | None
     trip_ratio_to_front: float | None
-
-
-def front_km_per_kwh(models: Models, config: Config, cycles: tuple[str, ...]) -> dict[str, float]:
-    return {
-        name: float(simulate_front(load_cycle(name), models, config).metrics["km_per_kWh"])
-        for name in cycles
-    }
 
 
 def _km_per_kwh(distance_m: float, energy_J: float) -> float | None:

@@ -15,10 +15,19 @@ from typing import Any
 import numpy as np
 
 from ..config import Config
-from ..cycles import load_cycle, reversed_names
+from ..cycles import DriveCycle, load_cycle, reversed_names
 from ..model import Models
 from .policy import Policy
 from .simulator import EvalProtocol, simulate, simulate_front
+
+
+def front_km_per_kwh(models: Models, config: Config, cycles: Sequence[str]) -> dict[str, float]:
+    """The front car's own km/kWh on each of ``cycles`` (paper protocol): the ratios' base."""
+    return {name: _front_km_per_kwh(load_cycle(name), models, config) for name in cycles}
+
+
+def _front_km_per_kwh(cycle: DriveCycle, models: Models, config: Config) -> float:
+    return float(simulate_front(cycle, models, config).metrics["km_per_kWh"])
 
 
 def ranking_cycles(config: Config, training_cycles: Sequence[str]) -> tuple[str, ...]:
@@ -39,7 +48,7 @@ def validation_score(
     cycles: dict[str, dict[str, Any]] = {}
     for name in ranking_cycles(config, training_cycles):
         cycle = load_cycle(name)
-        front = simulate_front(cycle, models, config).metrics["km_per_kWh"]
+        front = _front_km_per_kwh(cycle, models, config)
         metrics = simulate(make_policy(), cycle, models, config, EvalProtocol.TRIP).metrics
         cycles[name] = {
             "ratio_to_front": float(metrics["km_per_kWh"] / front),
