@@ -546,6 +546,13 @@ class RlConfig:
         "RL phase: weight of a step on the teacher's labels after each SB3 update "
         "(DQN: DQfD margin, DDPG: actor imitation; 0 = SB3's updates only)",
     )
+    actor_q_weight: float = _key(
+        0.0,
+        _non_negative,
+        "DDPG RL phase: TD3+BC's alpha, actor loss = -alpha Q / mean|Q| + teacher_loss_weight "
+        "x the teacher's squared error (0 = SB3's -Q, then separate steps on the labels)",
+        hash_neutral=True,
+    )
     checkpoint_episodes: int = _key(100, _positive_int, "save a checkpoint every so many episodes")
     eval_every_episodes: int = _key(
         25,

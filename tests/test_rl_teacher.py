@@ -3,6 +3,8 @@ replay buffer and the critic warm-up (IDM stands in for the DP teacher: no table
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -16,6 +18,7 @@ from ecoacc_codegen.rl.demonstrations import (
     BRAKE_OFF_TARGET,
     STANDSTILL_BRAKE_TARGET,
     Demonstrations,
+    TeacherLabels,
     drive,
     kept_round,
     pretrain,
@@ -23,7 +26,12 @@ from ecoacc_codegen.rl.demonstrations import (
     teacher_label,
 )
 from ecoacc_codegen.rl.env import EcoAccEnv
-from ecoacc_codegen.rl.evaluation import evaluate_greedy, front_km_per_kwh, score
+from ecoacc_codegen.rl.evaluation import (
+    evaluate_greedy,
+    front_km_per_kwh,
+    score,
+    training_objective,
+)
 from ecoacc_codegen.simulation.policy import IdmPolicy, MotorBrake, NetForce
 from ecoacc_codegen.simulation.simulator import simulate
 
@@ -261,3 +269,63 @@ def test_dagger_keeps_the_best_later_round_unless_none_completed_its_trips():
     assert kept_round([1.1748, -0.2407, -0.2801, 0.0, 0.0]) == 0
     assert kept_round([-0.5, -0.2, -0.3]) == 1  # nothing completed: the best later round
     assert kept_round([0.9]) == 0  # no later rounds
+
+
+def _td3bc_ddpg(models, q_weight: float):
+    """A pretrained small DDPG with the teacher's labels attached, as the RL phase starts."""
+    torch.manual_seed(0)
+    settings = {**SMALL, "dagger_rounds": 0, "bc_epochs": 5, "actor_q_weight": q_weight}
+    config = config_from_mapping({"rl": settings})
+    env = EcoAccEnv(config, ["hwfet"], "continuous", models)
+    env.reset(seed=0)
+    agent = build_agent("ddpg", env, config)
+    teacher = IdmPolicy(config.idm, models, config.simulation.time_step_s)
+    start = pretrain(agent, env, teacher, config, progress=False)
+    agent.teacher = TeacherLabels.of(start.demonstrations, weight=1.0)
+    return agent
+
+
+def _actor_after_one_step(agent, observations, critic_scale: float):
+    agent = copy.deepcopy(agent)
+    last = [m for m in agent.critic.qf0 if isinstance(m, torch.nn.Linear)][-1]
+    with torch.no_grad():
+        last.weight.mul_(critic_scale)
+        last.bias.mul_(critic_scale)
+    # plain SGD: the step is the gradient (Adam's first step is its sign, scale-free anyway)
+    agent.actor.optimizer = torch.optim.SGD(agent.actor.parameters(), lr=0.01)
+    torch.manual_seed(1)
+    agent._actor_step(observations, 64)
+    return agent.actor.state_dict()
+
+
+def test_td3bc_moves_the_actor_the_same_whatever_the_critics_scale(models):
+    agent = _td3bc_ddpg(models, q_weight=2.5)
+    before = copy.deepcopy(agent.actor.state_dict())
+    batch = agent.replay_buffer.sample(64).observations
+    small = _actor_after_one_step(agent, batch, 1.0)
+    large = _actor_after_one_step(agent, batch, 1000.0)
+    assert any(not torch.equal(small[k], before[k]) for k in before)
+    for name, value in small.items():
+        torch.testing.assert_close(large[name], value, rtol=1e-4, atol=1e-6)
+
+
+def test_td3bc_takes_the_teachers_labels_inside_the_actor_step(models, monkeypatch):
+    steps = []
+    monkeypatch.setattr(TeacherLabels, "step", lambda self, agent, n: steps.append(n))
+    _td3bc_ddpg(models, q_weight=2.5).train(gradient_steps=3, batch_size=32)
+    assert steps == []  # no separate steps: the labels are in the actor's loss
+    _td3bc_ddpg(models, q_weight=0.0).train(gradient_steps=3, batch_size=32)
+    assert steps == [32, 32, 32]  # SB3's update, then one step on the labels each
+
+
+def test_the_training_objective_is_the_return_of_greedy_trips(models):
+    agent = _td3bc_ddpg(models, q_weight=2.5)
+    env = EcoAccEnv(agent.env.envs[0].unwrapped.config, ["hwfet"], "continuous", models)
+    clone = copy.deepcopy(agent.policy.state_dict())
+    own = copy.deepcopy(agent.policy.state_dict())
+    objective = training_objective(agent, env, env.config, {"a": clone, "b": clone})
+    assert objective["a"] == objective["b"] and np.isfinite(objective["a"])
+    front = front_km_per_kwh(models, env.config, ["hwfet"])
+    (run,) = evaluate_greedy(agent, EcoAccEnv(env.config, ["hwfet"], "continuous", models), front)
+    assert run.return_ == pytest.approx(objective["a"])
+    assert all(torch.equal(v, own[k]) for k, v in agent.policy.state_dict().items())

@@ -16,18 +16,20 @@ from typing import Any
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from stable_baselines3 import DDPG, DQN
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.noise import NormalActionNoise
+from stable_baselines3.common.utils import polyak_update
 
 from ..config import Config, RlConfig
 from ..progress import progress_bar
 from ..simulation.validation import ranking_cycles
 from .demonstrations import TeacherLabels, make_teacher, pretrain
 from .env import EcoAccEnv
-from .evaluation import evaluate_greedy, front_km_per_kwh, score
+from .evaluation import evaluate_greedy, front_km_per_kwh, score, training_objective
 
 ALGORITHMS = ("dqn", "ddpg")
 
@@ -40,9 +42,13 @@ class _TeacherRegularised:
 
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
         super().train(gradient_steps, batch_size)  # type: ignore[misc]
-        if self.teacher is not None:
+        if self.teacher is not None and self._teacher_steps():
             for _ in range(gradient_steps):
                 self.teacher.step(self, batch_size)
+
+    def _teacher_steps(self) -> bool:
+        """Whether the teacher's labels take steps of their own after SB3's updates."""
+        return True
 
     def _excluded_save_params(self) -> list[str]:
         # the labels are training data, not part of the agent: checkpoints stay small
@@ -55,11 +61,60 @@ class _Dqn(_TeacherRegularised, DQN):
 
 class _Ddpg(_TeacherRegularised, DDPG):
     """SB3's DDPG with separate actor and critic learning rates (the paper lists both), and
-    the actor pulled toward the teacher's actions during the RL phase."""
+    the actor pulled toward the teacher's actions during the RL phase.
 
-    def __init__(self, *args: Any, actor_lr: float, critic_lr: float, **kwargs: Any) -> None:
-        self.actor_lr, self.critic_lr = actor_lr, critic_lr
+    With ``q_weight`` > 0 the actor's loss is TD3+BC's (Fujimoto and Gu 2021):
+    ``-q_weight * Q(s, pi(s)) / mean|Q|`` on the replay batch plus the teacher's squared
+    error on a batch of its labels, in one step; the critic's scale then no longer decides
+    how far one update moves the actor from the teacher."""
+
+    def __init__(
+        self, *args: Any, actor_lr: float, critic_lr: float, q_weight: float, **kwargs: Any
+    ) -> None:
+        self.actor_lr, self.critic_lr, self.q_weight = actor_lr, critic_lr, q_weight
         super().__init__(*args, learning_rate=critic_lr, **kwargs)
+
+    def train(self, gradient_steps: int, batch_size: int = 100) -> None:
+        if self.teacher is None or self.q_weight <= 0.0:
+            super().train(gradient_steps, batch_size)
+            return
+        self.policy.set_training_mode(True)
+        self._update_learning_rate([self.actor.optimizer, self.critic.optimizer])
+        for _ in range(gradient_steps):
+            self._n_updates += 1
+            data = self.replay_buffer.sample(batch_size)
+            self._critic_step(data)
+            if self._n_updates % self.policy_delay == 0:
+                self._actor_step(data.observations, batch_size)
+                polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+                polyak_update(self.actor.parameters(), self.actor_target.parameters(), self.tau)
+
+    def _critic_step(self, data: Any) -> None:
+        """SB3's DDPG critic update (no target-policy noise, one critic)."""
+        discounts = data.discounts if data.discounts is not None else self.gamma
+        with torch.no_grad():
+            next_q = self.critic_target.q1_forward(
+                data.next_observations, self.actor_target(data.next_observations)
+            )
+            target_q = data.rewards + (1 - data.dones) * discounts * next_q
+        loss = sum(F.mse_loss(q, target_q) for q in self.critic(data.observations, data.actions))
+        self.critic.optimizer.zero_grad()
+        loss.backward()
+        self.critic.optimizer.step()
+
+    def _actor_step(self, observations: torch.Tensor, batch_size: int) -> None:
+        """TD3+BC: the critic's normalised value plus the teacher's squared error."""
+        q = self.critic.q1_forward(observations, self.actor(observations))
+        scale = self.q_weight / q.abs().mean().detach().clamp(min=1e-6)
+        obs, label = self.teacher.sample(batch_size)
+        imitation = F.mse_loss(self.actor(obs), label)
+        loss = -scale * q.mean() + self.teacher.weight * imitation
+        self.actor.optimizer.zero_grad()
+        loss.backward()
+        self.actor.optimizer.step()
+
+    def _teacher_steps(self) -> bool:
+        return self.q_weight <= 0.0
 
     def _update_learning_rate(self, optimizers: Any) -> None:
         for group in self.actor.optimizer.param_groups:
@@ -123,6 +178,7 @@ def _ddpg(env: EcoAccEnv, rl: RlConfig, critic: list[int], common: dict[str, Any
         env,
         actor_lr=rl.actor_learning_rate,
         critic_lr=rl.critic_learning_rate,
+        q_weight=rl.actor_q_weight,
         action_noise=noise,
         policy_kwargs={"net_arch": {"pi": [rl.actor_units] * rl.actor_layers, "qf": critic}},
         **common,
@@ -270,6 +326,7 @@ class TrainingResult:
     best_episode: int
     stopped_by: str
     pretraining: dict[str, Any] | None = None
+    objective: dict[str, float] | None = None  # training_objective of the clone and the kept
 
     @property
     def steps_per_second(self) -> float:
@@ -322,6 +379,10 @@ def train_agent(
     budget = episodes * (max(cycle.speed_mps.size - 1 for cycle in env.cycles) + trip_steps)
     agent.learn(total_timesteps=budget, callback=monitor)
     seconds = time.perf_counter() - start
+    objective = None
+    if teacher is not None:
+        states = {"dagger_clone": start_from.clone_state, "kept": monitor.best_state}
+        objective = training_objective(agent, env, config, states)
     return TrainingResult(
         agent,
         monitor.log,
@@ -331,6 +392,7 @@ def train_agent(
         monitor.best_episode,
         monitor.stopped_by,
         pretraining,
+        objective,
     )
 
 

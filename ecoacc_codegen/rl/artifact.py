@@ -48,7 +48,7 @@ _NON_LEARNING_SECTION_KEYS = {
 
 def settings_hash(config: Config) -> str:
     """8 hex digits over the settings that change the learnt policy (a DP teacher's too)."""
-    rl = {k: v for k, v in dataclasses.asdict(config.rl).items() if k not in _NON_LEARNING_KEYS}
+    rl = {k: v for k, v in hashed_fields("rl", config.rl).items() if k not in _NON_LEARNING_KEYS}
     learning = _LEARNING_SECTIONS + (("dp",) if config.rl.teacher != "none" else ())
     sections = {
         name: {
@@ -111,6 +111,7 @@ def train_rl_model(
             "env_steps_per_second": result.steps_per_second,
             "stopped_by": result.stopped_by,
             "best_evaluated_episode": result.best_episode,
+            "objective": result.objective,
         },
         "pretraining": result.pretraining,
         "evaluations": result.evaluations,

@@ -11,15 +11,23 @@ front vehicle's.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from ..config import Config
 from ..simulation.validation import front_km_per_kwh
 from .env import EcoAccEnv
 
-__all__ = ["CycleEvaluation", "evaluate_greedy", "front_km_per_kwh", "score"]
+__all__ = [
+    "CycleEvaluation",
+    "evaluate_greedy",
+    "front_km_per_kwh",
+    "score",
+    "training_objective",
+]
 
 J_PER_KWH = 3.6e6
 
@@ -32,6 +40,7 @@ class CycleEvaluation:
     km_per_kWh: float | None  # paper protocol: at the cycle's end
     ratio_to_front: float | None
     trip_ratio_to_front: float | None
+    return_: float = float("nan")  # the run's undiscounted sum of the training reward
 
 
 def _km_per_kwh(distance_m: float, energy_J: float) -> float | None:
@@ -45,13 +54,14 @@ def evaluate_greedy(agent: Any, env: EcoAccEnv, front: dict[str, float]) -> list
     for cycle in env.cycles:
         options = {"cycle": cycle.name, "exploring_start": False, "trip": True}
         obs, _ = env.reset(options=options)
-        energy = distance = 0.0
+        energy = distance = reward_sum = 0.0
         steps, n = 0, cycle.speed_mps.size - 1
         paper: float | None = None
         ended = "trip done"
         while True:
             action, _ = agent.predict(obs, deterministic=True)
-            obs, _, terminated, truncated, info = env.step(action)
+            obs, reward, terminated, truncated, info = env.step(action)
+            reward_sum += float(reward)
             energy += info["plant_energy_J"]
             distance += info["distance_m"]
             steps += 1
@@ -73,6 +83,7 @@ def evaluate_greedy(agent: Any, env: EcoAccEnv, front: dict[str, float]) -> list
                 paper,
                 paper / front[cycle.name] if paper is not None and done else None,
                 trip / front[cycle.name] if trip is not None and done else None,
+                reward_sum,
             )
         )
     return out
@@ -83,3 +94,20 @@ def score(results: list[CycleEvaluation]) -> float:
     if any(r.ended_by != "trip done" for r in results):
         return float(np.mean([r.completed_share for r in results])) - 1.0
     return float(np.mean([0.5 * (r.ratio_to_front + r.trip_ratio_to_front) for r in results]))
+
+
+def training_objective(
+    agent: Any, env: EcoAccEnv, config: Config, states: dict[str, Any]
+) -> dict[str, float]:
+    """The training objective of each policy state: the mean undiscounted return of greedy
+    trips from the start of every training cycle. The agent keeps its own state."""
+    names = [c.name for c in env.cycles]
+    train_env = EcoAccEnv(config, names, env.action_kind, env.models)
+    front = front_km_per_kwh(env.models, config, names)
+    own = copy.deepcopy(agent.policy.state_dict())
+    out = {}
+    for label, state in states.items():
+        agent.policy.load_state_dict(state)
+        out[label] = float(np.mean([r.return_ for r in evaluate_greedy(agent, train_env, front)]))
+    agent.policy.load_state_dict(own)
+    return out

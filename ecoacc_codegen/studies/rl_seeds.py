@@ -96,6 +96,7 @@ def run_rl_study(
                         "oracle_gain_share": oracle_gain_share(row, ref["front"], ref["oracle"]),
                         "collisions": row["collisions"],
                         "rl_beat_dagger": _rl_beat_dagger(report),
+                        "rl_beat_dagger_objective": _objective_beat_dagger(report),
                         "toolkit_version": report["metadata"].get("toolkit_version"),
                     }
                 )
@@ -127,6 +128,15 @@ def _rl_beat_dagger(report: dict[str, Any]) -> bool | None:
     return report["training"]["best_evaluated_episode"] > 0
 
 
+def _objective_beat_dagger(report: dict[str, Any]) -> bool | None:
+    """Whether the kept policy's training objective is above the DAgger clone's (None: not
+    measured, a model without a teacher or from before the measurement)."""
+    objective = report["training"].get("objective")
+    if not objective:
+        return None
+    return objective["kept"] > objective["dagger_clone"]
+
+
 def describe(values: Sequence[float]) -> dict[str, float | None]:
     """Mean, sample standard deviation (0 for one value), minimum and maximum."""
     values = [v for v in values if v is not None]
@@ -148,6 +158,11 @@ def summarise(runs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     rows = []
     for (algo, cycle), group in groups.items():
         beat = [r["rl_beat_dagger"] for r in group if r["rl_beat_dagger"] is not None]
+        on_objective = [
+            r["rl_beat_dagger_objective"]
+            for r in group
+            if r.get("rl_beat_dagger_objective") is not None
+        ]
         rows.append(
             {
                 "algo": algo,
@@ -158,6 +173,8 @@ def summarise(runs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
                 "collisions": sum(r["collisions"] for r in group),
                 "rl_beat_dagger": sum(beat),
                 "with_teacher": len(beat),
+                "rl_beat_dagger_objective": sum(on_objective),
+                "with_objective": len(on_objective),
             }
         )
     return rows
@@ -169,21 +186,30 @@ def markdown(study: dict[str, Any]) -> str:
         f"# RL over seeds: {study['protocol']} models, {study['eval_protocol']} protocol\n\n"
         f"Seeds {', '.join(map(str, study['seeds']))}; {study['episodes']} episodes. Ratio: "
         "km/kWh in % of the front vehicle; oracle share: the share of the oracle's saving. "
-        "RL > DAgger: seeds whose RL phase ended above the DAgger clone it started from."
+        "RL > DAgger: seeds whose RL phase ended above the DAgger clone it started from, on the "
+        "ranking cycles (validation) and on the training objective (the mean return of greedy "
+        "trips on the training cycles)."
         f"{versions_note(study)}\n\n"
         "| algorithm | cycle | ratio mean ± std [%] | ratio min - max [%] | oracle share "
-        "mean ± std | oracle share min - max | RL > DAgger | collisions (all seeds) |\n"
-        "|---|---|---|---|---|---|---|---|\n"
+        "mean ± std | oracle share min - max | RL > DAgger, validation | RL > DAgger, "
+        "objective | collisions (all seeds) |\n"
+        "|---|---|---|---|---|---|---|---|---|\n"
     )
     lines = []
     for row in study["summary"]:
         r, s = row["ratio_vs_front_pct"], row["oracle_gain_share"]
+        objective = _count(row, "rl_beat_dagger_objective", "with_objective")
         lines.append(
             f"| {row['algo']} | {row['cycle']} | {_pm(r, '.1f')} | {_range(r, '.1f')} | "
             f"{_pm(s, '.3f')} | {_range(s, '.3f')} | {row['rl_beat_dagger']} of "
-            f"{row['with_teacher']} | {row['collisions']} |"
+            f"{row['with_teacher']} | {objective} | {row['collisions']} |"
         )
     return head + "\n".join(lines) + "\n"
+
+
+def _count(row: dict[str, Any], key: str, of: str) -> str:
+    """``k of n``, or a dash where nothing was measured (a summary from before the key)."""
+    return f"{row[key]} of {row[of]}" if row.get(of) else "-"
 
 
 def toolkit_versions(runs: Sequence[dict[str, Any]]) -> dict[str, list[int]]:
