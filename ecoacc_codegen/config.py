@@ -505,6 +505,14 @@ class RlConfig:
     front_accel_scale_mps: float = _key(
         2.0, _positive, "observation: last front-speed change / this"
     )
+    reward_baseline: float = _key(
+        0.0,
+        None,
+        "subtracted from every step's reward, and baseline gamma / (1 - gamma) more at a "
+        "terminal step: every return shifts by one constant, the optimal policy is the "
+        "paper's (2.0: the two bonuses; the values then measure the energy)",
+        hash_neutral=True,
+    )
     exploring_starts: float = _key(
         0.5,
         _share,

@@ -70,6 +70,29 @@ def test_reward_is_the_papers_table(models):
         assert not terminated
 
 
+def _rewards_standing_still(models, baseline: float) -> list[float]:
+    """Rewards of a car that never moves until the front car is lost (terminal)."""
+    settings = {"rl": {"reward_baseline": baseline}, "constraints": {"safety_front_decel_mps2": 0}}
+    env = EcoAccEnv(config_from_mapping(settings), ["hwfet"], "continuous", models)
+    env.reset(seed=0, options={"exploring_start": False})
+    rewards, terminated = [], False
+    while not terminated:
+        _, reward, terminated, _, _ = env.step(np.array([0.0, 1.0], np.float32))
+        rewards.append(reward)
+    return rewards
+
+
+def test_a_reward_baseline_shifts_every_return_by_one_constant(models):
+    paper, shifted = _rewards_standing_still(models, 0.0), _rewards_standing_still(models, 2.0)
+    gamma = Config().rl.gamma
+    np.testing.assert_allclose(np.subtract(paper, shifted)[:-1], 2.0)
+    discount = gamma ** np.arange(len(paper))
+    # the discounted return from the start falls by baseline / (1 - gamma), as for a run that
+    # never ends: the terminal step pays what the baselines after it would have given
+    gap = float(discount @ np.asarray(paper) - discount @ np.asarray(shifted))
+    assert gap == pytest.approx(2.0 / (1.0 - gamma), rel=1e-9)
+
+
 def test_environment_has_the_simulators_dynamics(models):
     """A constant net force through the env and through simulate(): the same trajectory."""
     config = Config()

@@ -27,10 +27,11 @@ from ecoacc_codegen.rl.demonstrations import (
 )
 from ecoacc_codegen.rl.env import EcoAccEnv
 from ecoacc_codegen.rl.evaluation import (
+    CycleEvaluation,
+    candidate_figures,
     evaluate_greedy,
     front_km_per_kwh,
     score,
-    training_objective,
 )
 from ecoacc_codegen.simulation.policy import IdmPolicy, MotorBrake, NetForce
 from ecoacc_codegen.simulation.simulator import simulate
@@ -318,14 +319,18 @@ def test_td3bc_takes_the_teachers_labels_inside_the_actor_step(models, monkeypat
     assert steps == [32, 32, 32]  # SB3's update, then one step on the labels each
 
 
-def test_the_training_objective_is_the_return_of_greedy_trips(models):
-    agent = _td3bc_ddpg(models, q_weight=2.5)
-    env = EcoAccEnv(agent.env.envs[0].unwrapped.config, ["hwfet"], "continuous", models)
-    clone = copy.deepcopy(agent.policy.state_dict())
-    own = copy.deepcopy(agent.policy.state_dict())
-    objective = training_objective(agent, env, env.config, {"a": clone, "b": clone})
-    assert objective["a"] == objective["b"] and np.isfinite(objective["a"])
-    front = front_km_per_kwh(models, env.config, ["hwfet"])
-    (run,) = evaluate_greedy(agent, EcoAccEnv(env.config, ["hwfet"], "continuous", models), front)
-    assert run.return_ == pytest.approx(objective["a"])
-    assert all(torch.equal(v, own[k]) for k, v in agent.policy.state_dict().items())
+def _run(cycle: str, ended_by: str = "trip done", ratio: float = 1.1, return_: float = 100.0):
+    done = ended_by == "trip done"
+    share = 1.0 if done else 0.5
+    value = ratio if done else None
+    return CycleEvaluation(cycle, share, ended_by, value, value, value, return_)
+
+
+def test_a_candidate_that_fails_a_training_trip_ranks_below_every_complete_one():
+    ranking = [_run("udds", ratio=1.3), _run("reversed:hwfet", ratio=1.3)]
+    clean = candidate_figures([_run("udds"), _run("reversed:hwfet")], [_run("hwfet")])
+    failing = candidate_figures(ranking, [_run("hwfet", "gap lost", return_=50.0)])
+    assert clean["score"] == pytest.approx(1.1) and clean["objective"] == 100.0
+    assert failing["score"] < 0.0 < clean["score"]  # its better ranking runs do not count
+    assert failing["objective"] == 50.0
+    assert [c["cycle"] for c in failing["training_cycles"]] == ["hwfet"]

@@ -75,11 +75,14 @@ def test_no_evaluation_cycle_ranks_an_rl_round_or_checkpoint(tmp_path, monkeypat
 
     monkeypatch.setattr(agents_module, "evaluate_greedy", recording)
     result = train_agent("dqn", config, ("hwfet",), 2, progress=False, tables_dir=tmp_path)
-    assert len(ranked) >= 3  # the DAgger rounds, the RL phase's evaluations and its end
+    assert len(ranked) >= 6  # the DAgger rounds, the RL phase's evaluations and its end
     ranking = (*VALIDATION_CYCLES, "reversed:hwfet")
-    assert set(ranked) == {ranking}
+    # scored on the ranking cycles; its own training cycle only to be driven clean
+    assert set(ranked) == {ranking, ("hwfet",)}
     assert result.evaluations and all(
-        [c["cycle"] for c in e["cycles"]] == list(ranking) for e in result.evaluations
+        [c["cycle"] for c in e["cycles"]] == list(ranking)
+        and [c["cycle"] for c in e["training_cycles"]] == ["hwfet"]
+        for e in result.evaluations
     )
     assert not set(loaded) & {"us06", "wltc3b"}  # evaluation cycles it was not trained on
 

@@ -29,7 +29,7 @@ from ..progress import progress_bar
 from ..simulation.validation import ranking_cycles
 from .demonstrations import TeacherLabels, make_teacher, pretrain
 from .env import EcoAccEnv
-from .evaluation import evaluate_greedy, front_km_per_kwh, score, training_objective
+from .evaluation import candidate_figures, evaluate_greedy, front_km_per_kwh
 
 ALGORITHMS = ("dqn", "ddpg")
 
@@ -224,6 +224,7 @@ class TrainingMonitor(BaseCallback):
         self.log = EpisodeLog()
         self.evaluations: list[dict[str, Any]] = []
         self.best_score, self.best_state, self.best_episode = -np.inf, None, 0
+        self.best_objective = float("nan")
         self.stopped_by = "episodes"
         self.progress = progress
         self._bar: Any = None
@@ -291,14 +292,12 @@ class TrainingMonitor(BaseCallback):
             self._evaluate(n)
 
     def _evaluate(self, n: int) -> None:
-        results = self.evaluator(self.model)
-        value = score(results)
-        self.evaluations.append(
-            {"episode": n, "score": value, "cycles": [r.__dict__ for r in results]}
-        )
-        self.logger.record("eval/score", value)
-        if value > self.best_score:
-            self.best_score, self.best_episode = value, n
+        figures = self.evaluator(self.model)
+        self.evaluations.append({"episode": n, **figures})
+        self.logger.record("eval/score", figures["score"])
+        if figures["score"] > self.best_score:
+            self.best_score, self.best_episode = figures["score"], n
+            self.best_objective = figures["objective"]
             self.best_state = copy.deepcopy(self.model.policy.state_dict())
 
     def _on_training_end(self) -> None:
@@ -326,7 +325,7 @@ class TrainingResult:
     best_episode: int
     stopped_by: str
     pretraining: dict[str, Any] | None = None
-    objective: dict[str, float] | None = None  # training_objective of the clone and the kept
+    objective: dict[str, float] | None = None  # training objective: DAgger clone and kept
 
     @property
     def steps_per_second(self) -> float:
@@ -359,7 +358,7 @@ def train_agent(
     pretraining = None
     monitor = TrainingMonitor(config, episodes, checkpoint_dir, progress, evaluator)
     if teacher is not None:
-        start_from = pretrain(agent, env, teacher.policy, config, progress, _scored(evaluator))
+        start_from = pretrain(agent, env, teacher.policy, config, progress, evaluator)
         pretraining = {
             **start_from.report,
             "teacher_chain": list(teacher.chain_cycles),
@@ -367,6 +366,7 @@ def train_agent(
         }
         # DAgger's clone competes with every evaluation of the RL phase (as episode 0)
         monitor.best_score, monitor.best_state = start_from.clone_score, start_from.clone_state
+        monitor.best_objective = start_from.clone_objective
         if config.rl.teacher_loss_weight > 0.0:
             weight = config.rl.teacher_loss_weight
             agent.teacher = TeacherLabels.of(start_from.demonstrations, weight)
@@ -381,8 +381,7 @@ def train_agent(
     seconds = time.perf_counter() - start
     objective = None
     if teacher is not None:
-        states = {"dagger_clone": start_from.clone_state, "kept": monitor.best_state}
-        objective = training_objective(agent, env, config, states)
+        objective = {"dagger_clone": start_from.clone_objective, "kept": monitor.best_objective}
     return TrainingResult(
         agent,
         monitor.log,
@@ -396,20 +395,18 @@ def train_agent(
     )
 
 
-def _scored(evaluator: Any):
-    """A DAgger round's greedy figures: the score and each cycle's ratio to the front car."""
+def _evaluator(env: EcoAccEnv, config: Config):
+    """A candidate's greedy runs (:func:`candidate_figures`): on the ranking cycles and on its
+    own training cycles from their start, each in an environment of its own (the training one
+    keeps its state). They rank DAgger rounds and checkpoints."""
+    names = [c.name for c in env.cycles]
+    ranking = ranking_cycles(config, names)
+    ranking_env = EcoAccEnv(config, list(ranking), env.action_kind, env.models)
+    training_env = EcoAccEnv(config, names, env.action_kind, env.models)
+    front = front_km_per_kwh(env.models, config, (*ranking, *names))
 
     def evaluate(agent: BaseAlgorithm) -> dict[str, Any]:
-        results = evaluator(agent)
-        return {"score": score(results), "cycles": [r.__dict__ for r in results]}
+        ranked = evaluate_greedy(agent, ranking_env, front)
+        return candidate_figures(ranked, evaluate_greedy(agent, training_env, front))
 
     return evaluate
-
-
-def _evaluator(env: EcoAccEnv, config: Config):
-    """Greedy runs on the ranking cycles, in an environment of their own (the training one
-    keeps its state): they rank DAgger rounds and checkpoints."""
-    cycles = ranking_cycles(config, [c.name for c in env.cycles])
-    eval_env = EcoAccEnv(config, list(cycles), env.action_kind, env.models)
-    front = front_km_per_kwh(env.models, config, cycles)
-    return lambda agent: evaluate_greedy(agent, eval_env, front)

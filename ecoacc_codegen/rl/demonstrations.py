@@ -320,6 +320,7 @@ class Pretraining:
     clone_state: dict[str, Any]
     clone_score: float
     demonstrations: Demonstrations
+    clone_objective: float = float("nan")  # the kept round's training objective
 
 
 def kept_round(scores: list[float]) -> int:
@@ -371,10 +372,11 @@ def pretrain(
         rounds.append(report)
         bar.update(1)
     bar.close()
-    best_round, best_score = None, -np.inf
+    best_round, best_score, objective = None, -np.inf, float("nan")
     if scores:
         best_round = kept_round(scores)
         best_score = scores[best_round]
+        objective = rounds[best_round]["greedy"].get("objective", objective)
         agent.policy.load_state_dict(states[best_round])
     clone = copy.deepcopy(agent.policy.state_dict())
     fill_replay_buffer(agent, demos)
@@ -389,4 +391,4 @@ def pretrain(
         "transitions": len(demos.transitions),
         "best_round": best_round,
     }
-    return Pretraining(summary, clone, float(best_score), demos)
+    return Pretraining(summary, clone, float(best_score), demos, objective)

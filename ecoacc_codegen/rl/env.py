@@ -281,9 +281,21 @@ class EcoAccEnv(gym.Env):
         return self._trip
 
     def _reward(self, power_W: float, split_ok: bool, gap_out: bool) -> float:
-        energy_term = -power_W / self.config.rl.power_unit_W
+        """The paper's reward, less ``[rl] reward_baseline`` (:func:`baseline_shift`)."""
+        rl = self.config.rl
+        energy_term = -power_W / rl.power_unit_W
         raw = energy_term + (0.0 if gap_out else GAP_BONUS) + (SPLIT_BONUS if split_ok else 0.0)
-        return float(self.config.rl.reward_scale * raw)
+        return float(rl.reward_scale * raw - baseline_shift(rl.reward_baseline, rl.gamma, gap_out))
+
+
+def baseline_shift(baseline: float, gamma: float, terminal: bool) -> float:
+    """What a step's reward gives up for a constant ``baseline``: the baseline itself, and at a
+    terminal step also the baselines it would have earned for ever after
+    (``gamma * baseline / (1 - gamma)``). Every return, terminated or not, then falls by the
+    same ``baseline / (1 - gamma)``: the optimal policy and every advantage are the paper's,
+    and the values are the energy's and the bonuses' lost share instead of about 200."""
+    after = gamma * baseline / (1.0 - gamma) if terminal else 0.0
+    return baseline + after
 
 
 def register_env() -> None:

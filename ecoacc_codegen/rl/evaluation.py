@@ -11,22 +11,20 @@ front vehicle's.
 
 from __future__ import annotations
 
-import copy
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from ..config import Config
 from ..simulation.validation import front_km_per_kwh
 from .env import EcoAccEnv
 
 __all__ = [
     "CycleEvaluation",
+    "candidate_figures",
     "evaluate_greedy",
     "front_km_per_kwh",
     "score",
-    "training_objective",
 ]
 
 J_PER_KWH = 3.6e6
@@ -96,18 +94,18 @@ def score(results: list[CycleEvaluation]) -> float:
     return float(np.mean([0.5 * (r.ratio_to_front + r.trip_ratio_to_front) for r in results]))
 
 
-def training_objective(
-    agent: Any, env: EcoAccEnv, config: Config, states: dict[str, Any]
-) -> dict[str, float]:
-    """The training objective of each policy state: the mean undiscounted return of greedy
-    trips from the start of every training cycle. The agent keeps its own state."""
-    names = [c.name for c in env.cycles]
-    train_env = EcoAccEnv(config, names, env.action_kind, env.models)
-    front = front_km_per_kwh(env.models, config, names)
-    own = copy.deepcopy(agent.policy.state_dict())
-    out = {}
-    for label, state in states.items():
-        agent.policy.load_state_dict(state)
-        out[label] = float(np.mean([r.return_ for r in evaluate_greedy(agent, train_env, front)]))
-    agent.policy.load_state_dict(own)
-    return out
+def candidate_figures(
+    ranking: list[CycleEvaluation], training: list[CycleEvaluation]
+) -> dict[str, Any]:
+    """A candidate policy's figures from its greedy runs on the ranking cycles and on its
+    training cycles: ``score`` ranks it (:func:`score` of the ranking runs; a candidate that
+    does not complete every training trip scores :func:`score` of those instead, below every
+    complete one), ``objective`` is the training objective (the mean undiscounted return of
+    the training trips)."""
+    complete = all(r.ended_by == "trip done" for r in training)
+    return {
+        "score": score(ranking) if complete else score(training),
+        "objective": float(np.mean([r.return_ for r in training])),
+        "cycles": [r.__dict__ for r in ranking],
+        "training_cycles": [r.__dict__ for r in training],
+    }
