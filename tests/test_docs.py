@@ -187,7 +187,8 @@ def test_the_studys_summary_file_feeds_the_headline(tmp_path: Path, monkeypatch)
     section = document.Report(ROOT / SOURCES_DIR).rl_seeds()
     assert "`rl_seeds.json`, the committed seed summary" in section
     assert (
-        "| dqn | us06 | 2 | 112.0 ± 2.8 | 110.0 - 114.0 | 0.560 ± 0.014 | 0 of 2 | 0 |" in section
+        "| dqn | us06 | 2 | 112.0 ± 2.8 | 110.0 - 114.0 | 0.560 ± 0.014 | 0 of 2 | - | 0 |"
+        in section
     )
 
 

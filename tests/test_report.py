@@ -277,6 +277,7 @@ def _seed_study(state: dict, protocol: str, foreign: bool = False) -> dict:
                     "oracle_gain_share": ratio / 200.0,
                     "collisions": 0,
                     "rl_beat_dagger": seed == 1,
+                    "rl_beat_dagger_objective": seed == 1,
                 }
             )
     return {
@@ -313,7 +314,8 @@ def test_the_seed_study_of_the_runs_models_joins_the_headline(tiny_run, tmp_path
     assert "rl_study_trip/rl_study.json" in section and "rl_study_other" not in section
     assert "by toolkit 0.1.0 (seeds 0); 0.2.0 (seeds 1)" in section
     assert (
-        "| ddpg | us06 | 2 | 112.0 ± 2.8 | 110.0 - 114.0 | 0.560 ± 0.014 | 1 of 2 | 0 |" in section
+        "| ddpg | us06 | 2 | 112.0 ± 2.8 | 110.0 - 114.0 | 0.560 ± 0.014 | 1 of 2 | 1 of 2 | 0 |"
+        in section
     )
     assert (copy / "rl_seeds_trip.png").read_bytes().startswith(b"\x89PNG")
     sources = json.loads((copy / "report_sources.json").read_text(encoding="utf-8"))

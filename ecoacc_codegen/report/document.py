@@ -372,11 +372,13 @@ class Report:
                                 (path, at + pointer("summary", i, "with_teacher"), "d"),
                             ],
                         ),
+                        self._objective_count(path, at + pointer("summary", i), row),
                         self.ledger.num(path, at + pointer("summary", i, "collisions"), "d"),
                     ]
                 )
             headers = ["algorithm", "cycle", "seeds", "ratio [%] mean ± std", "ratio min - max"]
-            headers += ["oracle share mean ± std", "RL phase > its DAgger start", "collisions"]
+            headers += ["oracle share mean ± std", "RL phase > its DAgger start, validation"]
+            headers += ["on the training objective", "collisions"]
             versions = "; ".join(
                 f"{v} (seeds {', '.join(map(str, seeds))})"
                 for v, seeds in study.get("toolkit_versions", {}).items()
@@ -393,6 +395,19 @@ class Report:
                 shutil.copyfile(study_figure, self.folder / figure)
                 parts.append(f"![RL over seeds, {protocol} protocol]({figure})")
         return "\n\n".join(parts)
+
+    def _objective_count(self, path: str, at: str, row: dict[str, Any]) -> Any:
+        """``k of n`` seeds above their clone on the training objective; "-" where a summary
+        predates the measurement."""
+        if not row.get("with_objective"):
+            return "-"
+        return self.ledger.cells(
+            "{} of {}",
+            [
+                (path, f"{at}/rl_beat_dagger_objective", "d"),
+                (path, f"{at}/with_objective", "d"),
+            ],
+        )
 
     def _mean_std(self, path: str, stat: str, fmt: str = ".1f") -> Cell:
         return self.ledger.cells(
