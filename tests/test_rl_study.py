@@ -10,7 +10,12 @@ from coarse_config import COARSE
 from test_rl import TINY_RL, _toml
 
 from ecoacc_codegen.cli.main import main
-from ecoacc_codegen.studies.rl_seeds import describe, markdown, summarise
+from ecoacc_codegen.studies.rl_seeds import (
+    _objective_beat_dagger,
+    describe,
+    markdown,
+    summarise,
+)
 
 
 def test_describe_gives_the_sample_statistics_and_skips_missing_values():
@@ -35,6 +40,29 @@ def test_summarise_counts_the_seeds_whose_rl_phase_beat_dagger():
     assert row["seeds"] == 3 and row["rl_beat_dagger"] == 2 and row["with_teacher"] == 3
     assert row["ratio_vs_front_pct"]["mean"] == pytest.approx(112.0)
     assert row["oracle_gain_share"]["max"] == pytest.approx(0.7)
+
+
+def _trips(ratio: float) -> dict:
+    run = {"cycle": "us06", "completed_share": 1.0, "ended_by": "trip done", "km_per_kWh": 9.0}
+    return {"training_cycles": [{**run, "ratio_to_front": ratio, "trip_ratio_to_front": ratio}]}
+
+
+def _report(kept_episode: int, kept_ratio: float) -> dict:
+    """A model report whose DAgger clone drove its training trip at 1.2 of the front car."""
+    return {
+        "pretraining": {"best_round": 1, "rounds": [{}, {"greedy": _trips(1.2)}]},
+        "training": {"best_evaluated_episode": kept_episode},
+        "evaluations": [{"episode": 0, **_trips(1.0)}, {"episode": 10, **_trips(kept_ratio)}],
+    }
+
+
+def test_the_training_objective_is_read_from_the_recorded_training_trips():
+    assert _objective_beat_dagger(_report(10, 1.25)) is True
+    assert _objective_beat_dagger(_report(10, 1.15)) is False  # ranked first, drove worse
+    assert _objective_beat_dagger(_report(0, 1.25)) is False  # the clone was kept
+    older = {**_report(10, 1.25), "pretraining": {"best_round": 1, "rounds": [{}, {}]}}
+    assert _objective_beat_dagger(older) is None  # trained before the measurement
+    assert _objective_beat_dagger({**older, "pretraining": None}) is None  # no teacher
 
 
 @pytest.mark.slow

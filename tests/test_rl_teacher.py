@@ -32,6 +32,7 @@ from ecoacc_codegen.rl.evaluation import (
     evaluate_greedy,
     front_km_per_kwh,
     score,
+    training_objective,
 )
 from ecoacc_codegen.simulation.policy import IdmPolicy, MotorBrake, NetForce
 from ecoacc_codegen.simulation.simulator import simulate
@@ -330,7 +331,10 @@ def test_a_candidate_that_fails_a_training_trip_ranks_below_every_complete_one()
     ranking = [_run("udds", ratio=1.3), _run("reversed:hwfet", ratio=1.3)]
     clean = candidate_figures([_run("udds"), _run("reversed:hwfet")], [_run("hwfet")])
     failing = candidate_figures(ranking, [_run("hwfet", "gap lost", return_=50.0)])
-    assert clean["score"] == pytest.approx(1.1) and clean["objective"] == 100.0
+    assert clean["score"] == pytest.approx(1.1) and clean["return"] == 100.0
     assert failing["score"] < 0.0 < clean["score"]  # its better ranking runs do not count
-    assert failing["objective"] == 50.0
-    assert [c["cycle"] for c in failing["training_cycles"]] == ["hwfet"]
+    assert failing["return"] == 50.0
+    # the training objective: the energy figures of the training trips, as recorded
+    assert clean["objective"] == pytest.approx(1.1) == training_objective(clean)
+    assert failing["objective"] == pytest.approx(-0.5) == training_objective(failing)
+    assert training_objective({"score": 1.0}) is None  # a report from before the measurement

@@ -25,6 +25,7 @@ __all__ = [
     "evaluate_greedy",
     "front_km_per_kwh",
     "score",
+    "training_objective",
 ]
 
 J_PER_KWH = 3.6e6
@@ -100,12 +101,21 @@ def candidate_figures(
     """A candidate policy's figures from its greedy runs on the ranking cycles and on its
     training cycles: ``score`` ranks it (:func:`score` of the ranking runs; a candidate that
     does not complete every training trip scores :func:`score` of those instead, below every
-    complete one), ``objective`` is the training objective (the mean undiscounted return of
-    the training trips)."""
+    complete one); ``objective`` is the energy objective on the training trips
+    (:func:`score` of them) and ``return`` their mean undiscounted return."""
     complete = all(r.ended_by == "trip done" for r in training)
     return {
         "score": score(ranking) if complete else score(training),
-        "objective": float(np.mean([r.return_ for r in training])),
+        "objective": score(training),
+        "return": float(np.mean([r.return_ for r in training])),
         "cycles": [r.__dict__ for r in ranking],
         "training_cycles": [r.__dict__ for r in training],
     }
+
+
+def training_objective(figures: dict[str, Any]) -> float | None:
+    """The energy objective of a candidate's recorded training trips (None: not recorded)."""
+    runs = figures.get("training_cycles")
+    if not runs:
+        return None
+    return score([CycleEvaluation(**run) for run in runs])

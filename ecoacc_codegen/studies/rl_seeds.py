@@ -26,6 +26,7 @@ from ..cycles import load_cycle, select_training_cycles
 from ..executor import LOCAL, ExecutorOptions
 from ..fileio import save_figure_atomic, write_json_atomic, write_text_atomic
 from ..rl.artifact import find_rl_model, model_stem
+from ..rl.evaluation import training_objective
 from ..simulation.metrics import oracle_gain_share
 from ..sweep import EvalJob, evaluate_jobs, rl_config
 
@@ -129,12 +130,21 @@ def _rl_beat_dagger(report: dict[str, Any]) -> bool | None:
 
 
 def _objective_beat_dagger(report: dict[str, Any]) -> bool | None:
-    """Whether the kept policy's training objective is above the DAgger clone's (None: not
-    measured, a model without a teacher or from before the measurement)."""
-    objective = report["training"].get("objective")
-    if not objective:
+    """Whether the kept policy's training objective (:func:`training_objective` of its
+    recorded training trips) is above the DAgger clone's; None where the report does not
+    record them (no teacher, or a model from before the measurement)."""
+    pre = report.get("pretraining")
+    kept_episode = report["training"]["best_evaluated_episode"]
+    if not pre or pre.get("best_round") is None:
         return None
-    return objective["kept"] > objective["dagger_clone"]
+    clone = training_objective(pre["rounds"][pre["best_round"]].get("greedy", {}))
+    if clone is None:
+        return None
+    if kept_episode == 0:
+        return False  # the clone was kept
+    kept = next(e for e in report["evaluations"] if e["episode"] == kept_episode)
+    value = training_objective(kept)
+    return None if value is None else value > clone
 
 
 def describe(values: Sequence[float]) -> dict[str, float | None]:
