@@ -155,20 +155,23 @@ def test_pretraining_clones_the_teacher_and_warms_the_critic(models, kind):
         assert np.mean(np.abs(actions[:, 0] - labels[:, 0])) < 0.05
 
 
-def _pretrained_ddpg(models, warmup_steps: int):
+def _pretrained_ddpg(models, **rl):
+    """A small DDPG after DAgger and the critic's warm-up (``rl``: ``[rl]`` overrides), with
+    the teacher's labels attached as the RL phase starts."""
     torch.manual_seed(0)
-    settings = {**SMALL, "dagger_rounds": 0, "bc_epochs": 5, "critic_warmup_steps": warmup_steps}
-    config = config_from_mapping({"rl": settings})
+    config = config_from_mapping({"rl": {**SMALL, "dagger_rounds": 0, "bc_epochs": 5, **rl}})
     env = EcoAccEnv(config, ["hwfet"], "continuous", models)
     env.reset(seed=0)
     agent = build_agent("ddpg", env, config)
     teacher = IdmPolicy(config.idm, models, config.simulation.time_step_s)
-    pretrain(agent, env, teacher, config, progress=False)
+    start = pretrain(agent, env, teacher, config, progress=False)
+    agent.teacher = TeacherLabels.of(start.demonstrations, weight=1.0)
     return agent
 
 
 def test_the_critic_warm_up_trains_the_critic_only(models):
-    cold, warm = _pretrained_ddpg(models, 0), _pretrained_ddpg(models, 300)
+    cold = _pretrained_ddpg(models, critic_warmup_steps=0)
+    warm = _pretrained_ddpg(models, critic_warmup_steps=300)
     for name, value in warm.actor.state_dict().items():  # the clone, untouched
         torch.testing.assert_close(value, cold.actor.state_dict()[name])
         torch.testing.assert_close(warm.actor_target.state_dict()[name], value)
@@ -273,20 +276,6 @@ def test_dagger_keeps_the_best_later_round_unless_none_completed_its_trips():
     assert kept_round([0.9]) == 0  # no later rounds
 
 
-def _td3bc_ddpg(models, q_weight: float):
-    """A pretrained small DDPG with the teacher's labels attached, as the RL phase starts."""
-    torch.manual_seed(0)
-    settings = {**SMALL, "dagger_rounds": 0, "bc_epochs": 5, "actor_q_weight": q_weight}
-    config = config_from_mapping({"rl": settings})
-    env = EcoAccEnv(config, ["hwfet"], "continuous", models)
-    env.reset(seed=0)
-    agent = build_agent("ddpg", env, config)
-    teacher = IdmPolicy(config.idm, models, config.simulation.time_step_s)
-    start = pretrain(agent, env, teacher, config, progress=False)
-    agent.teacher = TeacherLabels.of(start.demonstrations, weight=1.0)
-    return agent
-
-
 def _actor_after_one_step(agent, observations, critic_scale: float):
     agent = copy.deepcopy(agent)
     last = [m for m in agent.critic.qf0 if isinstance(m, torch.nn.Linear)][-1]
@@ -301,7 +290,7 @@ def _actor_after_one_step(agent, observations, critic_scale: float):
 
 
 def test_td3bc_moves_the_actor_the_same_whatever_the_critics_scale(models):
-    agent = _td3bc_ddpg(models, q_weight=2.5)
+    agent = _pretrained_ddpg(models, actor_q_weight=2.5)
     before = copy.deepcopy(agent.actor.state_dict())
     batch = agent.replay_buffer.sample(64).observations
     small = _actor_after_one_step(agent, batch, 1.0)
@@ -314,9 +303,9 @@ def test_td3bc_moves_the_actor_the_same_whatever_the_critics_scale(models):
 def test_td3bc_takes_the_teachers_labels_inside_the_actor_step(models, monkeypatch):
     steps = []
     monkeypatch.setattr(TeacherLabels, "step", lambda self, agent, n: steps.append(n))
-    _td3bc_ddpg(models, q_weight=2.5).train(gradient_steps=3, batch_size=32)
+    _pretrained_ddpg(models, actor_q_weight=2.5).train(gradient_steps=3, batch_size=32)
     assert steps == []  # no separate steps: the labels are in the actor's loss
-    _td3bc_ddpg(models, q_weight=0.0).train(gradient_steps=3, batch_size=32)
+    _pretrained_ddpg(models, actor_q_weight=0.0).train(gradient_steps=3, batch_size=32)
     assert steps == [32, 32, 32]  # SB3's update, then one step on the labels each
 
 
