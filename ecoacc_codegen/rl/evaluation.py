@@ -1,12 +1,13 @@
 """Greedy evaluation of an agent during training: whole cycles from their start, to the trip's end.
 
-Each validation cycle (``[validation] cycles``, never a training or evaluation cycle) is driven
-once, as the trip protocol does (after the cycle the front car
-stays parked until the host has stopped behind it); the paper protocol's figures are read at
-the cycle's end of the same run. The score ranks DAgger rounds and checkpoints: a run that
-ends early (collision, gap lost, the trip not completed) scores below every complete one, by
-how far it got; complete runs score by the mean of both protocols' km/kWh relative to the
-front vehicle's.
+Each ranking cycle (``[validation] cycles`` and the training cycles driven backwards) and each
+training cycle is driven once, as the trip protocol does (after the cycle the front car stays
+parked until the host has stopped behind it); the paper protocol's figures are read at the
+cycle's end of the same run. The score ranks DAgger rounds and checkpoints: a run that ends
+early (collision, gap lost, the trip not completed) scores below every complete one, by how
+far it got; complete runs score by the mean of both protocols' km/kWh relative to the front
+vehicle's. A candidate that does not complete its training trips ranks below every one that
+does (:func:`candidate_figures`).
 """
 
 from __future__ import annotations
