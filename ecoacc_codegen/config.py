@@ -420,7 +420,9 @@ def _float_list(value: tuple[float, ...]) -> str | None:
     return None if 0.0 in value else "must include 0 (coasting)"
 
 
-RL_TEACHERS = ("dp1", "dp2", "none")
+#: Teachers that drive on a DP table of the agent's training cycles.
+RL_TABLE_TEACHERS = ("dp1", "dp2")
+RL_TEACHERS = (*RL_TABLE_TEACHERS, "idm", "none")
 
 
 def _rl_teacher_chain(value: str) -> str | None:
@@ -529,7 +531,8 @@ class RlConfig:
         "dp2",
         _rl_teacher,
         "start from a teacher's demonstrations (DAgger + critic warm-up; not in the paper): "
-        "dp1, dp2 (on a DP table of the training cycles) or none (from scratch)",
+        "dp1, dp2 (on a DP table of the training cycles), idm (no table: [idm]) or none (from "
+        "scratch)",
     )
     teacher_chain: str = _key(
         "best",

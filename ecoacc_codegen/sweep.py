@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .config import Config
+from .config import RL_TABLE_TEACHERS, Config
 from .cycles import DriveCycle, load_cycle
 from .dp.table import (
     inputs_hash,
@@ -153,11 +153,11 @@ def rl_config(config: Config, episodes: int | None) -> Config:
 
 
 def teacher_tables(config: Config, cycles: tuple[str, ...]) -> list[tuple[Config, tuple[str, ...]]]:
-    """The DP tables a model's teacher is built on (none without a teacher)."""
+    """The DP tables a model's teacher is built on (none for IDM or without a teacher)."""
     # deferred: torch, SB3 (rl), loaded only where models are listed
     from .rl.demonstrations import teacher_chain_candidates
 
-    if config.rl.teacher == "none":
+    if config.rl.teacher not in RL_TABLE_TEACHERS:
         return []
     return [(config, chain) for chain in teacher_chain_candidates(config, cycles)]
 

@@ -4,6 +4,7 @@ replay buffer and the critic warm-up (IDM stands in for the DP teacher: no table
 from __future__ import annotations
 
 import copy
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,6 +22,7 @@ from ecoacc_codegen.rl.demonstrations import (
     TeacherLabels,
     drive,
     kept_round,
+    make_teacher,
     pretrain,
     teacher_chain_candidates,
     teacher_label,
@@ -36,6 +38,7 @@ from ecoacc_codegen.rl.evaluation import (
 )
 from ecoacc_codegen.simulation.policy import IdmPolicy, MotorBrake, NetForce
 from ecoacc_codegen.simulation.simulator import simulate
+from ecoacc_codegen.sweep import teacher_tables
 
 #: Small networks and one DAgger round on one cycle: seconds, not minutes.
 SMALL = {
@@ -192,6 +195,24 @@ def test_a_dp_teacher_keys_the_model_by_its_dp_settings():
     scratch = {"rl": {"teacher": "none"}}
     assert model_stem("dqn", ("hwfet",), config_from_mapping(scratch)) == model_stem(
         "dqn", ("hwfet",), config_from_mapping({**scratch, **coarse})
+    )
+
+
+def test_an_idm_teacher_needs_no_table_and_keys_the_model_by_its_idm_settings(models):
+    idm = config_from_mapping({"rl": {"teacher": "idm"}})
+    teacher = make_teacher(idm, models, ("hwfet",), Path("/nonexistent"), progress=False)
+    assert isinstance(teacher.policy, IdmPolicy) and teacher.chain_cycles == ()
+    assert teacher_tables(idm, ("hwfet",)) == []
+    stem = model_stem("dqn", ("hwfet",), idm)
+    assert stem == model_stem(
+        "dqn",
+        ("hwfet",),
+        config_from_mapping({"rl": {"teacher": "idm"}, "dp": {"gap_step_m": 40.0}}),
+    )
+    assert stem != model_stem(
+        "dqn",
+        ("hwfet",),
+        config_from_mapping({"rl": {"teacher": "idm"}, "idm": {"desired_speed_mps": 30.0}}),
     )
 
 

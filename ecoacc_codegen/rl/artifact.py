@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from .. import __version__
-from ..config import Config, config_to_toml, hashed_fields
+from ..config import RL_TABLE_TEACHERS, Config, config_to_toml, hashed_fields
 from ..fileio import write_json_atomic, write_text_atomic
 from ..resources import shipped_rl_models_dir
 from .agents import TrainingResult, action_kind, train_agent
@@ -49,7 +49,7 @@ _NON_LEARNING_SECTION_KEYS = {
 def settings_hash(config: Config) -> str:
     """8 hex digits over the settings that change the learnt policy (a DP teacher's too)."""
     rl = {k: v for k, v in hashed_fields("rl", config.rl).items() if k not in _NON_LEARNING_KEYS}
-    learning = _LEARNING_SECTIONS + (("dp",) if config.rl.teacher != "none" else ())
+    learning = _LEARNING_SECTIONS + _teacher_sections(config.rl.teacher)
     sections = {
         name: {
             k: v
@@ -60,6 +60,13 @@ def settings_hash(config: Config) -> str:
     }
     text = json.dumps({"rl": rl, **sections}, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:8]
+
+
+def _teacher_sections(teacher: str) -> tuple[str, ...]:
+    """The sections a teacher reads beside ``[rl]``."""
+    if teacher in RL_TABLE_TEACHERS:
+        return ("dp",)
+    return ("idm",) if teacher == "idm" else ()
 
 
 def model_stem(algo: str, train_cycles: tuple[str, ...], config: Config) -> str:

@@ -49,7 +49,7 @@ from ..dp.table import ensure_value_table
 from ..model import Models
 from ..model.expressions import NUMPY, mean_speed_step
 from ..progress import progress_bar
-from ..simulation.policy import Policy, to_motor_brake
+from ..simulation.policy import IdmPolicy, Policy, to_motor_brake
 from ..simulation.validation import validation_score
 from .env import ContinuousActions, DiscreteActions, EcoAccEnv
 
@@ -71,7 +71,7 @@ DQFD_MARGIN = 0.8
 
 @dataclass(frozen=True)
 class Teacher:
-    """A DP-Forward teacher and the cycles its table's front-speed chain was fitted to."""
+    """A teacher policy and the cycles its DP table's chain was fitted to (IDM: none)."""
 
     policy: Policy
     chain_cycles: tuple[str, ...]
@@ -94,11 +94,15 @@ def teacher_chain_candidates(
 def make_teacher(
     config: Config, models: Models, train_cycles: tuple[str, ...], tables_dir: Path, progress: bool
 ) -> Teacher | None:
-    """The configured teacher (``None``: none): on a DP table of the training cycles, or the
-    candidate chain whose teacher ranks best (:func:`validation_score`)."""
+    """The configured teacher (``None``: none): IDM, or a DP controller on a table of the
+    training cycles or of the candidate chain whose teacher ranks best
+    (:func:`validation_score`)."""
     name = config.rl.teacher
     if name == "none":
         return None
+    if name == "idm":  # no table: the chain is none of the cycles
+        idm = IdmPolicy(config.idm, models, config.simulation.time_step_s)
+        return Teacher(idm, (), {})
 
     candidates = teacher_chain_candidates(config, train_cycles)
     policies, scores = [], {}
