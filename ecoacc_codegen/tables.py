@@ -37,6 +37,7 @@ EVALUATION_COLUMNS = (
     Column("min_time_gap_s", "min time gap [s]", ".2f"),
     Column("collisions", "collisions", "d"),
     Column("gap_violations", "gap > max", "d"),  # steps beyond constraints.gap_max_m
+    Column("margin_violations", "gap < min", "d"),  # steps at or inside d0 + t_h v
     Column("limit_violations", "limited", "d"),
     Column("trip_completed", "trip done"),
 )

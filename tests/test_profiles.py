@@ -312,8 +312,9 @@ def _road_coarse(**constraints) -> Config:
 
 @pytest.mark.slow
 def test_the_road_profiles_controllers_keep_its_window_and_limits(models, tmp_path):
-    """On every cycle: no collision, the gap within the window, no step beyond the comfort
-    limits that no safety intervention flagged, and nobody above the oracle."""
+    """On every cycle: no collision, the gap within the window (IDM may come inside its
+    smallest gap), no step beyond the comfort limits that no safety intervention flagged, and
+    nobody above the oracle."""
     result = evaluate(
         ["front", "idm", "dp1", "dp2", "oracle"],
         ["hwfet", "us06", "wltc3b"],
@@ -329,6 +330,8 @@ def test_the_road_profiles_controllers_keep_its_window_and_limits(models, tmp_pa
             continue
         assert row["collisions"] == 0 and row["comfort_violations"] == 0, (name, cycle)
         assert row["max_gap_m"] <= 150.0 and row["trip_completed"], (name, cycle)
+        if name != "idm":  # the baseline's own s0 + v T is a target, not a bound
+            assert row["margin_violations"] == 0, (name, cycle)  # d > 2 + 1.0 v
         oracle = rows[("oracle", cycle)]["km_per_kWh"]
         assert row["km_per_kWh"] <= oracle * (1 + 1e-9), (name, cycle)
     for cycle in ("hwfet", "us06", "wltc3b"):

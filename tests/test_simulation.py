@@ -7,10 +7,11 @@ import math
 import numpy as np
 import pytest
 
-from ecoacc_codegen.config import Config, SimulationConfig
+from ecoacc_codegen.config import Config, ConstraintsConfig, SimulationConfig
 from ecoacc_codegen.cycles import DriveCycle, load_cycle
 from ecoacc_codegen.model import build_models
 from ecoacc_codegen.policies import HEADLINE_KEYS, evaluate
+from ecoacc_codegen.simulation.metrics import margin_violations
 from ecoacc_codegen.simulation.policy import IdmPolicy, MotorBrake, NetForce, Observation
 from ecoacc_codegen.simulation.simulator import simulate, simulate_front
 
@@ -39,6 +40,13 @@ class ScriptedPolicy:
     def act(self, obs: Observation):
         self.seen.append(obs)
         return self.fn(obs)
+
+
+def test_margin_violations_count_the_samples_inside_the_smallest_gap_but_not_collided():
+    gap, speed = np.array([0.0, 3.0, 4.0, 5.0, 30.0]), np.array([1.0, 2.0, 2.0, 2.0, 20.0])
+    road = ConstraintsConfig(standstill_gap_m=2.0, time_gap_s=1.0)
+    assert margin_violations(gap, speed, road) == 2  # 3 and 4 m at 2 m/s: d <= 2 + 1.0 v
+    assert margin_violations(gap, speed, Config().constraints) == 0  # the paper's d > 0 only
 
 
 @pytest.mark.parametrize("name", CYCLES)

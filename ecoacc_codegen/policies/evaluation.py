@@ -37,6 +37,7 @@ HEADLINE_KEYS = (
     "max_gap_m",
     "collisions",
     "gap_violations",
+    "margin_violations",
 )
 
 

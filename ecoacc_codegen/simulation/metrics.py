@@ -16,7 +16,12 @@ from typing import Any
 import numpy as np
 
 from ..config import Config, ConstraintsConfig
-from .comfort import accel_limit_mps2, braking_jerk_limit_mps3, decel_limit_mps2
+from .comfort import (
+    accel_limit_mps2,
+    braking_jerk_limit_mps3,
+    decel_limit_mps2,
+    gap_margin_m,
+)
 
 J_PER_KWH = 3.6e6
 #: Slack on the comfort limits in the metrics (the plant's speeds carry rounding).
@@ -85,6 +90,7 @@ _GAP_KEYS = (
     "min_ttc_s",
     "collisions",
     "gap_violations",
+    "margin_violations",
 )
 
 
@@ -100,7 +106,15 @@ def _gap_metrics(traj: dict[str, np.ndarray], config: Config) -> dict[str, Any]:
         "min_ttc_s": (float(np.min(gap[closing] / (v - vf)[closing])) if closing.any() else None),
         "collisions": int(np.sum(gap <= 0.0)),
         "gap_violations": int(np.sum(gap > config.constraints.gap_max_m)),
+        "margin_violations": margin_violations(gap, v, config.constraints),
     }
+
+
+def margin_violations(gap_m: np.ndarray, speed_mps: np.ndarray, c: ConstraintsConfig) -> int:
+    """Samples inside the profile's smallest gap ``d0 + t_h v`` but not collided (0 < d <=
+    d0 + t_h v; none where the profile sets no margin, as the paper's)."""
+    inside = (gap_m > 0.0) & (gap_m <= gap_margin_m(c, speed_mps))
+    return int(np.sum(inside))
 
 
 #: A front car this far below its trace at a sample (m/s) did not follow it there.

@@ -43,8 +43,9 @@ def validation_score(
     training_cycles: Sequence[str],
 ) -> dict[str, Any]:
     """Each ranking cycle driven once (trip protocol) by a fresh policy: the mean ratio of
-    km/kWh to the front car as ``score``; with collisions, gaps beyond the window or unfinished
-    trips it is minus the count of such steps and trips instead (below any clean run)."""
+    km/kWh to the front car as ``score``; with collisions, gaps outside the window (beyond the
+    largest, inside the smallest ``d0 + t_h v``) or unfinished trips it is minus the count of
+    such steps and trips instead (below any clean run)."""
     cycles: dict[str, dict[str, Any]] = {}
     for name in ranking_cycles(config, training_cycles):
         cycle = load_cycle(name)
@@ -54,10 +55,14 @@ def validation_score(
             "ratio_to_front": float(metrics["km_per_kWh"] / front),
             "collisions": int(metrics["collisions"]),
             "gap_violations": int(metrics["gap_violations"]),
+            "margin_violations": int(metrics["margin_violations"]),
             "trip_completed": bool(metrics["trip_completed"]),
         }
     faults = sum(
-        c["collisions"] + c["gap_violations"] + (0 if c["trip_completed"] else 1)
+        c["collisions"]
+        + c["gap_violations"]
+        + c["margin_violations"]
+        + (0 if c["trip_completed"] else 1)
         for c in cycles.values()
     )
     ratios = [c["ratio_to_front"] for c in cycles.values()]

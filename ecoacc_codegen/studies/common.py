@@ -27,6 +27,7 @@ ROW_KEYS = (
     "min_gap_m",
     "collisions",
     "gap_violations",
+    "margin_violations",
     "trip_completed",
 )
 

@@ -190,6 +190,8 @@ def _problems(row: dict[str, Any], front: float, idm: float) -> list[str]:
         out.append(f"{row['collisions']} collision steps")
     if row["gap_violations"]:
         out.append(f"{row['gap_violations']} steps beyond the gap limit")
+    if row.get("margin_violations"):
+        out.append(f"{row['margin_violations']} steps inside the smallest gap")
     if row.get("trip_completed") is False:
         out.append("trip not completed")
     return out
