@@ -18,8 +18,8 @@ from ecoacc_codegen.adp.network import train_value_network
 from ecoacc_codegen.adp.nlp import NlpReference
 from ecoacc_codegen.adp.onnx_model import INPUT_NAME, OnnxValueFunction, folded_sequential
 from ecoacc_codegen.cli.main import main
-from ecoacc_codegen.config import config_from_mapping
-from ecoacc_codegen.dp.moves import INFEASIBLE_COST_J
+from ecoacc_codegen.config import config_from_mapping, load_config
+from ecoacc_codegen.dp.moves import INFEASIBLE_COST_J, step_cost
 from ecoacc_codegen.dp.table import save_value_table, solve_value_table
 from ecoacc_codegen.errors import EcoAccError
 from ecoacc_codegen.model import build_models
@@ -243,6 +243,20 @@ def test_level0_spans_the_reachable_speeds_within_limits(artefact, models, confi
     assert cruising[0] == -policy.max_down_mps and cruising[-1] == policy.max_up_mps
     front = np.full(policy.steps + 1, 5.0)
     assert policy.optimise(300.0, 0.0, front)[0] > 0.0  # sets off behind a moving car
+
+
+def test_level0_spans_the_comfort_limits_of_the_road_profile(artefact, models):
+    """Under the road profile level 0 spans the comfort limits, not the car's force range:
+    every one of its speed changes is a feasible move."""
+    config = load_config("builtin:road")
+    c, dt = config.constraints, config.simulation.time_step_s
+    policy = AdpForwardPolicy(OnnxValueFunction(artefact[0]), models, config)
+    for speed, decel in ((20.0, c.decel_max_mps2), (3.0, c.decel_max_low_speed_mps2)):
+        offsets = policy.level0_offsets(speed)
+        assert offsets[0] == pytest.approx(-min(decel * dt, speed))
+        assert offsets[-1] == pytest.approx(c.accel_max_mps2 * dt)
+        moves = step_cost(models, np.full(offsets.size, speed), speed + offsets, dt, c)
+        assert moves.feasible.all()
 
 
 def test_model_is_found_by_its_table_key(tmp_path, artefact, table, config, models, monkeypatch):

@@ -9,6 +9,7 @@ input vectors (tests/golden/adp.json holds the exported C to them).
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -101,12 +102,23 @@ def test_tanh_and_relu_networks_are_the_numpy_evaluators_bits():
     assert np.array_equal(bits(got[:, 1]), bits(logit), equal_nan=True)
 
 
-def test_sequence_costs_are_the_numpy_references_bits(policy):
+@pytest.fixture(scope="module")
+def road_policy(value_fn, models):
+    """The shipped network under the road profile's constraints: a priced far limit."""
+    config = Config().replace(constraints=load_config("builtin:road").constraints)
+    return AdpForwardPolicy(value_fn, models, config)
+
+
+@pytest.mark.parametrize("profile", ["paper", "road"])
+def test_sequence_costs_are_the_numpy_references_bits(policy, road_policy, profile):
+    """The road profile's far limit is priced: sequences that end beyond it are feasible."""
+    policy = road_policy if profile == "road" else policy
+    far_m = 1.2 * policy.config.constraints.gap_max_m
     rng = np.random.default_rng(5)
     checked = feasible = 0
     for i in range(400):
         speed = rng.uniform(0.0, 40.0)
-        gap = rng.uniform(5.0, 2100.0) if i % 2 else rng.uniform(10.0, 400.0)
+        gap = rng.uniform(5.0, far_m) if i % 2 else rng.uniform(10.0, 0.2 * far_m)
         front = np.clip(speed + rng.uniform(-4, 4) + rng.uniform(-1.5, 1.5) * np.arange(3), 0, 40)
         sequences = np.clip(speed + np.cumsum(rng.uniform(-3.0, 2.5, (25, 2)), axis=1), 0, 40)
         got = policy.sequence_cost(gap, speed, front, sequences)
@@ -115,6 +127,24 @@ def test_sequence_costs_are_the_numpy_references_bits(policy):
         checked += got.size
         feasible += int(np.sum(got < INFEASIBLE_COST_J))
     assert 0.2 * checked < feasible < checked
+
+
+def test_a_priced_far_limit_charges_the_end_gap_beyond_it(road_policy, models):
+    """Beyond the road profile's largest gap a sequence costs the network's value at the
+    largest gap plus the price; with the price at 0 the far limit is hard."""
+    c = road_policy.config.constraints
+    front = np.full(3, 20.0)
+    hold = np.full((1, 2), 20.0)
+    start_m = c.gap_max_m + 10.0
+    priced = road_policy.sequence_cost(start_m, 20.0, front, hold)[0]
+    nearer = road_policy.sequence_cost(start_m - 5.0, 20.0, front, hold)[0]
+    assert priced < INFEASIBLE_COST_J
+    weight_J = road_policy.config.dp.gap_weight_W_per_m * road_policy.dt * 5.0
+    end_J = road_policy.discount**2 * c.gap_max_price_J_per_m * 5.0
+    assert priced - nearer == pytest.approx(end_J + (1 + road_policy.discount) * weight_J)
+    hard = road_policy.config.replace(constraints=replace(c, gap_max_price_J_per_m=0.0))
+    hard_policy = AdpForwardPolicy(road_policy.value_fn, models, hard)
+    assert hard_policy.sequence_cost(start_m, 20.0, front, hold)[0] == INFEASIBLE_COST_J
 
 
 def test_commands_on_the_golden_inputs_are_the_numpy_paths(value_fn, models, config):

@@ -32,12 +32,15 @@ from ..config import Config
 from ..dp.front_predictor import front_predictor, remember
 from ..dp.moves import (
     INFEASIBLE_COST_J,
+    far_price_J,
     gap_infeasible,
+    measured_gap_m,
     on_far_side,
     regain_next_speed_mps,
     step_cost,
 )
 from ..model import Models
+from ..simulation.comfort import accel_limit_mps2, decel_limits_mps2
 from ..simulation.policy import Action, Observation, command_for_speed
 from .kernel import pack_model, pack_network, sequence_costs
 from .onnx_model import OnnxValueFunction
@@ -63,10 +66,14 @@ class AdpForwardPolicy:
         self.steps = config.adp.horizon_steps
         self.points = config.adp.search_points
         self.levels = config.adp.search_levels
-        veh = models.vehicle
+        veh, c = models.vehicle, config.constraints
         f_bar = models.controller.fit.force_bar_N
-        self.max_down_mps = (veh.brake_force_max_N + f_bar) / veh.mass_kg * self.dt
-        self.max_up_mps = f_bar / veh.mass_kg * self.dt
+        # level 0 spans the car's force range within the profile's comfort limits
+        full_down_mps2 = (veh.brake_force_max_N + f_bar) / veh.mass_kg
+        decel_mps2, decel_low_speed_mps2 = decel_limits_mps2(c)
+        self.max_down_mps = min(full_down_mps2, decel_mps2) * self.dt
+        self.max_down_low_speed_mps = min(full_down_mps2, decel_low_speed_mps2) * self.dt
+        self.max_up_mps = min(f_bar / veh.mass_kg, accel_limit_mps2(c)) * self.dt
         # the fitted front predictors are fitted on the network's training cycles
         train = config.dp.train_cycles if train_cycles is None else train_cycles
         self.predictor = front_predictor(config, train, self.steps)
@@ -95,7 +102,7 @@ class AdpForwardPolicy:
         vf = float(np.clip(obs.front_speed_mps, 0.0, self.speed_max))
         self.front_history_mps = remember(self.front_history_mps, vf, self.predictor)
         front = self.predictor.predict(self.front_history_mps, self.speed_max)
-        gap_m = float(obs.gap_m)
+        gap_m = measured_gap_m(self.config.constraints, obs.gap_m)
         chosen = float(self.optimise(gap_m, v, front)[0])
         constraints = self.config.constraints
         if self.last_step_infeasible and on_far_side(constraints, gap_m, v):
@@ -121,10 +128,14 @@ class AdpForwardPolicy:
         return best
 
     def level0_offsets(self, speed_mps: float) -> np.ndarray:
-        """Level 0's speed changes: ``search_points`` spanning the reachable changes that keep
-        the speed within [0, speed_max] (from a standstill, braking is no candidate: spread
-        over the whole force range, three of five points would all mean 0 m/s)."""
-        low = max(-self.max_down_mps, -speed_mps)
+        """Level 0's speed changes: ``search_points`` spanning the changes that the car's
+        forces and the profile's comfort limits allow and that keep the speed within
+        [0, speed_max] (from a standstill, braking is no candidate: spread over the whole
+        force range, three of five points would all mean 0 m/s; a change beyond the comfort
+        limits is infeasible, and five points over the force range left one or two feasible)."""
+        low_speed = speed_mps < self.config.constraints.low_speed_mps
+        down = self.max_down_low_speed_mps if low_speed else self.max_down_mps
+        low = max(-down, -speed_mps)
         high = min(self.max_up_mps, self.speed_max - speed_mps)
         return np.linspace(low, high, self.points)
 
@@ -153,27 +164,31 @@ class AdpForwardPolicy:
     ) -> np.ndarray:
         """:meth:`sequence_cost` in numpy with ``value_fn`` called once per batch (the
         reference the compiled path is held to, and the path of any other cost-to-go)."""
-        gamma, dt = self.discount, self.dt
+        gamma, dt, constraints = self.discount, self.dt, self.config.constraints
         weight = self.config.dp.gap_weight_W_per_m * dt
         total = np.full(len(sequences), weight * gap_m)
         feasible = np.ones(len(sequences), dtype=bool)
         gap = np.full(len(sequences), gap_m)
         previous = np.full(len(sequences), speed_mps)
         for k in range(self.steps):
-            move = step_cost(self.models, previous, sequences[:, k], dt, self.config.constraints)
+            move = step_cost(self.models, previous, sequences[:, k], dt, constraints)
             gap = gap + 0.5 * (front_mps[k] + front_mps[k + 1]) * dt - move.host_dx_m
             feasible &= (
                 move.feasible
-                & ~gap_infeasible(self.config.constraints, gap, sequences[:, k])
+                & ~gap_infeasible(constraints, gap, sequences[:, k], far_priced=True)
                 & self.can_stop_behind(gap, sequences[:, k], front_mps[k + 1])
             )
             total += gamma**k * move.cost_J + (
                 gamma ** (k + 1) * weight * gap if k < self.steps - 1 else 0.0
             )
             previous = sequences[:, k]
-        value, logit = self.value_fn(gap, previous, np.full(len(sequences), front_mps[-1]))
+        # the network's axes end at gap_max_m: beyond it (a priced far limit) the value
+        # there plus the price, as the DP controllers take the table's
+        inside = np.minimum(gap, constraints.gap_max_m)
+        value, logit = self.value_fn(inside, previous, np.full(len(sequences), front_mps[-1]))
         feasible &= logit > 0.0
-        return np.where(feasible, total + gamma**self.steps * value, INFEASIBLE_COST_J)
+        end_J = value + far_price_J(constraints, gap)
+        return np.where(feasible, total + gamma**self.steps * end_J, INFEASIBLE_COST_J)
 
     def can_stop_behind(
         self, gap_m: np.ndarray, speed_mps: np.ndarray, front_mps: float

@@ -46,7 +46,8 @@ P_ACCEL_MAX_MPS2 = 21  # the comfort limits (inf: none), simulation/comfort.py
 P_DECEL_MAX_MPS2 = 22
 P_DECEL_MAX_LOW_SPEED_MPS2 = 23
 P_LOW_SPEED_MPS = 24
-N_PARAMS = 25
+P_GAP_MAX_PRICE_J_PER_M = 25  # the priced far limit (0: beyond gap_max infeasible)
+N_PARAMS = 26
 
 # --- the network's layer table: (kind, inputs, outputs, weight offset, bias offset) -------
 GEMM, SIGMOID, TANH, RELU = 0, 1, 2, 3
@@ -120,6 +121,7 @@ def pack_model(models: Models, config: Config) -> np.ndarray:
     p[P_ACCEL_MAX_MPS2] = accel_limit_mps2(c)
     p[P_DECEL_MAX_MPS2], p[P_DECEL_MAX_LOW_SPEED_MPS2] = decel_limits_mps2(c)
     p[P_LOW_SPEED_MPS] = c.low_speed_mps
+    p[P_GAP_MAX_PRICE_J_PER_M] = c.gap_max_price_J_per_m
     return p
 
 
@@ -254,6 +256,9 @@ def sequence_costs(
     feasible = np.ones(m, dtype=np.bool_)
     x = np.empty((m, 3), dtype=np.float32)
     weight = p[P_GAP_WEIGHT_J_PER_M]
+    price = p[P_GAP_MAX_PRICE_J_PER_M]
+    priced = price > 0.0
+    beyond = np.zeros(m)
     for s in range(m):
         total[s] = weight * gap_m
         gap = gap_m
@@ -273,13 +278,14 @@ def sequence_costs(
             feasible[s] = (
                 feasible[s]
                 and move_ok
-                and not (gap <= margin or gap > p[P_GAP_MAX_M])
+                and not (gap <= margin or (gap > p[P_GAP_MAX_M] and not priced))
                 and stopping > p[P_STANDSTILL_GAP_M]
             )
             gap_term = discount_pow[k + 1] * weight * gap if k < steps - 1 else 0.0
             total[s] = total[s] + (discount_pow[k] * cost + gap_term)
             previous = v_next
-        x[s, 0] = np.float32(gap)
+        beyond[s] = np.fmax(gap - p[P_GAP_MAX_M], 0.0)
+        x[s, 0] = np.float32(np.fmin(gap, p[P_GAP_MAX_M]))
         x[s, 1] = np.float32(previous)
         x[s, 2] = np.float32(front_mps[steps])
     y = network(x, layers, weights, biases, width)
@@ -287,5 +293,6 @@ def sequence_costs(
     for s in range(m):
         value, logit = np.float64(y[s, 0]), np.float64(y[s, 1])
         ok = feasible[s] and logit > 0.0
-        out[s] = total[s] + discount_pow[steps] * value if ok else _INF
+        end = value + price * beyond[s]
+        out[s] = total[s] + discount_pow[steps] * end if ok else _INF
     return out

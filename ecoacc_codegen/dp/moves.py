@@ -198,6 +198,15 @@ def measured_gap_max_m(constraints: ConstraintsConfig) -> float:
     return constraints.gap_max_m
 
 
+def measured_gap_m(constraints: ConstraintsConfig, gap_m: float) -> float:
+    """A measured gap as the look-ahead controllers take it: clamped at
+    :func:`measured_gap_max_m` where the far limit is priced (as the exported C's input
+    sanitiser does), else as measured."""
+    if constraints.gap_max_price_J_per_m > 0.0:
+        return min(float(gap_m), measured_gap_max_m(constraints))
+    return float(gap_m)
+
+
 def capped_value_J(
     value_J: np.ndarray, constraints: ConstraintsConfig, gap_m: np.ndarray, speed_mps: np.ndarray
 ) -> np.ndarray:

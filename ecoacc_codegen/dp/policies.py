@@ -38,7 +38,7 @@ from .moves import (
     capped_value_J,
     fallback_next_speed_mps,
     gap_infeasible,
-    measured_gap_max_m,
+    measured_gap_m,
     step_cost,
 )
 from .table import ValueTable
@@ -106,10 +106,7 @@ class _TableLookAhead:
         far limit is priced, at :func:`.measured_gap_max_m`)."""
         v = float(np.clip(obs.speed_mps, 0.0, speed_max))
         vf = float(np.clip(obs.front_speed_mps, 0.0, speed_max))
-        d = float(obs.gap_m)
-        if self.config.constraints.gap_max_price_J_per_m > 0.0:
-            d = min(d, measured_gap_max_m(self.config.constraints))
-        return d, v, vf
+        return measured_gap_m(self.config.constraints, obs.gap_m), v, vf
 
 
 class DpForward1Policy(_TableLookAhead):

@@ -655,12 +655,15 @@ def adp_policy_component(
         "sequences": policy.points**policy.steps,
         "refine_sequences": 3**policy.steps,
         "max_down": c_double(policy.max_down_mps),
+        "max_down_low_speed": c_double(policy.max_down_low_speed_mps),
         "max_up": c_double(policy.max_up_mps),
+        "low_speed": c_double(config.constraints.low_speed_mps),
         "discount_pow": [c_double(policy.discount**k) for k in range(policy.steps + 1)],
         "gap_weight_dt": c_double(config.dp.gap_weight_W_per_m * policy.dt),
         "safety_front": c_double(adp.safety_front_decel_mps2),
         "safety_host": c_double(adp.safety_host_decel_mps2),
         "standstill_gap": c_double(config.constraints.standstill_gap_m),
+        "far_limit": far_limit_context(config),
     }
     files = {
         f"{prefix}.h": render_planned(env, "ecoacc_policy.h.j2", pick(context, StepHeaderContext)),

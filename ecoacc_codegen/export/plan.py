@@ -113,13 +113,16 @@ class AdpContext(TypedDict):
     sequences: int
     refine_sequences: int
     max_down: str
+    max_down_low_speed: str
     max_up: str
+    low_speed: str
     discount_pow: list[str]
     gap_weight_dt: str
     safety_host: str
     safety_front: str
     standstill_gap: str
     comfort: dict[str, Any] | None  # the comfort limits (None: the profile has none)
+    far_limit: dict[str, str] | None  # the priced far limit (None: beyond gap_max infeasible)
 
 
 class RlPolicyContext(TypedDict):
