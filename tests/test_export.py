@@ -406,6 +406,31 @@ def test_rl_step_functions_follow_the_python_policies(tmp_path, coarse_config):
         np.testing.assert_allclose(got[:, :2], want[:, :2], rtol=1e-4, atol=0.05)
 
 
+def test_the_road_profiles_adp_step_follows_the_python_controller(tmp_path):
+    """The road profile's shipped ADP network exported: its C step (the priced far limit,
+    level 0 within the comfort limits, the command layer) gives the Python controller's
+    commands, with states beyond the largest gap among the inputs."""
+    _require("gcc")
+    from ecoacc_codegen.adp.artifact import ensure_adp_model
+    from ecoacc_codegen.adp.controller import AdpForwardPolicy
+    from ecoacc_codegen.verify.golden import policy_inputs, policy_vectors
+    from ecoacc_codegen.verify.reference import ReferenceStep
+
+    config = load_config("builtin:road")
+    models = build_models(config)
+    value_fn = ensure_adp_model(config, models, training_cycles(config), tmp_path / "art")
+    _export(config, tmp_path / "art", tmp_path / "out", policies=("adp",))
+    binary = build(tmp_path / "out", tmp_path / "build", "gcc")
+    rows = policy_inputs(models, config, np.random.default_rng(0))
+    assert np.sum(rows[:, 0] > config.constraints.gap_max_m) > 10
+    ref = ReferenceStep(AdpForwardPolicy(value_fn, models, config), models, config, True)
+    data = policy_vectors(ref, rows)
+    got = step_outputs(run_harness(binary, command_lines("adp", data["inputs"])))
+    want = np.array(data["outputs"])
+    np.testing.assert_array_equal(got[:, 2], want[:, 2])
+    np.testing.assert_allclose(got[:, :2], want[:, :2], rtol=1e-9, atol=POLICY_TOLERANCE_N)
+
+
 def test_a_network_trained_on_another_table_is_refused(tmp_path, coarse_config):
     import shutil
 
