@@ -18,7 +18,7 @@ from ecoacc_codegen.adp.network import train_value_network
 from ecoacc_codegen.adp.nlp import NlpReference
 from ecoacc_codegen.adp.onnx_model import INPUT_NAME, OnnxValueFunction, folded_sequential
 from ecoacc_codegen.cli.main import main
-from ecoacc_codegen.config import config_from_mapping, load_config
+from ecoacc_codegen.config import Config, config_from_mapping, load_config
 from ecoacc_codegen.dp.moves import INFEASIBLE_COST_J, step_cost
 from ecoacc_codegen.dp.table import save_value_table, solve_value_table
 from ecoacc_codegen.errors import EcoAccError
@@ -228,6 +228,32 @@ def test_ipopt_reference_polishes_the_bounded_answer(smooth_artefact, models, co
         assert polished <= bounded_cost + 1.0  # (how close: `ecoacc adp check-optimizer`)
         checked += 1
     assert checked >= 2
+
+
+def test_ipopt_reference_has_the_road_profiles_limits_and_far_price(smooth_artefact, models):
+    """Under the road profile the NLP is the bounded search's problem: the comfort limits
+    as constraints, a gap beyond the window priced (its cost the float64 look-ahead's), and
+    its answer a feasible sequence no worse than the bounded one."""
+    config = Config().replace(constraints=load_config("builtin:road").constraints)
+    policy = AdpForwardPolicy(OnnxValueFunction(smooth_artefact), models, config)
+    reference = NlpReference(policy)
+    exact = AdpForwardPolicy(_Float64Network(policy.value_fn), models, config)
+    checked = beyond = 0
+    for gap, speed, front_speed in [(140.0, 18.0, 20.0), (170.0, 20.0, 23.0), (60.0, 15.0, 8.0)]:
+        front = np.array([front_speed, front_speed + 0.5, front_speed + 1.0])
+        bounded = policy.optimise(gap, speed, front)
+        bounded_cost = policy.sequence_cost(gap, speed, front, bounded[None])[0]
+        if bounded_cost >= INFEASIBLE_COST_J:
+            continue
+        speeds, objective, solved = reference.solve(gap, speed, front, bounded)
+        assert solved
+        assert objective == pytest.approx(
+            exact.sequence_cost(gap, speed, front, speeds[None])[0], rel=1e-9, abs=1e-3
+        )
+        assert policy.sequence_cost(gap, speed, front, speeds[None])[0] <= bounded_cost + 1.0
+        beyond += gap > config.constraints.gap_max_m
+        checked += 1
+    assert checked >= 2 and beyond == 1
 
 
 def test_level0_spans_the_reachable_speeds_within_limits(artefact, models, config):

@@ -1,8 +1,8 @@
 """Reference optimiser for ADP-Forward: the same N-step problem as a CasADi NLP solved by IPOPT.
 
-Decision variables are the N next speeds; the cost, the force limits, the gap
-constraints and the closed-form stopping check of every planned state are built
-from the same equations as the numpy model
+Decision variables are the N next speeds; the cost, the force limits, the profile's
+comfort limits, the gap constraints (a priced far limit as a cost), and the closed-form
+stopping check of every planned state are built from the same equations as the numpy model
 (:mod:`ecoacc_codegen.model.expressions` with the CasADi backend), and the
 value network from the ONNX weights. IPOPT starts from the bounded optimiser's
 answer, so the comparison shows how far the grid search is from the nearest
@@ -15,6 +15,7 @@ import casadi as ca
 import numpy as np
 
 from ..model import expressions as ex
+from ..simulation.comfort import accel_limit_mps2, decel_limits_mps2, has_comfort_limits
 from .controller import AdpForwardPolicy
 from .onnx_model import ACTIVATIONS
 
@@ -24,6 +25,9 @@ _CASADI_ACTIVATIONS = {
     "Relu": lambda x: ca.fmax(x, 0.0),
 }
 assert set(_CASADI_ACTIVATIONS) == set(ACTIVATIONS)
+
+#: A deceleration limit that is off (inf) enters the NLP as this, beyond any car's braking.
+BIG_MPS2 = 1e3
 
 
 class NlpReference:
@@ -53,6 +57,9 @@ class NlpReference:
         c = pol.config.constraints
         dt, gamma = pol.dt, pol.discount
         weight = pol.config.dp.gap_weight_W_per_m * dt
+        accel_max = accel_limit_mps2(c)
+        decel_max, decel_low_speed = decel_limits_mps2(c)
+        priced = c.gap_max_price_J_per_m > 0.0
         gap, previous = params[0], params[1]
         cost = weight * gap
         constraints, lower, upper = [], [], []
@@ -80,11 +87,20 @@ class NlpReference:
                 stopping - c.standstill_gap_m,  # AdpForwardPolicy.can_stop_behind
             ]
             lower += [1e-6, 1e-6, 1e-3, 1e-6]  # strictly inside, as the bounded search checks
-            upper += [np.inf, np.inf, c.gap_max_m - c.standstill_gap_m, np.inf]
+            far_m = np.inf if priced else c.gap_max_m - c.standstill_gap_m
+            upper += [np.inf, np.inf, far_m, np.inf]
+            if has_comfort_limits(c):  # accel - (-decel limit at the speed) >= 0, accel <= max
+                accel = (v_next - previous) / dt
+                decel = ca.if_else(previous < c.low_speed_mps, decel_low_speed, decel_max)
+                constraints += [accel + ca.fmin(decel, BIG_MPS2), accel]
+                lower += [0.0, -np.inf]
+                upper += [np.inf, accel_max]
             if k < pol.steps - 1:
                 cost += gamma ** (k + 1) * weight * gap
             previous = v_next
-        value, logit = self._network(ca.vertcat(gap, previous, params[2 + pol.steps]))
+        inside = ca.fmin(gap, c.gap_max_m)  # the network's axes end at the largest gap
+        value, logit = self._network(ca.vertcat(inside, previous, params[2 + pol.steps]))
+        value = value + c.gap_max_price_J_per_m * ca.fmax(gap - c.gap_max_m, 0.0)
         constraints.append(logit)
         lower.append(1e-6)  # strictly positive, as the bounded search requires
         upper.append(np.inf)
