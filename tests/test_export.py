@@ -411,14 +411,18 @@ def test_the_road_profiles_adp_step_follows_the_python_controller(tmp_path):
     level 0 within the comfort limits, the command layer) gives the Python controller's
     commands, with states beyond the largest gap among the inputs."""
     _require("gcc")
-    from ecoacc_codegen.adp.artifact import ensure_adp_model
+    from ecoacc_codegen.adp.artifact import adp_table_key, find_adp_model
     from ecoacc_codegen.adp.controller import AdpForwardPolicy
+    from ecoacc_codegen.adp.onnx_model import OnnxValueFunction
     from ecoacc_codegen.verify.golden import policy_inputs, policy_vectors
     from ecoacc_codegen.verify.reference import ReferenceStep
 
     config = load_config("builtin:road")
     models = build_models(config)
-    value_fn = ensure_adp_model(config, models, training_cycles(config), tmp_path / "art")
+    key = adp_table_key(config, models, training_cycles(config))
+    shipped = find_adp_model(key, config, tmp_path / "none")
+    assert shipped is not None, "the road profile's ADP network is not shipped for today's table"
+    value_fn = OnnxValueFunction(shipped)
     _export(config, tmp_path / "art", tmp_path / "out", policies=("adp",))
     binary = build(tmp_path / "out", tmp_path / "build", "gcc")
     rows = policy_inputs(models, config, np.random.default_rng(0))
