@@ -23,12 +23,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from ecoacc_codegen.adp.artifact import shipped_adp_model  # noqa: E402
 from ecoacc_codegen.adp.controller import AdpForwardPolicy  # noqa: E402
 from ecoacc_codegen.adp.onnx_model import OnnxValueFunction  # noqa: E402
 from ecoacc_codegen.config import Config  # noqa: E402
 from ecoacc_codegen.cycles import load_cycle  # noqa: E402
 from ecoacc_codegen.model import build_models  # noqa: E402
-from ecoacc_codegen.resources import shipped_adp_models_dir  # noqa: E402
 from ecoacc_codegen.simulation.simulator import simulate  # noqa: E402
 
 
@@ -46,7 +46,7 @@ def main() -> int:
     config = Config()
     models = build_models(config)
     cycle = load_cycle(args.cycle)
-    (path,) = sorted(shipped_adp_models_dir().glob("value_net-*.onnx"))
+    path = shipped_adp_model(config, models)
     value_fn = OnnxValueFunction(path)
     compiled = AdpForwardPolicy(value_fn, models, config)
     reference = AdpForwardPolicy(value_fn, models, config, compiled=False)

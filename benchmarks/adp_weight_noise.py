@@ -27,12 +27,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from ecoacc_codegen.adp.artifact import shipped_adp_model  # noqa: E402
 from ecoacc_codegen.adp.controller import AdpForwardPolicy  # noqa: E402
 from ecoacc_codegen.adp.onnx_model import OnnxValueFunction  # noqa: E402
 from ecoacc_codegen.config import Config  # noqa: E402
 from ecoacc_codegen.cycles import load_cycle  # noqa: E402
 from ecoacc_codegen.model import build_models  # noqa: E402
-from ecoacc_codegen.resources import shipped_adp_models_dir  # noqa: E402
 from ecoacc_codegen.simulation.metrics import ratio_vs_front_pct  # noqa: E402
 from ecoacc_codegen.simulation.simulator import simulate, simulate_front  # noqa: E402
 
@@ -119,7 +119,7 @@ def main() -> int:
     models = build_models(config)
     cycles = [load_cycle(name) for name in args.cycles.split(",")]
     fronts = {(c.name, p): simulate_front(c, models, config, p) for c in cycles for p in PROTOCOLS}
-    (path,) = sorted(shipped_adp_models_dir().glob("value_net-*.onnx"))
+    path = shipped_adp_model(config, models)
     shipped = drive(OnnxValueFunction(path), cycles, fronts, models, config)
     keys = list(shipped)
     labels = [f"{c}/{p}" for c, p in keys]  # the JSON's row names

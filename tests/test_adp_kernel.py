@@ -15,13 +15,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from ecoacc_codegen.adp.artifact import shipped_adp_model
 from ecoacc_codegen.adp.controller import AdpForwardPolicy
 from ecoacc_codegen.adp.kernel import move_cost, network, pack_model, pack_network
 from ecoacc_codegen.adp.onnx_model import OnnxValueFunction
 from ecoacc_codegen.config import Config, load_config
 from ecoacc_codegen.dp.moves import INFEASIBLE_COST_J, step_cost
 from ecoacc_codegen.model import build_models
-from ecoacc_codegen.resources import shipped_adp_models_dir
 from ecoacc_codegen.simulation.policy import Observation
 
 GOLDEN = Path(__file__).parent / "golden"
@@ -42,9 +42,9 @@ def models(config):
 
 
 @pytest.fixture(scope="module")
-def value_fn():
-    (path,) = sorted(shipped_adp_models_dir().glob("value_net-*.onnx"))
-    return OnnxValueFunction(path)
+def value_fn(config, models):
+    """The paper profile's shipped network."""
+    return OnnxValueFunction(shipped_adp_model(config, models))
 
 
 @pytest.fixture(scope="module")

@@ -438,14 +438,13 @@ def test_the_road_profiles_adp_step_follows_the_python_controller(tmp_path):
 def test_a_network_trained_on_another_table_is_refused(tmp_path, coarse_config):
     import shutil
 
-    from ecoacc_codegen.adp.artifact import adp_table_key, model_stem
+    from ecoacc_codegen.adp.artifact import adp_table_key, model_stem, shipped_adp_model
     from ecoacc_codegen.dp.table import training_cycles
     from ecoacc_codegen.model import build_models
-    from ecoacc_codegen.resources import shipped_adp_models_dir
 
     models = build_models(coarse_config)
     key = adp_table_key(coarse_config, models, training_cycles(coarse_config))
-    (shipped,) = shipped_adp_models_dir().glob("value_net-*.onnx")
+    shipped = shipped_adp_model(Config(), build_models(Config()))
     (tmp_path / "art" / "adp").mkdir(parents=True)
     shutil.copy(shipped, tmp_path / "art" / "adp" / f"{model_stem(key, coarse_config)}.onnx")
     shipped_key = shipped.name.split("-")[1]

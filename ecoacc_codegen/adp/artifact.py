@@ -29,6 +29,7 @@ from ..dp.table import (
     find_value_table,
     inputs_hash,
     training_chain,
+    training_cycles,
 )
 from ..fileio import write_json_atomic
 from ..model import Models, build_models
@@ -208,6 +209,13 @@ def onnx_metadata(table: ValueTable, config: Config, report: TrainingReport) -> 
         "holdout_rmse_J": report.holdout_rmse_J,
         "seed": adp.seed,
     }
+
+
+def shipped_adp_model(config: Config, models: Models) -> Path | None:
+    """The shipped network for ``config`` (trained on its table's training cycles), or None."""
+    key = adp_table_key(config, models, training_cycles(config))
+    path = shipped_adp_models_dir() / f"{model_stem(key, config)}.onnx"
+    return path if path.is_file() else None
 
 
 def find_adp_model(table_key: str, config: Config, folder: str | Path) -> Path | None:
