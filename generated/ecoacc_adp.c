@@ -27,11 +27,10 @@
 #define REFINE_CENTRE ((N_REFINE_SEQUENCES - 1) / 2) /* the sequence (best, ..., best) */
 
 /* Largest speed changes within one step, m/s: full brake plus regeneration (below
- * LOW_SPEED_MPS: the same), full drive, each within the profile's comfort limits. */
+ * LOW_SPEED_MPS where the profile's low-speed braking limit differs), full drive, each
+ * within the profile's comfort limits. */
 static const double MAX_DOWN_MPS = 11.346649386503067;
-static const double MAX_DOWN_LOW_SPEED_MPS = 11.346649386503067;
 static const double MAX_UP_MPS = 3.8466493865030675;
-static const double LOW_SPEED_MPS = 5.0;
 static const double LEVEL0_INTERVALS = 4.0; /* N_POINTS - 1 */
 /* gamma^k, k = 0 .. N_STEPS */
 static const double DISCOUNT_POW[N_STEPS + 1] = { 1.0, 0.999, 0.99800100000000003 };
@@ -94,8 +93,7 @@ static double sequence_cost(double gap0_m, double speed_mps, const double front_
  * the last one exactly high). */
 static void level0_offsets(double speed_mps, double offsets_mps[N_POINTS])
 {
-    const double down_mps = speed_mps < LOW_SPEED_MPS ? MAX_DOWN_LOW_SPEED_MPS : MAX_DOWN_MPS;
-    const double low = fmax(-down_mps, -speed_mps);
+    const double low = fmax(-MAX_DOWN_MPS, -speed_mps);
     const double high = fmin(MAX_UP_MPS, ECOACC_SPEED_MAX_MPS - speed_mps);
     const double step = (high - low) / LEVEL0_INTERVALS;
     int32_t i;
