@@ -411,7 +411,7 @@ def test_the_road_profiles_adp_step_follows_the_python_controller(tmp_path):
     level 0 within the comfort limits, the command layer) gives the Python controller's
     commands, with states beyond the largest gap among the inputs."""
     _require("gcc")
-    from ecoacc_codegen.adp.artifact import adp_table_key, find_adp_model
+    from ecoacc_codegen.adp.artifact import shipped_adp_model
     from ecoacc_codegen.adp.controller import AdpForwardPolicy
     from ecoacc_codegen.adp.onnx_model import OnnxValueFunction
     from ecoacc_codegen.verify.golden import policy_inputs, policy_vectors
@@ -419,8 +419,7 @@ def test_the_road_profiles_adp_step_follows_the_python_controller(tmp_path):
 
     config = load_config("builtin:road")
     models = build_models(config)
-    key = adp_table_key(config, models, training_cycles(config))
-    shipped = find_adp_model(key, config, tmp_path / "none")
+    shipped = shipped_adp_model(config, models)
     assert shipped is not None, "the road profile's ADP network is not shipped for today's table"
     value_fn = OnnxValueFunction(shipped)
     _export(config, tmp_path / "art", tmp_path / "out", policies=("adp",))
