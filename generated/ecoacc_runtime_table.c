@@ -87,6 +87,22 @@ static double infeasible_weight(const ecoacc_barrier_t *barrier, double gap_m, d
     return out;
 }
 
+/* The quadratic trend as the solved grid's trilinear interpolation reads it: per axis
+ * q x^2 plus q h^2 w (1 - w), h the solved step and w the weight in the solved cell
+ * (ecoacc_codegen.export.lut.solved_trend). */
+static double solved_trend(const ecoacc_barrier_t *barrier, const double x[3])
+{
+    double out = 0.0;
+    int32_t a;
+    for (a = 0; a < 3; ++a) {
+        double w;
+        const double h = barrier->axes[a].step;
+        (void)locate(x[a], &barrier->axes[a], &w);
+        out = out + barrier->quadratic[a] * (x[a] * x[a] + h * h * w * (1.0 - w));
+    }
+    return out;
+}
+
 double ecoacc_table_lookup(const ecoacc_table_t *table, double gap_m, double speed_mps,
                            double front_speed_mps)
 {
@@ -115,12 +131,11 @@ double ecoacc_table_lookup(const ecoacc_table_t *table, double gap_m, double spe
         }
     }
     if (barrier != NULL) {
-        const double g = clamp(gap_m, table->axes[0].min, barrier->max[0]);
-        const double v = clamp(speed_mps, table->axes[1].min, barrier->max[1]);
-        const double f = clamp(front_speed_mps, table->axes[2].min, barrier->max[2]);
-        const double w = infeasible_weight(barrier, g, v, f);
-        out = out + (barrier->quadratic[0] * g * g + barrier->quadratic[1] * v * v
-                     + barrier->quadratic[2] * f * f);
+        const double x[3] = {clamp(gap_m, table->axes[0].min, barrier->max[0]),
+                             clamp(speed_mps, table->axes[1].min, barrier->max[1]),
+                             clamp(front_speed_mps, table->axes[2].min, barrier->max[2])};
+        const double w = infeasible_weight(barrier, x[0], x[1], x[2]);
+        out = out + solved_trend(barrier, x);
         out = (1.0 - w) * out + w * table->infeasible_J;
     }
     return out;

@@ -32,7 +32,7 @@ typedef struct {
 typedef struct {
     ecoacc_axis_t axes[3];      /* the solved grid: gap m, speed m/s, front speed m/s */
     double max[3];                 /* the coarse axes' ends (where the trend is clamped) */
-    double quadratic[3];           /* V = coarse + q0 d^2 + q1 v^2 + q2 v_f^2, J */
+    double quadratic[3];           /* V = coarse + q0 d^2 + q1 v^2 + q2 v_f^2 (solved chords), J */
     const int16_t *feasible_first; /* [speed][front] of the solved grid: first feasible gap */
     const int16_t *feasible_last;  /* ... and last feasible gap index */
 } ecoacc_barrier_t;

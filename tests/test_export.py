@@ -475,6 +475,30 @@ def test_uint16_table_codes_and_resampling(coarse_config, tmp_path):
     assert np.array_equal(coarse.lookup(g, s, f) >= 5e8, infeasible)
 
 
+def test_the_split_layout_on_the_solved_grid_reads_the_solved_table(coarse_config, tmp_path):
+    """The quadratic trend comes back as the solved grid's chords: on the solved grid the
+    split layout reads what the solved table's trilinear interpolation reads, between the
+    grid points too (the trend added as a parabola differs by q h^2 w (1 - w))."""
+    from ecoacc_codegen.dp.grid import interp_trilinear
+    from ecoacc_codegen.dp.table import ensure_value_table, training_cycles
+    from ecoacc_codegen.model import build_models
+
+    models = build_models(coarse_config)
+    table = ensure_value_table(
+        coarse_config, models, training_cycles(coarse_config), tmp_path / "dp", progress=False
+    )
+    steps = (table.gap.step, table.speed.step, table.front_speed.step)
+    split = build_table_export(table, "float64", steps, (0, 0))
+    assert split.layout == "split" and any(q != 0.0 for q in split.quadratic_J)
+    rng = np.random.default_rng(0)
+    g, s, f = (rng.uniform(a.min, a.max, 20_000) for a in table.axes)
+    want = interp_trilinear(table.value_J, table.axes, g, s, f)
+    capped = interp_trilinear((table.value_J >= 0.02 * 1e9).astype(float), table.axes, g, s, f)
+    inside = capped == 0.0  # every corner feasible and below the coded range's cap
+    assert inside.sum() > 5_000
+    np.testing.assert_allclose(split.lookup(g, s, f)[inside], want[inside], rtol=1e-12, atol=1e-6)
+
+
 def test_the_split_layout_continues_each_column_over_its_soft_barrier():
     from ecoacc_codegen.export.lut import SLOPE_CELLS, continued_columns
 
@@ -491,7 +515,11 @@ def test_the_split_layout_continues_each_column_over_its_soft_barrier():
     low, high = 5, 29
     slope_low = (interior[low + SLOPE_CELLS] - interior[low]) / SLOPE_CELLS
     slope_high = (interior[high] - interior[high - SLOPE_CELLS]) / SLOPE_CELLS
-    np.testing.assert_allclose(got[:low, 0, 0], interior[low] + slope_low * (gap[:low] - low))
+    floor = interior[low]  # the table's smallest feasible value: no continuation goes below
+    np.testing.assert_allclose(
+        got[:low, 0, 0], np.maximum(interior[low] + slope_low * (gap[:low] - low), floor)
+    )
+    assert got[0, 0, 0] == floor > interior[low] + slope_low * (0 - low)
     np.testing.assert_allclose(
         got[high + 1 :, 0, 0], interior[high] + slope_high * (gap[high + 1 :] - high)
     )
@@ -501,7 +529,8 @@ def test_the_split_layout_continues_each_column_over_its_soft_barrier():
     short[10:14] = [4e6, 5e6, 6e6, 7e6]
     kept = continued_columns(short[:, None, None], (3, 6))[:, 0, 0]
     np.testing.assert_array_equal(kept[10:14], short[10:14])
-    np.testing.assert_allclose(kept[:10], 4e6 - 1e6 * (10 - gap[:10]))
+    np.testing.assert_allclose(kept[:10], 4e6)  # its slope, floored at its smallest value
+    np.testing.assert_allclose(kept[14:], 7e6 + 1e6 * (gap[14:] - 13))
 
 
 def test_the_coding_takes_the_smallest_candidate_within_tolerance(

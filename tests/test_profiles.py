@@ -339,6 +339,23 @@ def test_the_road_profiles_controllers_keep_its_window_and_limits(models, tmp_pa
 
 
 @pytest.mark.slow
+def test_the_road_profiles_tables_fit_64_kib_within_the_coding_tolerance(models, tmp_path):
+    """The exporter's coding rule on the road profile's own table: DP-I and DP-II on the
+    coded tables (each at most 64 KiB) within 0.2 % of km/kWh of the float64 tables."""
+    from ecoacc_codegen.dp.expected import expected_value_table
+    from ecoacc_codegen.dp.table import ensure_value_table, training_cycles
+    from ecoacc_codegen.verify.coding import ROM_BUDGET_BYTES, TOLERANCE_PCT, choose_coding
+
+    table = ensure_value_table(ROAD, models, training_cycles(ROAD), tmp_path / "dp", progress=False)
+    expected = expected_value_table(table, ROAD)
+    chosen = choose_coding(table, expected, models, ROAD, "uint16", lambda _: None)
+    taken = chosen.report()["candidates"][-1]
+    assert chosen.within_tolerance, taken
+    assert taken["largest_change_pct"] <= TOLERANCE_PCT
+    assert max(taken["rom_bytes"]) <= ROM_BUDGET_BYTES
+
+
+@pytest.mark.slow
 def test_the_priced_far_limit_saves_more_inside_the_window(models, tmp_path):
     """On a coarse road grid, US06 and WLTC 3b (trip): with the far limit priced, DP-I and
     DP-II save more than with it hard, beat IDM and still keep the window."""

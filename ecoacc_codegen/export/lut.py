@@ -18,6 +18,9 @@ Two layouts, both on uniform axes (min, step, n) with clamping at the borders:
   a whole coarse cell; so the coarse grid samples each column with its soft-barrier
   cells (``barrier_cells`` = (below, above) in cells of the solved grid) and every
   infeasible cell replaced by the straight continuation of the column's interior.
+  A fitted quadratic trend is taken out before the coarse grid and added back as
+  the solved grid's trilinear interpolation reads it (:func:`solved_trend`): on the
+  solved grid the split layout reads exactly the solved table.
 
 Storage: ``float64``, ``float32`` or ``uint16`` (``value = offset + scale * code``
 over the values up to ``cap``; larger feasible values, the states next to the
@@ -125,7 +128,9 @@ class TableExport:
             np.clip(np.asarray(x, float), a.min, a.max)
             for x, a in zip((gap_m, speed_mps, front_mps), self.axes, strict=True)
         )
-        values = values + _quadratic(self.quadratic_J, gap_m, speed_mps, front_mps)
+        values = values + solved_trend(
+            self.quadratic_J, self.feasible.axes, gap_m, speed_mps, front_mps
+        )
         w = self.feasible.infeasible_weight(gap_m, speed_mps, front_mps)
         return (1.0 - w) * values + w * INFEASIBLE_COST_J
 
@@ -236,8 +241,9 @@ def _resample_continued(
 def continued_columns(values_J: np.ndarray, barrier_cells: tuple[int, int]) -> np.ndarray:
     """Each gap column with the ``barrier_cells`` (below, above) next to the ends of its
     feasible interval, and every infeasible cell, replaced by the straight line through the
-    column's interior values (slope over :data:`SLOPE_CELLS` cells); NaN where a column has
-    no feasible state. A column too short for the soft barrier keeps its own ends."""
+    column's interior values (slope over :data:`SLOPE_CELLS` cells), never below the
+    table's smallest feasible value; NaN where a column has no feasible state. A column too
+    short for the soft barrier keeps its own ends."""
     n = values_J.shape[0]
     feasible = values_J < INFEASIBLE_THRESHOLD_J
     first = np.argmax(feasible, axis=0)
@@ -256,7 +262,20 @@ def continued_columns(values_J: np.ndarray, barrier_cells: tuple[int, int]) -> n
     index = np.arange(n)[:, None, None]
     out = np.where(index < low, at(low) + slope_low * (index - low), values_J)
     out = np.where(index > high, at(high) + slope_high * (index - high), out)
+    out = np.maximum(out, values_J[feasible].min()) if feasible.any() else out
     return np.where(feasible.any(axis=0)[None], out, np.nan)
+
+
+def solved_trend(q, solved: Axes, gap_m, speed_mps, front_mps) -> np.ndarray:
+    """The quadratic trend as the solved grid's trilinear interpolation reads it: per axis
+    ``q x^2`` plus ``q h^2 w (1 - w)`` (the chord's excess over the parabola, ``h`` the solved
+    step, ``w`` the weight in the solved cell), so that the split layout on the solved grid
+    reads exactly the solved table and a coarse grid differs from it only where it is coarse."""
+    out = 0.0
+    for coeff, axis, x in zip(q, solved, (gap_m, speed_mps, front_mps), strict=True):
+        _, w = axis.locate(x)
+        out = out + coeff * (x * x + axis.step * axis.step * w * (1.0 - w))
+    return np.asarray(out)
 
 
 def _quadratic(q, gap_m, speed_mps, front_mps):
