@@ -7,7 +7,7 @@ import json
 import math
 
 import pytest
-from coarse_config import COARSE
+from coarse_config import COARSE, TINY_ADP
 
 from ecoacc_codegen.cli.main import main
 from ecoacc_codegen.config import Config, config_from_mapping, load_config
@@ -16,6 +16,7 @@ from ecoacc_codegen.studies.gap_window import (
     LEARNED,
     StudyOptions,
     check_gaps,
+    check_learned,
     parse_gaps,
     run_study,
     window_config,
@@ -35,16 +36,21 @@ def artifacts(tmp_path_factory):
     return tmp_path_factory.mktemp("artifacts")
 
 
-@pytest.fixture
-def coarse_file(write_file):
-    """COARSE as a TOML file, its DP table fitted to HWFET alone."""
+def _hwfet_file(write_file, mapping, name: str):
+    """``mapping`` as a TOML file, its DP table fitted to HWFET alone."""
     lines = []
-    for section, values in COARSE.items():
+    for section, values in mapping.items():
         lines.append(f"[{section}]")
         lines += [f"{k} = {v!r}" for k, v in values.items()]
         if section == "dp":
             lines.append(f'train_cycles = ["{CYCLE}"]')
-    return write_file("\n".join(lines) + "\n", "coarse.toml")
+    return write_file("\n".join(lines) + "\n", name)
+
+
+@pytest.fixture
+def coarse_file(write_file):
+    """COARSE as a TOML file, its DP table fitted to HWFET alone."""
+    return _hwfet_file(write_file, COARSE, "coarse.toml")
 
 
 def test_the_grids_follow_the_window_on_the_default_car():
@@ -133,3 +139,32 @@ def test_a_base_configs_own_steps_cap_the_windows_grids():
     base = config_from_mapping({"dp": {"gap_step_m": 2.0}, "oracle": {"gap_step_m": 1.0}})
     config = window_config(base, 300.0)
     assert (config.dp.gap_step_m, config.oracle.gap_step_m) == (2.0, 1.0)
+
+
+@pytest.mark.slow
+def test_a_learned_controller_is_trained_per_window_and_bounded_by_its_oracle(tmp_path, write_file):
+    """--learned adp: each window trains its own network (none ships for these tables),
+    drives it beside the DP controllers, and names the learned controllers it left out."""
+    base = load_config(_hwfet_file(write_file, TINY_ADP, "tiny_adp.toml"))
+    options = StudyOptions(cycles=(CYCLE,), learned=("adp",))
+    artifacts = tmp_path / "art"
+    results = run_study(base, (120.0,), options, tmp_path / "out", artifacts, progress=False)
+    (result,) = results
+    assert sorted(r["policy"] for r in result.rows) == sorted((*POLICIES, "adp"))
+    assert len(list((artifacts / "adp").glob("value_net-*.onnx"))) == 1
+    adp, oracle = result.row("adp", CYCLE), result.row("oracle", CYCLE)
+    assert adp["collisions"] == 0 and adp["trip_completed"] is True, adp
+    assert adp["ratio_vs_front_pct"] <= oracle["ratio_vs_front_pct"] + 0.2, adp
+    paths = write_study(results, options, "tiny_adp.toml", tmp_path / "out")
+    data = json.loads(paths["json"].read_text())
+    assert data["left_out"] == ["dqn", "ddpg"] and "adp" in data["policies"]
+    text = paths["markdown"].read_text()
+    assert "| 120 | 2 / 1.2 | adp |" in text and "Not in this study: dqn, ddpg" in text
+    plain = StudyOptions(cycles=(CYCLE,))
+    assert plain.policies == POLICIES and plain.left_out == LEARNED
+
+
+def test_an_unknown_learned_controller_is_refused():
+    assert check_learned(["ddpg", "adp"]) == ("adp", "ddpg")
+    with pytest.raises(ConfigError, match="--learned: 'dp2' is not a learned controller"):
+        check_learned(["dp2"])

@@ -447,13 +447,14 @@ class Report:
         headers = ["largest gap [m]", "policy", *cycles]
         figure = f"gap_window_{study['protocol']}.png"
         shutil.copyfile(found[0].parent / GAP_WINDOW_FIGURE, self.folder / figure)
-        left_out = ", ".join(study.get("left_out", [])) or "none"
+        left_out = ", ".join(study.get("left_out", []))
+        not_in = f" Not in the study: {left_out} (each window needs its own trained model)."
         return "\n\n".join(
             [
                 f"`{path}` ({study['protocol']} protocol, config {study['config_source']}): "
                 "the DP table and the oracle of each largest gap (`[constraints] gap_max_m`), "
-                "their grids scaled to it; ratio to the front vehicle [%] (oracle share). "
-                f"Not in the study: {left_out} (each window needs its own trained model).",
+                "their grids scaled to it; ratio to the front vehicle [%] (oracle share)."
+                + (not_in if left_out else ""),
                 self.ledger.table(headers, rows),
                 f"![ratio against the largest gap, {study['protocol']} protocol]({figure})",
             ]

@@ -17,7 +17,15 @@ if TYPE_CHECKING:
     from .string_stability import StudyOutcome
     from .vehicles import VehicleResult
 
-_STYLE = {"idm": "C7", "dp1": "C0", "dp2": "C1", "oracle": "k"}
+_STYLE = {
+    "idm": "C7",
+    "dp1": "C0",
+    "dp2": "C1",
+    "adp": "C2",
+    "dqn": "C3",
+    "ddpg": "C4",
+    "oracle": "k",
+}
 
 
 def vehicle_study_figure(

@@ -10,8 +10,10 @@ The grids follow the window (:func:`grid_step_m`): the DP's gap step is
 ``gap_max / DP_GAP_CELLS`` and the oracle's ``gap_max / ORACLE_GAP_CELLS``, at least
 ``MIN_GAP_STEP_M`` and at most the base config's step. The DP tables are solved with
 :data:`FAST_DP` (the accelerated solver) unless the caller keeps the config's solver.
-The learned controllers (ADP, DQN, DDPG) are left out: each window would need its own
-trained model, and the shipped ones are trained for the 2000 m window only.
+The learned controllers (ADP, DQN, DDPG) join with ``StudyOptions.learned``: each window
+needs its own trained model (the shipped ones serve only the window whose table they were
+trained on), so the missing ones are trained first, with the base config's ``[adp]`` and
+``[rl]`` settings, as executor tasks (their tables, then the networks).
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from ..fileio import write_json_atomic, write_text_atomic
 from ..model import build_models
 from ..policies import PolicyKind, names_of
 from ..provenance import digest, toolkit_hash
-from ..sweep import EvalJob, evaluate_jobs, folders, table_key
+from ..sweep import EvalJob, Needs, evaluate_jobs, folders, run_phases, table_key
 from .common import CONTROLLERS, STUDY_POLICIES, read_cached, study_rows, with_overrides
 from .figures import gap_window_figure
 
@@ -43,12 +45,20 @@ ORACLE_GAP_CELLS = 100
 MIN_GAP_STEP_M = 1.0
 #: The DP solver of the study's tables (a table within the solver's tolerance, faster).
 FAST_DP = {"solver": "accelerated", "evaluation_sweeps": 20}
-#: The controllers that need a model trained per window: not in this study.
+#: The controllers that need a model trained per window (in the study on request).
 LEARNED = (*names_of(PolicyKind.VALUE_NETWORK), *names_of(PolicyKind.POLICY_NETWORK))
-LEFT_OUT_NOTE = (
-    f"Not in this study: {', '.join(LEARNED)} (each window needs its own trained model; the "
-    "shipped models are trained for the 2000 m window only)."
-)
+
+
+def left_out_note(left_out: Sequence[str]) -> str:
+    """The sentence naming the learned controllers a study left out (empty: none)."""
+    if not left_out:
+        return ""
+    return (
+        f"Not in this study: {', '.join(left_out)} (each window needs its own trained model; "
+        "add them with --learned)."
+    )
+
+
 #: A typical automotive radar's range [m], shaded in the figure.
 RADAR_RANGE_M = (150.0, 250.0)
 
@@ -132,19 +142,47 @@ class StudyOptions:
     protocol: str = "trip"
     fast_dp: bool = True
     executor: ExecutorOptions = LOCAL
+    learned: tuple[str, ...] = ()  # of LEARNED: trained per window where missing
+
+    @property
+    def policies(self) -> tuple[str, ...]:
+        """The study's policies, the learned ones before the oracle."""
+        bound = "oracle"
+        return (*(p for p in STUDY_POLICIES if p != bound), *self.learned, bound)
+
+    @property
+    def left_out(self) -> tuple[str, ...]:
+        return tuple(name for name in LEARNED if name not in self.learned)
+
+
+def check_learned(names: Sequence[str]) -> tuple[str, ...]:
+    """The learned controllers in the registry's order; a ConfigError names an unknown one."""
+    for name in names:
+        if name not in LEARNED:
+            raise ConfigError(
+                f"--learned: '{name}' is not a learned controller ({', '.join(LEARNED)})"
+            )
+    return tuple(name for name in LEARNED if name in names)
 
 
 def window_key(config: Config, options: StudyOptions) -> str:
-    """What a window's result depends on: its config, the cycles, the protocol, the toolkit."""
-    return digest(config_to_toml(config), list(options.cycles), options.protocol, toolkit_hash())
+    """What a window's result depends on: its config, the cycles, the protocol, the learned
+    controllers, the toolkit."""
+    parts = [config_to_toml(config), list(options.cycles), options.protocol, toolkit_hash()]
+    if options.learned:
+        parts.append(list(options.learned))
+    return digest(*parts)
 
 
 def run_window(
     config: Config, options: StudyOptions, artifacts_dir: Path, progress: bool = True
 ) -> WindowResult:
-    """The window's DP table (found or solved), then every policy on every cycle: tasks."""
+    """The window's missing learned models trained, its DP table found or solved, then every
+    policy on every cycle: tasks."""
+    if options.learned:
+        train_missing(config, options, artifacts_dir, progress)
     jobs = [
-        EvalJob(f"{cycle}", config, STUDY_POLICIES, load_cycle(cycle), options.protocol)
+        EvalJob(f"{cycle}", config, options.policies, load_cycle(cycle), options.protocol)
         for cycle in options.cycles
     ]
     evaluations, outcome = evaluate_jobs(jobs, artifacts_dir, options.executor, progress)
@@ -158,6 +196,20 @@ def run_window(
         dp_feasible_share=feasible_share(config, artifacts_dir),
         rows=study_rows(rows),
     )
+
+
+def train_missing(
+    config: Config, options: StudyOptions, artifacts_dir: Path, progress: bool
+) -> None:
+    """The window's learned models that ``artifacts_dir`` (or the shipped ones) lack, trained
+    now with the config's settings: their DP tables, then the networks."""
+    needs = Needs()
+    needs.add_artefacts(config, options.learned, options.cycles, artifacts_dir)
+    if not (needs.adp or needs.rl):
+        return
+    where = folders(artifacts_dir)
+    label = f"training for the {config.constraints.gap_max_m:g} m window"
+    run_phases(needs.phases(where), where, options.executor, progress, label).raise_failures()
 
 
 def feasible_share(config: Config, artifacts_dir: Path) -> float | None:
@@ -222,6 +274,13 @@ def cycles_of(results: Sequence[WindowResult]) -> list[str]:
     return list(dict.fromkeys(r["cycle"] for r in results[0].rows)) if results else []
 
 
+def policies_of(results: Sequence[WindowResult]) -> list[str]:
+    """The followers in the results, in the study's order (IDM, DP, learned, oracle)."""
+    seen = {r["policy"] for result in results for r in result.rows}
+    order = ("idm", *CONTROLLERS, *LEARNED, "oracle")
+    return [name for name in order if name in seen]
+
+
 def markdown_table(results: Sequence[WindowResult]) -> str:
     """Ratio % (oracle share) per window, policy and cycle, and the largest gap used."""
     cycles = cycles_of(results)
@@ -230,7 +289,7 @@ def markdown_table(results: Sequence[WindowResult]) -> str:
     lines = ["| " + " | ".join(head) + " |", "| " + " | ".join(["---"] * len(head)) + " |"]
     for result in results:
         steps = f"{result.dp_gap_step_m:.3g} / {result.oracle_gap_step_m:.3g}"
-        for policy in ("idm", *CONTROLLERS, "oracle"):
+        for policy in policies_of(results):
             cells = []
             for cycle in cycles:
                 row = result.row(policy, cycle)
@@ -259,7 +318,7 @@ def write_study(
             f"Config: {config_source}. DP gap step: largest gap / {DP_GAP_CELLS} and oracle gap "
             f"step: largest gap / {ORACLE_GAP_CELLS}, each at least {MIN_GAP_STEP_M:g} m and at "
             f"most the config's; DP solver: {results[0].dp_solver if results else '-'}.",
-            LEFT_OUT_NOTE,
+            *filter(None, [left_out_note(options.left_out)]),
             markdown_table(results),
             "![ratio to the front vehicle against the largest gap](gap_window.png)",
         ]
@@ -268,8 +327,8 @@ def write_study(
         "config_source": config_source,
         "protocol": options.protocol,
         "cycles": list(options.cycles),
-        "policies": list(STUDY_POLICIES),
-        "left_out": list(LEARNED),
+        "policies": list(options.policies),
+        "left_out": list(options.left_out),
         "grid_rule": {
             "dp_gap_cells": DP_GAP_CELLS,
             "oracle_gap_cells": ORACLE_GAP_CELLS,
@@ -282,7 +341,7 @@ def write_study(
         "json": write_json_atomic(out_dir / "gap_window.json", data),
         "figure": gap_window_figure(
             results,
-            ("idm", *CONTROLLERS, "oracle"),
+            policies_of(results),
             options.protocol,
             RADAR_RANGE_M,
             out_dir / "gap_window.png",
