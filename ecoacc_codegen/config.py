@@ -252,6 +252,8 @@ TRAINING_MODES = ("all", "leave-one-out", "per-cycle")
 DP_SOLVERS = ("sweeps", "accelerated")
 #: How DP-II and ADP-Forward predict the front car's next speeds (dp/front_predictor.py).
 FRONT_PREDICTORS = ("linear", "hold", "damped", "regression")
+#: The front-car chain DP-I and DP-II look ahead on (dp/markov.py, dp/accel_chain.py).
+FRONT_CHAINS = ("speed", "speed-accel")
 _TRAINING_HELP = (
     "all: train on train_cycles; leave-one-out: drop the evaluated one; per-cycle: the "
     "evaluated cycle alone"
@@ -318,6 +320,15 @@ class DpConfig:
         "last two samples (the paper's); hold: held; damped: the last change times a factor "
         "per step ahead; regression: a least-squares combination of the last four changes "
         "(both fitted on the training cycles; docs/studies/front_speed_prediction.md)",
+        hash_neutral=True,
+    )
+    front_chain: str = _key(
+        "speed",
+        lambda v: None if v in FRONT_CHAINS else f"must be one of {', '.join(FRONT_CHAINS)}",
+        "DP-I and DP-II: the front car's Markov chain of their table; speed: P(v_f+ | v_f), "
+        "the paper's; speed-accel: over the front speed and its last change, a 4-D table "
+        "solved from the first one (Python only: ecoacc-export keeps 'speed'; "
+        "docs/studies/front_speed_prediction.md)",
         hash_neutral=True,
     )
     full_throttle_moves: bool = _key(

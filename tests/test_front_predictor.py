@@ -153,7 +153,7 @@ def test_study_prediction_writes_its_json(tmp_path, write_file, capsys):
     )
     out = tmp_path / "study"
     args = ["study", "prediction", "--config", str(config), "--out", str(out)]
-    args += ["--closed-loop", "linear,damped,preview-3,predicted-3", "--no-oracle"]
+    args += ["--closed-loop", "linear,damped,preview-3,predicted-3,accel-chain", "--no-oracle"]
     args += ["--cycle", "hwfet"]
     args += ["--artifacts", str(tmp_path / "artifacts"), "--train-cycles", "hwfet,us06"]
     assert main(args) == 0
@@ -164,7 +164,8 @@ def test_study_prediction_writes_its_json(tmp_path, write_file, capsys):
     assert all(r["rmse_2_mps"] > r["rmse_1_mps"] > 0 for r in linear)
     policies = {r["policy"] for r in study["closed_loop"]}
     assert policies == {
-        "front", "dp1", "dp2 linear", "dp2 damped", "dp preview 3 s", "dp linear 3 s"
+        "front", "dp1", "dp2 linear", "dp2 damped", "dp preview 3 s", "dp linear 3 s",
+        "dp1 accel-chain", "dp2 accel-chain",
     }  # fmt: skip
     for row in study["closed_loop"]:
         if row["policy"] == "front":  # its own run: no gap
@@ -215,14 +216,19 @@ def test_a_longer_preview_saves_more_and_one_step_is_dp1_with_the_next_speed_kno
     assert km_per_kWh[0] < km_per_kWh[1] < km_per_kWh[2], km_per_kWh
 
 
-def test_export_refuses_a_predictor_the_c_lacks(tmp_path, write_file, capsys):
+@pytest.mark.parametrize(
+    ("key", "value", "policies"),
+    [("front_predictor", "damped", "dp1,dp2"), ("front_chain", "speed-accel", "dp1")],
+)
+def test_export_refuses_a_front_model_the_c_lacks(key, value, policies, tmp_path, write_file,
+                                                   capsys):  # fmt: skip
     dp = "".join(f"{k} = {v}\n" for k, v in COARSE["dp"].items())
-    config = write_file(f'[dp]\n{dp}front_predictor = "damped"\n')
+    config = write_file(f'[dp]\n{dp}{key} = "{value}"\n')
     args = ["--config", str(config), "--artifacts", str(tmp_path / "art")]
-    args += ["--out", str(tmp_path / "out"), "--no-closed-loop", "--policy", "dp1,dp2"]
+    args += ["--out", str(tmp_path / "out"), "--no-closed-loop", "--policy", policies]
     assert export_main(args) == 2
     errors = [x for x in capsys.readouterr().err.splitlines() if x.startswith("ecoacc-export")]
-    assert len(errors) == 1 and "front_predictor = 'damped'" in errors[0], errors
+    assert len(errors) == 1 and f"{key} = '{value}'" in errors[0], errors
     assert not (tmp_path / "out").exists()
 
 

@@ -167,8 +167,9 @@ def _add_gap_window(actions: argparse._SubParsersAction, common: argparse.Argume
         f"largest gap / {windows.DP_GAP_CELLS}, oracle gap step = largest gap / "
         f"{windows.ORACLE_GAP_CELLS}, "
         "each at least 1 m and at most the config's; the tables use [dp] solver = "
-        "'accelerated', evaluation_sweeps = 20 unless --config-solver. ADP, DQN and DDPG are "
-        "left out (each window would need its own trained model). Writes gap_window.md, "
+        "'accelerated', evaluation_sweeps = 20 unless --config-solver. ADP, DQN and DDPG "
+        "join with --learned (each window trains its own models where missing). Writes "
+        "gap_window.md, "
         "gap_window.json, gap_window.png and one JSON per window (reused while its inputs "
         "are unchanged); a window's table and cycles are executor tasks.",
     )
@@ -190,6 +191,16 @@ def _add_gap_window(actions: argparse._SubParsersAction, common: argparse.Argume
         "(default: accelerated, 20 sweeps)",
     )
     parser.add_argument(
+        "--learned",
+        default="",
+        metavar="NAMES",
+        help=f"also drive these learned controllers (comma-separated of "
+        f"{', '.join(windows.LEARNED)}, or 'all'): each window's models are found in "
+        "--artifacts or among the shipped ones, else trained first with --config's [adp] "
+        "and [rl] settings (minutes per model and window; [adp] seeds = 1 in your config "
+        "cuts ADP's) (default: none)",
+    )
+    parser.add_argument(
         "--out", default="results/gap_window", metavar="DIR", help="(default: %(default)s)"
     )
     add_artifacts_argument(parser)
@@ -200,11 +211,13 @@ def _add_gap_window(actions: argparse._SubParsersAction, common: argparse.Argume
 def _gap_window(args: argparse.Namespace) -> int:
     base = load_config(args.config)
     gaps = windows.check_gaps(windows.parse_gaps(args.gaps), base)  # refused before any work
+    learned = windows.LEARNED if args.learned == "all" else split_names(args.learned)
     options = windows.StudyOptions(
         tuple(split_names(args.cycle)),
         args.protocol,
         fast_dp=not args.config_solver,
         executor=executor_options(args),
+        learned=windows.check_learned(learned),
     )
     out = Path(args.out)
 
@@ -249,7 +262,9 @@ def _add_prediction_parser(actions: argparse._SubParsersAction, common) -> None:
         "linear,damped,regression; preview: the front car's true next two speeds, a bound "
         "that no car can drive; preview-SECONDS, e.g. preview-10: a DP over a V2V preview "
         "of the front car's speeds that long; predicted-SECONDS: the same DP over the "
-        "[dp] front_predictor's speeds), beside front, DP-I and the oracle",
+        "[dp] front_predictor's speeds; accel-chain: DP-I and DP-II over a table whose "
+        "front-car chain carries the front acceleration, solved per training set), beside "
+        "front, DP-I and the oracle",
     )
     prediction.add_argument(
         "--protocol", choices=("trip", "paper"), default="trip", help="(default: %(default)s)"

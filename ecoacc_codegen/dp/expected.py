@@ -56,8 +56,13 @@ class ExpectedValueTable:
 
 def expected_gap_axis(table: ValueTable, time_step_s: float) -> UniformAxis:
     """V's gap grid, extended down by the front car's largest half step and up by one step."""
-    gap, front = table.gap, table.chain.axis
-    below = math.ceil(0.5 * front.max * time_step_s / gap.step - 1e-9)
+    return extended_gap_axis(table.gap, table.chain.axis.max, time_step_s)
+
+
+def extended_gap_axis(gap: UniformAxis, front_max_mps: float, time_step_s: float) -> UniformAxis:
+    """``gap`` extended down by a front car's largest half step (at ``front_max_mps``) and up
+    by one step: the axis of an expected cost-to-go."""
+    below = math.ceil(0.5 * front_max_mps * time_step_s / gap.step - 1e-9)
     return UniformAxis(gap.min - below * gap.step, gap.step, gap.n + below + 1)
 
 

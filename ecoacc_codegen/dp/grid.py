@@ -6,7 +6,9 @@ what the exported C does too.
 
 from __future__ import annotations
 
+import itertools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,10 +54,22 @@ def interp_trilinear(
     z: np.ndarray,
 ) -> np.ndarray:
     """Trilinear interpolation of a 3-D table at points (x, y, z), clamped at the borders."""
-    (i, wx), (j, wy), (k, wz) = (a.locate(c) for a, c in zip(axes, (x, y, z), strict=True))
+    return interp_multilinear(table, axes, (x, y, z))
+
+
+def interp_multilinear(
+    table: np.ndarray, axes: Sequence[UniformAxis], coordinates: Sequence[np.ndarray]
+) -> np.ndarray:
+    """Multilinear interpolation of an n-D table (one axis and one coordinate array per
+    dimension), clamped at the borders; the corners are summed in index order, the last
+    axis fastest."""
+    cells = [a.locate(c) for a, c in zip(axes, coordinates, strict=True)]
     out = 0.0
-    for di, fx in ((0, 1.0 - wx), (1, wx)):
-        for dj, fy in ((0, 1.0 - wy), (1, wy)):
-            for dk, fz in ((0, 1.0 - wz), (1, wz)):
-                out = out + fx * fy * fz * table[i + di, j + dj, k + dk]
+    for corner in itertools.product((0, 1), repeat=len(cells)):
+        factor = 1.0
+        index = []
+        for up, (k, w) in zip(corner, cells, strict=True):
+            factor = factor * (w if up else 1.0 - w)
+            index.append(k + up)
+        out = out + factor * table[tuple(index)]
     return np.asarray(out)

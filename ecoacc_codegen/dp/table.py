@@ -152,6 +152,7 @@ FORWARD_ONLY_KEYS = (
     "forward2_speed_step_mps",
     "forward2_refine_step_mps",
     "front_predictor",
+    "front_chain",
 )
 
 
@@ -263,34 +264,45 @@ def value_table_path(table: ValueTable, folder: str | Path) -> Path:
 
 def save_value_table(table: ValueTable, folder: str | Path) -> Path:
     """Write ``<stem>.npz`` and ``<stem>.json`` atomically; returns the npz path."""
-    npz = value_table_path(table, folder)
+    arrays = {
+        "value_J": table.value_J,
+        "policy_accel_mps2": table.policy_accel_mps2,
+        "feasible": table.feasible,
+        "chain_matrix": table.chain.matrix,
+        "chain_counts": table.chain.counts,
+    }
+    return write_table_files(value_table_path(table, folder), arrays, table.metadata)
+
+
+def write_table_files(npz: Path, arrays: dict[str, np.ndarray], metadata: dict) -> Path:
+    """``npz`` (the arrays, compressed) and its ``.json`` (the metadata), each atomically;
+    returns ``npz``."""
 
     def write_npz(tmp: Path) -> None:
         with tmp.open("wb") as handle:
-            np.savez_compressed(
-                handle,
-                value_J=table.value_J,
-                policy_accel_mps2=table.policy_accel_mps2,
-                feasible=table.feasible,
-                chain_matrix=table.chain.matrix,
-                chain_counts=table.chain.counts,
-            )
+            np.savez_compressed(handle, **arrays)
 
     write_atomic(npz, write_npz)
-    write_json_atomic(npz.with_suffix(".json"), table.metadata)
+    write_json_atomic(npz.with_suffix(".json"), metadata)
     return npz
+
+
+def read_table_files(npz_path: Path, what: str) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """(metadata, arrays) of files written by :func:`write_table_files`; ``what`` names the
+    table in the error."""
+    try:
+        metadata = json.loads(npz_path.with_suffix(".json").read_text(encoding="utf-8"))
+        with np.load(npz_path) as data:
+            arrays = {k: data[k] for k in data.files}
+    except (OSError, ValueError, KeyError) as exc:
+        raise EcoAccError(f"{npz_path}: cannot read {what}: {exc}") from None
+    return metadata, arrays
 
 
 def load_value_table(npz_path: str | Path) -> ValueTable:
     """Read a table written by :func:`save_value_table`, checking its content hash."""
     npz_path = Path(npz_path)
-    json_path = npz_path.with_suffix(".json")
-    try:
-        metadata = json.loads(json_path.read_text(encoding="utf-8"))
-        with np.load(npz_path) as data:
-            arrays = {k: data[k] for k in data.files}
-    except (OSError, ValueError, KeyError) as exc:
-        raise EcoAccError(f"{npz_path}: cannot read value table: {exc}") from None
+    metadata, arrays = read_table_files(npz_path, "value table")
     axes = metadata["axes"]
     gap, speed, front = (UniformAxis(**axes[k]) for k in ("gap_m", "speed_mps", "front_speed_mps"))
     chain = FrontSpeedChain(

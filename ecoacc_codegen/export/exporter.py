@@ -116,7 +116,7 @@ def export_policies(
     (``progress``: a line per step; default: this module's log at INFO; ``checks``: what
     measures the coding, closed loop and footprint)."""
     progress = progress or _log.info
-    check_front_predictor(config, request.policies)
+    check_front_model(config, request.policies)
     replaced = check_export_folder(out_dir, config, request.force)
     if replaced is not None:
         _log.warning(f"replacing {replaced} in {out_dir}/ (--force)")
@@ -221,8 +221,17 @@ def _reading(specs: Sequence[PolicySpec], table: ExportTable) -> tuple[PolicySpe
     return tuple(spec for spec in specs if spec.export.table == table)
 
 
-def check_front_predictor(config: Config, policies: Sequence[str]) -> None:
-    """Refuse to export a predicting policy whose ``[dp] front_predictor`` the C lacks."""
+def check_front_model(config: Config, policies: Sequence[str]) -> None:
+    """Refuse to export a policy whose ``[dp] front_predictor`` or ``front_chain`` the C
+    lacks."""
+    chain = config.dp.front_chain
+    table_policies = [s.name for s in exported_specs(PolicyKind.TABLE_LOOKAHEAD)]
+    on_table = [p for p in policies if p in table_policies]
+    if on_table and chain != "speed":
+        raise EcoAccError(
+            f"{', '.join(on_table)}: the exported C reads the table of the front-speed chain; "
+            f"[dp] front_chain = '{chain}' is Python only (export with 'speed')"
+        )
     kind = config.dp.front_predictor
     predicting = [s.name for s in exported_specs(*PolicyKind) if s.export.predicts_front]
     asked = [p for p in policies if p in predicting]

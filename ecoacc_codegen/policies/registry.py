@@ -131,12 +131,30 @@ def _forward(name: str) -> PolicyFactory:
     def factory(ctx: PolicyContext) -> Policy:
         from ..dp.policies import FORWARD_POLICIES, DpForward2Policy  # deferred: numba
 
+        if ctx.config.dp.front_chain == "speed-accel":
+            return _forward_on_accel_chain(name, ctx)
         table = _value_table(ctx)
         if name == DpForward2Policy.name:  # its front predictor is fitted on the same set
             return DpForward2Policy(table, ctx.models, ctx.config, _training_cycles(ctx))
         return FORWARD_POLICIES[name](table, ctx.models, ctx.config)
 
     return factory
+
+
+def _forward_on_accel_chain(name: str, ctx: PolicyContext) -> Policy:
+    """DP-I or DP-II on the (v_f, a_f) chain's table (``[dp] front_chain = "speed-accel"``)."""
+    from ..dp.accel_chain import (  # deferred: numba
+        AccelChainDp1,
+        AccelChainDp2,
+        ensure_accel_chain_table,
+    )
+
+    train = _training_cycles(ctx)
+    folder = ctx.artifacts_dir / "dp"
+    table = ensure_accel_chain_table(ctx.config, ctx.models, train, folder, ctx.progress)
+    if name == AccelChainDp2.name:  # its front predictor is fitted on the same set
+        return AccelChainDp2(table, ctx.models, ctx.config, train)
+    return AccelChainDp1(table, ctx.models, ctx.config)
 
 
 def _oracle(ctx: PolicyContext) -> Policy:

@@ -192,6 +192,9 @@ PREDICTED_HORIZON_PREFIX = "predicted-"
 
 
 HORIZON_PREFIXES = (PREVIEW_HORIZON_PREFIX, PREDICTED_HORIZON_PREFIX)
+#: ``closed_loop``'s name for DP-I and DP-II over the (front speed, front acceleration)
+#: chain's table (:mod:`~ecoacc_codegen.dp.accel_chain`).
+ACCEL_CHAIN = "accel-chain"
 
 
 def preview_horizon_s(name: str, prefix: str = PREVIEW_HORIZON_PREFIX) -> float | None:
@@ -267,6 +270,14 @@ def closed_loop(
     reference = evaluate(base, cycles, [protocol], config, models, False, artifacts_dir, False)
     runs: dict[tuple[str, str], SimResult] = {(r.policy, r.cycle): r for r in reference.runs}
     for kind in predictors:
+        if kind == ACCEL_CHAIN:  # the registry's dp1 and dp2 under [dp] front_chain
+            variant = config.replace(dp=dataclasses.replace(config.dp, front_chain="speed-accel"))
+            run = evaluate(
+                ["dp1", "dp2"], cycles, [protocol], variant, models, False, artifacts_dir, False
+            )
+            for r in run.runs:
+                runs[(f"{r.policy} {ACCEL_CHAIN}", r.cycle)] = r
+            continue
         if kind == PREVIEW:
             for r in preview_runs(config, models, cycles, protocol, artifacts_dir):
                 runs[(f"dp2 {PREVIEW}", r.cycle)] = r
@@ -300,10 +311,11 @@ def closed_loop(
 def check_predictor_names(names: Sequence[str]) -> None:
     for name in names:
         horizons = (preview_horizon_s(name, p) for p in HORIZON_PREFIXES)
-        if name not in (*FRONT_PREDICTORS, PREVIEW) and all(h is None for h in horizons):
+        known = (*FRONT_PREDICTORS, PREVIEW, ACCEL_CHAIN)
+        if name not in known and all(h is None for h in horizons):
             raise EcoAccError(
                 f"unknown front predictor '{name}' "
-                f"(known: {', '.join(FRONT_PREDICTORS)}, {PREVIEW}, "
+                f"(known: {', '.join(known)}, "
                 f"{PREVIEW_HORIZON_PREFIX}SECONDS, {PREDICTED_HORIZON_PREFIX}SECONDS)"
             )
 
