@@ -252,6 +252,8 @@ TRAINING_MODES = ("all", "leave-one-out", "per-cycle")
 DP_SOLVERS = ("sweeps", "accelerated")
 #: How DP-II and ADP-Forward predict the front car's next speeds (dp/front_predictor.py).
 FRONT_PREDICTORS = ("linear", "hold", "damped", "regression")
+#: What the oracle's moves cost (dp/oracle.py: oracle_step_cost).
+ORACLE_ENERGIES = ("controller", "plant")
 #: The front-car chain DP-I and DP-II look ahead on (dp/markov.py, dp/accel_chain.py).
 FRONT_CHAINS = ("speed", "speed-accel")
 _TRAINING_HELP = (
@@ -349,6 +351,14 @@ class OracleConfig:
     speed_step_mps: float = _key(0.5, _positive, "host speed grid step")
     trip_extra_s: float = _key(
         300.0, _non_negative, "trip protocol: horizon after the cycle to reach the parked front car"
+    )
+    energy: str = _key(
+        "controller",
+        lambda v: None if v in ORACLE_ENERGIES else f"must be one of {', '.join(ORACLE_ENERGIES)}",
+        "what the oracle's moves cost: controller, the paper's controller model (what the DP "
+        "controllers price); plant, the plant's motor map at the step's mean speed (what the "
+        "closed loop is charged: the bound the ratios are measured against; "
+        "docs/studies/oracle_bound.md)",
     )
 
 

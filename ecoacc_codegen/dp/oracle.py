@@ -8,11 +8,17 @@ first where the trace ends in motion) and the host must be at rest within
 ``trip_stop_gap_m`` of it by ``oracle.trip_extra_s``.
 In closed loop the oracle re-optimises one step at the actual state against
 V_k+1, so plant-side deviations do not accumulate.
+
+``[oracle] energy`` says what a move costs: the paper's controller model, as the DP
+controllers price it, or the plant's motor map at the step's mean speed, as the closed loop
+is charged (:func:`oracle_step_cost`). The controller model's power vanishes with the speed
+while the motor map's losses do not, so an oracle priced by the model may creep where the
+plant charges the creep at a low efficiency.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -23,7 +29,14 @@ from ..simulation.policy import Action, Observation, command_for_speed
 from ..simulation.simulator import front_profile
 from .engine import CarFollowingGrid, TimeIndexedSolution, backward_induction
 from .grid import UniformAxis
-from .moves import INFEASIBLE_COST_J, choose_candidate, gap_infeasible, grid_moves, step_cost
+from .moves import (
+    INFEASIBLE_COST_J,
+    StepCost,
+    choose_candidate,
+    gap_infeasible,
+    grid_moves,
+    step_cost,
+)
 
 
 @dataclass
@@ -49,6 +62,34 @@ def oracle_profile(cycle: DriveCycle, config: Config, protocol: str) -> np.ndarr
     return speed
 
 
+def oracle_step_cost(models: Models, config: Config, v: np.ndarray, v_next: np.ndarray) -> StepCost:
+    """:func:`.moves.step_cost` of the moves ``v -> v_next``, priced as ``[oracle] energy``
+    says: the controller model's energy, or the plant's battery energy of the same motor
+    force at the step's mean speed (nothing charged standing still)."""
+    dt = config.simulation.time_step_s
+    move = step_cost(models, v, v_next, dt, config.constraints)
+    if config.oracle.energy == "controller":
+        return move
+    v, v_next = np.broadcast_arrays(np.asarray(v, float), np.asarray(v_next, float))
+    moving = (v > 0.0) | (v_next > 0.0)
+    power_W = models.plant.electric_power_W(0.5 * (v + v_next), move.motor_force_N)
+    cost_J = np.where(moving, power_W * dt, 0.0)
+    return replace(move, cost_J=np.where(move.feasible, cost_J, INFEASIBLE_COST_J))
+
+
+def _oracle_moves(models: Models, config: Config, speed: UniformAxis):
+    """The DP's grid moves, their costs priced by :func:`oracle_step_cost`."""
+    moves = grid_moves(
+        models,
+        speed,
+        config.simulation.time_step_s,
+        config.constraints,
+        config.dp.full_throttle_moves,
+    )
+    priced = oracle_step_cost(models, config, speed.points[:, None], moves.next_speed_mps)
+    return replace(moves, cost_J=np.where(moves.feasible, priced.cost_J, INFEASIBLE_COST_J))
+
+
 def solve_oracle(
     cycle: DriveCycle, models: Models, config: Config, protocol: str, progress: bool = True
 ) -> OracleSolution:
@@ -58,7 +99,7 @@ def solve_oracle(
     speed = UniformAxis.spanning(
         0.0, config.constraints.speed_max_mps, config.oracle.speed_step_mps
     )
-    moves = grid_moves(models, speed, dt, config.constraints, config.dp.full_throttle_moves)
+    moves = _oracle_moves(models, config, speed)
     grid = CarFollowingGrid(gap, speed, moves, config.constraints, dt)
     terminal = np.zeros((gap.n, speed.n))
     if protocol == "trip":
@@ -91,7 +132,7 @@ class OraclePolicy:
         if k >= o.front_speed_mps.size - 1:
             return command_for_speed(self.models, v, 0.0, self.dt)
         cand = o.speed.points
-        move = step_cost(self.models, v, cand, self.dt, self.config.constraints)
+        move = oracle_step_cost(self.models, self.config, v, cand)
         front_dx = 0.5 * (o.front_speed_mps[k] + o.front_speed_mps[k + 1]) * self.dt
         d_next = obs.gap_m + front_dx - move.host_dx_m
         idx, w = o.gap.locate(d_next)
