@@ -57,6 +57,11 @@ def _non_negative_int(value: int) -> str | None:
     return None if value >= 0 else "must be a whole number >= 0"
 
 
+def _one_of(choices: tuple[str, ...]) -> Check:
+    """A check that a value is one of ``choices``."""
+    return lambda v: None if v in choices else f"must be one of {', '.join(choices)}"
+
+
 def _key(
     default: Any, check: Check | None = None, doc: str = "", hash_neutral: bool = False
 ) -> Any:
@@ -252,8 +257,9 @@ TRAINING_MODES = ("all", "leave-one-out", "per-cycle")
 DP_SOLVERS = ("sweeps", "accelerated")
 #: How DP-II and ADP-Forward predict the front car's next speeds (dp/front_predictor.py).
 FRONT_PREDICTORS = ("linear", "hold", "damped", "regression")
-#: What the oracle's moves cost (dp/oracle.py: oracle_step_cost).
-ORACLE_ENERGIES = ("controller", "plant")
+#: What a DP move costs (dp/moves.py: priced_step_cost): the controller model's energy or
+#: the plant's motor map at the step's mean speed.
+MOVE_PRICINGS = ("controller", "plant")
 #: The front-car chain DP-I and DP-II look ahead on (dp/markov.py, dp/accel_chain.py).
 FRONT_CHAINS = ("speed", "speed-accel")
 _TRAINING_HELP = (
@@ -290,7 +296,7 @@ class DpConfig:
     )
     solver: str = _key(
         "accelerated",
-        lambda v: None if v in DP_SOLVERS else f"must be one of {', '.join(DP_SOLVERS)}",
+        _one_of(DP_SOLVERS),
         "accelerated: the never-seen front speeds solved apart exactly and the error along "
         "the front speed corrected every 10 evaluation sweeps; sweeps: plain modified policy "
         "iteration, the reference (a different table within the tolerance; "
@@ -324,9 +330,17 @@ class DpConfig:
         "(both fitted on the training cycles; docs/studies/front_speed_prediction.md)",
         hash_neutral=True,
     )
+    energy: str = _key(
+        "controller",
+        _one_of(MOVE_PRICINGS),
+        "what the DP table's and DP-I's and DP-II's moves cost: controller, the paper's "
+        "controller model; plant, the plant's motor map at the step's mean speed (Python "
+        "only: ecoacc-export and ADP keep 'controller'; docs/studies/plant_pricing.md)",
+        hash_neutral=True,
+    )
     front_chain: str = _key(
         "speed",
-        lambda v: None if v in FRONT_CHAINS else f"must be one of {', '.join(FRONT_CHAINS)}",
+        _one_of(FRONT_CHAINS),
         "DP-I and DP-II: the front car's Markov chain of their table; speed: P(v_f+ | v_f), "
         "the paper's; speed-accel: over the front speed and its last change, a 4-D table "
         "solved from the first one (Python only: ecoacc-export keeps 'speed'; "
@@ -354,7 +368,7 @@ class OracleConfig:
     )
     energy: str = _key(
         "controller",
-        lambda v: None if v in ORACLE_ENERGIES else f"must be one of {', '.join(ORACLE_ENERGIES)}",
+        _one_of(MOVE_PRICINGS),
         "what the oracle's moves cost: controller, the paper's controller model (what the DP "
         "controllers price); plant, the plant's motor map at the step's mean speed (what the "
         "closed loop is charged: the bound the ratios are measured against; "

@@ -31,6 +31,7 @@ from ..dp.table import (
     training_chain,
     training_cycles,
 )
+from ..errors import EcoAccError
 from ..fileio import write_json_atomic
 from ..model import Models, build_models
 from ..resources import shipped_adp_models_dir
@@ -67,6 +68,17 @@ LOOK_AHEAD_KEYS = (
     "safety_host_decel_mps2",
     "safety_front_decel_mps2",
 )
+
+
+def check_adp_pricing(config: Config) -> None:
+    """Refuse ``[dp] energy`` other than the controller model's: ADP's look-ahead and its
+    compiled kernel price moves with the controller model."""
+    if config.dp.energy != "controller":
+        raise EcoAccError(
+            f"adp: its look-ahead prices moves with the controller model; [dp] energy = "
+            f"'{config.dp.energy}' is for the DP table, DP-I and DP-II (train ADP with "
+            "'controller')"
+        )
 
 
 def adp_table_config(config: Config) -> Config:
@@ -125,6 +137,7 @@ def train_adp_model(
     # deferred: matplotlib (plots), loaded only to draw
     from ..plots import plot_loss_curve
 
+    check_adp_pricing(config)
     folder = Path(folder)
     stem = model_stem(table.metadata["inputs_hash"], config)
     net, report, config, selection = _chosen_network(table, config, folder / stem, progress)
@@ -237,6 +250,7 @@ def adp_model_path(
     """The value network for these training cycles: found in the shipped models or
     ``artifacts_dir/adp``, or trained now (its table solved into ``artifacts_dir/dp`` if
     missing)."""
+    check_adp_pricing(config)
     artifacts_dir = Path(artifacts_dir)
     key = adp_table_key(config, models, train_cycles)
     path = find_adp_model(key, config, artifacts_dir / "adp")

@@ -12,7 +12,7 @@ profile's comfort limits (:func:`~ecoacc_codegen.simulation.comfort.comfort_feas
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -77,6 +77,28 @@ def step_cost(
     )
 
 
+def priced_step_cost(
+    models: Models,
+    v: np.ndarray,
+    v_next: np.ndarray,
+    dt_s: float,
+    constraints: ConstraintsConfig,
+    energy: str = "controller",
+) -> StepCost:
+    """:func:`step_cost`, its energy priced as ``energy`` says (``[dp] energy``, ``[oracle]
+    energy``): ``controller``, the controller model's; ``plant``, the plant's battery energy
+    of the same motor force at the step's mean speed, as the closed loop charges it
+    (nothing standing still)."""
+    move = step_cost(models, v, v_next, dt_s, constraints)
+    if energy == "controller":
+        return move
+    v, v_next = np.broadcast_arrays(np.asarray(v, float), np.asarray(v_next, float))
+    moving = (v > 0.0) | (v_next > 0.0)
+    power_W = models.plant.electric_power_W(0.5 * (v + v_next), move.motor_force_N)
+    cost_J = np.where(moving, power_W * dt_s, 0.0)
+    return replace(move, cost_J=np.where(move.feasible, cost_J, INFEASIBLE_COST_J))
+
+
 @dataclass(frozen=True)
 class GridMoves:
     """Every move of the DP from grid speed ``j``: to ``next_speed_mps[j, m]``.
@@ -107,9 +129,11 @@ def grid_moves(
     dt_s: float,
     constraints: ConstraintsConfig,
     full_throttle: bool = True,
+    energy: str = "controller",
 ) -> GridMoves:
     """The grid moves feasible from at least one speed, then (``full_throttle``) full
-    throttle and full brake between grid speeds."""
+    throttle and full brake between grid speeds, priced as ``energy`` says
+    (:func:`priced_step_cost`)."""
     j = np.arange(axis.n)
     all_offsets = np.arange(-(axis.n - 1), axis.n)
     target = j[:, None] + all_offsets[None, :]
@@ -123,7 +147,7 @@ def grid_moves(
     on_next_node = weight >= 1.0 - 1e-12  # a grid speed, or the top of the axis
     index = np.where(on_next_node, index + 1, index)
     weight = np.where(on_next_node, 0.0, weight)
-    cost = step_cost(models, axis.points[:, None], next_speed, dt_s, constraints)
+    cost = priced_step_cost(models, axis.points[:, None], next_speed, dt_s, constraints, energy)
     feasible = cost.feasible & np.concatenate(
         [inside[:, used], np.ones((axis.n, len(extremes)), dtype=bool)], axis=1
     )

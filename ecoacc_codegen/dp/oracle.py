@@ -18,7 +18,7 @@ plant charges the creep at a low efficiency.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -31,11 +31,12 @@ from .engine import CarFollowingGrid, TimeIndexedSolution, backward_induction
 from .grid import UniformAxis
 from .moves import (
     INFEASIBLE_COST_J,
+    GridMoves,
     StepCost,
     choose_candidate,
     gap_infeasible,
     grid_moves,
-    step_cost,
+    priced_step_cost,
 )
 
 
@@ -63,31 +64,15 @@ def oracle_profile(cycle: DriveCycle, config: Config, protocol: str) -> np.ndarr
 
 
 def oracle_step_cost(models: Models, config: Config, v: np.ndarray, v_next: np.ndarray) -> StepCost:
-    """:func:`.moves.step_cost` of the moves ``v -> v_next``, priced as ``[oracle] energy``
-    says: the controller model's energy, or the plant's battery energy of the same motor
-    force at the step's mean speed (nothing charged standing still)."""
+    """The oracle's moves ``v -> v_next``, priced as ``[oracle] energy`` says."""
     dt = config.simulation.time_step_s
-    move = step_cost(models, v, v_next, dt, config.constraints)
-    if config.oracle.energy == "controller":
-        return move
-    v, v_next = np.broadcast_arrays(np.asarray(v, float), np.asarray(v_next, float))
-    moving = (v > 0.0) | (v_next > 0.0)
-    power_W = models.plant.electric_power_W(0.5 * (v + v_next), move.motor_force_N)
-    cost_J = np.where(moving, power_W * dt, 0.0)
-    return replace(move, cost_J=np.where(move.feasible, cost_J, INFEASIBLE_COST_J))
+    return priced_step_cost(models, v, v_next, dt, config.constraints, config.oracle.energy)
 
 
-def _oracle_moves(models: Models, config: Config, speed: UniformAxis):
-    """The DP's grid moves, their costs priced by :func:`oracle_step_cost`."""
-    moves = grid_moves(
-        models,
-        speed,
-        config.simulation.time_step_s,
-        config.constraints,
-        config.dp.full_throttle_moves,
-    )
-    priced = oracle_step_cost(models, config, speed.points[:, None], moves.next_speed_mps)
-    return replace(moves, cost_J=np.where(moves.feasible, priced.cost_J, INFEASIBLE_COST_J))
+def _oracle_moves(models: Models, config: Config, speed: UniformAxis) -> GridMoves:
+    """The DP's grid moves on the oracle's speed axis, priced as ``[oracle] energy`` says."""
+    dt, c = config.simulation.time_step_s, config.constraints
+    return grid_moves(models, speed, dt, c, config.dp.full_throttle_moves, config.oracle.energy)
 
 
 def solve_oracle(

@@ -35,11 +35,12 @@ from .grid import interp_trilinear
 from .moves import (
     INFEASIBLE_COST_J,
     INFEASIBLE_THRESHOLD_J,
+    StepCost,
     capped_value_J,
     fallback_next_speed_mps,
     gap_infeasible,
     measured_gap_m,
-    step_cost,
+    priced_step_cost,
 )
 from .table import ValueTable
 
@@ -93,6 +94,11 @@ class _TableLookAhead:
         cand = self.candidates(v)
         return fallback_next_speed_mps(self.models, self.config.constraints, obs, cand, self.dt)
 
+    def step_cost(self, v: np.ndarray, v_next: np.ndarray) -> StepCost:
+        """The moves ``v -> v_next``, priced as the table's moves are (``[dp] energy``)."""
+        c = self.config
+        return priced_step_cost(self.models, v, v_next, self.dt, c.constraints, c.dp.energy)
+
     def gap_cost_J(self, gap_m: np.ndarray) -> np.ndarray:
         return self.config.dp.gap_weight_W_per_m * np.asarray(gap_m) * self.dt
 
@@ -144,7 +150,7 @@ class DpForward1Policy(_TableLookAhead):
         self, d: float, v: float, vf: float, cand: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         """(Q of each candidate next speed, inf where the move is infeasible; feasible)."""
-        move = step_cost(self.models, v, cand, self.dt, self.config.constraints)
+        move = self.step_cost(v, cand)
         # the gap after the step but for the front car's half of its next speed (in E)
         gap_m = d + 0.5 * vf * self.dt - move.host_dx_m
         expected = self.lookup(gap_m, cand, np.full(cand.shape, vf))
@@ -221,9 +227,9 @@ class DpForward2Policy(_TableLookAhead):
         whether each first move is feasible)."""
         vf, vf1, vf2 = front
         gamma, dt = self.table.discount, self.dt
-        move1 = step_cost(self.models, v, first, dt, self.config.constraints)
+        move1 = self.step_cost(v, first)
         d1 = d + 0.5 * (vf + vf1) * dt - move1.host_dx_m
-        move2 = step_cost(self.models, first[:, None], second, dt, self.config.constraints)
+        move2 = self.step_cost(first[:, None], second)
         d2 = d1[:, None] + 0.5 * (vf1 + vf2) * dt - move2.host_dx_m
         val = self.value(d2, second, np.full(d2.shape, vf2))
         q = (

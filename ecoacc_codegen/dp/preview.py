@@ -22,7 +22,7 @@ from ..simulation.policy import Action, Observation, command_for_speed
 from ..simulation.simulator import front_speeds
 from .engine import CarFollowingGrid, backward_step
 from .front_predictor import FrontSpeedPredictor, remember
-from .moves import INFEASIBLE_COST_J, INFEASIBLE_THRESHOLD_J, capped_value_J, grid_moves, step_cost
+from .moves import INFEASIBLE_COST_J, INFEASIBLE_THRESHOLD_J, capped_value_J, grid_moves
 from .policies import _TableLookAhead
 from .table import ValueTable
 
@@ -55,7 +55,8 @@ class DpPreviewPolicy(_TableLookAhead):
             raise ValueError("the predictor's horizon is not the preview's")
         self.predictor = predictor
         self.front_history_mps: list[float] = []
-        moves = grid_moves(models, table.speed, self.dt, config.constraints, dp.full_throttle_moves)
+        c = config.constraints
+        moves = grid_moves(models, table.speed, self.dt, c, dp.full_throttle_moves, dp.energy)
         self.grid_args = CarFollowingGrid(
             table.gap, table.speed, moves, config.constraints, self.dt
         ).kernel_arguments()
@@ -91,7 +92,7 @@ class DpPreviewPolicy(_TableLookAhead):
         self, d: float, v: float, front_mps: np.ndarray, value: np.ndarray, cand: np.ndarray
     ) -> np.ndarray:
         """Q of each candidate next speed against V_1 (inf where the move is infeasible)."""
-        move = step_cost(self.models, v, cand, self.dt, self.config.constraints)
+        move = self.step_cost(v, cand)
         gap_m = d + 0.5 * (front_mps[0] + front_mps[1]) * self.dt - move.host_dx_m
         (i, wg), (j, wv) = self.table.gap.locate(gap_m), self.table.speed.locate(cand)
         looked = (1.0 - wg) * ((1.0 - wv) * value[i, j] + wv * value[i, j + 1]) + wg * (

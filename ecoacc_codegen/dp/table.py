@@ -80,7 +80,8 @@ def table_grid(config: Config, models: Models) -> CarFollowingGrid:
     """The DP's state grid, moves and constraints for ``config``."""
     gap, speed = table_grids(config)
     dt = config.simulation.time_step_s
-    moves = grid_moves(models, speed, dt, config.constraints, config.dp.full_throttle_moves)
+    dp = config.dp
+    moves = grid_moves(models, speed, dt, config.constraints, dp.full_throttle_moves, dp.energy)
     return CarFollowingGrid(gap, speed, moves, config.constraints, dt, config.dp.gap_weight_W_per_m)
 
 

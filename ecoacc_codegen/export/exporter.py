@@ -222,8 +222,8 @@ def _reading(specs: Sequence[PolicySpec], table: ExportTable) -> tuple[PolicySpe
 
 
 def check_front_model(config: Config, policies: Sequence[str]) -> None:
-    """Refuse to export a policy whose ``[dp] front_predictor`` or ``front_chain`` the C
-    lacks."""
+    """Refuse to export a policy whose ``[dp] front_predictor``, ``front_chain`` or
+    ``energy`` the C lacks."""
     chain = config.dp.front_chain
     table_policies = [s.name for s in exported_specs(PolicyKind.TABLE_LOOKAHEAD)]
     on_table = [p for p in policies if p in table_policies]
@@ -231,6 +231,12 @@ def check_front_model(config: Config, policies: Sequence[str]) -> None:
         raise EcoAccError(
             f"{', '.join(on_table)}: the exported C reads the table of the front-speed chain; "
             f"[dp] front_chain = '{chain}' is Python only (export with 'speed')"
+        )
+    energy = config.dp.energy
+    if on_table and energy != "controller":
+        raise EcoAccError(
+            f"{', '.join(on_table)}: the exported C prices moves with the controller model; "
+            f"[dp] energy = '{energy}' is Python only (export with 'controller')"
         )
     kind = config.dp.front_predictor
     predicting = [s.name for s in exported_specs(*PolicyKind) if s.export.predicts_front]
