@@ -18,7 +18,7 @@ from coarse_config import COARSE, TINY_ADP
 from test_rl import TINY_RL, _toml
 
 from ecoacc_codegen.cli.main import main
-from ecoacc_codegen.config import config_from_mapping
+from ecoacc_codegen.config import config_from_mapping, config_to_toml
 from ecoacc_codegen.cycles import load_cycle
 from ecoacc_codegen.errors import EcoAccError
 from ecoacc_codegen.executor import (
@@ -168,9 +168,11 @@ def test_evaluate_on_ray_gives_the_rows_of_the_sequence(tmp_path, local_ray, cap
 @pytest.mark.slow
 def test_rl_train_on_ray_gives_the_same_models(tmp_path, local_ray, capsys):
     config = tmp_path / "tiny.toml"
-    config.write_text(_toml(TINY_RL))
+    # one training cycle and one short validation trace: the same path, a quarter of the runs
+    validation = {"cycles": ["tsdc42648"], "reversed_training_cycles": False}
+    config.write_text(config_to_toml(config_from_mapping({**TINY_RL, "validation": validation})))
     args = ["rl", "train", "--algo", "dqn,ddpg", "--config", str(config), "--no-progress"]
-    args += ["--episodes", "2", "--tables", str(tmp_path / "dp")]
+    args += ["--episodes", "2", "--tables", str(tmp_path / "dp"), "--train-cycles", "hwfet"]
     assert main([*args, "--out", str(tmp_path / "local")]) == 0
     assert main([*args, "--out", str(tmp_path / "ray"), "--executor", "ray"]) == 0
     out = capsys.readouterr().out
