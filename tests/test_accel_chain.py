@@ -139,3 +139,29 @@ def test_front_chain_key_picks_the_table_of_dp1_and_dp2_and_reuses_it(tmp_path, 
 def test_an_unknown_front_chain_is_refused():
     with pytest.raises(ConfigError, match="front_chain"):
         config_from_mapping({"dp": {"front_chain": "speed+jerk"}})
+
+
+def test_the_one_step_table_under_the_lifted_first_order_chain_is_dp1s_own_table(tmp_path):
+    """Over the first-order table, the one-step expectation under the first-order chain lifted
+    to (v_f, a_f) states is DP-I's first-order expectation at every acceleration; under the
+    fitted chain it is not (the acceleration changes the expectation)."""
+    from ecoacc_codegen.dp.expected import expected_value_table
+
+    config = config_from_mapping(COARSE)
+    models = build_models(config)
+    train = ("us06",)
+    first = dp_table.ensure_value_table(config, models, train, tmp_path, progress=False)
+    fitted = accel_chain.accel_chain_for(config, train)
+    lifted = accel_chain.FrontAccelChain(
+        fitted.axis,
+        accel_chain.first_order_rows(first.chain, fitted.axis, config.simulation.time_step_s),
+        fitted.counts,
+        fitted.cycles,
+    )
+    one_step = accel_chain.one_step_accel_table(first, lifted, config)
+    reference = expected_value_table(first, config)
+    assert one_step.expected_gap == reference.gap
+    for m in range(fitted.axis.accel.n):
+        np.testing.assert_allclose(one_step.expected_J[..., m], reference.value_J, rtol=1e-12)
+    with_trend = accel_chain.one_step_accel_table(first, fitted, config)
+    assert not np.allclose(with_trend.expected_J[..., 0], with_trend.expected_J[..., -1])

@@ -153,7 +153,8 @@ def test_study_prediction_writes_its_json(tmp_path, write_file, capsys):
     )
     out = tmp_path / "study"
     args = ["study", "prediction", "--config", str(config), "--out", str(out)]
-    args += ["--closed-loop", "linear,damped,preview-3,predicted-3,accel-chain", "--no-oracle"]
+    kinds = "linear,damped,preview-3,predicted-3,accel-chain,accel-step"
+    args += ["--closed-loop", kinds, "--no-oracle"]
     args += ["--cycle", "hwfet"]
     args += ["--artifacts", str(tmp_path / "artifacts"), "--train-cycles", "hwfet,us06"]
     assert main(args) == 0
@@ -165,7 +166,7 @@ def test_study_prediction_writes_its_json(tmp_path, write_file, capsys):
     policies = {r["policy"] for r in study["closed_loop"]}
     assert policies == {
         "front", "dp1", "dp2 linear", "dp2 damped", "dp preview 3 s", "dp linear 3 s",
-        "dp1 accel-chain", "dp2 accel-chain",
+        "dp1 accel-chain", "dp2 accel-chain", "dp1 accel-step",
     }  # fmt: skip
     for row in study["closed_loop"]:
         if row["policy"] == "front":  # its own run: no gap

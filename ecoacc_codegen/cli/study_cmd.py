@@ -263,7 +263,9 @@ def _add_prediction_parser(actions: argparse._SubParsersAction, common) -> None:
         "that no car can drive; preview-SECONDS, e.g. preview-10: a DP over a V2V preview "
         "of the front car's speeds that long; predicted-SECONDS: the same DP over the "
         "[dp] front_predictor's speeds; accel-chain: DP-I and DP-II over a table whose "
-        "front-car chain carries the front acceleration, solved per training set), beside "
+        "front-car chain carries the front acceleration, solved per training set; "
+        "accel-step: DP-I with that chain's one-step expectation over the first-order "
+        "table, what C could carry at its size), beside "
         "front, DP-I and the oracle",
     )
     prediction.add_argument(

@@ -208,7 +208,9 @@ def solve_accel_chain_table(
     solution = solve_stationary(grid, chain, config.dp, progress, initial)  # type: ignore[arg-type]
     shape = (grid.gap.n, grid.speed.n, chain.axis.speed.n, chain.axis.accel.n)
     value = np.ascontiguousarray(solution.value_J).reshape(shape)
-    expected_gap, expected = _expected_cost_to_go(grid.gap, grid.speed, chain, solution, config)
+    expected_gap, expected = _expected_cost_to_go(
+        grid.gap, grid.speed, chain, solution.value_J, config
+    )
     expected = expected.reshape((expected_gap.n, *shape[1:]))
     metadata = _metadata(config, models, chain, solution, start)
     metadata["axes"]["expected_gap_m"] = expected_gap.to_dict()
@@ -218,6 +220,31 @@ def solve_accel_chain_table(
     discount = config.dp.discount
     return AccelChainTable(
         grid.gap, grid.speed, chain, value, expected_gap, expected, discount, metadata
+    )
+
+
+def one_step_accel_table(
+    first: ValueTable, chain: FrontAccelChain, config: Config
+) -> AccelChainTable:
+    """DP-I's expectation under the (v_f, a_f) chain over the first-order table, unsolved:
+    V(d, v, v_f, a_f) is the first-order V(d, v, v_f) at every acceleration, so the chain
+    looks one step ahead and the first-order chain beyond (what a C lookup could carry at
+    the first-order table's size: its columns and the chain's rows)."""
+    if first.front_speed != chain.axis.speed:
+        raise EcoAccError("the (v_f, a_f) chain's speed axis is not the table's front-speed axis")
+    value = np.repeat(first.value_J, chain.axis.accel.n, axis=2)
+    expected_gap, expected = _expected_cost_to_go(first.gap, first.speed, chain, value, config)
+    shape = (first.gap.n, first.speed.n, chain.axis.speed.n, chain.axis.accel.n)
+    metadata = {"kind": "ecoacc.dp_accel_one_step", "first_order_table": first.content_hash}
+    return AccelChainTable(
+        first.gap,
+        first.speed,
+        chain,
+        value.reshape(shape),
+        expected_gap,
+        expected.reshape((expected_gap.n, *shape[1:])),
+        first.discount,
+        metadata,
     )
 
 
@@ -334,11 +361,12 @@ def _expected_cost_to_go(
     gap: UniformAxis,
     speed: UniformAxis,
     chain: FrontAccelChain,
-    solution: StationarySolution,
+    value_J: np.ndarray,
     config: Config,
 ) -> tuple[UniformAxis, np.ndarray]:
-    """E(g, v+, s) = sum_s' P(s' | s) V'(g + v_f,s' dt / 2, v+, s') on V's speed grid and a
-    gap axis extended as DP-I's (:func:`.expected.extended_gap_axis`)."""
+    """E(g, v+, s) = sum_s' P(s' | s) V(g + v_f,s' dt / 2, v+, s') on V's speed grid and a
+    gap axis extended as DP-I's (:func:`.expected.extended_gap_axis`); ``value_J`` is
+    (gap, speed, state)."""
     dt = config.simulation.time_step_s
     e_gap = extended_gap_axis(gap, chain.axis.speed.max, dt)
     g = e_gap.points[:, None]
@@ -349,7 +377,7 @@ def _expected_cost_to_go(
     for to in reached:
         gap_next = g + 0.5 * front[to] * dt
         k, w = gap.locate(gap_next[:, 0])
-        slice_J = solution.value_J[:, :, to]
+        slice_J = value_J[:, :, to]
         raw = (1.0 - w)[:, None] * slice_J[k] + w[:, None] * slice_J[k + 1]
         columns[:, :, to] = capped_value_J(raw, config.constraints, gap_next, v_next)
     expected = columns.reshape(-1, chain.axis.n) @ chain.matrix.T

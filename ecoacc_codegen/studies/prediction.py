@@ -26,6 +26,7 @@ import numpy as np
 
 from ..config import FRONT_PREDICTORS, Config
 from ..cycles import DriveCycle, load_cycle
+from ..dp.accel_chain import AccelChainDp1, accel_chain_for, one_step_accel_table
 from ..dp.front_predictor import (
     FITTED_PREDICTORS,
     FrontSpeedPredictor,
@@ -195,6 +196,9 @@ HORIZON_PREFIXES = (PREVIEW_HORIZON_PREFIX, PREDICTED_HORIZON_PREFIX)
 #: ``closed_loop``'s name for DP-I and DP-II over the (front speed, front acceleration)
 #: chain's table (:mod:`~ecoacc_codegen.dp.accel_chain`).
 ACCEL_CHAIN = "accel-chain"
+#: ``closed_loop``'s name for DP-I with that chain's one-step expectation over the
+#: first-order table (:func:`~ecoacc_codegen.dp.accel_chain.one_step_accel_table`).
+ACCEL_STEP = "accel-step"
 
 
 def preview_horizon_s(name: str, prefix: str = PREVIEW_HORIZON_PREFIX) -> float | None:
@@ -256,6 +260,24 @@ def preview_runs(
     return runs
 
 
+def accel_step_runs(
+    config: Config, models: Models, cycles: Sequence[str], protocol: str, artifacts_dir: Path
+) -> list[SimResult]:
+    """DP-I with the (v_f, a_f) chain's one-step expectation over the first-order table of
+    each cycle's training set, held to the comfort limits."""
+    runs = []
+    for name in cycles:
+        cycle = load_cycle(name)
+        train = training_cycles(config, cycle.name)
+        table = ensure_value_table(config, models, train, artifacts_dir / "dp", progress=False)
+        one_step = one_step_accel_table(table, accel_chain_for(config, train), config)
+        policy = AccelChainDp1(one_step, models, config)
+        dt = config.simulation.time_step_s
+        limited = with_comfort_limits(policy, models, config.constraints, dt)
+        runs.append(simulate(limited, cycle, models, config, protocol))
+    return runs
+
+
 def closed_loop(
     config: Config,
     cycles: Sequence[str],
@@ -277,6 +299,10 @@ def closed_loop(
             )
             for r in run.runs:
                 runs[(f"{r.policy} {ACCEL_CHAIN}", r.cycle)] = r
+            continue
+        if kind == ACCEL_STEP:
+            for r in accel_step_runs(config, models, cycles, protocol, artifacts_dir):
+                runs[(f"dp1 {ACCEL_STEP}", r.cycle)] = r
             continue
         if kind == PREVIEW:
             for r in preview_runs(config, models, cycles, protocol, artifacts_dir):
@@ -311,7 +337,7 @@ def closed_loop(
 def check_predictor_names(names: Sequence[str]) -> None:
     for name in names:
         horizons = (preview_horizon_s(name, p) for p in HORIZON_PREFIXES)
-        known = (*FRONT_PREDICTORS, PREVIEW, ACCEL_CHAIN)
+        known = (*FRONT_PREDICTORS, PREVIEW, ACCEL_CHAIN, ACCEL_STEP)
         if name not in known and all(h is None for h in horizons):
             raise EcoAccError(
                 f"unknown front predictor '{name}' "
