@@ -204,14 +204,11 @@ def solve_accel_chain_table(
     DP-I's expectation."""
     grid = table_grid(config, models)
     chain = chain or accel_chain_for(config, train_cycles)
-    initial = None if start is None else np.repeat(start.value_J, chain.axis.accel.n, axis=2)
+    initial = None if start is None else _lifted(start.value_J, chain)
     solution = solve_stationary(grid, chain, config.dp, progress, initial)  # type: ignore[arg-type]
-    shape = (grid.gap.n, grid.speed.n, chain.axis.speed.n, chain.axis.accel.n)
-    value = np.ascontiguousarray(solution.value_J).reshape(shape)
-    expected_gap, expected = _expected_cost_to_go(
+    value, expected_gap, expected = _tabulated(
         grid.gap, grid.speed, chain, solution.value_J, config
     )
-    expected = expected.reshape((expected_gap.n, *shape[1:]))
     metadata = _metadata(config, models, chain, solution, start)
     metadata["axes"]["expected_gap_m"] = expected_gap.to_dict()
     metadata["content_hash"] = _content_hash(
@@ -232,20 +229,32 @@ def one_step_accel_table(
     the first-order table's size: its columns and the chain's rows)."""
     if first.front_speed != chain.axis.speed:
         raise EcoAccError("the (v_f, a_f) chain's speed axis is not the table's front-speed axis")
-    value = np.repeat(first.value_J, chain.axis.accel.n, axis=2)
-    expected_gap, expected = _expected_cost_to_go(first.gap, first.speed, chain, value, config)
-    shape = (first.gap.n, first.speed.n, chain.axis.speed.n, chain.axis.accel.n)
+    lifted = _lifted(first.value_J, chain)
+    value, expected_gap, expected = _tabulated(first.gap, first.speed, chain, lifted, config)
     metadata = {"kind": "ecoacc.dp_accel_one_step", "first_order_table": first.content_hash}
     return AccelChainTable(
-        first.gap,
-        first.speed,
-        chain,
-        value.reshape(shape),
-        expected_gap,
-        expected.reshape((expected_gap.n, *shape[1:])),
-        first.discount,
-        metadata,
+        first.gap, first.speed, chain, value, expected_gap, expected, first.discount, metadata
     )
+
+
+def _lifted(value_J: np.ndarray, chain: FrontAccelChain) -> np.ndarray:
+    """A first-order V(d, v, v_f) on the chain's states: the same at every acceleration."""
+    return np.repeat(value_J, chain.axis.accel.n, axis=2)
+
+
+def _tabulated(
+    gap: UniformAxis,
+    speed: UniformAxis,
+    chain: FrontAccelChain,
+    value_J: np.ndarray,
+    config: Config,
+) -> tuple[np.ndarray, UniformAxis, np.ndarray]:
+    """V over (gap, speed, state) as (d, v, v_f, a_f), DP-I's expectation's gap axis and the
+    expectation as (g, v+, v_f, a_f)."""
+    shape = (gap.n, speed.n, chain.axis.speed.n, chain.axis.accel.n)
+    expected_gap, expected = _expected_cost_to_go(gap, speed, chain, value_J, config)
+    value = np.ascontiguousarray(value_J).reshape(shape)
+    return value, expected_gap, expected.reshape((expected_gap.n, *shape[1:]))
 
 
 def _metadata(

@@ -239,25 +239,19 @@ def preview_runs(
     """DP-II with :class:`PreviewDp2` on each cycle, or (``horizon_s``) the V2V preview
     controller over that horizon (``predicted``: over the front predictor's speeds), held
     to the comfort limits."""
-    runs = []
     dt = config.simulation.time_step_s
-    for name in cycles:
-        cycle = load_cycle(name)
-        train = training_cycles(config, cycle.name)
-        table = ensure_value_table(config, models, train, artifacts_dir / "dp", progress=False)
+
+    def build(table: ValueTable, train: Sequence[str], cycle: DriveCycle):
         profile = front_profile(cycle, config, protocol)
         if horizon_s is None:
-            policy = PreviewDp2(table, models, config, profile)
-        elif predicted:
-            steps = max(1, round(horizon_s / dt))
+            return PreviewDp2(table, models, config, profile)
+        steps = max(1, round(horizon_s / dt))
+        if predicted:
             predictor = front_predictor(config, train, horizon_steps=steps)
-            policy = DpPreviewPolicy(table, models, config, profile, steps, predictor)
-        else:
-            steps = max(1, round(horizon_s / dt))
-            policy = DpPreviewPolicy(table, models, config, profile, steps)
-        limited = with_comfort_limits(policy, models, config.constraints, dt)
-        runs.append(simulate(limited, cycle, models, config, protocol))
-    return runs
+            return DpPreviewPolicy(table, models, config, profile, steps, predictor)
+        return DpPreviewPolicy(table, models, config, profile, steps)
+
+    return _table_runs(config, models, cycles, protocol, artifacts_dir, build)
 
 
 def accel_step_runs(
@@ -265,14 +259,25 @@ def accel_step_runs(
 ) -> list[SimResult]:
     """DP-I with the (v_f, a_f) chain's one-step expectation over the first-order table of
     each cycle's training set, held to the comfort limits."""
+
+    def build(table: ValueTable, train: Sequence[str], cycle: DriveCycle):
+        one_step = one_step_accel_table(table, accel_chain_for(config, train), config)
+        return AccelChainDp1(one_step, models, config)
+
+    return _table_runs(config, models, cycles, protocol, artifacts_dir, build)
+
+
+def _table_runs(config, models, cycles, protocol, artifacts_dir, build) -> list[SimResult]:
+    """On each cycle: the first-order table of its training set (found or solved), the
+    study controller ``build(table, train, cycle)`` makes on it, held to the comfort limits,
+    and its run."""
     runs = []
+    dt = config.simulation.time_step_s
     for name in cycles:
         cycle = load_cycle(name)
         train = training_cycles(config, cycle.name)
         table = ensure_value_table(config, models, train, artifacts_dir / "dp", progress=False)
-        one_step = one_step_accel_table(table, accel_chain_for(config, train), config)
-        policy = AccelChainDp1(one_step, models, config)
-        dt = config.simulation.time_step_s
+        policy = build(table, train, cycle)
         limited = with_comfort_limits(policy, models, config.constraints, dt)
         runs.append(simulate(limited, cycle, models, config, protocol))
     return runs
