@@ -371,7 +371,7 @@ class OracleConfig:
         _one_of(MOVE_PRICINGS),
         "what the oracle's moves cost: controller, the paper's controller model (what the DP "
         "controllers price); plant, the plant's motor map at the step's mean speed (what the "
-        "closed loop is charged: the bound the ratios are measured against; "
+        "closed loop is charged: a bound on every cycle; the road profile's; "
         "docs/studies/oracle_bound.md)",
     )
 

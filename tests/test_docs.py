@@ -97,7 +97,8 @@ def test_the_road_block_is_the_headline_of_its_own_sources(tmp_path: Path) -> No
     readme = root / "README.md"
     text = readme.read_text(encoding="utf-8")
     road = text.split("<!-- road:start -->", 1)[1].split("<!-- road:end -->", 1)[0]
-    changed = road.replace("| oracle | 101.2", "| oracle | 101.3", 1)
+    oracle = next(line for line in road.splitlines() if line.startswith("| oracle |"))
+    changed = road.replace(oracle, oracle.replace("(1.00)", "(1.01)", 1))
     assert changed != road
     readme.write_text(text.replace(road, changed), encoding="utf-8")
     assert any("road block differs" in p for p in check_readme(readme, root))

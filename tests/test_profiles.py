@@ -51,6 +51,8 @@ def test_the_road_profile_sets_every_limit():
     assert (c.jerk_max_mps3, c.jerk_max_low_speed_mps3) == (2.5, 5.0)
     assert has_comfort_limits(c) and not has_comfort_limits(Config().constraints)
     assert ROAD.vehicle == Config().vehicle  # a profile, not a car
+    # its oracle is priced as the plant charges (test_plant_pricing: that one is the bound)
+    assert (ROAD.oracle.energy, Config().oracle.energy) == ("plant", "controller")
 
 
 def test_a_users_file_starts_from_the_road_profile(write_file):
