@@ -20,6 +20,7 @@ from ecoacc_codegen.cycles import load_cycle
 from ecoacc_codegen.errors import EcoAccError
 from ecoacc_codegen.model import build_models
 from ecoacc_codegen.rl import ENV_ID
+from ecoacc_codegen.rl.artifact import kept_policy_warning
 from ecoacc_codegen.rl.env import GAP_BONUS, SPLIT_BONUS, EcoAccEnv
 from ecoacc_codegen.simulation.policy import NetForce
 from ecoacc_codegen.simulation.simulator import simulate
@@ -256,3 +257,18 @@ def test_leave_one_out_and_per_cycle_on_the_command_line_apply_to_rl_models():
     args.leave_one_out = args.per_cycle = True
     with pytest.raises(EcoAccError, match="exclude each other"):
         config_with_training(args)
+
+
+def test_a_kept_policy_below_the_front_car_or_unfinished_is_named_in_one_line():
+    def evaluation(episode, score, ended):
+        return {
+            "episode": episode,
+            "score": score,
+            "cycles": [{"cycle": "nedc", "ended_by": ended}],
+        }
+
+    good, poor = evaluation(0, 1.02, "trip done"), evaluation(100, 0.82, "trip done")
+    crashed = evaluation(25, -0.02, "collision")
+    assert kept_policy_warning("ddpg-x", 0, [good, poor]) is None
+    assert "at 0.82 of the front car's km/kWh" in kept_policy_warning("ddpg-x", 100, [good, poor])
+    assert "trip of nedc" in kept_policy_warning("ddpg-x", 25, [crashed, poor])

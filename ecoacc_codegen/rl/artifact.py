@@ -127,11 +127,35 @@ def train_rl_model(
     }
     write_json_atomic(folder / f"{stem}.json", summary)
     write_text_atomic(folder / f"{stem}.toml", config_to_toml(config))
+    warning = kept_policy_warning(stem, result.best_episode, result.evaluations)
+    if warning is not None:
+        _log.warning(warning)
     result.agent.save(folder / "checkpoints" / stem / "final.zip")
     plot_episode_rewards(
         result.log, f"{algo.upper()} on {', '.join(train_cycles)}", folder / f"{stem}_rewards.png"
     )
     return onnx_path, summary
+
+
+def kept_policy_warning(
+    stem: str, kept_episode: int, evaluations: list[dict[str, Any]]
+) -> str | None:
+    """One line when the kept policy does not finish every validation trip, or drives them
+    on more energy per km than the front car (a score below 1); else None."""
+    kept = next((e for e in evaluations if e["episode"] == kept_episode), None)
+    if kept is None or kept["score"] >= 1.0:
+        return None
+    unfinished = [c["cycle"] for c in kept["cycles"] if c["ended_by"] != "trip done"]
+    if unfinished:
+        return (
+            f"{stem}: the kept policy (episode {kept_episode}) does not finish the validation "
+            f"trip of {', '.join(unfinished)}; no candidate did better"
+        )
+    return (
+        f"{stem}: the kept policy (episode {kept_episode}) drives the validation trips at "
+        f"{kept['score']:.2f} of the front car's km/kWh, below the front car; no candidate "
+        "that finishes them did better"
+    )
 
 
 def _tensorboard_installed() -> bool:
