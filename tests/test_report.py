@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
 import json
 import re
@@ -15,6 +16,7 @@ import pytest
 from coarse_config import TINY_ADP, TINY_DAGGER
 
 from ecoacc_codegen.cli.main import main
+from ecoacc_codegen.config import config_to_toml, load_config
 from ecoacc_codegen.errors import EcoAccError
 from ecoacc_codegen.export.components import step_policies
 from ecoacc_codegen.hil.batch import hil_unavailable
@@ -385,3 +387,16 @@ def test_the_main_job_runs_the_scenario_suite_into_the_report(tiny_run) -> None:
         assert row[2] == f"{first['min_ttc_s']:.1f}"
     sources = json.loads((out / "report_sources.json").read_text(encoding="utf-8"))
     assert check_sources(out, sources) == []
+
+
+def test_the_report_says_how_the_oracle_priced_its_moves(tiny_run, tmp_path: Path) -> None:
+    copy = tmp_path / "results"
+    shutil.copytree(tiny_run["out"], copy)
+    assert main(["report", "--out", str(copy)]) == 0
+    assert "controller model, as the DP" in (copy / "report.md").read_text(encoding="utf-8")
+    path = copy / "config.toml"
+    config = load_config(path)
+    plant = config.replace(oracle=dataclasses.replace(config.oracle, energy="plant"))
+    path.write_text(config_to_toml(plant), encoding="utf-8")
+    assert main(["report", "--out", str(copy)]) == 0
+    assert "as the plant charges them" in (copy / "report.md").read_text(encoding="utf-8")

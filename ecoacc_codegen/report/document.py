@@ -7,6 +7,7 @@ are drawn from ``trajectories.npz``, the DP table and the artefacts' metrics fil
 from __future__ import annotations
 
 import shutil
+import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +39,16 @@ GAP_WINDOW_FILE = "gap_window.json"
 #: The main job's scenario suite, a folder of the results (written by the pipeline).
 SCENARIOS_DIR = "scenarios"
 GAP_WINDOW_FIGURE = "gap_window.png"
+
+
+#: How the oracle priced its moves (``[oracle] energy``), as the report says it.
+ORACLE_PRICING = {
+    "controller": "The oracle prices its moves with the controller model, as the DP "
+    "controllers do (`[oracle] energy`); on a trip that ends behind a stopped car it may "
+    "be no bound (docs/studies/oracle_bound.md).",
+    "plant": "The oracle prices its moves as the plant charges them, by the motor map "
+    '(`[oracle] energy = "plant"`).',
+}
 
 
 class Report:
@@ -659,6 +670,16 @@ class Report:
                 files += [self.folder / ref["file"] for cell in row for ref in cell["refs"]]
         return files
 
+    def oracle_pricing(self) -> str:
+        """How the run's oracle priced its moves (``[oracle] energy`` of its config.toml)."""
+        path = self.folder / "config.toml"
+        energy = "controller"
+        if path.is_file():
+            self.files_used.append(path)
+            config = tomllib.loads(path.read_text(encoding="utf-8"))
+            energy = config.get("oracle", {}).get("energy", energy)
+        return ORACLE_PRICING.get(energy, f"The oracle prices its moves by '{energy}'.")
+
     # --- the document -------------------------------------------------------------------
 
     def markdown(self) -> str:
@@ -671,7 +692,7 @@ class Report:
             "Protocols: **paper**, the run ends with the cycle wherever the host is; **trip**, "
             "the run goes on until the host has stopped within 50 m behind the parked front car. "
             "Ratio: km/kWh in % of the front vehicle's; oracle share: the share of the oracle's "
-            "saving in kWh/km a controller achieves.",
+            f"saving in kWh/km a controller achieves. {self.oracle_pricing()}",
             "## Headline: ratio to the front vehicle [%] (oracle share)",
             self.headline(),
             f"![US06: speed, travel distance and gap]({HEADLINE_FIGURE})",
