@@ -45,7 +45,8 @@ def test_a_plant_priced_move_costs_the_plants_battery_energy(models):
     # the oracle follows [oracle] energy, the DP's grid moves [dp] energy
     priced = oracle_step_cost(models, _oracle_priced(ROAD, "plant"), v, v_next)
     assert np.array_equal(priced.cost_J, plant.cost_J)
-    assert np.array_equal(oracle_step_cost(models, ROAD, v, v_next).cost_J, model.cost_J)
+    model_priced = _oracle_priced(ROAD, "controller")
+    assert np.array_equal(oracle_step_cost(models, model_priced, v, v_next).cost_J, model.cost_J)
     _, speed = table_grids(ROAD)
     moves = grid_moves(models, speed, dt, c, True, "plant")
     again = priced_step_cost(models, speed.points[:, None], moves.next_speed_mps, dt, c, "plant")
