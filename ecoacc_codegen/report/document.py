@@ -11,6 +11,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+from ..config import OracleConfig
 from ..errors import EcoAccError
 from ..fileio import write_json_atomic, write_text_atomic
 from ..paper import paper_results_path
@@ -673,7 +674,7 @@ class Report:
     def oracle_pricing(self) -> str:
         """How the run's oracle priced its moves (``[oracle] energy`` of its config.toml)."""
         path = self.folder / "config.toml"
-        energy = "controller"
+        energy = OracleConfig().energy
         if path.is_file():
             self.files_used.append(path)
             config = tomllib.loads(path.read_text(encoding="utf-8"))
