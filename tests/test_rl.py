@@ -271,4 +271,6 @@ def test_a_kept_policy_below_the_front_car_or_unfinished_is_named_in_one_line():
     crashed = evaluation(25, -0.02, "collision")
     assert kept_policy_warning("ddpg-x", 0, [good, poor]) is None
     assert "at 0.82 of the front car's km/kWh" in kept_policy_warning("ddpg-x", 100, [good, poor])
-    assert "trip of nedc" in kept_policy_warning("ddpg-x", 25, [crashed, poor])
+    assert "trip of nedc (inside the smallest gap)" in kept_policy_warning(
+        "ddpg-x", 25, [crashed, poor]
+    )

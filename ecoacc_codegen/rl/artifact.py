@@ -137,6 +137,15 @@ def train_rl_model(
     return onnx_path, summary
 
 
+#: How a greedy run of the environment ended (rl/evaluation.py), in the warning's words: its
+#: "collision" is the gap at or inside the safety margin ``d0 + t_h v``.
+_ENDED_BY = {
+    "collision": "inside the smallest gap",
+    "gap lost": "beyond the largest gap",
+    "trip timed out": "trip not finished",
+}
+
+
 def kept_policy_warning(
     stem: str, kept_episode: int, evaluations: list[dict[str, Any]]
 ) -> str | None:
@@ -145,7 +154,11 @@ def kept_policy_warning(
     kept = next((e for e in evaluations if e["episode"] == kept_episode), None)
     if kept is None or kept["score"] >= 1.0:
         return None
-    unfinished = [c["cycle"] for c in kept["cycles"] if c["ended_by"] != "trip done"]
+    unfinished = [
+        f"{c['cycle']} ({_ENDED_BY.get(c['ended_by'], c['ended_by'])})"
+        for c in kept["cycles"]
+        if c["ended_by"] != "trip done"
+    ]
     if unfinished:
         return (
             f"{stem}: the kept policy (episode {kept_episode}) does not finish the validation "
