@@ -7,11 +7,10 @@ are drawn from ``trajectories.npz``, the DP table and the artefacts' metrics fil
 from __future__ import annotations
 
 import shutil
-import tomllib
 from pathlib import Path
 from typing import Any
 
-from ..config import OracleConfig
+from ..config import Config, load_config
 from ..errors import EcoAccError
 from ..fileio import write_json_atomic, write_text_atomic
 from ..paper import paper_results_path
@@ -674,12 +673,11 @@ class Report:
     def oracle_pricing(self) -> str:
         """How the run's oracle priced its moves (``[oracle] energy`` of its config.toml)."""
         path = self.folder / "config.toml"
-        energy = OracleConfig().energy
+        config = Config()
         if path.is_file():
             self.files_used.append(path)
-            config = tomllib.loads(path.read_text(encoding="utf-8"))
-            energy = config.get("oracle", {}).get("energy", energy)
-        return ORACLE_PRICING.get(energy, f"The oracle prices its moves by '{energy}'.")
+            config = load_config(path)
+        return ORACLE_PRICING[config.oracle.energy]
 
     # --- the document -------------------------------------------------------------------
 
