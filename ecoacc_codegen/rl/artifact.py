@@ -25,6 +25,7 @@ from ..fileio import write_json_atomic, write_text_atomic
 from ..resources import shipped_rl_models_dir
 from .agents import TrainingResult, action_kind, train_agent
 from .env import OBSERVATION_NAMES, EcoAccEnv
+from .evaluation import ENDED_BY_WORDS
 from .onnx_export import (
     OUTPUT_NAMES,
     OnnxForcePolicyModel,
@@ -137,15 +138,6 @@ def train_rl_model(
     return onnx_path, summary
 
 
-#: How a greedy run of the environment ended (rl/evaluation.py), in the warning's words: its
-#: "collision" is the gap at or inside the safety margin ``d0 + t_h v``.
-_ENDED_BY = {
-    "collision": "inside the smallest gap",
-    "gap lost": "beyond the largest gap",
-    "trip timed out": "trip not finished",
-}
-
-
 def kept_policy_warning(
     stem: str, kept_episode: int, evaluations: list[dict[str, Any]]
 ) -> str | None:
@@ -155,7 +147,7 @@ def kept_policy_warning(
     if kept is None or kept["score"] >= 1.0:
         return None
     unfinished = [
-        f"{c['cycle']} ({_ENDED_BY.get(c['ended_by'], c['ended_by'])})"
+        f"{c['cycle']} ({ENDED_BY_WORDS.get(c['ended_by'], c['ended_by'])})"
         for c in kept["cycles"]
         if c["ended_by"] != "trip done"
     ]

@@ -21,6 +21,7 @@ from ..simulation.validation import front_km_per_kwh
 from .env import EcoAccEnv
 
 __all__ = [
+    "ENDED_BY_WORDS",
     "CycleEvaluation",
     "candidate_figures",
     "evaluate_greedy",
@@ -30,6 +31,13 @@ __all__ = [
 ]
 
 J_PER_KWH = 3.6e6
+#: How a greedy run that did not finish ended (``CycleEvaluation.ended_by``), in words: the
+#: environment's "collision" is the gap at or inside the safety margin ``d0 + t_h v``.
+ENDED_BY_WORDS = {
+    "collision": "inside the smallest gap",
+    "gap lost": "beyond the largest gap",
+    "trip timed out": "trip not finished",
+}
 
 
 @dataclass(frozen=True)
